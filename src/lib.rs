@@ -1,0 +1,13 @@
+//! dacoop: a ground-control gateway, simulator and trainer for DACOOP-A cooperative
+//! pursuit (several slow pursuers, one faster evader, obstacles).
+//!
+//! The pure pursuit core ([`arena`], [`pursuit`]) is shared by everything else: the
+//! policy runtime ([`policy`]), headless validation ([`validate`]) and conformance
+//! checks against the reference environment ([`conformance`]).
+
+pub mod arena;
+pub mod conformance;
+pub mod geom;
+pub mod policy;
+pub mod pursuit;
+pub mod validate;

@@ -1,0 +1,218 @@
+//! The `dacoop` command line: parses arguments and wires the library's parts together.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand};
+
+use dacoop::arena::Arena;
+use dacoop::policy::{self, OnnxPolicy};
+use dacoop::pursuit::EnvConfig;
+use dacoop::validate::{self, Summary};
+
+/// λ of the fixed-parameter `apf` baseline when none is given (see README).
+const DEFAULT_APF_LAMBDA: f64 = 2000.0;
+/// η of the fixed-parameter `apf` baseline when none is given.
+const DEFAULT_APF_ETA: f64 = 1e7;
+
+#[derive(Parser)]
+#[command(
+    name = "dacoop",
+    version,
+    about = "DACOOP-A cooperative pursuit: simulator, validator and gateway"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run validation-mode episodes of a policy and report success, collision and timeout rates.
+    Validate(ValidateArgs),
+    /// Check the pursuit core (and a policy) against reference vectors.
+    Conformance(ConformanceArgs),
+}
+
+#[derive(Args)]
+struct ValidateArgs {
+    /// An ONNX model, or `apf` for the fixed-parameter baseline.
+    #[arg(long, default_value = "apf")]
+    policy: String,
+    /// λ for the `apf` baseline.
+    #[arg(long, default_value_t = DEFAULT_APF_LAMBDA)]
+    lambda: f64,
+    /// η for the `apf` baseline.
+    #[arg(long, default_value_t = DEFAULT_APF_ETA)]
+    eta: f64,
+    /// Use the model's actions with plain APF (attention ignored by the field, as in DACOOP).
+    #[arg(long)]
+    plain_apf: bool,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 1000)]
+    episodes: usize,
+    /// Random seed; results for a seed do not depend on the thread count.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A built-in arena (training, boundary-only, circle) or an arena file.
+    #[arg(long, default_value = "training")]
+    arena: String,
+    /// Number of pursuers.
+    #[arg(long, default_value_t = 3)]
+    pursuers: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Write each episode's trajectory as JSON lines into this directory.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct ConformanceArgs {
+    /// Directory holding observation.json, apf.json, evader.json and/or policy.json.
+    dir: PathBuf,
+    /// ONNX model for the policy.json cases.
+    #[arg(long)]
+    policy: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                let _ = e.print();
+                return ExitCode::SUCCESS;
+            }
+            // One line: clap's first, without the usage block.
+            let msg = e.to_string();
+            let first = msg
+                .lines()
+                .next()
+                .unwrap_or("error: bad arguments")
+                .trim_end();
+            eprintln!("{first} (see 'dacoop --help')");
+            return ExitCode::from(2);
+        }
+    };
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("DACOOP_LOG")
+                .unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match cli.command {
+        Command::Validate(a) => cmd_validate(a),
+        Command::Conformance(a) => cmd_conformance(a),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn cmd_validate(a: ValidateArgs) -> anyhow::Result<ExitCode> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if let Some(t) = a.threads {
+        if t == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("starting worker threads")?;
+    }
+    let arena = Arc::new(Arena::load(&a.arena)?);
+    let policy = policy::from_spec(&a.policy, a.lambda, a.eta, a.plain_apf)?;
+    let opts = validate::Options {
+        episodes: a.episodes,
+        seed: a.seed,
+        pursuers: a.pursuers,
+        arena,
+        env: EnvConfig::default(),
+        record: a.record.clone(),
+    };
+    let bar = indicatif::ProgressBar::new(a.episodes as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let summary = validate::run(policy.as_ref(), &opts, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_summary(&summary);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_summary(s: &Summary) {
+    println!("policy     {}", s.policy);
+    println!(
+        "arena      {}, {} pursuers, seed {}",
+        s.arena, s.pursuers, s.seed
+    );
+    println!(
+        "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",
+        s.episodes, s.wall_s, s.steps_per_s, s.threads
+    );
+    let row = |name: &str, n: usize, r: f64, ci: [f64; 2]| {
+        println!("{name:<10} {r:.3}  95% [{:.3}, {:.3}]  ({n})", ci[0], ci[1]);
+    };
+    row("success", s.successes, s.success_rate, s.success_ci95);
+    row(
+        "collision",
+        s.collisions,
+        s.collision_rate,
+        s.collision_ci95,
+    );
+    row("timeout", s.timeouts, s.timeout_rate, s.timeout_ci95);
+    match (s.mean_capture_time_s, s.capture_time_ci95_s) {
+        (Some(m), Some(ci)) => {
+            println!("capture    {m:.1} s mean  ± {ci:.1} s (successful episodes)")
+        }
+        (Some(m), None) => println!("capture    {m:.1} s mean (one successful episode)"),
+        _ => println!("capture    no successful episode"),
+    }
+}
+
+fn cmd_conformance(a: ConformanceArgs) -> anyhow::Result<ExitCode> {
+    let model = a.policy.as_deref().map(OnnxPolicy::load).transpose()?;
+    let report = dacoop::conformance::run(&a.dir, model.as_ref())?;
+    for f in &report.failed {
+        println!(
+            "FAIL {} case {}: {} differs by {:.3e} (tolerance {:.0e})",
+            f.file, f.index, f.field, f.difference, f.tolerance
+        );
+    }
+    for s in &report.skipped {
+        println!("skipped {s}");
+    }
+    println!("{} passed, {} failed", report.passed, report.failed.len());
+    Ok(if report.failed.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}

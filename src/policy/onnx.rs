@@ -1,0 +1,429 @@
+//! ONNX models of the DACOOP-A network, run with tract.
+//!
+//! Any export loads: the first input is the observation `[batch, 5 + 2K]` (batch and K
+//! fixed or symbolic), the first two outputs are the Q-values `[batch, 24]` and the
+//! attention `[batch, K]`; names, opset and exporter do not matter. A model whose batch
+//! is fixed (say at 1) is run in slices of that size.
+//!
+//! tract's declutter pass fails on the authors' graph at the attention MatMul ("Trying to
+//! substitute a B,K,F32 by B,1,F32"); preparing a model therefore tries, in order, the full
+//! optimiser, codegen without declutter, and the plain typed graph, and keeps the first
+//! that loads (`describe` says which).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::infer::{Factoid, GenericFactoid};
+
+use super::{Decisions, Policy, PolicyError, Runner};
+use crate::pursuit::{decode_action, NUM_ACTIONS};
+
+type Plan = TypedSimplePlan;
+
+/// A loaded ONNX policy; prepared plans are cached per neighbour count.
+pub struct OnnxPolicy {
+    path: String,
+    model: InferenceModel,
+    /// The model's batch size when fixed.
+    fixed_batch: Option<usize>,
+    /// The model's neighbour count when its input width is fixed.
+    fixed_k: Option<usize>,
+    plans: Mutex<HashMap<usize, (Arc<Plan>, &'static str)>>,
+}
+
+impl std::fmt::Debug for OnnxPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OnnxPolicy")
+            .field("path", &self.path)
+            .finish()
+    }
+}
+
+fn dim_value(d: &GenericFactoid<TDim>) -> Option<usize> {
+    d.concretize()
+        .and_then(|t| t.as_i64())
+        .and_then(|v| usize::try_from(v).ok())
+}
+
+impl OnnxPolicy {
+    /// Reads and checks a model file. Errors name the input or output that does not fit.
+    pub fn load(path: &str) -> Result<OnnxPolicy, PolicyError> {
+        let shape_err = |what: &str, why: String| PolicyError::Shape {
+            path: path.to_string(),
+            what: what.to_string(),
+            why,
+        };
+        let bytes = std::fs::read(path).map_err(|e| PolicyError::Read {
+            path: path.to_string(),
+            message: e.to_string(),
+        })?;
+        let model = catch_unwind(AssertUnwindSafe(|| {
+            tract_onnx::onnx().model_for_read(&mut bytes.as_slice())
+        }))
+        .map_err(|_| PolicyError::Read {
+            path: path.to_string(),
+            message: "the ONNX parser panicked: not a valid model".into(),
+        })?
+        .map_err(|e| PolicyError::Read {
+            path: path.to_string(),
+            message: format!("not a loadable ONNX model: {}", first_line(&e)),
+        })?;
+        let inputs = model
+            .input_outlets()
+            .map_err(|e| shape_err("inputs", e.to_string()))?;
+        if inputs.len() != 1 {
+            return Err(shape_err(
+                "inputs",
+                format!(
+                    "the model has {} inputs; a policy takes one, the observation",
+                    inputs.len()
+                ),
+            ));
+        }
+        let outputs = model
+            .output_outlets()
+            .map_err(|e| shape_err("outputs", e.to_string()))?;
+        if outputs.len() < 2 {
+            return Err(shape_err(
+                "outputs",
+                format!(
+                    "the model has {} output(s); a policy gives Q-values and attention",
+                    outputs.len()
+                ),
+            ));
+        }
+        let name = model.node(inputs[0].node).name.clone();
+        let fact = model
+            .input_fact(0)
+            .map_err(|e| shape_err("input 0", e.to_string()))?;
+        if let Some(dt) = fact.datum_type.concretize() {
+            if dt != f32::datum_type() {
+                return Err(shape_err(
+                    &format!("input '{name}'"),
+                    format!("element type {dt:?}; the observation is float32"),
+                ));
+            }
+        }
+        let (fixed_batch, fixed_k) = match fact.shape.rank().concretize() {
+            Some(2) => {
+                let dims: Vec<_> = fact.shape.dims().cloned().collect();
+                let batch = dim_value(&dims[0]);
+                let width = dim_value(&dims[1]);
+                let k =
+                    match width {
+                        Some(w) if w >= 7 && (w - 5) % 2 == 0 => Some((w - 5) / 2),
+                        Some(w) => return Err(shape_err(
+                            &format!("input '{name}'"),
+                            format!(
+                                "width {w}; an observation is 5 + 2K wide with K ≥ 1 neighbours"
+                            ),
+                        )),
+                        None => None,
+                    };
+                if batch == Some(0) {
+                    return Err(shape_err(&format!("input '{name}'"), "batch size 0".into()));
+                }
+                (batch, k)
+            }
+            Some(r) => {
+                return Err(shape_err(
+                    &format!("input '{name}'"),
+                    format!("rank {r}; the observation is [batch, 5 + 2K]"),
+                ))
+            }
+            None => (None, None),
+        };
+        Ok(OnnxPolicy {
+            path: path.to_string(),
+            model,
+            fixed_batch,
+            fixed_k,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The neighbour count the model was exported for, if fixed.
+    pub fn fixed_k(&self) -> Option<usize> {
+        self.fixed_k
+    }
+
+    /// The model's batch size, if fixed.
+    pub fn fixed_batch(&self) -> Option<usize> {
+        self.fixed_batch
+    }
+
+    /// Prepares (or fetches) the plan for `k` neighbours, and says how it was optimised.
+    pub fn plan(&self, k: usize) -> Result<(Arc<Plan>, &'static str), PolicyError> {
+        if let Some(fk) = self.fixed_k {
+            if fk != k {
+                return Err(PolicyError::Shape {
+                    path: self.path.clone(),
+                    what: "input 0".into(),
+                    why: format!(
+                        "exported for K = {fk} neighbours ({} pursuers), asked to run {} pursuers; use a model with a symbolic neighbour axis",
+                        fk + 1,
+                        k + 1
+                    ),
+                });
+            }
+        }
+        let mut cache = self.plans.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(p) = cache.get(&k) {
+            return Ok(p.clone());
+        }
+        let prepared = self.prepare(k)?;
+        cache.insert(k, prepared.clone());
+        Ok(prepared)
+    }
+
+    fn prepare(&self, k: usize) -> Result<(Arc<Plan>, &'static str), PolicyError> {
+        let prep_err = |m: String| PolicyError::Prepare {
+            path: self.path.clone(),
+            k,
+            message: m,
+        };
+        let mut model = self.model.clone();
+        let batch: TDim = match self.fixed_batch {
+            Some(b) => (b as i64).into(),
+            None => model.symbols.sym("B").into(),
+        };
+        let width: TDim = ((5 + 2 * k) as i64).into();
+        model
+            .set_input_fact(0, f32::fact([batch, width]).into())
+            .map_err(|e| prep_err(first_line(&e)))?;
+        let typed = catch_unwind(AssertUnwindSafe(move || model.into_typed()))
+            .map_err(|_| prep_err("type inference panicked".into()))?
+            .map_err(|e| prep_err(first_line(&e)))?;
+        self.check_outputs(&typed, k)?;
+        let attempts: [(&'static str, fn(TypedModel) -> TractResult<TypedModel>); 3] = [
+            ("declutter + codegen", |m| m.into_optimized()),
+            ("codegen without declutter", |mut m| {
+                m.optimize()?;
+                Ok(m)
+            }),
+            ("unoptimised", Ok),
+        ];
+        let mut errors = Vec::new();
+        for (how, f) in attempts {
+            let m = typed.clone();
+            match catch_unwind(AssertUnwindSafe(move || {
+                f(m).and_then(|m| m.into_runnable())
+            })) {
+                Ok(Ok(plan)) => {
+                    tracing::debug!(path = %self.path, k, how, "prepared ONNX policy");
+                    return Ok((plan, how));
+                }
+                Ok(Err(e)) => errors.push(format!("{how}: {}", first_line(&e))),
+                Err(_) => errors.push(format!("{how}: panicked")),
+            }
+        }
+        Err(prep_err(errors.join("; ")))
+    }
+
+    fn check_outputs(&self, typed: &TypedModel, k: usize) -> Result<(), PolicyError> {
+        let bad = |what: String, why: String| PolicyError::Shape {
+            path: self.path.clone(),
+            what,
+            why,
+        };
+        for (ix, (label, want)) in [("Q-values", Some(NUM_ACTIONS)), ("attention", Some(k))]
+            .into_iter()
+            .enumerate()
+        {
+            let outlet = typed
+                .output_outlets()
+                .map_err(|e| bad("outputs".into(), e.to_string()))?[ix];
+            let name = typed.node(outlet.node).name.clone();
+            let what = format!("output {ix} '{name}' ({label})");
+            let fact = typed
+                .outlet_fact(outlet)
+                .map_err(|e| bad(what.clone(), e.to_string()))?;
+            if fact.datum_type != f32::datum_type() {
+                return Err(bad(
+                    what,
+                    format!("element type {:?}; expected float32", fact.datum_type),
+                ));
+            }
+            let dims = fact.shape.dims();
+            if dims.len() != 2 {
+                return Err(bad(
+                    what,
+                    format!(
+                        "rank {}; expected [batch, {}]",
+                        dims.len(),
+                        want.unwrap_or(0)
+                    ),
+                ));
+            }
+            if let (Some(w), Some(got)) = (want, dims[1].as_i64()) {
+                if got as usize != w {
+                    return Err(bad(what, format!("{got} columns; expected {w}")));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn first_line(e: &impl std::fmt::Display) -> String {
+    // tract's errors chain causes with newlines; the first and last say the most.
+    let s = format!("{e:#}");
+    s.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(": ")
+}
+
+impl Policy for OnnxPolicy {
+    fn describe(&self) -> String {
+        format!("ONNX model {}", self.path)
+    }
+
+    fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
+        Ok(Box::new(self.onnx_runner(k)?))
+    }
+}
+
+struct OnnxRunner {
+    path: String,
+    state: TypedSimpleState,
+    k: usize,
+    batch: Option<usize>,
+    /// Reused input buffer.
+    buf: Vec<f32>,
+}
+
+fn f32s(t: &Tensor) -> TractResult<&[f32]> {
+    t.try_as_plain_ram()?.as_slice::<f32>()
+}
+
+impl OnnxRunner {
+    /// Runs the network on `rows` observations (padded with zero rows to `padded`) and
+    /// hands each row's Q-values and attention to `each`.
+    fn forward(
+        &mut self,
+        obs: &[f32],
+        rows: usize,
+        padded: usize,
+        mut each: impl FnMut(&[f32], &[f32]),
+    ) -> Result<(), PolicyError> {
+        let width = 5 + 2 * self.k;
+        let path = &self.path;
+        let run_err = |m: String| PolicyError::Run {
+            path: path.clone(),
+            message: m,
+        };
+        self.buf.clear();
+        self.buf.extend_from_slice(obs);
+        self.buf.resize(padded * width, 0.0);
+        let input =
+            Tensor::from_shape(&[padded, width], &self.buf).map_err(|e| run_err(first_line(&e)))?;
+        let outputs = self
+            .state
+            .run(tvec![input.into()])
+            .map_err(|e| run_err(first_line(&e)))?;
+        let q = f32s(&outputs[0]).map_err(|e| run_err(first_line(&e)))?;
+        let att = f32s(&outputs[1]).map_err(|e| run_err(first_line(&e)))?;
+        if q.len() < rows * NUM_ACTIONS || att.len() < rows * self.k {
+            return Err(run_err(format!(
+                "outputs have {} Q-values and {} scores for {rows} rows",
+                q.len(),
+                att.len()
+            )));
+        }
+        for r in 0..rows {
+            each(
+                &q[r * NUM_ACTIONS..(r + 1) * NUM_ACTIONS],
+                &att[r * self.k..(r + 1) * self.k],
+            );
+        }
+        Ok(())
+    }
+
+    /// Runs every row of `obs`, in slices of the model's fixed batch if it has one.
+    fn forward_all(
+        &mut self,
+        obs: &[f32],
+        mut each: impl FnMut(&[f32], &[f32]),
+    ) -> Result<(), PolicyError> {
+        let width = 5 + 2 * self.k;
+        if obs.len() % width != 0 {
+            return Err(PolicyError::Invalid(format!(
+                "{} numbers is not a whole number of {width}-wide rows",
+                obs.len()
+            )));
+        }
+        let rows = obs.len() / width;
+        if rows == 0 {
+            return Ok(());
+        }
+        match self.batch {
+            None => self.forward(obs, rows, rows, each),
+            Some(b) => {
+                for chunk in obs.chunks(b * width) {
+                    self.forward(chunk, chunk.len() / width, b, &mut each)?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl OnnxPolicy {
+    fn onnx_runner(&self, k: usize) -> Result<OnnxRunner, PolicyError> {
+        let (plan, _) = self.plan(k)?;
+        let state = plan.spawn().map_err(|e| PolicyError::Run {
+            path: self.path.clone(),
+            message: first_line(&e),
+        })?;
+        Ok(OnnxRunner {
+            path: self.path.clone(),
+            state,
+            k,
+            batch: self.fixed_batch,
+            buf: Vec::new(),
+        })
+    }
+
+    /// The raw network outputs for observations with `k` neighbours: Q-values (24 per
+    /// row) and attention (`k` per row).
+    pub fn infer(&self, k: usize, obs: &[f32]) -> Result<(Vec<f32>, Vec<f32>), PolicyError> {
+        let mut runner = self.onnx_runner(k)?;
+        let (mut q, mut att) = (Vec::new(), Vec::new());
+        runner.forward_all(obs, |qr, ar| {
+            q.extend_from_slice(qr);
+            att.extend_from_slice(ar);
+        })?;
+        Ok((q, att))
+    }
+
+    /// How the plan for `k` neighbours was optimised.
+    pub fn optimisation(&self, k: usize) -> Result<&'static str, PolicyError> {
+        Ok(self.plan(k)?.1)
+    }
+}
+
+/// Index of the largest value; the first one on ties, as `torch.max` does on CPU.
+pub(crate) fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+impl Runner for OnnxRunner {
+    fn decide(&mut self, obs: &[f32], out: &mut Decisions) -> Result<(), PolicyError> {
+        self.forward_all(obs, |q, att| {
+            let a = argmax(q);
+            out.params.push(decode_action(a));
+            out.actions.push(Some(a as u8));
+            out.attention.extend(att.iter().map(|&v| v as f64));
+        })
+    }
+}

@@ -1,0 +1,343 @@
+//! One pursuit: reset, the step order, captures, collisions, timeouts and rewards
+//! (REFERENCE.md, "Robots", "Step order", "Episode outcome", "Training").
+
+use rand::Rng;
+
+use super::apf::{apf_heading, ApfInput, ApfOutput, ApfParams};
+use super::evader::{evader_decision, EvaderDecision, EvaderMemory};
+use super::observation::{obs_width, observe_into};
+use super::EnvConfig;
+use crate::arena::Arena;
+use crate::geom::{dist, norm, Vec2};
+
+/// Validation ends an episode at the first collision; training puts the pursuer back at
+/// its start and goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Validation,
+    Training,
+}
+
+/// A pursuer's `done` code in the reference: 0, 1, 2, 3.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PursuerStatus {
+    Active,
+    Captured,
+    TimedOut,
+    Collided,
+}
+
+impl PursuerStatus {
+    /// Whether the pursuer no longer moves (the reference's `done != 0`).
+    pub fn is_done(self) -> bool {
+        self != PursuerStatus::Active
+    }
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Captured,
+    Collision,
+    Timeout,
+}
+
+/// The state of one pursuit.
+#[derive(Debug, Clone)]
+pub struct World {
+    /// Steps taken.
+    pub t: u32,
+    pub positions: Vec<Vec2>,
+    /// Unit-ish headings (the reference rounds them to 3 decimals, so not exactly unit).
+    pub headings: Vec<Vec2>,
+    /// Start positions, where training puts a collided pursuer back.
+    pub origins: Vec<Vec2>,
+    pub status: Vec<PursuerStatus>,
+    pub evader: Vec2,
+    pub evader_mem: EvaderMemory,
+    /// Per pursuer, the point o: nearest obstacle sample or virtual obstacle.
+    pub nearest: Vec<Vec2>,
+    /// Per pursuer, distance to the nearest real obstacle sample.
+    pub obstacle_distance: Vec<f64>,
+    /// Per pursuer, distance to the evader.
+    pub evader_distance: Vec<f64>,
+}
+
+/// What one step did, for rewards, recording and the dashboard.
+#[derive(Debug, Clone)]
+pub struct StepReport {
+    pub rewards: Vec<f64>,
+    /// Pursuers that collided during this step.
+    pub collided: Vec<bool>,
+    pub apf: Vec<ApfOutput>,
+    pub evader: EvaderDecision,
+    /// Set when the episode is over.
+    pub outcome: Option<Outcome>,
+}
+
+impl World {
+    /// A fresh episode with `n` pursuers: pursuers in a row `spawn.pursuer_spacing` apart
+    /// from a uniform base point, heading (0, 1); the evader uniform in its region, heading
+    /// (0, 1). Rows wrap when the formation is wider than the pursuer region.
+    pub fn reset<R: Rng + ?Sized>(arena: &Arena, n: usize, rng: &mut R) -> World {
+        let sp = &arena.spawn;
+        let ev = &sp.evader;
+        let evader = Vec2::new(
+            uniform(rng, ev.min.x, ev.max.x),
+            uniform(rng, ev.min.y, ev.max.y),
+        );
+        let reg = &sp.pursuers;
+        let s = sp.pursuer_spacing;
+        let per_row = ((((reg.max.x - reg.min.x) / s).floor() as usize) + 1)
+            .max(1)
+            .min(n.max(1));
+        let rows = n.div_ceil(per_row).max(1);
+        let base = Vec2::new(
+            uniform(
+                rng,
+                reg.min.x,
+                (reg.max.x - s * (per_row - 1) as f64).max(reg.min.x),
+            ),
+            uniform(
+                rng,
+                reg.min.y,
+                (reg.max.y - s * (rows - 1) as f64).max(reg.min.y),
+            ),
+        );
+        let positions: Vec<Vec2> = (0..n)
+            .map(|i| base + Vec2::new(s * (i % per_row) as f64, s * (i / per_row) as f64))
+            .collect();
+        World::from_positions(arena, positions, vec![Vec2::new(0.0, 1.0); n], evader)
+    }
+
+    /// A world at given positions and headings, every pursuer active.
+    pub fn from_positions(
+        arena: &Arena,
+        positions: Vec<Vec2>,
+        headings: Vec<Vec2>,
+        evader: Vec2,
+    ) -> World {
+        let n = positions.len();
+        let mut w = World {
+            t: 0,
+            origins: positions.clone(),
+            positions,
+            headings,
+            status: vec![PursuerStatus::Active; n],
+            evader,
+            evader_mem: EvaderMemory::new(),
+            nearest: vec![Vec2::zeros(); n],
+            obstacle_distance: vec![0.0; n],
+            evader_distance: vec![0.0; n],
+        };
+        w.update_features(arena);
+        w
+    }
+
+    /// Number of pursuers.
+    pub fn n(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Whether any pursuer has captured the evader.
+    pub fn any_captured(&self) -> bool {
+        self.status.contains(&PursuerStatus::Captured)
+    }
+
+    /// Recomputes nearest obstacles (with virtual obstacles at captured pursuers) and
+    /// distances to the evader.
+    pub fn update_features(&mut self, arena: &Arena) {
+        let virtuals: Vec<Vec2> = self
+            .positions
+            .iter()
+            .zip(&self.status)
+            .filter(|(_, s)| s.is_done())
+            .map(|(p, _)| p + Vec2::new(1.0, 1.0))
+            .collect();
+        for i in 0..self.n() {
+            let p = self.positions[i];
+            let (idx, d) = arena.nearest_sample(p);
+            self.obstacle_distance[i] = d;
+            let mut best = (arena.samples().get(idx).copied().unwrap_or(p), d);
+            for &v in &virtuals {
+                let dv = dist(v, p);
+                if dv < best.1 {
+                    best = (v, dv);
+                }
+            }
+            self.nearest[i] = best.0;
+            self.evader_distance[i] = dist(p, self.evader);
+        }
+    }
+
+    /// Writes every pursuer's observation, row after row, into `out`
+    /// (`n · obs_width(n − 1)` numbers).
+    pub fn observe(&self, perception: f64, out: &mut [f64]) {
+        let w = obs_width(self.n().saturating_sub(1));
+        let flag = self.any_captured();
+        for i in 0..self.n() {
+            observe_into(
+                i,
+                &self.positions,
+                &self.headings,
+                self.evader,
+                self.nearest[i],
+                flag,
+                perception,
+                &mut out[i * w..(i + 1) * w],
+            );
+        }
+    }
+
+    /// Advances one step: new headings from APF-A with each pursuer's parameters and
+    /// attention (`attention` holds n − 1 scores per pursuer, row after row), the evader's
+    /// decision from the positions before anyone moves, then movement, captures,
+    /// collisions and rewards.
+    pub fn step<R: Rng + ?Sized>(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        mode: Mode,
+        params: &[ApfParams],
+        attention: &[f64],
+        rng: &mut R,
+    ) -> StepReport {
+        let n = self.n();
+        let k = n.saturating_sub(1);
+        self.t += 1;
+        let last_distance = self.evader_distance.clone();
+
+        let apf: Vec<ApfOutput> = (0..n)
+            .map(|i| {
+                apf_heading(
+                    &ApfInput {
+                        index: i,
+                        positions: &self.positions,
+                        heading: self.headings[i],
+                        evader: self.evader,
+                        nearest: self.nearest[i],
+                        params: params[i],
+                        attention: &attention[i * k..(i + 1) * k],
+                        perception: cfg.perception,
+                    },
+                    cfg.turn_limit,
+                )
+            })
+            .collect();
+
+        let evader = evader_decision(
+            arena,
+            &self.positions,
+            self.evader,
+            cfg.evader_speed,
+            cfg.pursuer_speed,
+            &mut self.evader_mem,
+            rng,
+        );
+
+        let step_len = cfg.pursuer_speed * cfg.dt;
+        for i in 0..n {
+            if !self.status[i].is_done() {
+                self.positions[i] += apf[i].heading * step_len;
+            }
+            self.headings[i] = apf[i].heading;
+        }
+        if !(self.any_captured() || evader.nearest_obstacle < 30.0) {
+            self.evader += evader.velocity * cfg.dt;
+            self.evader_mem.heading = evader.velocity;
+        }
+
+        self.update_features(arena);
+        let (rewards, collided) = self.judge(cfg, mode, &last_distance);
+        self.update_features(arena);
+
+        let outcome = if collided.iter().any(|&c| c) && mode == Mode::Validation {
+            Some(Outcome::Collision)
+        } else if self
+            .status
+            .iter()
+            .all(|s| matches!(s, PursuerStatus::Captured | PursuerStatus::TimedOut))
+        {
+            Some(if self.t < cfg.max_steps {
+                Outcome::Captured
+            } else {
+                Outcome::Timeout
+            })
+        } else {
+            None
+        };
+        StepReport {
+            rewards,
+            collided,
+            apf,
+            evader,
+            outcome,
+        }
+    }
+
+    /// Captures, timeouts, collisions and rewards after the robots moved.
+    fn judge(
+        &mut self,
+        cfg: &EnvConfig,
+        mode: Mode,
+        last_distance: &[f64],
+    ) -> (Vec<f64>, Vec<bool>) {
+        let n = self.n();
+        let radius = if self.any_captured() {
+            cfg.capture_radius_after_first
+        } else {
+            cfg.capture_radius
+        };
+        let mut rewards = vec![0.0; n];
+        let mut collided = vec![false; n];
+        let mut status = self.status.clone();
+        let mut positions = self.positions.clone();
+        for i in 0..n {
+            let p = self.positions[i];
+            if norm(p - self.evader) < radius {
+                rewards[i] = 20.0;
+                status[i] = PursuerStatus::Captured;
+                continue;
+            }
+            status[i] = if self.t >= cfg.max_steps {
+                PursuerStatus::TimedOut
+            } else {
+                PursuerStatus::Active
+            };
+            let d_obs = self.obstacle_distance[i];
+            let mut r = 0.0;
+            let mut hit = false;
+            if d_obs < cfg.obstacle_collision {
+                r -= 20.0;
+                hit = true;
+            } else if d_obs <= 150.0 {
+                r -= 2.0;
+            }
+            let nearest_mate = (0..n)
+                .filter(|&j| j != i)
+                .map(|j| norm(p - self.positions[j]))
+                .fold(f64::INFINITY, f64::min);
+            if nearest_mate <= cfg.teammate_collision {
+                r -= 20.0;
+                hit = true;
+            }
+            if hit {
+                collided[i] = true;
+                match mode {
+                    Mode::Training => positions[i] = self.origins[i],
+                    Mode::Validation => status[i] = PursuerStatus::Collided,
+                }
+            }
+            rewards[i] = r + (last_distance[i] - self.evader_distance[i]) / 200.0;
+        }
+        self.status = status;
+        self.positions = positions;
+        (rewards, collided)
+    }
+}
+
+fn uniform<R: Rng + ?Sized>(rng: &mut R, lo: f64, hi: f64) -> f64 {
+    lo + rng.random::<f64>() * (hi - lo)
+}

@@ -1,0 +1,321 @@
+//! Headless validation: many validation-mode episodes of a policy, in parallel, with
+//! success, collision and timeout rates.
+//!
+//! Owns: the batched episode runner and its statistics. Must not touch: terminals (the
+//! caller passes a progress callback), the policy's internals.
+//!
+//! Episodes are cut into fixed chunks that run in lock-step, so that one policy call
+//! decides for every pursuer of every running episode in the chunk. Each episode draws
+//! from its own random stream (the seed, stream = episode index), and chunks are the same
+//! whatever the thread count, so the results for a seed never depend on it.
+
+mod record;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::arena::Arena;
+use crate::policy::{Decisions, Policy, PolicyError};
+use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome, World};
+
+pub use record::Recorder;
+
+/// Episodes per lock-step chunk.
+pub const CHUNK: usize = 25;
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub episodes: usize,
+    pub seed: u64,
+    pub pursuers: usize,
+    pub arena: Arc<Arena>,
+    pub env: EnvConfig,
+    /// Write each episode's trajectory here.
+    pub record: Option<PathBuf>,
+}
+
+/// Why a validation run stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ValidateError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error("cannot write recording {path}: {source}")]
+    Record {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// One episode's result.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct EpisodeResult {
+    pub index: usize,
+    pub outcome: Outcome,
+    pub steps: u32,
+}
+
+/// A proportion with its 95% Wilson score interval.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Rate {
+    pub rate: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+impl Rate {
+    /// `k` of `n`, with the Wilson interval at z = 1.96.
+    pub fn wilson(k: usize, n: usize) -> Rate {
+        if n == 0 {
+            return Rate {
+                rate: 0.0,
+                low: 0.0,
+                high: 1.0,
+            };
+        }
+        let (k, n, z) = (k as f64, n as f64, 1.96f64);
+        let p = k / n;
+        let denom = 1.0 + z * z / n;
+        let centre = (p + z * z / (2.0 * n)) / denom;
+        let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+        Rate {
+            rate: p,
+            low: (centre - half).max(0.0),
+            high: (centre + half).min(1.0),
+        }
+    }
+}
+
+/// The results of a validation run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub policy: String,
+    pub arena: String,
+    pub pursuers: usize,
+    pub seed: u64,
+    pub episodes: usize,
+    pub successes: usize,
+    pub collisions: usize,
+    pub timeouts: usize,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    pub timeout_rate: f64,
+    pub success_ci95: [f64; 2],
+    pub collision_ci95: [f64; 2],
+    pub timeout_ci95: [f64; 2],
+    /// Mean over successful episodes, in seconds; null when none succeeded.
+    pub mean_capture_time_s: Option<f64>,
+    /// Half-width of its 95% interval.
+    pub capture_time_ci95_s: Option<f64>,
+    /// Environment steps simulated, over all episodes.
+    pub steps: u64,
+    pub wall_s: f64,
+    pub steps_per_s: f64,
+    pub threads: usize,
+    #[serde(skip)]
+    pub results: Vec<EpisodeResult>,
+}
+
+/// Runs `opts.episodes` validation episodes of `policy`; `progress` is called with the
+/// number of episodes each time some finish.
+pub fn run(
+    policy: &dyn Policy,
+    opts: &Options,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Summary, ValidateError> {
+    if opts.pursuers < 2 {
+        return Err(ValidateError::Invalid(format!(
+            "--pursuers {}: DACOOP-A needs at least 2 pursuers (each sees N − 1 neighbours)",
+            opts.pursuers
+        )));
+    }
+    let k = opts.pursuers - 1;
+    // Fail early, on the calling thread, if the policy cannot run this swarm.
+    drop(policy.runner(k)?);
+    if let Some(dir) = &opts.record {
+        std::fs::create_dir_all(dir).map_err(|source| ValidateError::Record {
+            path: dir.clone(),
+            source,
+        })?;
+    }
+    let start = Instant::now();
+    let chunks: Vec<(usize, usize)> = (0..opts.episodes)
+        .step_by(CHUNK)
+        .map(|s| (s, (s + CHUNK).min(opts.episodes)))
+        .collect();
+    let per_chunk: Vec<Vec<EpisodeResult>> = chunks
+        .par_iter()
+        .map(|&(lo, hi)| run_chunk(policy, opts, k, lo..hi, progress))
+        .collect::<Result<_, _>>()?;
+    let results: Vec<EpisodeResult> = per_chunk.into_iter().flatten().collect();
+    let wall_s = start.elapsed().as_secs_f64();
+    Ok(summarise(policy.describe(), opts, results, wall_s))
+}
+
+fn summarise(policy: String, opts: &Options, results: Vec<EpisodeResult>, wall_s: f64) -> Summary {
+    let n = results.len();
+    let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count();
+    let (s, c, t) = (
+        count(Outcome::Captured),
+        count(Outcome::Collision),
+        count(Outcome::Timeout),
+    );
+    let times: Vec<f64> = results
+        .iter()
+        .filter(|r| r.outcome == Outcome::Captured)
+        .map(|r| r.steps as f64 * opts.env.dt)
+        .collect();
+    let mean = (!times.is_empty()).then(|| times.iter().sum::<f64>() / times.len() as f64);
+    let ci = mean.and_then(|m| {
+        (times.len() > 1).then(|| {
+            let var =
+                times.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (times.len() - 1) as f64;
+            1.96 * (var / times.len() as f64).sqrt()
+        })
+    });
+    let steps: u64 = results.iter().map(|r| r.steps as u64).sum();
+    let (rs, rc, rt) = (Rate::wilson(s, n), Rate::wilson(c, n), Rate::wilson(t, n));
+    Summary {
+        policy,
+        arena: opts.arena.name.clone(),
+        pursuers: opts.pursuers,
+        seed: opts.seed,
+        episodes: n,
+        successes: s,
+        collisions: c,
+        timeouts: t,
+        success_rate: rs.rate,
+        collision_rate: rc.rate,
+        timeout_rate: rt.rate,
+        success_ci95: [rs.low, rs.high],
+        collision_ci95: [rc.low, rc.high],
+        timeout_ci95: [rt.low, rt.high],
+        mean_capture_time_s: mean,
+        capture_time_ci95_s: ci,
+        steps,
+        wall_s,
+        steps_per_s: if wall_s > 0.0 {
+            steps as f64 / wall_s
+        } else {
+            0.0
+        },
+        threads: rayon::current_num_threads(),
+        results,
+    }
+}
+
+/// The random stream of episode `index` under `seed`.
+pub fn episode_rng(seed: u64, index: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(index as u64);
+    rng
+}
+
+struct Running {
+    index: usize,
+    world: World,
+    rng: ChaCha8Rng,
+    recorder: Option<Recorder>,
+}
+
+fn run_chunk(
+    policy: &dyn Policy,
+    opts: &Options,
+    k: usize,
+    episodes: std::ops::Range<usize>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<EpisodeResult>, ValidateError> {
+    let n = opts.pursuers;
+    let width = obs_width(k);
+    let mut runner = policy.runner(k)?;
+    let mut running: Vec<Running> = episodes
+        .map(|index| {
+            let mut rng = episode_rng(opts.seed, index);
+            let world = World::reset(&opts.arena, n, &mut rng);
+            let recorder = opts.record.as_ref().map(|_| Recorder::new(index, &world));
+            Running {
+                index,
+                world,
+                rng,
+                recorder,
+            }
+        })
+        .collect();
+    let mut results = Vec::with_capacity(running.len());
+    let mut obs64 = vec![0.0f64; n * width];
+    let mut obs = Vec::with_capacity(running.len() * n * width);
+    let mut decisions = Decisions::default();
+    while !running.is_empty() {
+        obs.clear();
+        for r in &running {
+            r.world.observe(opts.env.perception, &mut obs64);
+            obs.extend(obs64.iter().map(|&v| v as f32));
+        }
+        decisions.clear();
+        runner.decide(&obs, &mut decisions)?;
+        let mut finished = 0;
+        let mut i = 0;
+        running.retain_mut(|r| {
+            let rows = i * n..(i + 1) * n;
+            i += 1;
+            let params = &decisions.params[rows.clone()];
+            let attention = &decisions.attention[rows.start * k..rows.end * k];
+            let report = r.world.step(
+                &opts.arena,
+                &opts.env,
+                Mode::Validation,
+                params,
+                attention,
+                &mut r.rng,
+            );
+            if let Some(rec) = &mut r.recorder {
+                rec.step(
+                    &r.world,
+                    &decisions.actions[rows.clone()],
+                    params,
+                    attention,
+                    k,
+                );
+            }
+            match report.outcome {
+                None => true,
+                Some(outcome) => {
+                    let res = EpisodeResult {
+                        index: r.index,
+                        outcome,
+                        steps: r.world.t,
+                    };
+                    let mut rec = r.recorder.take();
+                    if let Some(rec) = &mut rec {
+                        rec.finish(res, opts.env.dt);
+                    }
+                    results.push((res, rec));
+                    finished += 1;
+                    false
+                }
+            }
+        });
+        if finished > 0 {
+            progress(finished);
+        }
+    }
+    let mut out = Vec::with_capacity(results.len());
+    for (res, rec) in results {
+        if let (Some(rec), Some(dir)) = (rec, &opts.record) {
+            let path = dir.join(format!("episode-{:06}.jsonl", res.index));
+            rec.write(&path)
+                .map_err(|source| ValidateError::Record { path, source })?;
+        }
+        out.push(res);
+    }
+    out.sort_by_key(|r| r.index);
+    Ok(out)
+}
