@@ -12,9 +12,10 @@ use dacoop::policy::{self, OnnxPolicy};
 use dacoop::pursuit::EnvConfig;
 use dacoop::validate::{self, Summary};
 
-/// λ of the fixed-parameter `apf` baseline when none is given (see README).
-const DEFAULT_APF_LAMBDA: f64 = 2000.0;
-/// η of the fixed-parameter `apf` baseline when none is given.
+/// λ of the fixed-parameter `apf` baseline when none is given: action 9's (4000/7), the
+/// pair with the fewest collisions of the 24 in a sweep (README, "Baselines").
+const DEFAULT_APF_LAMBDA: f64 = 4000.0 / 7.0;
+/// η of the fixed-parameter `apf` baseline when none is given (action 9's).
 const DEFAULT_APF_ETA: f64 = 1e7;
 
 #[derive(Parser)]

@@ -162,11 +162,14 @@ mod tests {
         };
         let s = b.samples(BOUNDARY_SPACING_MM);
         assert_eq!(s.len(), 340);
-        // The far corner is sampled only where the arithmetic lands: 3600 is not a multiple of 51.
-        assert!(!s.iter().any(|p| p.x == 3600.0 && p.y == 0.0));
+        // 3600 and 5000 are not multiples of 51: the corner (3600, 5000) is never sampled.
+        assert!(!s.iter().any(|p| p.x == 3600.0 && p.y == 5000.0));
         assert_eq!(s[0], Vec2::new(0.0, 0.0));
-        // Second edge runs along x = x2 upwards.
+        assert_eq!(s[70], Vec2::new(3570.0, 0.0));
+        // The second edge runs up x = x2 from y1; the third comes back along y = y2.
         assert_eq!(s[71], Vec2::new(3600.0, 0.0));
+        assert_eq!(s[169], Vec2::new(3600.0, 4998.0));
+        assert_eq!(s[170], Vec2::new(3570.0, 5000.0));
     }
 
     #[test]

@@ -21,6 +21,8 @@ use super::{Decisions, Policy, PolicyError, Runner};
 use crate::pursuit::{decode_action, NUM_ACTIONS};
 
 type Plan = TypedSimplePlan;
+/// One way of optimising a typed model.
+type Optimisation = (&'static str, fn(TypedModel) -> TractResult<TypedModel>);
 
 /// A loaded ONNX policy; prepared plans are cached per neighbour count.
 pub struct OnnxPolicy {
@@ -111,17 +113,18 @@ impl OnnxPolicy {
                 let dims: Vec<_> = fact.shape.dims().cloned().collect();
                 let batch = dim_value(&dims[0]);
                 let width = dim_value(&dims[1]);
-                let k =
-                    match width {
-                        Some(w) if w >= 7 && (w - 5) % 2 == 0 => Some((w - 5) / 2),
-                        Some(w) => return Err(shape_err(
+                let k = match width {
+                    Some(w) if w >= 7 && (w - 5) % 2 == 0 => Some((w - 5) / 2),
+                    Some(w) => {
+                        return Err(shape_err(
                             &format!("input '{name}'"),
                             format!(
                                 "width {w}; an observation is 5 + 2K wide with K ≥ 1 neighbours"
                             ),
-                        )),
-                        None => None,
-                    };
+                        ))
+                    }
+                    None => None,
+                };
                 if batch == Some(0) {
                     return Err(shape_err(&format!("input '{name}'"), "batch size 0".into()));
                 }
@@ -197,7 +200,7 @@ impl OnnxPolicy {
             .map_err(|_| prep_err("type inference panicked".into()))?
             .map_err(|e| prep_err(first_line(&e)))?;
         self.check_outputs(&typed, k)?;
-        let attempts: [(&'static str, fn(TypedModel) -> TractResult<TypedModel>); 3] = [
+        let attempts: [Optimisation; 3] = [
             ("declutter + codegen", |m| m.into_optimized()),
             ("codegen without declutter", |mut m| {
                 m.optimize()?;

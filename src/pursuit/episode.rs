@@ -238,11 +238,11 @@ impl World {
         );
 
         let step_len = cfg.pursuer_speed * cfg.dt;
-        for i in 0..n {
+        for (i, out) in apf.iter().enumerate() {
             if !self.status[i].is_done() {
-                self.positions[i] += apf[i].heading * step_len;
+                self.positions[i] += out.heading * step_len;
             }
-            self.headings[i] = apf[i].heading;
+            self.headings[i] = out.heading;
         }
         if !(self.any_captured() || evader.nearest_obstacle < 30.0) {
             self.evader += evader.velocity * cfg.dt;

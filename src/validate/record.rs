@@ -63,7 +63,7 @@ impl Recorder {
         let line = json!({
             "outcome": res.outcome,
             "steps": res.steps,
-            "capture_time_s": (res.outcome == crate::pursuit::Outcome::Captured).then(|| res.steps as f64 * dt),
+            "capture_time_s": (res.outcome == crate::pursuit::Outcome::Captured).then_some(res.steps as f64 * dt),
         });
         self.lines.push(line.to_string());
     }

@@ -1,0 +1,129 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// `../shared/fixtures`, or None (with a message naming the missing path) outside this
+/// workplace.
+pub fn fixtures() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures");
+    if p.join("policies/dacoop_a_authors.onnx").exists() {
+        Some(p)
+    } else {
+        eprintln!("skipped: {} is missing (tests that need the authors' fixtures only run where ../shared exists)", p.display());
+        None
+    }
+}
+
+/// Returns early from a test when the fixtures are missing.
+#[macro_export]
+macro_rules! need_fixtures {
+    () => {
+        match common::fixtures() {
+            Some(p) => p,
+            None => return,
+        }
+    };
+}
+
+/// Runs the `dacoop` binary.
+pub fn dacoop(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dacoop"))
+        .args(args)
+        .output()
+        .expect("run dacoop")
+}
+
+/// stdout as text.
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts the command failed with exactly one non-empty stderr line starting with
+/// "error" and containing every one of `needles`, and did not panic.
+pub fn assert_one_line_error(o: &Output, needles: &[&str]) {
+    let err = stderr(o);
+    assert!(
+        !o.status.success(),
+        "expected failure, got success; stdout: {}",
+        stdout(o)
+    );
+    assert!(!err.contains("panicked"), "panicked: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got: {err}");
+    assert!(
+        lines[0].starts_with("error"),
+        "not an error line: {}",
+        lines[0]
+    );
+    for n in needles {
+        assert!(
+            lines[0].contains(n),
+            "error line {:?} does not mention {n:?}",
+            lines[0]
+        );
+    }
+}
+
+/// Parses `dacoop validate --json` output.
+pub fn json(o: &Output) -> serde_json::Value {
+    assert!(o.status.success(), "dacoop failed: {}", stderr(o));
+    serde_json::from_slice(&o.stdout).expect("one JSON object on stdout")
+}
+
+/// Writes a copy of the ONNX model `src` to `dst` after `edit` changes its protobuf.
+pub fn onnx_variant(src: &Path, dst: &Path, edit: impl FnOnce(&mut tract_onnx::pb::ModelProto)) {
+    use prost::Message;
+    let bytes = std::fs::read(src).expect("read model");
+    let mut model = tract_onnx::pb::ModelProto::decode(bytes.as_slice()).expect("decode model");
+    edit(&mut model);
+    std::fs::write(dst, model.encode_to_vec()).expect("write model");
+}
+
+/// Sets the dimensions of a value's tensor type (`Some(n)` fixed, `None` symbolic).
+pub fn set_dims(v: &mut tract_onnx::pb::ValueInfoProto, dims: &[Result<i64, &str>]) {
+    use tract_onnx::pb::tensor_shape_proto::{dimension::Value, Dimension};
+    use tract_onnx::pb::type_proto;
+    let Some(type_proto::Value::TensorType(t)) = v.r#type.as_mut().and_then(|t| t.value.as_mut())
+    else {
+        panic!("value {} has no tensor type", v.name)
+    };
+    let shape = t.shape.get_or_insert_with(Default::default);
+    shape.dim = dims
+        .iter()
+        .map(|d| Dimension {
+            denotation: String::new(),
+            value: Some(match d {
+                Ok(n) => Value::DimValue(*n),
+                Err(s) => Value::DimParam(s.to_string()),
+            }),
+        })
+        .collect();
+}
+
+/// Renames graph value `from` to `to` everywhere it appears.
+pub fn rename_value(g: &mut tract_onnx::pb::GraphProto, from: &str, to: &str) {
+    for v in g
+        .input
+        .iter_mut()
+        .chain(g.output.iter_mut())
+        .chain(g.value_info.iter_mut())
+    {
+        if v.name == from {
+            v.name = to.to_string();
+        }
+    }
+    for n in &mut g.node {
+        for s in n.input.iter_mut().chain(n.output.iter_mut()) {
+            if s == from {
+                *s = to.to_string();
+            }
+        }
+    }
+}

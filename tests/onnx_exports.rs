@@ -1,0 +1,112 @@
+//! Other exports of the same network load and compute the same thing: a fixed [1, 9]
+//! input, other input/output names, opset 13. Each must pass the policy reference vectors.
+
+mod common;
+
+use common::{dacoop, stdout};
+
+fn passes_policy_vectors(fx: &std::path::Path, model: &std::path::Path) {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        fx.join("reference/policy.json"),
+        tmp.path().join("policy.json"),
+    )
+    .unwrap();
+    let out = dacoop(&[
+        "conformance",
+        tmp.path().to_str().unwrap(),
+        "--policy",
+        model.to_str().unwrap(),
+    ]);
+    let text = stdout(&out);
+    assert!(
+        out.status.success(),
+        "{}: {text}{}",
+        model.display(),
+        common::stderr(&out)
+    );
+    assert!(text.trim_end().ends_with(" passed, 0 failed"), "{text}");
+    assert!(!text.starts_with("0 passed"), "{text}");
+}
+
+#[test]
+fn a_fixed_batch_of_one_export_loads_and_runs_row_by_row() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("fixed.onnx");
+    common::onnx_variant(&fx.join("policies/dacoop_a_authors.onnx"), &p, |m| {
+        let g = m.graph.as_mut().unwrap();
+        common::set_dims(&mut g.input[0], &[Ok(1), Ok(9)]);
+        common::set_dims(&mut g.output[0], &[Ok(1), Ok(24)]);
+        common::set_dims(&mut g.output[1], &[Ok(1), Ok(2)]);
+    });
+    let model = dacoop::policy::OnnxPolicy::load(p.to_str().unwrap()).unwrap();
+    assert_eq!(model.fixed_batch(), Some(1));
+    assert_eq!(model.fixed_k(), Some(2));
+    passes_policy_vectors(&fx, &p);
+    // And it flies: the same episodes as the symbolic-batch export.
+    let a = common::json(&dacoop(&[
+        "validate",
+        "--policy",
+        p.to_str().unwrap(),
+        "--episodes",
+        "10",
+        "--json",
+    ]));
+    let orig = fx.join("policies/dacoop_a_authors.onnx");
+    let b = common::json(&dacoop(&[
+        "validate",
+        "--policy",
+        orig.to_str().unwrap(),
+        "--episodes",
+        "10",
+        "--json",
+    ]));
+    assert_eq!(a["steps"], b["steps"]);
+}
+
+#[test]
+fn input_and_output_names_do_not_matter() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("renamed.onnx");
+    common::onnx_variant(&fx.join("policies/dacoop_a_authors.onnx"), &p, |m| {
+        let g = m.graph.as_mut().unwrap();
+        let (i, q, a) = (
+            g.input[0].name.clone(),
+            g.output[0].name.clone(),
+            g.output[1].name.clone(),
+        );
+        common::rename_value(g, &i, "input.1");
+        common::rename_value(g, &q, "output_0");
+        common::rename_value(g, &a, "onnx::Softmax_77");
+    });
+    passes_policy_vectors(&fx, &p);
+}
+
+#[test]
+fn an_opset_13_conversion_loads() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("opset13.onnx");
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/support/convert_opset.py"
+    );
+    let src = fx.join("policies/dacoop_a_authors.onnx");
+    let out = std::process::Command::new("python3")
+        .args([script, src.to_str().unwrap(), p.to_str().unwrap(), "13"])
+        .output()
+        .expect("python3");
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        if std::env::var_os("CI").is_none() && err.contains("No module named 'onnx'") {
+            eprintln!("skipped: python3 lacks the onnx package (pip install onnx); CI installs it");
+            return;
+        }
+        panic!("conversion failed: {err}");
+    }
+    let m = dacoop::policy::OnnxPolicy::load(p.to_str().unwrap()).unwrap();
+    assert!(m.fixed_batch().is_none());
+    passes_policy_vectors(&fx, &p);
+}

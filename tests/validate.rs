@@ -1,0 +1,314 @@
+//! `dacoop validate`: fidelity to the reference outcome, determinism, swarm sizes, arenas
+//! and recordings.
+
+mod common;
+
+use common::{dacoop, json, stderr};
+
+fn model(fx: &std::path::Path, name: &str) -> String {
+    fx.join("policies").join(name).to_str().unwrap().to_string()
+}
+
+#[test]
+fn authors_policy_reproduces_the_reference_success_rate() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let v = json(&dacoop(&[
+        "validate",
+        "--policy",
+        &m,
+        "--episodes",
+        "1000",
+        "--seed",
+        "0",
+        "--arena",
+        "training",
+        "--json",
+    ]));
+    let s = v["success_rate"].as_f64().unwrap();
+    let c = v["collision_rate"].as_f64().unwrap();
+    let t = v["mean_capture_time_s"].as_f64().unwrap();
+    // Reference: 0.905 success, 0.068 collisions, 35.8 s mean capture.
+    assert!((0.87..=0.94).contains(&s), "success rate {s}");
+    assert!((0.03..=0.11).contains(&c), "collision rate {c}");
+    assert!((32.0..=40.0).contains(&t), "mean capture time {t}");
+    assert_eq!(v["episodes"], 1000);
+    let sum = v["successes"].as_u64().unwrap()
+        + v["collisions"].as_u64().unwrap()
+        + v["timeouts"].as_u64().unwrap();
+    assert_eq!(sum, 1000);
+}
+
+#[test]
+fn results_for_a_seed_do_not_depend_on_the_thread_count() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let run = |threads: &str| {
+        let tmp = tempfile::tempdir().unwrap();
+        let rec = tmp.path().join("rec");
+        let out = dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--episodes",
+            "60",
+            "--seed",
+            "7",
+            "--threads",
+            threads,
+            "--json",
+            "--record",
+            rec.to_str().unwrap(),
+        ]);
+        let mut v = json(&out);
+        for k in ["wall_s", "steps_per_s", "threads"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        let mut files: Vec<_> = std::fs::read_dir(&rec)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        files.sort();
+        let content: Vec<String> = files
+            .iter()
+            .map(|f| std::fs::read_to_string(f).unwrap())
+            .collect();
+        (v, content)
+    };
+    let (a, ra) = run("1");
+    let (b, rb) = run("2");
+    assert_eq!(a, b);
+    assert_eq!(ra.len(), 60);
+    assert!(ra == rb, "recordings differ between 1 and 2 threads");
+    // And a different seed gives different episodes.
+    let other = json(&dacoop(&[
+        "validate",
+        "--policy",
+        &m,
+        "--episodes",
+        "60",
+        "--seed",
+        "8",
+        "--json",
+    ]));
+    assert_ne!(other["steps"], a["steps"]);
+}
+
+#[test]
+fn json_output_has_the_documented_fields() {
+    let v = json(&dacoop(&[
+        "validate",
+        "--policy",
+        "apf",
+        "--episodes",
+        "20",
+        "--json",
+    ]));
+    for k in [
+        "episodes",
+        "success_rate",
+        "collision_rate",
+        "timeout_rate",
+        "mean_capture_time_s",
+        "steps",
+        "wall_s",
+    ] {
+        assert!(v.get(k).is_some(), "missing {k} in {v}");
+    }
+    assert_eq!(v["episodes"], 20);
+    let rates: f64 = ["success_rate", "collision_rate", "timeout_rate"]
+        .iter()
+        .map(|k| v[k].as_f64().unwrap())
+        .sum();
+    assert!((rates - 1.0).abs() < 1e-12);
+    assert!(v["steps"].as_u64().unwrap() >= 20);
+}
+
+#[test]
+fn table_output_reports_rates_with_intervals() {
+    let out = dacoop(&[
+        "validate",
+        "--policy",
+        "apf",
+        "--episodes",
+        "20",
+        "--seed",
+        "3",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = common::stdout(&out);
+    for label in ["success", "collision", "timeout", "capture", "95% ["] {
+        assert!(text.contains(label), "missing {label} in:\n{text}");
+    }
+}
+
+/// Reads a recording: every line parsed.
+fn read_recording(path: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn the_any_k_model_flies_five_and_eight_pursuers() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors_anyk.onnx");
+    for n in [5usize, 8] {
+        let tmp = tempfile::tempdir().unwrap();
+        let rec = tmp.path().join("rec");
+        let ns = n.to_string();
+        let v = json(&dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--pursuers",
+            &ns,
+            "--episodes",
+            "8",
+            "--json",
+            "--record",
+            rec.to_str().unwrap(),
+        ]));
+        assert_eq!(v["pursuers"], n);
+        let lines = read_recording(&rec.join("episode-000000.jsonl"));
+        let step = &lines[1];
+        assert_eq!(step["pursuers"].as_array().unwrap().len(), n);
+        let att = step["attention"].as_array().unwrap();
+        assert_eq!(att.len(), n);
+        for row in att {
+            let row: Vec<f64> = row
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            assert_eq!(row.len(), n - 1);
+            // Softmax over the neighbours.
+            assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{row:?}");
+        }
+    }
+}
+
+#[test]
+fn a_fixed_k_model_refuses_another_swarm_size_clearly() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let out = dacoop(&[
+        "validate",
+        "--policy",
+        &m,
+        "--pursuers",
+        "5",
+        "--episodes",
+        "3",
+    ]);
+    common::assert_one_line_error(&out, &["K = 2", "5 pursuers"]);
+}
+
+#[test]
+fn validation_arenas_run_and_the_policy_still_captures() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    for arena in ["boundary-only", "circle"] {
+        let v = json(&dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--arena",
+            arena,
+            "--episodes",
+            "100",
+            "--json",
+        ]));
+        assert_eq!(v["arena"], arena);
+        let s = v["success_rate"].as_f64().unwrap();
+        assert!(s > 0.4, "{arena}: success {s}");
+    }
+}
+
+#[test]
+fn an_arena_file_written_by_a_user_works_like_a_built_in_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("mine.toml");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/arenas/training.toml"
+    ))
+    .unwrap();
+    std::fs::write(&path, text).unwrap();
+    let a = json(&dacoop(&[
+        "validate",
+        "--episodes",
+        "30",
+        "--seed",
+        "4",
+        "--arena",
+        path.to_str().unwrap(),
+        "--json",
+    ]));
+    let b = json(&dacoop(&[
+        "validate",
+        "--episodes",
+        "30",
+        "--seed",
+        "4",
+        "--arena",
+        "training",
+        "--json",
+    ]));
+    assert_eq!(a["steps"], b["steps"]);
+    assert_eq!(a["successes"], b["successes"]);
+}
+
+#[test]
+fn recordings_hold_each_episode_with_its_outcome() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    let v = json(&dacoop(&[
+        "validate",
+        "--episodes",
+        "12",
+        "--seed",
+        "5",
+        "--json",
+        "--record",
+        rec.to_str().unwrap(),
+    ]));
+    let mut outcomes = std::collections::HashMap::new();
+    let mut steps = 0u64;
+    for i in 0..12 {
+        let lines = read_recording(&rec.join(format!("episode-{i:06}.jsonl")));
+        let last = lines.last().unwrap();
+        *outcomes
+            .entry(last["outcome"].as_str().unwrap().to_string())
+            .or_insert(0u64) += 1;
+        let n_steps = last["steps"].as_u64().unwrap();
+        steps += n_steps;
+        // Header, one line per step, outcome.
+        assert_eq!(lines.len() as u64, n_steps + 2);
+        assert_eq!(lines[lines.len() - 2]["t"].as_u64().unwrap(), n_steps);
+        for l in &lines[1..lines.len() - 1] {
+            for key in [
+                "pursuers",
+                "headings",
+                "evader",
+                "actions",
+                "attention",
+                "status",
+            ] {
+                assert!(l.get(key).is_some(), "missing {key}");
+            }
+        }
+    }
+    assert_eq!(steps, v["steps"].as_u64().unwrap());
+    assert_eq!(
+        *outcomes.get("captured").unwrap_or(&0),
+        v["successes"].as_u64().unwrap()
+    );
+    assert_eq!(
+        *outcomes.get("collision").unwrap_or(&0),
+        v["collisions"].as_u64().unwrap()
+    );
+}
