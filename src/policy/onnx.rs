@@ -5,16 +5,19 @@
 //! attention `[batch, K]`; names, opset and exporter do not matter. A model whose batch
 //! is fixed (say at 1) is run in slices of that size.
 //!
-//! tract's declutter pass fails on the authors' graph at the attention MatMul ("Trying to
-//! substitute a B,K,F32 by B,1,F32"); preparing a model therefore tries, in order, the full
-//! optimiser, codegen without declutter, and the plain typed graph, and keeps the first
-//! that loads (`describe` says which).
+//! tract's declutter fails on the authors' graph at the attention MatMul ("Trying to
+//! substitute a B,K,F32 by B,1,F32"): its `ConcatThenEinsum` pass is the culprit. Preparing
+//! a model therefore tries, in order, the full optimiser; declutter without that pass, then
+//! codegen (the fastest path that loads the authors' exports: about 10% faster than codegen
+//! alone at batch 75, see `examples/tract_declutter.rs`); codegen without declutter; and
+//! the plain typed graph. It keeps the first that loads (`optimisation` says which).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::optim::Optimizer;
 use tract_onnx::tract_hir::infer::{Factoid, GenericFactoid};
 
 use super::{Decisions, Policy, PolicyError, Runner};
@@ -200,8 +203,17 @@ impl OnnxPolicy {
             .map_err(|_| prep_err("type inference panicked".into()))?
             .map_err(|e| prep_err(first_line(&e)))?;
         self.check_outputs(&typed, k)?;
-        let attempts: [Optimisation; 3] = [
+        let attempts: [Optimisation; 4] = [
             ("declutter + codegen", |m| m.into_optimized()),
+            ("declutter without ConcatThenEinsum + codegen", |mut m| {
+                let mut declutter = Optimizer::declutter();
+                declutter
+                    .passes
+                    .retain(|p| !format!("{p:?}").starts_with("ConcatThenEinsum"));
+                declutter.optimize(&mut m)?;
+                m.optimize()?;
+                Ok(m)
+            }),
             ("codegen without declutter", |mut m| {
                 m.optimize()?;
                 Ok(m)

@@ -341,3 +341,183 @@ impl World {
 fn uniform<R: Rng + ?Sized>(rng: &mut R, lo: f64, hi: f64) -> f64 {
     lo + rng.random::<f64>() * (hi - lo)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pursuit::decode_action;
+    use crate::validate::episode_rng;
+
+    fn params(n: usize) -> Vec<ApfParams> {
+        vec![decode_action(9); n]
+    }
+
+    /// A world in the open middle of the training arena, far from every obstacle.
+    fn open_world(positions: &[(f64, f64)], evader: (f64, f64)) -> (Arena, World) {
+        let arena = Arena::training();
+        let ps: Vec<Vec2> = positions.iter().map(|&(x, y)| Vec2::new(x, y)).collect();
+        let n = ps.len();
+        let w = World::from_positions(
+            &arena,
+            ps,
+            vec![Vec2::new(0.0, 1.0); n],
+            Vec2::new(evader.0, evader.1),
+        );
+        (arena, w)
+    }
+
+    #[test]
+    fn reset_places_a_row_inside_the_spawn_regions() {
+        let arena = Arena::training();
+        for seed in 0..50 {
+            let w = World::reset(&arena, 3, &mut episode_rng(seed, 0));
+            let base = w.positions[0];
+            assert!(
+                (200.0..=2600.0).contains(&base.x) && (200.0..=800.0).contains(&base.y),
+                "{base:?}"
+            );
+            assert!((w.positions[1] - base - Vec2::new(400.0, 0.0)).norm() < 1e-9);
+            assert!((w.positions[2] - base - Vec2::new(800.0, 0.0)).norm() < 1e-9);
+            assert!(
+                (200.0..=3400.0).contains(&w.evader.x) && (4200.0..=4800.0).contains(&w.evader.y)
+            );
+            assert!(w.headings.iter().all(|h| *h == Vec2::new(0.0, 1.0)));
+            assert_eq!(w.origins, w.positions);
+        }
+        // Twelve pursuers do not fit one row of the 3.2 m region: they wrap, 0.4 m apart.
+        let w = World::reset(&arena, 12, &mut episode_rng(1, 0));
+        assert!((w.positions[9] - w.positions[0] - Vec2::new(0.0, 400.0)).norm() < 1e-9);
+        assert!(w.positions.iter().all(|p| p.x <= 3400.0 && p.y <= 800.0));
+    }
+
+    #[test]
+    fn capture_radius_grows_to_300_after_the_first_capture() {
+        // Pursuer 0 is 150 from the evader (captured at 200); pursuer 1 is 250 away: it is
+        // not captured in the first step, but is once the radius is 300.
+        let (arena, mut w) = open_world(
+            &[(1800.0, 1650.0), (2050.0, 1800.0), (600.0, 1800.0)],
+            (1800.0, 1800.0),
+        );
+        let cfg = EnvConfig::default();
+        w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        assert_eq!(w.status[0], PursuerStatus::Captured);
+        assert_eq!(w.status[1], PursuerStatus::Active);
+        w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        assert_eq!(w.status[1], PursuerStatus::Captured);
+        assert_eq!(w.status[2], PursuerStatus::Active);
+        // Once any pursuer has captured, the evader stays put.
+        let before = w.evader;
+        let mut rng = episode_rng(0, 0);
+        w.step(
+            &arena,
+            &cfg,
+            Mode::Validation,
+            &params(3),
+            &[0.0; 6],
+            &mut rng,
+        );
+        assert_eq!(w.evader, before);
+    }
+
+    #[test]
+    fn a_teammate_collision_ends_validation_but_resets_the_pursuer_in_training() {
+        let cfg = EnvConfig::default();
+        let start = [(1000.0, 1800.0), (1150.0, 1800.0), (2500.0, 1800.0)];
+        let (_, mut w) = open_world(&start, (1800.0, 4600.0));
+        let (rewards, collided) = w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        assert_eq!(collided, vec![true, true, false]);
+        assert_eq!(w.status[0], PursuerStatus::Collided);
+        assert!((rewards[0] + 20.0).abs() < 1e-12);
+
+        let (_, mut w) = open_world(&start, (1800.0, 4600.0));
+        w.positions[0] = Vec2::new(1000.0, 1700.0);
+        w.positions[1] = Vec2::new(1100.0, 1750.0);
+        let last = w.evader_distance.clone();
+        w.update_features(&Arena::training());
+        let (rewards, collided) = w.judge(&cfg, Mode::Training, &last);
+        assert!(collided[0] && collided[1]);
+        assert_eq!(
+            w.positions[0],
+            Vec2::new(1000.0, 1800.0),
+            "put back at its start"
+        );
+        assert_eq!(w.status[0], PursuerStatus::Active);
+        // −20, plus the approach term for having moved (last distance minus the new one) / 200.
+        let moved = Vec2::new(1000.0, 1700.0);
+        let approach = (last[0] - (w.evader - moved).norm()) / 200.0;
+        assert!(
+            (rewards[0] - (-20.0 + approach)).abs() < 1e-9,
+            "{}",
+            rewards[0]
+        );
+    }
+
+    #[test]
+    fn obstacle_proximity_costs_2_within_150_and_collides_within_100() {
+        let cfg = EnvConfig::default();
+        // o3 spans y 2450..2550; stand below it at 120 mm and at 90 mm.
+        let (_, mut w) = open_world(
+            &[(1800.0, 2330.0), (1000.0, 1800.0), (2600.0, 1800.0)],
+            (1800.0, 4600.0),
+        );
+        let (r, c) = w.judge(&cfg, Mode::Training, &w.evader_distance.clone());
+        assert!(!c[0] && (r[0] + 2.0).abs() < 1e-12, "{r:?}");
+        let (arena, mut w) = open_world(
+            &[(1800.0, 2360.0), (1000.0, 1800.0), (2600.0, 1800.0)],
+            (1800.0, 4600.0),
+        );
+        w.update_features(&arena);
+        let (_, c) = w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        assert!(c[0]);
+        assert_eq!(w.status[0], PursuerStatus::Collided);
+    }
+
+    #[test]
+    fn an_episode_that_runs_out_of_steps_is_a_timeout() {
+        let (arena, mut w) = open_world(
+            &[(600.0, 1800.0), (1100.0, 1800.0), (1600.0, 1800.0)],
+            (3000.0, 4600.0),
+        );
+        let cfg = EnvConfig {
+            max_steps: 5,
+            ..EnvConfig::default()
+        };
+        let mut rng = episode_rng(3, 0);
+        let mut outcome = None;
+        for _ in 0..5 {
+            assert!(outcome.is_none());
+            outcome = w
+                .step(
+                    &arena,
+                    &cfg,
+                    Mode::Validation,
+                    &params(3),
+                    &[0.0; 6],
+                    &mut rng,
+                )
+                .outcome;
+        }
+        assert_eq!(outcome, Some(Outcome::Timeout));
+        assert!(w.status.iter().all(|s| *s == PursuerStatus::TimedOut));
+    }
+
+    #[test]
+    fn captured_pursuers_become_virtual_obstacles_for_everyone() {
+        let (arena, mut w) = open_world(
+            &[(1800.0, 1700.0), (1800.0, 2000.0), (3000.0, 1800.0)],
+            (1800.0, 1800.0),
+        );
+        w.status[0] = PursuerStatus::Captured;
+        w.update_features(&arena);
+        assert_eq!(w.nearest[0], Vec2::new(1801.0, 1701.0));
+        assert_eq!(
+            w.nearest[1],
+            Vec2::new(1801.0, 1701.0),
+            "300 mm away, nearer than any wall"
+        );
+        let mut obs = vec![0.0; 3 * 9];
+        w.observe(2000.0, &mut obs);
+        assert_eq!(obs[4], 1.0);
+        assert_eq!(obs[9 + 4], 1.0);
+    }
+}

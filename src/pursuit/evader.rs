@@ -210,3 +210,71 @@ fn two_nearest(d: &[f64]) -> (usize, usize) {
     }
     (a, b)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::validate::episode_rng;
+
+    #[test]
+    fn an_unhurried_evader_zigzags_forward_for_11_to_15_steps_at_a_time() {
+        let arena = Arena::training();
+        // Pursuers far away (no panic), evader in open space, and kept there.
+        let pursuers = [
+            Vec2::new(300.0, 300.0),
+            Vec2::new(700.0, 300.0),
+            Vec2::new(1100.0, 300.0),
+        ];
+        let e = Vec2::new(1800.0, 3300.0);
+        let mut mem = EvaderMemory::new();
+        let mut rng = episode_rng(11, 0);
+        let mut runs = Vec::new();
+        let mut run = 0;
+        let mut last_dir = Vec2::zeros();
+        for _ in 0..400 {
+            let heading = mem.heading;
+            let d = evader_decision(&arena, &pursuers, e, 600.0, 300.0, &mut mem, &mut rng);
+            assert!(d.zigzag);
+            let dir = d.velocity / 600.0;
+            assert!((dir.norm() - 1.0).abs() < 1e-12);
+            if dir != last_dir {
+                assert!(dot(dir, heading) > 0.0, "a new zigzag leg never turns back");
+                if run > 0 {
+                    runs.push(run);
+                }
+                run = 0;
+                last_dir = dir;
+            }
+            run += 1;
+            mem.heading = d.velocity;
+        }
+        assert!(runs.len() > 20);
+        assert!(runs.iter().all(|&r| (11..=15).contains(&r)), "{runs:?}");
+        assert!(
+            runs.iter().any(|&r| r != runs[0]),
+            "leg length is drawn, not fixed: {runs:?}"
+        );
+    }
+
+    #[test]
+    fn a_frightened_evader_flees_its_pursuers_and_draws_no_random_numbers() {
+        let arena = Arena::training();
+        let e = Vec2::new(1800.0, 3300.0);
+        let pursuers = [
+            Vec2::new(1800.0, 2900.0),
+            Vec2::new(1500.0, 3300.0),
+            Vec2::new(3000.0, 1000.0),
+        ];
+        let mut mem = EvaderMemory::new();
+        let mut a = episode_rng(1, 0);
+        let b = a.clone();
+        let d = evader_decision(&arena, &pursuers, e, 600.0, 300.0, &mut mem, &mut a);
+        assert!(!d.zigzag);
+        assert!(
+            d.velocity.x > 0.0 && d.velocity.y > 0.0,
+            "away from both near pursuers: {:?}",
+            d.velocity
+        );
+        assert_eq!(a, b, "no randomness outside zigzag");
+    }
+}

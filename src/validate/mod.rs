@@ -4,10 +4,12 @@
 //! Owns: the batched episode runner and its statistics. Must not touch: terminals (the
 //! caller passes a progress callback), the policy's internals.
 //!
-//! Episodes are cut into fixed chunks that run in lock-step, so that one policy call
-//! decides for every pursuer of every running episode in the chunk. Each episode draws
-//! from its own random stream (the seed, stream = episode index), and chunks are the same
-//! whatever the thread count, so the results for a seed never depend on it.
+//! Episodes are dealt to a fixed number of lanes (episode i to lane i mod LANES). A lane
+//! runs up to `SLOTS` episodes in lock-step, so that one policy call decides for every
+//! pursuer of every running episode, and starts its next episode as soon as one ends.
+//! Each episode draws from its own random stream (the seed, stream = episode index), and
+//! lanes are the same whatever the thread count, so the results for a seed never depend
+//! on it.
 
 mod record;
 
@@ -26,8 +28,10 @@ use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome, World};
 
 pub use record::Recorder;
 
-/// Episodes per lock-step chunk.
-pub const CHUNK: usize = 25;
+/// Lanes episodes are dealt to (rayon spreads lanes over the threads).
+pub const LANES: usize = 8;
+/// Episodes a lane runs at once.
+pub const SLOTS: usize = 32;
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -147,15 +151,20 @@ pub fn run(
         })?;
     }
     let start = Instant::now();
-    let chunks: Vec<(usize, usize)> = (0..opts.episodes)
-        .step_by(CHUNK)
-        .map(|s| (s, (s + CHUNK).min(opts.episodes)))
-        .collect();
-    let per_chunk: Vec<Vec<EpisodeResult>> = chunks
-        .par_iter()
-        .map(|&(lo, hi)| run_chunk(policy, opts, k, lo..hi, progress))
+    let per_lane: Vec<Vec<EpisodeResult>> = (0..LANES.min(opts.episodes))
+        .into_par_iter()
+        .map(|lane| {
+            run_lane(
+                policy,
+                opts,
+                k,
+                (lane..opts.episodes).step_by(LANES),
+                progress,
+            )
+        })
         .collect::<Result<_, _>>()?;
-    let results: Vec<EpisodeResult> = per_chunk.into_iter().flatten().collect();
+    let mut results: Vec<EpisodeResult> = per_lane.into_iter().flatten().collect();
+    results.sort_by_key(|r| r.index);
     let wall_s = start.elapsed().as_secs_f64();
     Ok(summarise(policy.describe(), opts, results, wall_s))
 }
@@ -226,32 +235,36 @@ struct Running {
     recorder: Option<Recorder>,
 }
 
-fn run_chunk(
+fn start_episode(opts: &Options, index: usize) -> Running {
+    let mut rng = episode_rng(opts.seed, index);
+    let world = World::reset(&opts.arena, opts.pursuers, &mut rng);
+    let recorder = opts.record.as_ref().map(|_| Recorder::new(index, &world));
+    Running {
+        index,
+        world,
+        rng,
+        recorder,
+    }
+}
+
+fn run_lane(
     policy: &dyn Policy,
     opts: &Options,
     k: usize,
-    episodes: std::ops::Range<usize>,
+    mut queue: impl Iterator<Item = usize>,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Vec<EpisodeResult>, ValidateError> {
     let n = opts.pursuers;
     let width = obs_width(k);
     let mut runner = policy.runner(k)?;
-    let mut running: Vec<Running> = episodes
-        .map(|index| {
-            let mut rng = episode_rng(opts.seed, index);
-            let world = World::reset(&opts.arena, n, &mut rng);
-            let recorder = opts.record.as_ref().map(|_| Recorder::new(index, &world));
-            Running {
-                index,
-                world,
-                rng,
-                recorder,
-            }
-        })
+    let mut running: Vec<Running> = queue
+        .by_ref()
+        .take(SLOTS)
+        .map(|i| start_episode(opts, i))
         .collect();
-    let mut results = Vec::with_capacity(running.len());
+    let mut results = Vec::new();
     let mut obs64 = vec![0.0f64; n * width];
-    let mut obs = Vec::with_capacity(running.len() * n * width);
+    let mut obs = Vec::with_capacity(SLOTS * n * width);
     let mut decisions = Decisions::default();
     while !running.is_empty() {
         obs.clear();
@@ -261,11 +274,9 @@ fn run_chunk(
         }
         decisions.clear();
         runner.decide(&obs, &mut decisions)?;
-        let mut finished = 0;
-        let mut i = 0;
-        running.retain_mut(|r| {
+        let mut finished = Vec::new();
+        for (i, r) in running.iter_mut().enumerate() {
             let rows = i * n..(i + 1) * n;
-            i += 1;
             let params = &decisions.params[rows.clone()];
             let attention = &decisions.attention[rows.start * k..rows.end * k];
             let report = r.world.step(
@@ -285,37 +296,34 @@ fn run_chunk(
                     k,
                 );
             }
-            match report.outcome {
-                None => true,
-                Some(outcome) => {
-                    let res = EpisodeResult {
+            if let Some(outcome) = report.outcome {
+                finished.push((
+                    i,
+                    EpisodeResult {
                         index: r.index,
                         outcome,
                         steps: r.world.t,
-                    };
-                    let mut rec = r.recorder.take();
-                    if let Some(rec) = &mut rec {
-                        rec.finish(res, opts.env.dt);
-                    }
-                    results.push((res, rec));
-                    finished += 1;
-                    false
-                }
+                    },
+                ));
             }
-        });
-        if finished > 0 {
-            progress(finished);
+        }
+        // Replace finished episodes in place (highest slot first keeps indices valid).
+        for &(i, res) in finished.iter().rev() {
+            let done = match queue.next() {
+                Some(next) => std::mem::replace(&mut running[i], start_episode(opts, next)),
+                None => running.remove(i),
+            };
+            if let (Some(mut rec), Some(dir)) = (done.recorder, &opts.record) {
+                rec.finish(res, opts.env.dt);
+                let path = dir.join(format!("episode-{:06}.jsonl", res.index));
+                rec.write(&path)
+                    .map_err(|source| ValidateError::Record { path, source })?;
+            }
+            results.push(res);
+        }
+        if !finished.is_empty() {
+            progress(finished.len() as u64);
         }
     }
-    let mut out = Vec::with_capacity(results.len());
-    for (res, rec) in results {
-        if let (Some(rec), Some(dir)) = (rec, &opts.record) {
-            let path = dir.join(format!("episode-{:06}.jsonl", res.index));
-            rec.write(&path)
-                .map_err(|source| ValidateError::Record { path, source })?;
-        }
-        out.push(res);
-    }
-    out.sort_by_key(|r| r.index);
-    Ok(out)
+    Ok(results)
 }
