@@ -7,7 +7,11 @@
 
 pub mod arena;
 pub mod conformance;
+pub mod frames;
 pub mod geom;
+pub mod link;
+pub mod mocap;
 pub mod policy;
 pub mod pursuit;
+pub mod sim;
 pub mod validate;
