@@ -191,25 +191,21 @@ impl World {
         }
     }
 
-    /// Advances one step: new headings from APF-A with each pursuer's parameters and
-    /// attention (`attention` holds n − 1 scores per pursuer, row after row), the evader's
-    /// decision from the positions before anyone moves, then movement, captures,
-    /// collisions and rewards.
-    pub fn step<R: Rng + ?Sized>(
+    /// The decisions of one step from the current state, without moving anyone: every
+    /// pursuer's APF-A heading with its parameters and attention (`attention` holds n − 1
+    /// scores per pursuer, row after row), and the evader's escape decision (which updates
+    /// its zigzag and slip memory). The live gateway flies these; [`World::step`] moves by
+    /// them.
+    pub fn plan<R: Rng + ?Sized>(
         &mut self,
         arena: &Arena,
         cfg: &EnvConfig,
-        mode: Mode,
         params: &[ApfParams],
         attention: &[f64],
         rng: &mut R,
-    ) -> StepReport {
-        let n = self.n();
-        let k = n.saturating_sub(1);
-        self.t += 1;
-        let last_distance = self.evader_distance.clone();
-
-        let apf: Vec<ApfOutput> = (0..n)
+    ) -> (Vec<ApfOutput>, EvaderDecision) {
+        let k = self.n().saturating_sub(1);
+        let apf = (0..self.n())
             .map(|i| {
                 apf_heading(
                     &ApfInput {
@@ -226,7 +222,6 @@ impl World {
                 )
             })
             .collect();
-
         let evader = evader_decision(
             arena,
             &self.positions,
@@ -236,7 +231,30 @@ impl World {
             &mut self.evader_mem,
             rng,
         );
+        (apf, evader)
+    }
 
+    /// Whether the evader stands still this step: once any pursuer has captured, or when
+    /// it is within 30 mm of an obstacle.
+    pub fn evader_frozen(&self, decision: &EvaderDecision) -> bool {
+        self.any_captured() || decision.nearest_obstacle < 30.0
+    }
+
+    /// Advances one step: [`World::plan`], then pursuers move along their new headings and
+    /// the evader by its velocity, then captures, collisions and rewards
+    /// ([`World::assess`]).
+    pub fn step<R: Rng + ?Sized>(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        mode: Mode,
+        params: &[ApfParams],
+        attention: &[f64],
+        rng: &mut R,
+    ) -> StepReport {
+        self.t += 1;
+        let last_distance = self.evader_distance.clone();
+        let (apf, evader) = self.plan(arena, cfg, params, attention, rng);
         let step_len = cfg.pursuer_speed * cfg.dt;
         for (i, out) in apf.iter().enumerate() {
             if !self.status[i].is_done() {
@@ -244,15 +262,33 @@ impl World {
             }
             self.headings[i] = out.heading;
         }
-        if !(self.any_captured() || evader.nearest_obstacle < 30.0) {
+        if !self.evader_frozen(&evader) {
             self.evader += evader.velocity * cfg.dt;
             self.evader_mem.heading = evader.velocity;
         }
+        let (rewards, collided, outcome) = self.assess(arena, cfg, mode, &last_distance);
+        StepReport {
+            rewards,
+            collided,
+            apf,
+            evader,
+            outcome,
+        }
+    }
 
+    /// Judges the current positions: captures (radius 200, 300 once any pursuer has
+    /// captured), timeouts at `max_steps`, collisions (training puts the pursuer back at its
+    /// start), rewards against `last_distance`, and whether the episode is over.
+    pub fn assess(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        mode: Mode,
+        last_distance: &[f64],
+    ) -> (Vec<f64>, Vec<bool>, Option<Outcome>) {
         self.update_features(arena);
-        let (rewards, collided) = self.judge(cfg, mode, &last_distance);
+        let (rewards, collided) = self.judge(cfg, mode, last_distance);
         self.update_features(arena);
-
         let outcome = if collided.iter().any(|&c| c) && mode == Mode::Validation {
             Some(Outcome::Collision)
         } else if self
@@ -268,13 +304,7 @@ impl World {
         } else {
             None
         };
-        StepReport {
-            rewards,
-            collided,
-            apf,
-            evader,
-            outcome,
-        }
+        (rewards, collided, outcome)
     }
 
     /// Captures, timeouts, collisions and rewards after the robots moved.
