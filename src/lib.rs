@@ -8,10 +8,12 @@
 pub mod arena;
 pub mod conformance;
 pub mod frames;
+pub mod gateway;
 pub mod geom;
 pub mod link;
 pub mod mocap;
 pub mod policy;
 pub mod pursuit;
+pub mod record;
 pub mod sim;
 pub mod validate;

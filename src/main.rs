@@ -8,8 +8,11 @@ use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 
 use dacoop::arena::Arena;
+use dacoop::gateway::config::GatewayConfig;
+use dacoop::gateway::{run_mission, MissionHandle};
 use dacoop::policy::{self, OnnxPolicy};
 use dacoop::pursuit::EnvConfig;
+use dacoop::sim::fleet::SimFleet;
 use dacoop::validate::{self, Summary};
 
 /// λ of the fixed-parameter `apf` baseline when none is given: action 9's (4000/7), the
@@ -35,6 +38,57 @@ enum Command {
     Validate(ValidateArgs),
     /// Check the pursuit core (and a policy) against reference vectors.
     Conformance(ConformanceArgs),
+    /// Fly one mission and print a JSON summary (default: the built-in fleet, simulated).
+    Run(RunArgs),
+    /// The gateway service: connect the fleet and fly a mission; Ctrl-C lands, twice stops.
+    Serve(RunArgs),
+    /// Run the simulated fleet alone, on the addresses the config names.
+    Sim(SimArgs),
+    /// Export a mission recording to CSV.
+    Export(ExportArgs),
+    /// Motion-capture tools.
+    Mocap {
+        #[command(subcommand)]
+        command: MocapCommand,
+    },
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Gateway config (TOML); default: the built-in three pursuers and an evader drone.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run the loopback simulated fleet in this process and point every URI at it.
+    #[arg(long)]
+    sim: bool,
+}
+
+#[derive(Args)]
+struct SimArgs {
+    /// Gateway config (TOML) naming the fleet and mocap addresses.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// A mission recording (.jsonl).
+    recording: PathBuf,
+    /// Directory for the CSV files.
+    #[arg(long, default_value = ".")]
+    out: PathBuf,
+}
+
+#[derive(Subcommand)]
+enum MocapCommand {
+    /// Print the bodies a mocap source streams and their rates.
+    Watch {
+        /// `vrpn://host:3883`, `vrpn+tcp://host:3883` or `natnet://host`.
+        uri: String,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
 }
 
 #[derive(Args)]
@@ -118,6 +172,19 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Validate(a) => cmd_validate(a),
         Command::Conformance(a) => cmd_conformance(a),
+        Command::Run(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a, false))),
+        Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a, true))),
+        Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cmd_sim(a))),
+        Command::Export(a) => cmd_export(a),
+        Command::Mocap {
+            command: MocapCommand::Watch { uri, seconds },
+        } => runtime().and_then(|rt| {
+            rt.block_on(async {
+                let mut out = std::io::stdout();
+                dacoop::mocap::watch::watch(&uri, seconds, &mut out).await?;
+                Ok(ExitCode::SUCCESS)
+            })
+        }),
     };
     match result {
         Ok(code) => code,
@@ -216,4 +283,82 @@ fn cmd_conformance(a: ConformanceArgs) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::FAILURE
     })
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn load_config(path: &Option<PathBuf>) -> anyhow::Result<GatewayConfig> {
+    Ok(match path {
+        Some(p) => GatewayConfig::load(p)?,
+        None => GatewayConfig::builtin(),
+    })
+}
+
+async fn cmd_run(a: RunArgs, serve: bool) -> anyhow::Result<ExitCode> {
+    let mut cfg = load_config(&a.config)?;
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
+    let _fleet = if a.sim {
+        let fleet = SimFleet::start(&cfg, &arena, true).await?;
+        cfg = fleet.config.clone();
+        Some(fleet)
+    } else {
+        None
+    };
+    let handle = MissionHandle::new();
+    let h = handle.clone();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            eprintln!("interrupt: aborting, the fleet lands (again to emergency-stop)");
+            h.abort();
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("interrupt: emergency stop");
+                h.emergency_stop();
+            }
+        }
+    });
+    if serve {
+        eprintln!(
+            "dacoop serve: {} drones, mocap {}, recordings in {}",
+            cfg.drones.len(),
+            cfg.mocap.uri,
+            cfg.recordings_dir.display()
+        );
+    }
+    let summary = run_mission(&cfg, arena, policy, handle).await?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn cmd_sim(a: SimArgs) -> anyhow::Result<ExitCode> {
+    let cfg = load_config(&a.config)?;
+    let arena = Arena::load(&cfg.arena)?;
+    let fleet = SimFleet::start(&cfg, &arena, false).await?;
+    for d in &fleet.drones {
+        let at = d
+            .addr
+            .map(|a| a.to_string())
+            .unwrap_or_else(|| "tracked only".into());
+        println!("drone {} ({}) on {at}", d.name, d.body);
+    }
+    println!(
+        "mocap {} at {} Hz; Ctrl-C to stop",
+        cfg.mocap.uri, cfg.mocap.sim_rate_hz
+    );
+    tokio::signal::ctrl_c()
+        .await
+        .context("waiting for Ctrl-C")?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn cmd_export(a: ExportArgs) -> anyhow::Result<ExitCode> {
+    for f in dacoop::record::export_csv(&a.recording, &a.out)? {
+        println!("{}", f.display());
+    }
+    Ok(ExitCode::SUCCESS)
 }

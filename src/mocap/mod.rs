@@ -8,6 +8,7 @@
 
 pub mod natnet;
 pub mod vrpn;
+pub mod watch;
 
 use std::time::Instant;
 

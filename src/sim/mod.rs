@@ -10,6 +10,7 @@
 
 pub mod crazyflie;
 pub mod dynamics;
+pub mod fleet;
 pub mod px4;
 
 use std::collections::BTreeMap;

@@ -1,0 +1,400 @@
+//! The gateway's configuration file (TOML, SI units), validated with errors that name the
+//! key and the file.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use crate::frames::{Arena3, AxisConvention, UpAxis};
+
+/// Built-in default: three pursuers and an evader drone in the training arena on the
+/// simulated fleet.
+pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
+
+/// Why a configuration could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config {path}: {key}: {message}")]
+    Invalid {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
+}
+
+/// A drone's part in the pursuit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Role {
+    /// Flown by the policy and APF-A.
+    Pursuer,
+    /// A drone flown by the escape policy.
+    Evader,
+    /// Tracked only (a person or robot carrying markers); never commanded.
+    EvaderTracked,
+}
+
+/// One drone (or tracked evader) of the fleet.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DroneConfig {
+    pub name: String,
+    pub role: Role,
+    /// Link URI (`udpin:…`, `udpout:…`, `serial:…` for MAVLink; `radio://…`, `udp://…` for
+    /// CRTP). Not used for a tracked evader.
+    #[serde(default)]
+    pub link: Option<String>,
+    /// Mocap rigid-body name; defaults to `name`.
+    #[serde(default)]
+    pub body: Option<String>,
+    /// Simulated fleet only: where it starts, arena metres [x, y]; defaults to the arena's
+    /// reset rule.
+    #[serde(default)]
+    pub start: Option<[f64; 2]>,
+}
+
+impl DroneConfig {
+    /// The mocap body name.
+    pub fn body(&self) -> &str {
+        self.body.as_deref().unwrap_or(&self.name)
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MocapConfig {
+    /// `vrpn://host:3883`, `vrpn+tcp://host:3883` or `natnet://host`.
+    pub uri: String,
+    /// `z-up` or `y-up` (Motive's default).
+    #[serde(default)]
+    pub up: UpAxis,
+    /// Added to every position after the axis conversion (arena metres).
+    #[serde(default)]
+    pub offset: [f64; 3],
+    /// A body unseen for this long is stale (ms).
+    #[serde(default = "default_stale_ms")]
+    pub stale_ms: u64,
+    /// Simulated mocap: publish rate (Hz), position noise (m, standard deviation),
+    /// latency (ms) and the probability a body is missing from a frame.
+    #[serde(default = "default_sim_rate")]
+    pub sim_rate_hz: f64,
+    #[serde(default)]
+    pub sim_noise_m: f64,
+    #[serde(default)]
+    pub sim_latency_ms: u64,
+    #[serde(default)]
+    pub sim_dropout: f64,
+    /// Simulated NatNet version, 3.1 or 4.1.
+    #[serde(default = "default_natnet_version")]
+    pub sim_natnet_version: String,
+}
+
+fn default_stale_ms() -> u64 {
+    100
+}
+fn default_sim_rate() -> f64 {
+    120.0
+}
+fn default_natnet_version() -> String {
+    "4.1".into()
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// A drone whose mocap is stale hovers, and lands after this long (s).
+    #[serde(default = "default_stale_land")]
+    pub stale_land_s: f64,
+    /// Setpoints never lead closer than this to the boundary (m).
+    #[serde(default = "default_geofence_margin")]
+    pub geofence_margin_m: f64,
+    /// Two drones closer than this: both hover (m).
+    #[serde(default = "default_min_sep")]
+    pub min_separation_m: f64,
+    /// A link unheard for this long is lost (s): the mission aborts.
+    #[serde(default = "default_link_loss")]
+    pub link_loss_s: f64,
+    /// Connecting and taking off must finish within this long (s).
+    #[serde(default = "default_setup_timeout")]
+    pub setup_timeout_s: f64,
+}
+
+fn default_stale_land() -> f64 {
+    1.0
+}
+fn default_geofence_margin() -> f64 {
+    0.15
+}
+fn default_min_sep() -> f64 {
+    0.15
+}
+fn default_link_loss() -> f64 {
+    2.0
+}
+fn default_setup_timeout() -> f64 {
+    30.0
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        SafetyConfig {
+            stale_land_s: default_stale_land(),
+            geofence_margin_m: default_geofence_margin(),
+            min_separation_m: default_min_sep(),
+            link_loss_s: default_link_loss(),
+            setup_timeout_s: default_setup_timeout(),
+        }
+    }
+}
+
+/// The whole file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GatewayConfig {
+    /// A built-in arena name or an arena file (relative paths are relative to this file).
+    #[serde(default = "default_arena")]
+    pub arena: String,
+    /// An ONNX model path, or `apf` for the fixed-parameter baseline.
+    #[serde(default = "default_policy")]
+    pub policy: String,
+    /// λ and η of the `apf` baseline.
+    #[serde(default = "default_lambda")]
+    pub apf_lambda: f64,
+    #[serde(default = "default_eta")]
+    pub apf_eta: f64,
+    /// Control rate (Hz); the policy's step is 1/rate.
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+    /// Flight altitude (m).
+    #[serde(default = "default_altitude")]
+    pub altitude_m: f64,
+    #[serde(default = "default_pursuer_speed")]
+    pub pursuer_speed_mps: f64,
+    #[serde(default = "default_evader_speed")]
+    pub evader_speed_mps: f64,
+    /// A pursuit longer than this is a timeout (s).
+    #[serde(default = "default_max_duration")]
+    pub max_duration_s: f64,
+    /// Seed for the evader's zigzag and the simulated fleet's start positions.
+    #[serde(default)]
+    pub seed: u64,
+    /// Where missions are recorded.
+    #[serde(default = "default_recordings")]
+    pub recordings_dir: PathBuf,
+    pub mocap: MocapConfig,
+    #[serde(default)]
+    pub safety: SafetyConfig,
+    #[serde(rename = "drone")]
+    pub drones: Vec<DroneConfig>,
+}
+
+fn default_arena() -> String {
+    "training".into()
+}
+fn default_policy() -> String {
+    "apf".into()
+}
+fn default_lambda() -> f64 {
+    4000.0 / 7.0
+}
+fn default_eta() -> f64 {
+    1e7
+}
+fn default_rate() -> f64 {
+    10.0
+}
+fn default_altitude() -> f64 {
+    0.5
+}
+fn default_pursuer_speed() -> f64 {
+    0.3
+}
+fn default_evader_speed() -> f64 {
+    0.6
+}
+fn default_max_duration() -> f64 {
+    100.0
+}
+fn default_recordings() -> PathBuf {
+    PathBuf::from("recordings")
+}
+
+impl GatewayConfig {
+    /// Reads and validates a config file.
+    pub fn load(path: &Path) -> Result<GatewayConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut cfg = GatewayConfig::parse(&text, path)?;
+        // Relative arena and policy files are relative to the config file.
+        let dir = path.parent().unwrap_or(Path::new("."));
+        for f in [&mut cfg.arena, &mut cfg.policy] {
+            if f.ends_with(".toml") || f.ends_with(".onnx") {
+                let p = Path::new(f.as_str());
+                if p.is_relative() && !p.exists() && dir.join(p).exists() {
+                    *f = dir.join(p).to_string_lossy().into_owned();
+                }
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// The built-in default config.
+    pub fn builtin() -> GatewayConfig {
+        match GatewayConfig::parse(DEFAULT_CONFIG, Path::new("<built-in default>")) {
+            Ok(c) => c,
+            Err(e) => unreachable!("the built-in config is tested: {e}"),
+        }
+    }
+
+    /// Parses and validates config text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<GatewayConfig, ConfigError> {
+        let cfg: GatewayConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |key: &str, message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            key: key.into(),
+            message,
+        };
+        let positive = |key: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(bad(key, format!("{v}: must be a positive number")))
+            }
+        };
+        positive("rate_hz", self.rate_hz)?;
+        if self.rate_hz > 100.0 {
+            return Err(bad("rate_hz", format!("{}: at most 100 Hz", self.rate_hz)));
+        }
+        positive("altitude_m", self.altitude_m)?;
+        positive("pursuer_speed_mps", self.pursuer_speed_mps)?;
+        positive("evader_speed_mps", self.evader_speed_mps)?;
+        positive("max_duration_s", self.max_duration_s)?;
+        positive("mocap.sim_rate_hz", self.mocap.sim_rate_hz)?;
+        positive("safety.stale_land_s", self.safety.stale_land_s)?;
+        positive("safety.link_loss_s", self.safety.link_loss_s)?;
+        positive("safety.setup_timeout_s", self.safety.setup_timeout_s)?;
+        if !(self.mocap.sim_dropout >= 0.0 && self.mocap.sim_dropout < 1.0) {
+            return Err(bad(
+                "mocap.sim_dropout",
+                format!("{}: a probability in [0, 1)", self.mocap.sim_dropout),
+            ));
+        }
+        if !matches!(self.mocap.sim_natnet_version.as_str(), "3.1" | "4.1") {
+            return Err(bad(
+                "mocap.sim_natnet_version",
+                format!("'{}': 3.1 or 4.1", self.mocap.sim_natnet_version),
+            ));
+        }
+        if !(self.mocap.uri.starts_with("vrpn://")
+            || self.mocap.uri.starts_with("vrpn+tcp://")
+            || self.mocap.uri.starts_with("natnet://"))
+        {
+            return Err(bad(
+                "mocap.uri",
+                format!(
+                    "'{}': expected vrpn://, vrpn+tcp:// or natnet://",
+                    self.mocap.uri
+                ),
+            ));
+        }
+        let pursuers = self
+            .drones
+            .iter()
+            .filter(|d| d.role == Role::Pursuer)
+            .count();
+        if pursuers < 2 {
+            return Err(bad(
+                "drone",
+                format!("{pursuers} pursuer(s): DACOOP-A needs at least 2"),
+            ));
+        }
+        let evaders = self
+            .drones
+            .iter()
+            .filter(|d| d.role != Role::Pursuer)
+            .count();
+        if evaders != 1 {
+            return Err(bad(
+                "drone",
+                format!(
+                    "{evaders} evaders: exactly one drone must have role evader or evader-tracked"
+                ),
+            ));
+        }
+        let mut names = std::collections::HashSet::new();
+        let mut bodies = std::collections::HashSet::new();
+        for (i, d) in self.drones.iter().enumerate() {
+            let key = format!("drone[{i}]");
+            if d.name.is_empty() || !names.insert(d.name.clone()) {
+                return Err(bad(
+                    &format!("{key}.name"),
+                    format!("'{}': names must be non-empty and unique", d.name),
+                ));
+            }
+            if !bodies.insert(d.body().to_string()) {
+                return Err(bad(
+                    &format!("{key}.body"),
+                    format!("'{}' is used by two drones", d.body()),
+                ));
+            }
+            match (&d.link, d.role) {
+                (None, Role::Pursuer | Role::Evader) => {
+                    return Err(bad(
+                        &format!("{key}.link"),
+                        format!("drone '{}' needs a link URI", d.name),
+                    ))
+                }
+                (Some(uri), _) => {
+                    let ok = ["udpin:", "udpout:", "serial:", "radio://", "udp://"]
+                        .iter()
+                        .any(|s| uri.starts_with(s));
+                    if !ok {
+                        return Err(bad(
+                            &format!("{key}.link"),
+                            format!("'{uri}': expected udpin:, udpout:, serial: (MAVLink) or radio://, udp:// (CRTP)"),
+                        ));
+                    }
+                }
+                _ => {}
+            }
+            if let Some(s) = d.start {
+                if !s.iter().all(|v| v.is_finite()) {
+                    return Err(bad(&format!("{key}.start"), "must be finite".into()));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The mocap-to-arena conversion.
+    pub fn axes(&self) -> AxisConvention {
+        let o = self.mocap.offset;
+        AxisConvention {
+            up: self.mocap.up,
+            offset: Arena3::new(o[0], o[1], o[2]),
+        }
+    }
+
+    /// The control period.
+    pub fn period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+}

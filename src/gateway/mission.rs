@@ -1,0 +1,125 @@
+//! The mission state machine: idle → connecting → ready → taking off → pursuing →
+//! captured | timeout | collision | aborted → landing → landed; emergency stop from every
+//! state.
+
+use serde::Serialize;
+
+use crate::pursuit::Outcome;
+
+/// Where a mission is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    #[default]
+    Idle,
+    Connecting,
+    Ready,
+    TakingOff,
+    Pursuing,
+    Captured,
+    Timeout,
+    Collision,
+    Aborted,
+    Landing,
+    Landed,
+    EmergencyStopped,
+}
+
+impl Phase {
+    /// The phase a pursuit outcome leads to.
+    pub fn from_outcome(o: Outcome) -> Phase {
+        match o {
+            Outcome::Captured => Phase::Captured,
+            Outcome::Timeout => Phase::Timeout,
+            Outcome::Collision => Phase::Collision,
+        }
+    }
+
+    /// Whether `self → next` is a transition of the machine.
+    pub fn allows(self, next: Phase) -> bool {
+        use Phase::*;
+        if next == EmergencyStopped {
+            return self != EmergencyStopped;
+        }
+        matches!(
+            (self, next),
+            (Idle, Connecting)
+                | (Connecting, Ready | Aborted)
+                | (Ready, TakingOff | Aborted)
+                | (TakingOff, Pursuing | Aborted)
+                | (Pursuing, Captured | Timeout | Collision | Aborted)
+                | (Captured | Timeout | Collision | Aborted, Landing)
+                | (Landing, Landed)
+        )
+    }
+}
+
+/// The phase and its history (phase name, seconds since the mission started).
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct MissionState {
+    pub phase: Phase,
+    pub reason: String,
+    pub history: Vec<(String, f64)>,
+    #[serde(skip)]
+    started: Option<std::time::Instant>,
+}
+
+impl MissionState {
+    /// Moves to `phase` if the machine allows it (ignored otherwise, and logged).
+    pub fn enter(&mut self, phase: Phase, why: &str) {
+        if !self.phase.allows(phase) {
+            tracing::warn!(from = ?self.phase, to = ?phase, "mission transition refused");
+            return;
+        }
+        let t0 = *self.started.get_or_insert_with(std::time::Instant::now);
+        self.phase = phase;
+        self.reason = why.to_string();
+        let name = serde_json::to_value(phase)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default();
+        self.history.push((name, t0.elapsed().as_secs_f64()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_happy_path_and_emergency_stop_from_everywhere() {
+        let mut s = MissionState::default();
+        for p in [
+            Phase::Connecting,
+            Phase::Ready,
+            Phase::TakingOff,
+            Phase::Pursuing,
+            Phase::Captured,
+            Phase::Landing,
+            Phase::Landed,
+        ] {
+            s.enter(p, "");
+            assert_eq!(s.phase, p);
+        }
+        use Phase::*;
+        for p in [
+            Idle, Connecting, Ready, TakingOff, Pursuing, Captured, Timeout, Collision, Aborted,
+            Landing, Landed,
+        ] {
+            assert!(p.allows(EmergencyStopped), "{p:?}");
+        }
+        assert!(
+            !EmergencyStopped.allows(Landing),
+            "nothing leaves an emergency stop"
+        );
+        assert!(!Idle.allows(Pursuing));
+        assert!(!Pursuing.allows(Landed), "landing comes first");
+        let mut s = MissionState::default();
+        s.enter(Phase::Pursuing, "skip");
+        assert_eq!(
+            s.phase,
+            Phase::Idle,
+            "refused transitions leave the state alone"
+        );
+    }
+}

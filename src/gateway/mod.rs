@@ -1,0 +1,829 @@
+//! The gateway: one mission at a time, from connecting to landing.
+//!
+//! Owns: the mission state machine, the control loop (mocap in, the pursuit core, one
+//! batched policy call, setpoints out), the safety layer (geofence, separation, stale mocap,
+//! link loss, emergency stop) and the mission recording. Must not touch: wire formats (the
+//! `mocap` and `link` modules), the pursuit maths (`pursuit`).
+
+pub mod config;
+pub mod control;
+pub mod mission;
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use serde_json::json;
+use tokio::sync::watch;
+
+use crate::arena::Arena;
+use crate::frames::{Arena3, AxisConvention};
+use crate::link::{self, Command, DroneLink, LinkOptions, Telemetry};
+use crate::mocap::{MocapClient, MocapStats};
+use crate::policy::Policy;
+use crate::pursuit::{EnvConfig, Outcome};
+use crate::record::Recorder;
+use config::{GatewayConfig, Role};
+pub use mission::{MissionState, Phase};
+
+/// Why a mission could not run at all (as opposed to ending aborted).
+#[derive(Debug, thiserror::Error)]
+pub enum GatewayError {
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
+    #[error("{0}")]
+    Setup(String),
+}
+
+/// The latest pose of one body, in the arena frame.
+#[derive(Debug, Clone, Copy)]
+pub struct PoseSample {
+    pub position: Arena3,
+    pub orientation: [f64; 4],
+    pub received: Instant,
+}
+
+/// Latest poses by body name, shared between the mocap task and the control loop.
+#[derive(Debug, Clone, Default)]
+pub struct PoseBoard {
+    inner: Arc<Mutex<HashMap<String, PoseSample>>>,
+    frames: Arc<Mutex<(u64, Option<Instant>, MocapStats)>>,
+}
+
+impl PoseBoard {
+    pub fn get(&self, body: &str) -> Option<PoseSample> {
+        self.inner
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(body)
+            .copied()
+    }
+    fn set_all(&self, samples: impl IntoIterator<Item = (String, PoseSample)>) {
+        let mut m = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        m.extend(samples);
+    }
+    /// Frames received, when the last one arrived, and the source's counters.
+    pub fn frames(&self) -> (u64, Option<Instant>, MocapStats) {
+        *self.frames.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Commands from outside (the API, a signal handler, a test) to a running mission.
+#[derive(Clone)]
+pub struct MissionHandle {
+    state: watch::Sender<MissionState>,
+    estop: Arc<tokio::sync::Notify>,
+    estopped: Arc<std::sync::atomic::AtomicBool>,
+    abort: Arc<tokio::sync::Notify>,
+    aborted: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Default for MissionHandle {
+    fn default() -> Self {
+        MissionHandle {
+            state: watch::channel(MissionState::default()).0,
+            estop: Arc::default(),
+            estopped: Arc::default(),
+            abort: Arc::default(),
+            aborted: Arc::default(),
+        }
+    }
+}
+
+impl MissionHandle {
+    pub fn new() -> MissionHandle {
+        MissionHandle::default()
+    }
+    /// Emergency stop: every drone's motors off, from any state.
+    pub fn emergency_stop(&self) {
+        self.estopped
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        self.estop.notify_waiters();
+    }
+    /// Ends the pursuit; the fleet lands.
+    pub fn abort(&self) {
+        self.aborted
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        self.abort.notify_waiters();
+    }
+    /// The mission's state, updated as it changes.
+    pub fn subscribe(&self) -> watch::Receiver<MissionState> {
+        self.state.subscribe()
+    }
+    pub fn state(&self) -> MissionState {
+        self.state.borrow().clone()
+    }
+    fn set_phase(&self, phase: Phase, why: &str) {
+        self.state.send_modify(|s| s.enter(phase, why));
+    }
+    fn is_estopped(&self) -> bool {
+        self.estopped.load(std::sync::atomic::Ordering::SeqCst)
+    }
+    fn is_aborted(&self) -> bool {
+        self.aborted.load(std::sync::atomic::Ordering::SeqCst)
+    }
+}
+
+/// Per-drone statistics in the summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct DroneStats {
+    pub name: String,
+    pub role: Role,
+    pub link: Option<Telemetry>,
+    /// Distance flown during the pursuit (m).
+    pub distance_m: f64,
+    /// Closest approach to the evader (m); pursuers only.
+    pub min_evader_distance_m: Option<f64>,
+    /// Pose updates seen and the largest gap between them (ms).
+    pub pose_updates: u64,
+    pub max_pose_gap_ms: f64,
+    /// How it ended: "captured", "active", "landed", ...
+    pub final_status: String,
+}
+
+/// What `dacoop run` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct MissionSummary {
+    /// `captured`, `timeout`, `collision` or `aborted`.
+    pub outcome: String,
+    /// Why it was aborted, if it was.
+    pub reason: Option<String>,
+    /// From the start of connecting to landed (s).
+    pub duration_s: f64,
+    /// Pursuit time to capture (s), when captured.
+    pub capture_time_s: Option<f64>,
+    pub pursuit_steps: u32,
+    pub emergency_stopped: bool,
+    pub drones: Vec<DroneStats>,
+    pub mocap: MocapStats,
+    pub recording: Option<PathBuf>,
+    /// Control-loop latency, mocap frame received → every setpoint handed to the links (ms).
+    pub loop_latency_p50_ms: Option<f64>,
+    pub loop_latency_p99_ms: Option<f64>,
+    pub phases: Vec<(String, f64)>,
+}
+
+struct Member {
+    name: String,
+    body: String,
+    role: Role,
+    link: Option<Box<dyn DroneLink>>,
+    last_pos: Option<Arena3>,
+    distance: f64,
+    min_evader: f64,
+    updates: u64,
+    max_gap: Duration,
+    last_seen: Option<Instant>,
+    status: String,
+}
+
+fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted.get(i).copied()
+}
+
+/// Runs one mission: connect, take off, pursue, land. Returns the summary; the recording
+/// is written as it goes.
+pub async fn run_mission(
+    cfg: &GatewayConfig,
+    arena: Arc<Arena>,
+    policy: Arc<dyn Policy>,
+    handle: MissionHandle,
+) -> Result<MissionSummary, GatewayError> {
+    let started = Instant::now();
+    let id = format!("mission-{}", chrono_like_stamp());
+    let mut rec = Recorder::create(&cfg.recordings_dir, &id)?;
+    let t0 = Instant::now();
+    let ts = move || t0.elapsed().as_secs_f64();
+    rec.write(&json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name, "policy": policy.describe(),
+        "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
+        "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() }))?;
+
+    let n_p = cfg
+        .drones
+        .iter()
+        .filter(|d| d.role == Role::Pursuer)
+        .count();
+    let mut runner = Some(policy.runner(n_p - 1)?);
+    let env = EnvConfig {
+        pursuer_speed: cfg.pursuer_speed_mps * 1000.0,
+        evader_speed: cfg.evader_speed_mps * 1000.0,
+        dt: 1.0 / cfg.rate_hz,
+        max_steps: (cfg.max_duration_s * cfg.rate_hz).round() as u32,
+        ..EnvConfig::default()
+    };
+
+    // Connecting.
+    handle.set_phase(Phase::Connecting, "start");
+    rec.write(&json!({"kind": "event", "t_s": ts(), "event": "connecting", "detail": {}}))?;
+    let board = PoseBoard::default();
+    let link_opts = LinkOptions {
+        rate_hz: cfg.rate_hz,
+        loss_timeout: Duration::from_secs_f64(cfg.safety.link_loss_s),
+        ..LinkOptions::default()
+    };
+    let mut members = Vec::new();
+    for d in &cfg.drones {
+        let link = match (&d.link, d.role) {
+            (Some(uri), Role::Pursuer | Role::Evader) => match link::connect(uri, &link_opts).await
+            {
+                Ok(l) => Some(l),
+                Err(e) => {
+                    return finish_early(cfg, &handle, &mut rec, started, format!("{e}"), &ts)
+                }
+            },
+            _ => None,
+        };
+        members.push(Member {
+            name: d.name.clone(),
+            body: d.body().to_string(),
+            role: d.role,
+            link,
+            last_pos: None,
+            distance: 0.0,
+            min_evader: f64::INFINITY,
+            updates: 0,
+            max_gap: Duration::ZERO,
+            last_seen: None,
+            status: "connecting".into(),
+        });
+    }
+    let links: Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>> = Arc::new(
+        members
+            .iter_mut()
+            .map(|m| {
+                (
+                    m.body.clone(),
+                    m.link.take().map(Arc::<dyn DroneLink>::from),
+                )
+            })
+            .collect(),
+    );
+    let mocap_task = tokio::spawn(mocap_loop(
+        cfg.mocap.uri.clone(),
+        cfg.axes(),
+        board.clone(),
+        links.clone(),
+    ));
+
+    let flying: Vec<usize> = (0..members.len())
+        .filter(|&i| links[i].1.is_some())
+        .collect();
+    let all = |f: &dyn Fn(&Arc<dyn DroneLink>)| {
+        for (_, l) in links.iter() {
+            if let Some(l) = l {
+                f(l);
+            }
+        }
+    };
+    let setup_deadline = Instant::now() + Duration::from_secs_f64(cfg.safety.setup_timeout_s);
+    let stale = Duration::from_millis(cfg.mocap.stale_ms);
+    let period = cfg.period();
+
+    let mut outcome: Option<String> = None;
+    let mut reason: Option<String> = None;
+    // Wait for links and mocap.
+    loop {
+        if handle.is_estopped() || handle.is_aborted() {
+            break;
+        }
+        let links_up = flying
+            .iter()
+            .all(|&i| links[i].1.as_ref().is_some_and(|l| l.telemetry().connected));
+        let seen = members.iter().all(|m| {
+            board
+                .get(&m.body)
+                .is_some_and(|p| p.received.elapsed() < stale)
+        });
+        if links_up && seen {
+            break;
+        }
+        if Instant::now() > setup_deadline {
+            let missing: Vec<String> = members
+                .iter()
+                .enumerate()
+                .filter(|(i, m)| {
+                    !board
+                        .get(&m.body)
+                        .is_some_and(|p| p.received.elapsed() < stale)
+                        || links[*i]
+                            .1
+                            .as_ref()
+                            .is_some_and(|l| !l.telemetry().connected)
+                })
+                .map(|(_, m)| m.name.clone())
+                .collect();
+            reason = Some(format!(
+                "setup timed out: no link or no mocap for {}",
+                missing.join(", ")
+            ));
+            break;
+        }
+        wait_or_signal(&handle, Duration::from_millis(20)).await;
+    }
+
+    // Take off.
+    if reason.is_none() && !handle.is_estopped() && !handle.is_aborted() {
+        handle.set_phase(Phase::Ready, "links and mocap up");
+        handle.set_phase(Phase::TakingOff, "takeoff");
+        rec.write(&json!({"kind": "event", "t_s": ts(), "event": "takeoff", "detail": {"altitude_m": cfg.altitude_m}}))?;
+        all(&|l| {
+            l.command(Command::Takeoff {
+                altitude: cfg.altitude_m,
+            })
+        });
+        loop {
+            if handle.is_estopped() || handle.is_aborted() {
+                break;
+            }
+            let up = flying.iter().all(|&i| {
+                board
+                    .get(&members[i].body)
+                    .is_some_and(|p| p.position.z > cfg.altitude_m - 0.1)
+            });
+            if up {
+                break;
+            }
+            if let Some(lost) = flying.iter().find(|&&i| {
+                links[i]
+                    .1
+                    .as_ref()
+                    .is_some_and(|l| !l.telemetry().connected)
+            }) {
+                reason = Some(format!(
+                    "link to {} lost during takeoff",
+                    members[*lost].name
+                ));
+                break;
+            }
+            if Instant::now() > setup_deadline {
+                reason = Some("takeoff timed out".into());
+                break;
+            }
+            wait_or_signal(&handle, Duration::from_millis(20)).await;
+        }
+    }
+
+    // Pursue.
+    let mut latencies = Vec::new();
+    let mut capture_time = None;
+    let mut steps = 0;
+    if reason.is_none() && !handle.is_estopped() && !handle.is_aborted() {
+        handle.set_phase(Phase::Pursuing, "all airborne");
+        rec.write(&json!({"kind": "event", "t_s": ts(), "event": "pursuing", "detail": {}}))?;
+        let pursuers: Vec<usize> = (0..members.len())
+            .filter(|&i| members[i].role == Role::Pursuer)
+            .collect();
+        let Some(evader) = (0..members.len()).find(|&i| members[i].role != Role::Pursuer) else {
+            return Err(GatewayError::Setup("no evader in the fleet".into()));
+        };
+        let bodies: Vec<String> = members.iter().map(|m| m.body.clone()).collect();
+        let pos_mm = |i: usize| {
+            board
+                .get(&bodies[i])
+                .map(|p| p.position.plane_mm())
+                .unwrap_or_default()
+        };
+        let Some(runner) = runner.take() else {
+            return Err(GatewayError::Setup("policy runner missing".into()));
+        };
+        let mut pursuit = control::Pursuit::new(
+            arena.clone(),
+            env.clone(),
+            runner,
+            &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
+            pos_mm(evader),
+            cfg.seed,
+        );
+        let pursuit_start = Instant::now();
+        let mut next_tick = Instant::now();
+        let mut stale_since: Vec<Option<Instant>> = vec![None; members.len()];
+        loop {
+            // Tick on the first mocap frame after the deadline, or at the deadline plus a
+            // period if mocap is silent (so that safety still runs).
+            let (frame_seq, _, _) = board.frames();
+            let deadline = tokio::time::Instant::from_std(next_tick);
+            tokio::select! {
+                _ = tokio::time::sleep_until(deadline) => {}
+                _ = handle.estop.notified() => {}
+                _ = handle.abort.notified() => {}
+            }
+            if handle.is_estopped() || handle.is_aborted() {
+                break;
+            }
+            let wait_frame_until = Instant::now() + period;
+            while board.frames().0 == frame_seq
+                && Instant::now() < wait_frame_until
+                && !handle.is_estopped()
+            {
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            if handle.is_estopped() {
+                break;
+            }
+            next_tick += period;
+            if next_tick < Instant::now() {
+                next_tick = Instant::now() + period;
+            }
+            let (_, frame_at, _) = board.frames();
+            let now = Instant::now();
+            // Link loss aborts.
+            if let Some(i) = flying.iter().find(|&&i| {
+                links[i]
+                    .1
+                    .as_ref()
+                    .is_some_and(|l| !l.telemetry().connected)
+            }) {
+                reason = Some(format!("link to {} lost", members[*i].name));
+                break;
+            }
+            // Stale mocap: hover; land (abort) after stale_land_s.
+            let mut hover = vec![false; members.len()];
+            let mut stale_abort = None;
+            for (i, m) in members.iter().enumerate() {
+                let fresh = board
+                    .get(&m.body)
+                    .is_some_and(|p| now.duration_since(p.received) < stale);
+                if fresh {
+                    stale_since[i] = None;
+                } else {
+                    let since = *stale_since[i].get_or_insert(now);
+                    hover[i] = true;
+                    if now.duration_since(since).as_secs_f64() >= cfg.safety.stale_land_s {
+                        stale_abort = Some(m.name.clone());
+                    }
+                }
+            }
+            if let Some(name) = stale_abort {
+                reason = Some(format!(
+                    "mocap of {name} stale for {} s",
+                    cfg.safety.stale_land_s
+                ));
+                break;
+            }
+            let out = pursuit.tick(
+                &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
+                pos_mm(evader),
+            )?;
+            steps = out.t;
+            // Setpoints, through the safety filter.
+            let mut setpoints = vec![Arena3::default(); members.len()];
+            for (k, &i) in pursuers.iter().enumerate() {
+                setpoints[i] = out.pursuer_velocity[k];
+            }
+            if members[evader].role == Role::Evader {
+                setpoints[evader] = out.evader_velocity;
+            }
+            let positions: Vec<Option<Arena3>> = members
+                .iter()
+                .map(|m| board.get(&m.body).map(|p| p.position))
+                .collect();
+            safety_filter(&arena, cfg, &positions, &mut setpoints, &mut hover);
+            for &i in &flying {
+                if let Some(l) = &links[i].1 {
+                    if hover[i] {
+                        l.command(Command::Hover);
+                    } else {
+                        l.command(Command::Velocity {
+                            velocity: setpoints[i],
+                            altitude: cfg.altitude_m,
+                        });
+                    }
+                }
+            }
+            if let Some(at) = frame_at {
+                latencies.push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);
+            }
+            // Statistics and the recording.
+            for (i, m) in members.iter_mut().enumerate() {
+                if let Some(p) = positions[i] {
+                    if let Some(last) = m.last_pos {
+                        m.distance += ((p.x - last.x).powi(2) + (p.y - last.y).powi(2)).sqrt();
+                    }
+                    m.last_pos = Some(p);
+                }
+                if let Some(s) = board.get(&m.body) {
+                    if m.last_seen != Some(s.received) {
+                        if let Some(prev) = m.last_seen {
+                            m.max_gap = m.max_gap.max(s.received.duration_since(prev));
+                        }
+                        m.last_seen = Some(s.received);
+                        m.updates += 1;
+                    }
+                }
+            }
+            for (k, &i) in pursuers.iter().enumerate() {
+                let d = pursuit.world().evader_distance[k] / 1000.0;
+                members[i].min_evader = members[i].min_evader.min(d);
+            }
+            rec.write(&tick_line(
+                ts(),
+                &out,
+                &members,
+                &positions,
+                &setpoints,
+                &hover,
+                &board,
+                &pursuers,
+            ))?;
+            if let Some(o) = out.outcome {
+                let name = match o {
+                    Outcome::Captured => "captured",
+                    Outcome::Collision => "collision",
+                    Outcome::Timeout => "timeout",
+                };
+                if o == Outcome::Captured {
+                    capture_time = Some(pursuit_start.elapsed().as_secs_f64());
+                }
+                for (k, &i) in pursuers.iter().enumerate() {
+                    members[i].status = format!("{:?}", out.status[k]).to_lowercase();
+                }
+                outcome = Some(name.into());
+                handle.set_phase(Phase::from_outcome(o), name);
+                break;
+            }
+        }
+    }
+
+    // Emergency stop beats everything.
+    if handle.is_estopped() {
+        all(&|l| l.command(Command::EmergencyStop));
+        handle.set_phase(Phase::EmergencyStopped, "emergency stop");
+        rec.write(&json!({"kind": "event", "t_s": ts(), "event": "emergency_stop", "detail": {}}))?;
+        reason = Some("emergency stop".into());
+        outcome = Some("aborted".into());
+        // Keep sending it for a moment: radio links may drop packets.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        all(&|l| l.command(Command::EmergencyStop));
+    } else {
+        if outcome.is_none() {
+            outcome = Some("aborted".into());
+            if reason.is_none() {
+                reason = Some("aborted by the operator".into());
+            }
+            handle.set_phase(Phase::Aborted, reason.as_deref().unwrap_or("aborted"));
+            rec.write(&json!({"kind": "event", "t_s": ts(), "event": "aborted", "detail": {"reason": reason}}))?;
+        }
+        // Hover for a second, then land.
+        all(&|l| l.command(Command::Hover));
+        wait_or_estop(&handle, Duration::from_secs(1)).await;
+        if !handle.is_estopped() {
+            handle.set_phase(Phase::Landing, "land");
+            rec.write(&json!({"kind": "event", "t_s": ts(), "event": "landing", "detail": {}}))?;
+            all(&|l| l.command(Command::Land));
+            let land_deadline = Instant::now() + Duration::from_secs(20);
+            while Instant::now() < land_deadline && !handle.is_estopped() {
+                let down = flying.iter().all(|&i| {
+                    let dead = links[i]
+                        .1
+                        .as_ref()
+                        .is_some_and(|l| !l.telemetry().connected);
+                    dead || board
+                        .get(&members[i].body)
+                        .is_some_and(|p| p.position.z < 0.05)
+                });
+                if down {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            if handle.is_estopped() {
+                all(&|l| l.command(Command::EmergencyStop));
+                handle.set_phase(Phase::EmergencyStopped, "emergency stop");
+            } else {
+                handle.set_phase(Phase::Landed, "landed");
+            }
+        }
+    }
+    mocap_task.abort();
+    let mocap = board.frames().2;
+    latencies.sort_by(|a, b| a.total_cmp(b));
+    let drones = members
+        .iter()
+        .enumerate()
+        .map(|(i, m)| DroneStats {
+            name: m.name.clone(),
+            role: m.role,
+            link: links[i].1.as_ref().map(|l| l.telemetry()),
+            distance_m: m.distance,
+            min_evader_distance_m: (m.role == Role::Pursuer && m.min_evader.is_finite())
+                .then_some(m.min_evader),
+            pose_updates: m.updates,
+            max_pose_gap_ms: m.max_gap.as_secs_f64() * 1000.0,
+            final_status: m.status.clone(),
+        })
+        .collect();
+    for l in links.iter().filter_map(|(_, l)| l.as_ref()) {
+        l.close();
+    }
+    let summary = MissionSummary {
+        outcome: outcome.unwrap_or_else(|| "aborted".into()),
+        reason,
+        duration_s: started.elapsed().as_secs_f64(),
+        capture_time_s: capture_time,
+        pursuit_steps: steps,
+        emergency_stopped: handle.is_estopped(),
+        drones,
+        mocap,
+        recording: Some(rec.path().to_path_buf()),
+        loop_latency_p50_ms: quantile(&latencies, 0.5),
+        loop_latency_p99_ms: quantile(&latencies, 0.99),
+        phases: handle.state().history.clone(),
+    };
+    rec.write(&json!({"kind": "summary", "t_s": ts(), "summary": summary}))?;
+    rec.flush()?;
+    Ok(summary)
+}
+
+fn finish_early(
+    _cfg: &GatewayConfig,
+    handle: &MissionHandle,
+    rec: &mut Recorder,
+    started: Instant,
+    why: String,
+    ts: &dyn Fn() -> f64,
+) -> Result<MissionSummary, GatewayError> {
+    handle.set_phase(Phase::Aborted, &why);
+    rec.write(
+        &json!({"kind": "event", "t_s": ts(), "event": "aborted", "detail": {"reason": why}}),
+    )?;
+    rec.flush()?;
+    Ok(MissionSummary {
+        outcome: "aborted".into(),
+        reason: Some(why),
+        duration_s: started.elapsed().as_secs_f64(),
+        capture_time_s: None,
+        pursuit_steps: 0,
+        emergency_stopped: false,
+        drones: Vec::new(),
+        mocap: MocapStats::default(),
+        recording: Some(rec.path().to_path_buf()),
+        loop_latency_p50_ms: None,
+        loop_latency_p99_ms: None,
+        phases: handle.state().history.clone(),
+    })
+}
+
+async fn wait_or_signal(handle: &MissionHandle, d: Duration) {
+    tokio::select! {
+        _ = tokio::time::sleep(d) => {}
+        _ = handle.estop.notified() => {}
+        _ = handle.abort.notified() => {}
+    }
+}
+
+async fn wait_or_estop(handle: &MissionHandle, d: Duration) {
+    tokio::select! {
+        _ = tokio::time::sleep(d) => {}
+        _ = handle.estop.notified() => {}
+    }
+}
+
+/// Never lead a drone out of the geofence (the boundary shrunk by the margin): the outward
+/// component is removed near it, and a drone already outside hovers (then the stale/abort
+/// rules land it). Two drones closer than the minimum separation both hover.
+pub fn safety_filter(
+    arena: &Arena,
+    cfg: &GatewayConfig,
+    positions: &[Option<Arena3>],
+    setpoints: &mut [Arena3],
+    hover: &mut [bool],
+) {
+    let m = cfg.safety.geofence_margin_m;
+    let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
+    for (i, p) in positions.iter().enumerate() {
+        let Some(p) = p else { continue };
+        let v = &mut setpoints[i];
+        if p.x < lo.x + m && v.x < 0.0 || p.x > hi.x - m && v.x > 0.0 {
+            v.x = 0.0;
+        }
+        if p.y < lo.y + m && v.y < 0.0 || p.y > hi.y - m && v.y > 0.0 {
+            v.y = 0.0;
+        }
+        if p.x < lo.x || p.x > hi.x || p.y < lo.y || p.y > hi.y {
+            hover[i] = true;
+        }
+    }
+    for i in 0..positions.len() {
+        for j in i + 1..positions.len() {
+            if let (Some(a), Some(b)) = (positions[i], positions[j]) {
+                let d = ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt();
+                if d < cfg.safety.min_separation_m && a.z > 0.05 && b.z > 0.05 {
+                    hover[i] = true;
+                    hover[j] = true;
+                }
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn tick_line(
+    t: f64,
+    out: &control::TickOutput,
+    members: &[Member],
+    positions: &[Option<Arena3>],
+    setpoints: &[Arena3],
+    hover: &[bool],
+    board: &PoseBoard,
+    pursuers: &[usize],
+) -> serde_json::Value {
+    let now = Instant::now();
+    let drones: Vec<_> = members
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let p = positions[i].unwrap_or_default();
+            let age = board.get(&m.body).map(|s| now.duration_since(s.received).as_secs_f64() * 1000.0);
+            json!({"name": m.name, "position": [p.x, p.y, p.z], "pose_age_ms": age,
+                   "setpoint": [setpoints[i].x, setpoints[i].y], "command": if hover[i] { "hover" } else { "velocity" }})
+        })
+        .collect();
+    let ps: Vec<_> = pursuers
+        .iter()
+        .enumerate()
+        .map(|(k, _)| {
+            let a = &out.apf[k];
+            json!({"action": out.actions[k], "lambda": out.lambda[k], "eta": out.eta[k], "attention": out.attention[k],
+                   "observation": out.observations[k], "status": out.status[k],
+                   "heading": [a.heading.x, a.heading.y], "f_attract": [a.attract.x, a.attract.y], "f_repulse": [a.repulse.x, a.repulse.y],
+                   "f_inter": [a.inter.x, a.inter.y], "f_inter_plain": [out.plain_inter[k].x, out.plain_inter[k].y],
+                   "wall_following": a.wall_following})
+        })
+        .collect();
+    json!({"kind": "tick", "t_s": t, "step": out.t, "drones": drones, "pursuers": ps})
+}
+
+/// Reads mocap into the board and forwards each drone's pose over its link (at most
+/// 50 Hz per drone). Reconnects after errors.
+async fn mocap_loop(
+    uri: String,
+    axes: AxisConvention,
+    board: PoseBoard,
+    links: Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>>,
+) {
+    let mut last_forward: HashMap<String, Instant> = HashMap::new();
+    loop {
+        let mut client = match MocapClient::connect(&uri).await {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!(%uri, error = %e, "mocap connect failed; retrying");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+        };
+        loop {
+            match client.next_frame().await {
+                Ok(frame) => {
+                    let samples: Vec<(String, PoseSample)> = frame
+                        .bodies
+                        .iter()
+                        .map(|b| {
+                            (
+                                b.name.clone(),
+                                PoseSample {
+                                    position: axes.to_arena(b.position),
+                                    orientation: b.orientation,
+                                    received: frame.received,
+                                },
+                            )
+                        })
+                        .collect();
+                    for (body, s) in &samples {
+                        if let Some((_, Some(link))) = links.iter().find(|(b, _)| b == body) {
+                            let due = last_forward.get(body).is_none_or(|t| {
+                                frame.received.duration_since(*t) >= Duration::from_millis(20)
+                            });
+                            if due {
+                                link.forward_pose(s.position, s.orientation, s.received);
+                                last_forward.insert(body.clone(), frame.received);
+                            }
+                        }
+                    }
+                    board.set_all(samples);
+                    let mut f = board.frames.lock().unwrap_or_else(|p| p.into_inner());
+                    *f = (f.0 + 1, Some(frame.received), client.stats());
+                }
+                Err(e) => {
+                    tracing::warn!(%uri, error = %e, "mocap read failed; reconnecting");
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// A sortable UTC time stamp for file names (no date crate needed).
+fn chrono_like_stamp() -> String {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    format!("{}-{:03}", now.as_secs(), now.subsec_millis())
+}

@@ -1,0 +1,415 @@
+//! The whole simulated fleet for a gateway config: one simulated vehicle per drone (MAVLink
+//! or CRTP by its link URI), the simulated mocap server (VRPN or NatNet by the mocap URI)
+//! publishing the registry at the configured rate with noise, latency and dropouts, and a
+//! walker for a tracked (marker-carrying) evader.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::crazyflie::{SimCf, SimCfOptions};
+use super::px4::{SimMav, SimMavOptions};
+use super::{BodyState, Faults, Registry};
+use crate::arena::Arena;
+use crate::frames::Arena3;
+use crate::gateway::config::{GatewayConfig, Role};
+use crate::mocap::natnet::{NatNetServer, NatNetServerOptions};
+use crate::mocap::vrpn::VrpnServer;
+use crate::mocap::RigidBody;
+use crate::pursuit::{EnvConfig, World};
+
+/// Why the simulated fleet could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("simulated {what}: cannot bind {addr}: {source}")]
+    Bind {
+        what: String,
+        addr: String,
+        source: std::io::Error,
+    },
+    #[error("simulated fleet: {0}")]
+    Config(String),
+}
+
+/// One simulated drone.
+pub struct SimDrone {
+    pub name: String,
+    pub body: String,
+    /// Faults of its radio (and, when dead, of the vehicle).
+    pub faults: Arc<Faults>,
+    pub addr: Option<SocketAddr>,
+}
+
+/// A running simulated fleet.
+pub struct SimFleet {
+    pub registry: Registry,
+    pub drones: Vec<SimDrone>,
+    /// Mocap faults: `dead` is a blackout, loss drops whole frames.
+    pub mocap_faults: Arc<Faults>,
+    /// The config with every URI pointing at the simulated fleet.
+    pub config: GatewayConfig,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    _vehicles: Vec<Box<dyn std::any::Any + Send + Sync>>,
+}
+
+impl Drop for SimFleet {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// `host:port` from a URI after its scheme (`udpout:127.0.0.1:14601`, `udp://h:p`).
+fn addr_of(uri: &str) -> Option<String> {
+    let rest = uri
+        .split_once("://")
+        .map(|(_, r)| r)
+        .or_else(|| uri.split_once(':').map(|(_, r)| r))?;
+    let rest = rest.split(['/', '?']).next()?;
+    let rest = rest.rsplit_once('@').map(|(_, r)| r).unwrap_or(rest);
+    Some(rest.to_string())
+}
+
+fn resolve(addr: &str, default_port: u16) -> Option<SocketAddr> {
+    use std::net::ToSocketAddrs;
+    let with_port = if addr.contains(':') {
+        addr.to_string()
+    } else {
+        format!("{addr}:{default_port}")
+    };
+    with_port.to_socket_addrs().ok()?.next()
+}
+
+impl SimFleet {
+    /// Starts the fleet. With `loopback`, everything binds 127.0.0.1 on ports the OS picks
+    /// and the returned config's URIs are rewritten to them; without, each component binds
+    /// the address its URI names (for `dacoop sim` beside a separate `dacoop serve`).
+    pub async fn start(
+        cfg: &GatewayConfig,
+        arena: &Arena,
+        loopback: bool,
+    ) -> Result<SimFleet, SimError> {
+        let registry = Registry::new();
+        let mut config = cfg.clone();
+        let mut drones = Vec::new();
+        let mut vehicles: Vec<Box<dyn std::any::Any + Send + Sync>> = Vec::new();
+        let mut tasks = Vec::new();
+
+        // Start positions: given, or the arena's reset rule from the seed.
+        let n_p = cfg
+            .drones
+            .iter()
+            .filter(|d| d.role == Role::Pursuer)
+            .count();
+        let reset = World::reset(arena, n_p, &mut crate::validate::episode_rng(cfg.seed, 0));
+        let mut next_p = 0;
+        let local = |port: u16| SocketAddr::from(([127, 0, 0, 1], port));
+        for (i, d) in cfg.drones.iter().enumerate() {
+            let start_mm = match d.role {
+                Role::Pursuer => {
+                    next_p += 1;
+                    reset.positions[next_p - 1]
+                }
+                _ => reset.evader,
+            };
+            let start = d
+                .start
+                .map(|s| Arena3::new(s[0], s[1], 0.0))
+                .unwrap_or(Arena3::new(start_mm.x / 1000.0, start_mm.y / 1000.0, 0.0));
+            let body = d.body().to_string();
+            let Some(uri) = d.link.clone() else {
+                // A tracked evader: walks by the escape policy, in the simulated fleet.
+                let faults = Faults::new();
+                registry.set(
+                    &body,
+                    BodyState {
+                        position: start,
+                        velocity: Arena3::default(),
+                        orientation: [0.0, 0.0, 0.0, 1.0],
+                        armed: false,
+                    },
+                );
+                tasks.push(tokio::spawn(walk_evader(
+                    registry.clone(),
+                    arena.clone(),
+                    cfg.clone(),
+                    body.clone(),
+                    start,
+                )));
+                drones.push(SimDrone {
+                    name: d.name.clone(),
+                    body,
+                    faults,
+                    addr: None,
+                });
+                continue;
+            };
+            let bind = if loopback {
+                local(0)
+            } else {
+                addr_of(&uri).and_then(|a| resolve(&a, 0)).ok_or_else(|| {
+                    SimError::Config(format!(
+                        "drone '{}': cannot read an address in '{uri}'",
+                        d.name
+                    ))
+                })?
+            };
+            let bind_err = |source| SimError::Bind {
+                what: format!("drone '{}'", d.name),
+                addr: bind.to_string(),
+                source,
+            };
+            let (addr, faults, new_uri): (SocketAddr, Arc<Faults>, String) = if uri
+                .starts_with("udpin:")
+                || uri.starts_with("udpout:")
+                || uri.starts_with("serial:")
+            {
+                let v = SimMav::spawn(
+                    bind,
+                    SimMavOptions {
+                        name: body.clone(),
+                        system_id: (i + 1) as u8,
+                        start,
+                        ardupilot: false,
+                    },
+                    registry.clone(),
+                )
+                .await
+                .map_err(bind_err)?;
+                let out = (v.addr, v.faults.clone(), format!("udpout:{}", v.addr));
+                vehicles.push(Box::new(v));
+                out
+            } else {
+                let v = SimCf::spawn(
+                    bind,
+                    SimCfOptions {
+                        name: body.clone(),
+                        start,
+                    },
+                    registry.clone(),
+                )
+                .await
+                .map_err(bind_err)?;
+                let out = (v.addr, v.faults.clone(), format!("udp://{}", v.addr));
+                vehicles.push(Box::new(v));
+                out
+            };
+            if loopback {
+                config.drones[i].link = Some(new_uri);
+            }
+            drones.push(SimDrone {
+                name: d.name.clone(),
+                body,
+                faults,
+                addr: Some(addr),
+            });
+        }
+
+        let mocap_faults = Faults::new();
+        let uri = &cfg.mocap.uri;
+        let vrpn = uri.starts_with("vrpn");
+        let default_port = if vrpn { 3883 } else { 1510 };
+        let bind = if loopback {
+            local(0)
+        } else {
+            addr_of(uri)
+                .and_then(|a| resolve(&a, default_port))
+                .ok_or_else(|| {
+                    SimError::Config(format!("cannot read an address in mocap URI '{uri}'"))
+                })?
+        };
+        let bind_err = |source| SimError::Bind {
+            what: "mocap server".into(),
+            addr: bind.to_string(),
+            source,
+        };
+        let publisher: Arc<dyn Publish> = if vrpn {
+            let s = VrpnServer::bind(bind).await.map_err(bind_err)?;
+            if loopback {
+                let scheme = if uri.starts_with("vrpn+tcp://") {
+                    "vrpn+tcp"
+                } else {
+                    "vrpn"
+                };
+                config.mocap.uri = format!("{scheme}://{}", s.addr);
+            }
+            Arc::new(s)
+        } else {
+            let version = if cfg.mocap.sim_natnet_version == "3.1" {
+                (3, 1)
+            } else {
+                (4, 1)
+            };
+            let s = NatNetServer::bind(
+                bind,
+                NatNetServerOptions {
+                    version,
+                    multicast: None,
+                },
+            )
+            .await
+            .map_err(bind_err)?;
+            if loopback {
+                config.mocap.uri = format!("natnet://{}", s.addr);
+            }
+            Arc::new(s)
+        };
+        tasks.push(tokio::spawn(publish_loop(
+            publisher,
+            registry.clone(),
+            cfg.clone(),
+            mocap_faults.clone(),
+        )));
+        Ok(SimFleet {
+            registry,
+            drones,
+            mocap_faults,
+            config,
+            tasks,
+            _vehicles: vehicles,
+        })
+    }
+
+    /// The simulated drone called `name`.
+    pub fn drone(&self, name: &str) -> Option<&SimDrone> {
+        self.drones.iter().find(|d| d.name == name)
+    }
+}
+
+/// Either mocap server.
+trait Publish: Send + Sync {
+    fn publish<'a>(
+        &'a self,
+        bodies: &'a [RigidBody],
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send + 'a>>;
+}
+
+impl Publish for VrpnServer {
+    fn publish<'a>(
+        &'a self,
+        bodies: &'a [RigidBody],
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send + 'a>> {
+        Box::pin(VrpnServer::publish(self, bodies))
+    }
+}
+
+impl Publish for NatNetServer {
+    fn publish<'a>(
+        &'a self,
+        bodies: &'a [RigidBody],
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send + 'a>> {
+        Box::pin(NatNetServer::publish(self, bodies))
+    }
+}
+
+/// A standard normal draw (Box–Muller).
+fn gauss<R: Rng>(rng: &mut R) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(1e-12);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+async fn publish_loop(
+    server: Arc<dyn Publish>,
+    registry: Registry,
+    cfg: GatewayConfig,
+    faults: Arc<Faults>,
+) {
+    let axes = cfg.axes();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x6d6f636170);
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.mocap.sim_rate_hz));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let latency = Duration::from_millis(cfg.mocap.sim_latency_ms);
+    loop {
+        tick.tick().await;
+        if faults.is_dead() || faults.drop_packet(&mut rng) {
+            continue;
+        }
+        let mut bodies = Vec::new();
+        for (name, s) in registry.snapshot() {
+            if cfg.mocap.sim_dropout > 0.0 && rng.random::<f64>() < cfg.mocap.sim_dropout {
+                continue;
+            }
+            let n = cfg.mocap.sim_noise_m;
+            let p = Arena3::new(
+                s.position.x + n * gauss(&mut rng),
+                s.position.y + n * gauss(&mut rng),
+                s.position.z + n * gauss(&mut rng),
+            );
+            bodies.push(RigidBody {
+                name,
+                position: axes.from_arena(p),
+                orientation: s.orientation,
+            });
+        }
+        let extra = latency + faults.latency();
+        if extra.is_zero() {
+            server.publish(&bodies).await;
+        } else {
+            let server = server.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(extra).await;
+                server.publish(&bodies).await;
+            });
+        }
+    }
+}
+
+/// Moves a marker-carrying evader by the escape policy at 10 Hz, fleeing the other bodies.
+async fn walk_evader(
+    registry: Registry,
+    arena: Arena,
+    cfg: GatewayConfig,
+    body: String,
+    start: Arena3,
+) {
+    let env = EnvConfig {
+        evader_speed: cfg.evader_speed_mps * 1000.0,
+        pursuer_speed: cfg.pursuer_speed_mps * 1000.0,
+        dt: 0.1,
+        ..EnvConfig::default()
+    };
+    let mut mem = crate::pursuit::EvaderMemory::new();
+    let mut rng = crate::validate::episode_rng(cfg.seed, 1);
+    let mut pos = start.plane_mm();
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    loop {
+        tick.tick().await;
+        let others: Vec<crate::geom::Vec2> = registry
+            .snapshot()
+            .into_iter()
+            .filter(|(n, s)| *n != body && s.position.z > 0.2)
+            .map(|(_, s)| s.position.plane_mm())
+            .collect();
+        if others.is_empty() {
+            continue;
+        }
+        let d = crate::pursuit::evader_decision(
+            &arena,
+            &others,
+            pos,
+            env.evader_speed,
+            env.pursuer_speed,
+            &mut mem,
+            &mut rng,
+        );
+        let caught = others.iter().any(|o| (o - pos).norm() < env.capture_radius);
+        if !caught && d.nearest_obstacle >= 30.0 {
+            pos += d.velocity * env.dt;
+            mem.heading = d.velocity;
+        }
+        registry.set(
+            &body,
+            BodyState {
+                position: Arena3::new(pos.x / 1000.0, pos.y / 1000.0, 0.0),
+                velocity: Arena3::new(d.velocity.x / 1000.0, d.velocity.y / 1000.0, 0.0),
+                orientation: [0.0, 0.0, 0.0, 1.0],
+                armed: false,
+            },
+        );
+    }
+}
