@@ -128,6 +128,9 @@ impl MissionHandle {
     }
 }
 
+/// Each fleet member's mocap body name and link (None for a tracked evader).
+type FleetLinks = Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>>;
+
 /// Per-drone statistics in the summary.
 #[derive(Debug, Clone, Serialize)]
 pub struct DroneStats {
@@ -255,7 +258,7 @@ pub async fn run_mission(
             status: "connecting".into(),
         });
     }
-    let links: Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>> = Arc::new(
+    let links: FleetLinks = Arc::new(
         members
             .iter_mut()
             .map(|m| {
@@ -310,9 +313,9 @@ pub async fn run_mission(
                 .iter()
                 .enumerate()
                 .filter(|(i, m)| {
-                    !board
+                    board
                         .get(&m.body)
-                        .is_some_and(|p| p.received.elapsed() < stale)
+                        .is_none_or(|p| p.received.elapsed() >= stale)
                         || links[*i]
                             .1
                             .as_ref()
@@ -767,7 +770,7 @@ async fn mocap_loop(
     uri: String,
     axes: AxisConvention,
     board: PoseBoard,
-    links: Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>>,
+    links: FleetLinks,
 ) {
     let mut last_forward: HashMap<String, Instant> = HashMap::new();
     loop {
