@@ -766,12 +766,7 @@ fn tick_line(
 
 /// Reads mocap into the board and forwards each drone's pose over its link (at most
 /// 50 Hz per drone). Reconnects after errors.
-async fn mocap_loop(
-    uri: String,
-    axes: AxisConvention,
-    board: PoseBoard,
-    links: FleetLinks,
-) {
+async fn mocap_loop(uri: String, axes: AxisConvention, board: PoseBoard, links: FleetLinks) {
     let mut last_forward: HashMap<String, Instant> = HashMap::new();
     loop {
         let mut client = match MocapClient::connect(&uri).await {
@@ -829,4 +824,44 @@ fn chrono_like_stamp() -> String {
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap_or_default();
     format!("{}-{:03}", now.as_secs(), now.subsec_millis())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_geofence_removes_outward_motion_and_close_drones_hover() {
+        let arena = Arena::training();
+        let cfg = GatewayConfig::builtin();
+        let positions = [
+            Some(Arena3::new(0.05, 2.0, 0.5)), // inside the margin at the west wall
+            Some(Arena3::new(1.8, 2.0, 0.5)),
+            Some(Arena3::new(1.9, 2.0, 0.5)), // 0.1 m from the previous one
+            Some(Arena3::new(4.0, 2.0, 0.5)), // outside the arena
+        ];
+        let mut sp = [
+            Arena3::new(-0.3, 0.1, 0.0),
+            Arena3::new(0.3, 0.0, 0.0),
+            Arena3::new(0.0, 0.3, 0.0),
+            Arena3::new(0.3, 0.0, 0.0),
+        ];
+        let mut hover = [false; 4];
+        safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
+        assert_eq!(
+            sp[0],
+            Arena3::new(0.0, 0.1, 0.0),
+            "westward component removed, northward kept"
+        );
+        assert_eq!(hover, [false, true, true, true]);
+        assert_eq!(sp[3].x, 0.0);
+    }
+
+    #[test]
+    fn quantiles_pick_from_sorted_samples() {
+        let v: Vec<f64> = (1..=100).map(|x| x as f64).collect();
+        assert_eq!(quantile(&v, 0.5), Some(51.0));
+        assert_eq!(quantile(&v, 0.99), Some(99.0));
+        assert_eq!(quantile(&[], 0.5), None);
+    }
 }

@@ -223,3 +223,39 @@ pub fn export_csv(recording: &Path, dir: &Path) -> Result<Vec<PathBuf>, RecordEr
     }
     Ok(vec![pp, sp, ap, ep])
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_killed_writer_loses_at_most_the_unflushed_tail_and_reading_tolerates_a_torn_line() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut r = Recorder::create(tmp.path(), "m").unwrap();
+        for i in 0..5 {
+            r.write(&serde_json::json!({"kind": "tick", "step": i}))
+                .unwrap();
+        }
+        r.flush().unwrap();
+        let path = r.path().to_path_buf();
+        // A torn last line, as a kill in the middle of a write leaves.
+        std::mem::forget(r);
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        f.write_all(b"{\"kind\": \"ti").unwrap();
+        let lines = read(&path).unwrap();
+        assert_eq!(lines.len(), 5);
+        assert_eq!(lines[4]["step"], 4);
+    }
+
+    #[test]
+    fn a_corrupt_line_in_the_middle_is_an_error_naming_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("bad.jsonl");
+        std::fs::write(&p, "{\"kind\":\"tick\"}\nnot json\n{\"kind\":\"tick\"}\n").unwrap();
+        let e = read(&p).unwrap_err().to_string();
+        assert!(e.contains("line 2"), "{e}");
+    }
+}

@@ -1,0 +1,97 @@
+//! The gateway's command line: config errors, and `dacoop run` on the built-in default.
+
+mod common;
+
+use common::{assert_one_line_error, dacoop};
+
+fn write(dir: &std::path::Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.to_str().unwrap().to_string()
+}
+
+const GOOD: &str = include_str!("../configs/default.toml");
+
+#[test]
+fn bad_configs_name_the_key_and_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cases = [
+        (
+            "syntax.toml",
+            "rate_hz = \n".to_string(),
+            vec!["syntax.toml"],
+        ),
+        (
+            "rate.toml",
+            GOOD.replace("rate_hz = 10.0", "rate_hz = -3"),
+            vec!["rate.toml", "rate_hz"],
+        ),
+        (
+            "uri.toml",
+            GOOD.replace("udpout:127.0.0.1:14602", "tcp://nowhere"),
+            vec!["uri.toml", "drone[1].link"],
+        ),
+        (
+            "mocap.toml",
+            GOOD.replace("vrpn://127.0.0.1:3883", "optitrack://x"),
+            vec!["mocap.toml", "mocap.uri"],
+        ),
+        (
+            "typo.toml",
+            GOOD.replace("altitude_m", "altitud_m"),
+            vec!["typo.toml", "altitud_m"],
+        ),
+        (
+            "dup.toml",
+            GOOD.replace("name = \"p2\"", "name = \"p1\""),
+            vec!["dup.toml", "drone[1].name"],
+        ),
+        (
+            "noevader.toml",
+            GOOD.replace("role = \"evader\"", "role = \"pursuer\""),
+            vec!["noevader.toml", "evader"],
+        ),
+    ];
+    for (name, text, needles) in cases {
+        let p = write(tmp.path(), name, &text);
+        assert_one_line_error(&dacoop(&["run", "--config", &p, "--sim"]), &needles);
+    }
+    assert_one_line_error(
+        &dacoop(&["run", "--config", "/nonexistent/gw.toml"]),
+        &["/nonexistent/gw.toml"],
+    );
+}
+
+#[test]
+fn the_built_in_default_config_is_valid() {
+    let cfg = dacoop::gateway::config::GatewayConfig::builtin();
+    assert_eq!(cfg.drones.len(), 4);
+    assert_eq!(cfg.policy, "apf", "the authors' model is never a default");
+    let roles: Vec<_> = cfg.drones.iter().map(|d| d.role).collect();
+    use dacoop::gateway::config::Role::*;
+    assert_eq!(roles, [Pursuer, Pursuer, Pursuer, Evader]);
+}
+
+#[test]
+fn run_on_the_simulated_fleet_prints_a_json_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = GOOD
+        .replace("max_duration_s = 100.0", "max_duration_s = 4.0")
+        .replace(
+            "recordings_dir = \"recordings\"",
+            &format!("recordings_dir = \"{}\"", tmp.path().join("rec").display()),
+        );
+    let p = write(tmp.path(), "short.toml", &text);
+    let out = dacoop(&["run", "--config", &p, "--sim"]);
+    assert!(out.status.success(), "{}", common::stderr(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    assert!(
+        ["captured", "timeout", "collision", "aborted"].contains(&v["outcome"].as_str().unwrap()),
+        "{v}"
+    );
+    for k in ["duration_s", "capture_time_s", "drones"] {
+        assert!(v.get(k).is_some(), "missing {k}");
+    }
+    assert_eq!(v["drones"].as_array().unwrap().len(), 4);
+    assert!(std::path::Path::new(v["recording"].as_str().unwrap()).exists());
+}

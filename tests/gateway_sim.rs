@@ -1,0 +1,300 @@
+//! The gateway against the loopback simulated fleet over real sockets: capture with VRPN
+//! and with NatNet, and the faults (packet loss, mocap blackout, a dead link, emergency
+//! stop). Three pursuers (two MAVLink, one CRTP) and an evader drone (MAVLink).
+
+mod common;
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dacoop::arena::Arena;
+use dacoop::gateway::config::GatewayConfig;
+use dacoop::gateway::{run_mission, MissionHandle, MissionSummary, Phase};
+use dacoop::policy::{self, Policy};
+use dacoop::sim::fleet::SimFleet;
+
+/// A corner the evader cannot escape: the authors' policy captures in ~13 s in the
+/// reference kinematics (examples/start_search.rs: 200 of 200 from these starts).
+fn config(dir: &Path, mocap: &str, policy: &str, extra: &str) -> GatewayConfig {
+    let text = format!(
+        r#"
+arena = "training"
+policy = "{policy}"
+max_duration_s = 60.0
+seed = 3
+recordings_dir = "{rec}"
+{extra}
+[mocap]
+uri = "{mocap}"
+sim_rate_hz = 100.0
+sim_noise_m = 0.001
+[safety]
+setup_timeout_s = 20.0
+link_loss_s = 1.0
+[[drone]]
+name = "p1"
+role = "pursuer"
+link = "udpout:127.0.0.1:1"
+start = [0.4, 3.3]
+[[drone]]
+name = "p2"
+role = "pursuer"
+link = "udpout:127.0.0.1:1"
+start = [1.0, 3.3]
+[[drone]]
+name = "p3"
+role = "pursuer"
+link = "udp://127.0.0.1:1"
+start = [1.6, 3.3]
+[[drone]]
+name = "evader"
+role = "evader"
+link = "udpout:127.0.0.1:1"
+start = [0.5, 4.5]
+"#,
+        rec = dir.join("rec").display()
+    );
+    GatewayConfig::parse(&text, Path::new("test.toml")).expect("test config")
+}
+
+fn authors(fx: &Path) -> String {
+    fx.join("policies/dacoop_a_authors.onnx")
+        .to_string_lossy()
+        .into_owned()
+}
+
+struct Run {
+    fleet: SimFleet,
+    handle: MissionHandle,
+    mission: tokio::task::JoinHandle<MissionSummary>,
+}
+
+async fn start(cfg: GatewayConfig) -> Run {
+    let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
+    let fleet = SimFleet::start(&cfg, &arena, true)
+        .await
+        .expect("simulated fleet");
+    let cfg = fleet.config.clone();
+    let policy: Arc<dyn Policy> =
+        policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false).unwrap();
+    let handle = MissionHandle::new();
+    let h = handle.clone();
+    let mission =
+        tokio::spawn(async move { run_mission(&cfg, arena, policy, h).await.expect("mission") });
+    Run {
+        fleet,
+        handle,
+        mission,
+    }
+}
+
+async fn wait_phase(handle: &MissionHandle, phase: Phase, within: Duration) {
+    let mut rx = handle.subscribe();
+    tokio::time::timeout(within, async {
+        loop {
+            if rx.borrow_and_update().phase == phase {
+                return;
+            }
+            if rx.changed().await.is_err() {
+                return;
+            }
+        }
+    })
+    .await
+    .unwrap_or_else(|_| {
+        panic!(
+            "mission never reached {phase:?}; it is {:?}",
+            handle.state().phase
+        )
+    });
+}
+
+/// Every simulated drone is on the ground with its motors off, within `within`.
+async fn all_down(fleet: &SimFleet, within: Duration) {
+    let t = Instant::now();
+    loop {
+        let snap = fleet.registry.snapshot();
+        if snap.iter().all(|(_, s)| s.position.z < 0.05) {
+            return;
+        }
+        assert!(t.elapsed() < within, "not all landed: {snap:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn assert_no_collision(s: &MissionSummary) {
+    assert_ne!(s.outcome, "collision", "{s:#?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vrpn_mission_ends_in_capture() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(
+        tmp.path(),
+        "vrpn://127.0.0.1:3883",
+        &authors(&fx),
+        "",
+    ))
+    .await;
+    let s = run.mission.await.unwrap();
+    assert_eq!(s.outcome, "captured", "{s:#?}");
+    assert!(s.capture_time_s.unwrap() < 60.0);
+    assert!(s.mocap.frames > 100);
+    let phases: Vec<&str> = s.phases.iter().map(|(p, _)| p.as_str()).collect();
+    assert_eq!(
+        phases,
+        [
+            "connecting",
+            "ready",
+            "taking_off",
+            "pursuing",
+            "captured",
+            "landing",
+            "landed"
+        ]
+    );
+    all_down(&run.fleet, Duration::from_secs(5)).await;
+    // The recording holds the pursuit and exports to CSV.
+    let rec = s.recording.clone().unwrap();
+    let lines = dacoop::record::read(&rec).unwrap();
+    let ticks = lines.iter().filter(|l| l["kind"] == "tick").count();
+    assert!(
+        ticks as u32 >= s.pursuit_steps && ticks > 20,
+        "{ticks} ticks for {} steps",
+        s.pursuit_steps
+    );
+    let out = tmp.path().join("csv");
+    let files = dacoop::record::export_csv(&rec, &out).unwrap();
+    let poses = std::fs::read_to_string(&files[0]).unwrap();
+    assert_eq!(
+        poses.lines().count(),
+        1 + 4 * ticks,
+        "a header and one row per drone per tick"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn natnet_mission_ends_in_capture() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(tmp.path(), "natnet://127.0.0.1", &authors(&fx), "")).await;
+    let s = run.mission.await.unwrap();
+    assert_eq!(s.outcome, "captured", "{s:#?}");
+    all_down(&run.fleet, Duration::from_secs(5)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(
+        tmp.path(),
+        "vrpn://127.0.0.1:3883",
+        &authors(&fx),
+        "",
+    ))
+    .await;
+    for d in &run.fleet.drones {
+        d.faults.set_loss(0.2);
+    }
+    let s = run.mission.await.unwrap();
+    assert_no_collision(&s);
+    assert!(
+        matches!(s.outcome.as_str(), "captured" | "aborted"),
+        "{s:#?}"
+    );
+    all_down(&run.fleet, Duration::from_secs(10)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mocap_blackout_makes_the_drones_hover_then_land() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(
+        tmp.path(),
+        "vrpn://127.0.0.1:3883",
+        &authors(&fx),
+        "",
+    ))
+    .await;
+    wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before: Vec<_> = run.fleet.registry.snapshot();
+    run.fleet.mocap_faults.set_dead(true);
+    let s = run.mission.await.unwrap();
+    assert_eq!(s.outcome, "aborted", "{s:#?}");
+    assert!(
+        s.reason.as_deref().unwrap_or("").contains("stale"),
+        "{s:#?}"
+    );
+    // They hovered: none moved more than a short braking distance from where the
+    // blackout found it while airborne.
+    let lines = dacoop::record::read(s.recording.as_ref().unwrap()).unwrap();
+    let last_tick = lines.iter().rev().find(|l| l["kind"] == "tick").unwrap();
+    for d in last_tick["drones"].as_array().unwrap() {
+        assert_eq!(d["command"], "hover", "{d}");
+    }
+    all_down(&run.fleet, Duration::from_secs(15)).await;
+    let after = run.fleet.registry.snapshot();
+    for ((n, a), (_, b)) in before.iter().zip(&after) {
+        let moved =
+            ((a.position.x - b.position.x).powi(2) + (a.position.y - b.position.y).powi(2)).sqrt();
+        assert!(moved < 0.6, "{n} drifted {moved} m during the blackout");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_link_aborts_and_the_rest_land() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(
+        tmp.path(),
+        "vrpn://127.0.0.1:3883",
+        &authors(&fx),
+        "",
+    ))
+    .await;
+    wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
+    run.fleet.drone("p2").unwrap().faults.set_dead(true);
+    let s = run.mission.await.unwrap();
+    assert_eq!(s.outcome, "aborted", "{s:#?}");
+    assert!(s.reason.as_deref().unwrap_or("").contains("p2"), "{s:#?}");
+    all_down(&run.fleet, Duration::from_secs(15)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn emergency_stop_stops_every_drone_within_one_control_period() {
+    let fx = need_fixtures!();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = start(config(
+        tmp.path(),
+        "vrpn://127.0.0.1:3883",
+        &authors(&fx),
+        "",
+    ))
+    .await;
+    wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
+    assert!(run.fleet.registry.snapshot().iter().all(|(_, s)| s.armed));
+    let t = Instant::now();
+    run.handle.emergency_stop();
+    let stopped_after = loop {
+        if run.fleet.registry.snapshot().iter().all(|(_, s)| !s.armed) {
+            break t.elapsed();
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(2),
+            "still armed: {:?}",
+            run.fleet.registry.snapshot()
+        );
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    };
+    assert!(
+        stopped_after <= Duration::from_millis(100),
+        "motors off after {stopped_after:?}"
+    );
+    let s = run.mission.await.unwrap();
+    assert!(s.emergency_stopped);
+    assert_eq!(s.outcome, "aborted");
+}
