@@ -760,12 +760,10 @@ mod tests {
             ext_pose([1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0]),
             emergency_stop(),
             emergency_stop_watchdog(),
-            packed_ext_pos(
-                &[PackedPosition {
-                    id: 1,
-                    position: [1.0, 2.0, 3.0],
-                }; 4],
-            )
+            packed_ext_pos(&[PackedPosition {
+                id: 1,
+                position: [1.0, 2.0, 3.0],
+            }])
             .remove(0),
         ];
         for pk in &valid {

@@ -22,22 +22,35 @@ pub struct Radio {
 impl Radio {
     /// Opens `radio://DONGLE/CHANNEL/RATE/ADDRESS`; fails cleanly without a dongle.
     pub async fn open(uri: &str) -> Result<Radio, LinkError> {
-        let ctx = crazyflie_link::LinkContext::new();
-        let conn = match tokio::time::timeout(OPEN_TIMEOUT, ctx.open_link(uri)).await {
-            Ok(Ok(c)) => c,
+        // Without USB, crazyflie-link's radio thread panics (rusb cannot init a context)
+        // and the open unwraps a dead channel: run it in its own task so a panic becomes
+        // an error here instead of taking the caller down.
+        let owned = uri.to_string();
+        let opening = tokio::spawn(async move {
+            let ctx = crazyflie_link::LinkContext::new();
+            let r = ctx.open_link(&owned).await;
+            (ctx, r)
+        });
+        let closed = |why: String| LinkError::Closed {
+            uri: uri.to_string(),
+            why,
+        };
+        let (ctx, conn) = match tokio::time::timeout(OPEN_TIMEOUT, opening).await {
+            Ok(Ok((ctx, Ok(c)))) => (ctx, c),
+            Ok(Ok((_, Err(e)))) => {
+                return Err(closed(format!(
+                    "cannot open the Crazyradio link (is a Crazyradio plugged in?): {e}"
+                )))
+            }
             Ok(Err(e)) => {
-                return Err(LinkError::Closed {
-                    uri: uri.to_string(),
-                    why: format!(
-                        "cannot open the Crazyradio link (is a Crazyradio plugged in?): {e}"
-                    ),
-                })
+                return Err(closed(format!(
+                "no usable Crazyradio (USB unavailable or no dongle): the radio driver failed: {e}"
+            )))
             }
             Err(_) => {
-                return Err(LinkError::Closed {
-                    uri: uri.to_string(),
-                    why: format!("opening the Crazyradio link timed out after {OPEN_TIMEOUT:?}"),
-                })
+                return Err(closed(format!(
+                    "opening the Crazyradio link timed out after {OPEN_TIMEOUT:?}"
+                )))
             }
         };
         Ok(Radio { _ctx: ctx, conn })
