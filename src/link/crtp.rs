@@ -33,7 +33,7 @@ pub const ALT_KP: f64 = 1.0;
 pub const ALT_VZ_MAX: f64 = 0.5;
 /// How many control ticks one-shot commands (takeoff, land, stop) are repeated: UDP and
 /// the radio's broadcast mode have no acknowledgements.
-const REPEATS: u32 = 3;
+const REPEATS: u32 = 5;
 /// Link echo period (UDP keepalive).
 const ECHO_PERIOD: Duration = Duration::from_millis(250);
 /// Emergency-stop watchdog refresh period (the firmware trips after 1 s).
@@ -115,6 +115,9 @@ impl Shared {
 
     /// Queues a packet; a full outbox drops it (the next tick sends a fresh one).
     fn push(&self, pk: Vec<u8>) {
+        if *self.shutdown.borrow() {
+            return;
+        }
         if self.outbox.try_send(pk).is_err() {
             tracing::warn!(uri = %self.uri, "CRTP outbox full or closed; packet dropped");
         }
@@ -124,6 +127,8 @@ impl Shared {
 /// A Crazyflie.
 pub struct CrtpLink {
     shared: Arc<Shared>,
+    /// The local UDP address (None over the radio).
+    local: Option<SocketAddr>,
 }
 
 fn mode_of(cmd: Option<Command>) -> &'static str {
@@ -200,6 +205,10 @@ impl CrtpLink {
             shutdown,
             estop_watchdog: AtomicBool::new(false),
         });
+        let local = match &transport {
+            Transport::Udp { sock, .. } => sock.local_addr().ok(),
+            Transport::Radio(_) => None,
+        };
         let transport = Arc::new(transport);
         // cflib's UDP driver probes a simulator with the null packet.
         if matches!(*transport, Transport::Udp { .. }) {
@@ -209,7 +218,7 @@ impl CrtpLink {
         tokio::spawn(reader(shared.clone(), transport));
         tokio::spawn(control(shared.clone()));
         tracing::info!(uri, "CRTP link open");
-        Ok(CrtpLink { shared })
+        Ok(CrtpLink { shared, local })
     }
 
     /// Enables (or disables) the emergency-stop watchdog: localization type-4 packets
@@ -218,6 +227,11 @@ impl CrtpLink {
     pub fn with_estop_watchdog(self, enabled: bool) -> CrtpLink {
         self.shared.estop_watchdog.store(enabled, Ordering::Relaxed);
         self
+    }
+
+    /// The local address of a `udp://` link's socket (where the drone's replies go).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        self.local
     }
 
     /// Sends packed external positions (localization channel 2) for many drones, four per

@@ -1,0 +1,409 @@
+//! The gateway's CRTP link against the simulated Crazyflie over real UDP on 127.0.0.1:
+//! takeoff, velocity flight, landing, emergency stop, the commander and emergency-stop
+//! watchdogs, link loss, packet loss and hostile datagrams.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dacoop::frames::Arena3;
+use dacoop::link::crtp::packet;
+use dacoop::link::crtp::CrtpLink;
+use dacoop::link::{Command, DroneLink, LinkOptions};
+use dacoop::sim::crazyflie::{SimCf, SimCfOptions};
+use dacoop::sim::{BodyState, Registry};
+use rand::{Rng, SeedableRng};
+use tokio::net::UdpSocket;
+
+const NAME: &str = "cf1";
+
+fn any_port() -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], 0))
+}
+
+/// Polls `cond` every 10 ms until it holds or `timeout` passes.
+async fn wait_for(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let end = Instant::now() + timeout;
+    loop {
+        if cond() {
+            return true;
+        }
+        if Instant::now() > end {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+struct Rig {
+    sim: SimCf,
+    link: Arc<CrtpLink>,
+    registry: Registry,
+    mocap: tokio::task::JoinHandle<()>,
+}
+
+impl Rig {
+    async fn new(opts: LinkOptions, estop_watchdog: bool) -> Rig {
+        let registry = Registry::new();
+        let sim = SimCf::spawn(
+            any_port(),
+            SimCfOptions {
+                name: NAME.into(),
+                start: Arena3::new(0.5, 0.5, 0.0),
+            },
+            registry.clone(),
+        )
+        .await
+        .expect("sim");
+        let link = Arc::new(
+            CrtpLink::connect(&sim.uri(), &opts)
+                .await
+                .expect("link")
+                .with_estop_watchdog(estop_watchdog),
+        );
+        // The gateway's mocap loop: forward the true pose at 50 Hz.
+        let (l, r) = (link.clone(), registry.clone());
+        let mocap = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(20));
+            loop {
+                tick.tick().await;
+                if let Some(b) = r.get(NAME) {
+                    l.forward_pose(b.position, b.orientation, Instant::now());
+                }
+            }
+        });
+        Rig {
+            sim,
+            link,
+            registry,
+            mocap,
+        }
+    }
+
+    fn body(&self) -> BodyState {
+        self.registry.get(NAME).expect("registered")
+    }
+
+    async fn take_off(&self, altitude: f64) {
+        self.link.command(Command::Takeoff { altitude });
+        let ok = wait_for(Duration::from_secs(20), || {
+            (self.body().position.z - altitude).abs() < 0.05
+        })
+        .await;
+        assert!(ok, "never reached {altitude} m: {:?}", self.sim.status());
+        assert!(self.body().armed);
+    }
+}
+
+impl Drop for Rig {
+    fn drop(&mut self) {
+        self.mocap.abort();
+        self.link.close();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn takeoff_fly_and_land() {
+    let rig = Rig::new(LinkOptions::default(), false).await;
+    assert!(!rig.body().armed);
+    rig.take_off(1.0).await;
+    assert_eq!(rig.link.telemetry().mode, "hl-takeoff");
+    assert!(rig.link.telemetry().connected, "{:?}", rig.link.telemetry());
+
+    // East: +x.
+    let start = rig.body().position;
+    rig.link.command(Command::Velocity {
+        velocity: Arena3::new(0.5, 0.0, 0.0),
+        altitude: 1.0,
+    });
+    assert!(
+        wait_for(Duration::from_secs(15), || rig.body().position.x
+            > start.x + 0.6)
+        .await,
+        "{:?}",
+        rig.sim.status()
+    );
+    let p = rig.body().position;
+    assert!((p.y - start.y).abs() < 0.05, "{p:?}");
+    assert!((p.z - 1.0).abs() < 0.15, "altitude held: {p:?}");
+    assert_eq!(rig.sim.status().mode, "setpoint");
+    assert_eq!(rig.link.telemetry().mode, "setpoint");
+
+    // South: −y.
+    let start = rig.body().position;
+    rig.link.command(Command::Velocity {
+        velocity: Arena3::new(0.0, -0.5, 0.0),
+        altitude: 1.0,
+    });
+    assert!(
+        wait_for(Duration::from_secs(15), || rig.body().position.y
+            < start.y - 0.5)
+        .await
+    );
+
+    rig.link.command(Command::Hover);
+    assert!(wait_for(Duration::from_secs(5), || rig.body().velocity.norm() < 0.05).await);
+
+    rig.link.command(Command::Land);
+    assert!(
+        wait_for(Duration::from_secs(20), || {
+            let b = rig.body();
+            b.position.z == 0.0 && !b.armed
+        })
+        .await,
+        "did not land: {:?}",
+        rig.sim.status()
+    );
+    assert_eq!(rig.sim.status().mode, "idle");
+    let t = rig.link.telemetry();
+    assert!(!t.armed && !t.airborne, "{t:?}");
+    assert!(
+        t.packets_in > 0 && t.packets_out > 50 && t.packets_dropped == 0,
+        "{t:?}"
+    );
+    assert!(rig.sim.status().extpos_count > 10);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn emergency_stop_cuts_the_motors_within_one_control_period() {
+    let rig = Rig::new(LinkOptions::default(), false).await;
+    rig.take_off(1.0).await;
+    rig.link.command(Command::EmergencyStop);
+    assert!(
+        wait_for(Duration::from_secs(2), || rig
+            .sim
+            .status()
+            .estop_at
+            .is_some())
+        .await
+    );
+    let s = rig.sim.status();
+    let (arrived, off) = (s.estop_at.unwrap(), s.motors_off_at.expect("motors off"));
+    assert!(off - arrived <= 0.1, "{arrived} -> {off}");
+    assert!(!s.armed && s.emergency_stopped);
+    assert!(wait_for(Duration::from_secs(1), || !rig.body().armed).await);
+    assert!(wait_for(Duration::from_secs(5), || rig.body().position.z == 0.0).await);
+    // It stays stopped: a takeoff is refused.
+    let before = rig.sim.status();
+    rig.link.command(Command::Takeoff { altitude: 1.0 });
+    // Wait until the takeoff has arrived (and been ignored) and 0.3 s of physics ran.
+    assert!(
+        wait_for(Duration::from_secs(3), || rig.sim.status().packets_ignored
+            >= before.packets_ignored + 2)
+        .await
+    );
+    let t = rig.sim.status().sim_time;
+    assert!(
+        wait_for(Duration::from_secs(3), || rig.sim.status().sim_time
+            > t + 0.3)
+        .await
+    );
+    assert_eq!(rig.body().position.z, 0.0);
+    assert_eq!(rig.sim.status().mode, "emergency-stopped");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_commander_watchdog_levels_out_then_shuts_down() {
+    let rig = Rig::new(LinkOptions::default(), false).await;
+    rig.take_off(1.0).await;
+    rig.link.command(Command::Velocity {
+        velocity: Arena3::new(0.3, 0.0, 0.0),
+        altitude: 1.0,
+    });
+    assert!(wait_for(Duration::from_secs(5), || rig.body().velocity.x > 0.25).await);
+    rig.link.close();
+    assert!(
+        wait_for(Duration::from_secs(5), || rig.sim.status().mode
+            == "level-out")
+        .await,
+        "{:?}",
+        rig.sim.status()
+    );
+    let levelled = rig.sim.status();
+    assert!(levelled.armed);
+    // Levelled out: horizontal speed decays, height held.
+    assert!(
+        wait_for(Duration::from_secs(2), || {
+            let s = rig.sim.status();
+            s.velocity.x.abs() < 0.05 || !s.armed
+        })
+        .await
+    );
+    let s = rig.sim.status();
+    assert!(
+        (s.position.z - levelled.position.z).abs() < 0.1,
+        "{s:?} vs {levelled:?}"
+    );
+    assert!(wait_for(Duration::from_secs(5), || !rig.sim.status().armed).await);
+    let off = rig.sim.status().motors_off_at.expect("motors off");
+    // Level-out begins 0.5 s after the last setpoint, shutdown at 2 s: 1.5 s later.
+    assert!(
+        off - levelled.sim_time > 0.9 && off - levelled.sim_time < 1.7,
+        "{off} vs {}",
+        levelled.sim_time
+    );
+    assert!(wait_for(Duration::from_secs(5), || rig.body().position.z == 0.0).await);
+    assert!(!rig.sim.status().emergency_stopped);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_estop_watchdog_trips_when_the_gateway_goes_quiet() {
+    let rig = Rig::new(LinkOptions::default(), true).await;
+    rig.take_off(0.8).await;
+    assert!(
+        !rig.sim.status().emergency_stopped,
+        "refreshed while the link runs"
+    );
+    let t0 = rig.sim.status().sim_time;
+    rig.link.close();
+    assert!(
+        wait_for(Duration::from_secs(5), || rig
+            .sim
+            .status()
+            .emergency_stopped)
+        .await
+    );
+    let at = rig.sim.status().estop_at.unwrap();
+    assert!(at - t0 < 1.7, "tripped {}s after close", at - t0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_drone_shows_as_disconnected_after_the_loss_timeout() {
+    let opts = LinkOptions {
+        loss_timeout: Duration::from_millis(800),
+        ..LinkOptions::default()
+    };
+    let rig = Rig::new(opts, false).await;
+    assert!(wait_for(Duration::from_secs(3), || rig.link.telemetry().connected).await);
+    rig.sim.faults.set_dead(true);
+    let died = Instant::now();
+    assert!(wait_for(Duration::from_secs(5), || !rig.link.telemetry().connected).await);
+    assert!(
+        died.elapsed() >= Duration::from_millis(500),
+        "{:?}",
+        died.elapsed()
+    );
+    assert!(rig.link.telemetry().last_heard_s.unwrap() >= 0.7);
+    // Revived, it is heard again.
+    rig.sim.faults.set_dead(false);
+    assert!(wait_for(Duration::from_secs(3), || rig.link.telemetry().connected).await);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn twenty_percent_loss_still_flies() {
+    let rig = Rig::new(LinkOptions::default(), false).await;
+    rig.sim.faults.set_loss(0.2);
+    rig.take_off(1.0).await;
+    let start = rig.body().position;
+    rig.link.command(Command::Velocity {
+        velocity: Arena3::new(0.0, 0.5, 0.0),
+        altitude: 1.0,
+    });
+    assert!(
+        wait_for(Duration::from_secs(15), || rig.body().position.y
+            > start.y + 0.5)
+        .await
+    );
+    assert!((rig.body().position.z - 1.0).abs() < 0.2);
+    assert!(rig.link.telemetry().connected);
+}
+
+fn hostile(rng: &mut rand::rngs::StdRng) -> Vec<Vec<u8>> {
+    let mut out = vec![vec![], vec![0u8; 200], vec![0x7C; 32]];
+    let valid = packet::velocity_world(5.0, 5.0, 5.0, 0.0);
+    for n in 1..valid.len() {
+        out.push(valid[..n].to_vec()); // truncated setpoints
+    }
+    for _ in 0..300 {
+        let len = rng.random_range(2..64usize);
+        let mut b: Vec<u8> = (0..len).map(|_| rng.random()).collect();
+        // Keep random bytes off the e-stop and setpoint types that are valid by chance.
+        if b.len() >= 2 && b.len() <= 31 {
+            b[0] = packet::header(rng.random_range(6..=8), rng.random_range(0..2));
+            b[1] = 0xEE;
+            b.truncate(2 + rng.random_range(0..2));
+            b.push(0xEE);
+        }
+        out.push(b);
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
+    let rig = Rig::new(LinkOptions::default(), false).await;
+    rig.take_off(1.0).await;
+    rig.link.command(Command::Hover);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let junk = hostile(&mut rng);
+    let attacker = UdpSocket::bind(any_port()).await.unwrap();
+    let before = rig.sim.status();
+    let link_addr = SocketAddr::from(([127, 0, 0, 1], rig.link.local_addr().unwrap().port()));
+    for b in &junk {
+        attacker.send_to(b, rig.sim.addr).await.unwrap();
+        attacker.send_to(b, link_addr).await.unwrap();
+    }
+    let n = junk.len() as u64;
+    // Empty datagrams may not be delivered as packets by every stack; count the rest.
+    assert!(
+        wait_for(Duration::from_secs(3), || {
+            let s = rig.sim.status();
+            s.packets_malformed + s.packets_ignored
+                >= before.packets_malformed + before.packets_ignored + n - 1
+        })
+        .await,
+        "{:?}",
+        rig.sim.status()
+    );
+    assert!(rig.sim.status().packets_malformed > before.packets_malformed + 20);
+    assert!(
+        wait_for(Duration::from_secs(3), || rig
+            .link
+            .telemetry()
+            .packets_dropped
+            >= n - 1)
+        .await
+    );
+    // Still flying, under control, at altitude.
+    // Let 0.3 s of physics run, so any setpoint slipped in would show.
+    let t = rig.sim.status().sim_time;
+    assert!(
+        wait_for(Duration::from_secs(3), || rig.sim.status().sim_time
+            > t + 0.3)
+        .await
+    );
+    let s = rig.sim.status();
+    assert!(s.armed && !s.emergency_stopped, "{s:?}");
+    assert!(
+        (rig.body().position.z - 1.0).abs() < 0.1,
+        "{:?}",
+        rig.body()
+    );
+    assert!(rig.body().velocity.norm() < 0.2);
+    assert!(rig.link.telemetry().connected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_link_counts_malformed_packets_from_its_drone() {
+    // A bare socket plays the drone.
+    let drone = UdpSocket::bind(any_port()).await.unwrap();
+    let uri = format!("udp://{}", drone.local_addr().unwrap());
+    let link = CrtpLink::connect(&uri, &LinkOptions::default())
+        .await
+        .unwrap();
+    let mut buf = [0u8; 64];
+    let (n, from) = tokio::time::timeout(Duration::from_secs(2), drone.recv_from(&mut buf))
+        .await
+        .expect("the link probes")
+        .unwrap();
+    assert_eq!(&buf[..n], &[0xFF], "cflib's null probe first");
+    assert!(!link.telemetry().connected);
+    drone.send_to(&[0u8; 40], from).await.unwrap();
+    drone.send_to(&[], from).await.unwrap();
+    drone.send_to(&[0xFC], from).await.unwrap();
+    assert!(wait_for(Duration::from_secs(2), || link.telemetry().packets_in == 1).await);
+    let t = link.telemetry();
+    assert!(t.connected && t.last_heard_s.is_some());
+    assert!(t.packets_dropped >= 1, "{t:?}");
+    link.close();
+}
