@@ -1,0 +1,188 @@
+//! Interop with a real MAVLink peer: a minimal vehicle written with pymavlink
+//! (`tests/support/mavlink_vehicle.py`) taken through arm, OFFBOARD, setpoints and land by
+//! our MavlinkLink. Skipped with a message when pymavlink is missing, unless `CI` is set.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command as Process, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use dacoop::frames::Arena3;
+use dacoop::link::mavlink::MavlinkLink;
+use dacoop::link::{Command, DroneLink, LinkOptions};
+use serde_json::Value;
+
+fn pymavlink_available() -> bool {
+    Process::new("python3")
+        .args(["-c", "import pymavlink.mavutil"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Kills the Python vehicle however the test ends.
+struct Vehicle(Child);
+impl Drop for Vehicle {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+async fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let end = Instant::now() + timeout;
+    loop {
+        if cond() {
+            return true;
+        }
+        if Instant::now() > end {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+fn ev<'a>(events: &'a [Value], name: &str) -> impl Iterator<Item = &'a Value> + 'a {
+    let name = name.to_string();
+    events.iter().filter(move |e| e["event"] == name.as_str())
+}
+
+fn f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or(f64::NAN)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
+    if !pymavlink_available() {
+        if std::env::var_os("CI").is_some() {
+            panic!("pymavlink is required in CI: pip install pymavlink");
+        }
+        eprintln!("SKIPPED mavlink_interop: pymavlink not installed (pip install pymavlink)");
+        return;
+    }
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/support/mavlink_vehicle.py"
+    );
+    let mut child = Process::new("python3")
+        .args([script, "60"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start python3");
+    let stdout = child.stdout.take().expect("stdout");
+    let _vehicle = Vehicle(child);
+    let events: Arc<Mutex<Vec<Value>>> = Arc::default();
+    let sink = events.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                sink.lock().unwrap_or_else(|p| p.into_inner()).push(v);
+            }
+        }
+    });
+    let snapshot = || events.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let has = |name: &str| ev(&snapshot(), name).next().is_some();
+
+    assert!(
+        wait_until(Duration::from_secs(20), || has("listening")).await,
+        "the Python vehicle did not start"
+    );
+    let port = ev(&snapshot(), "listening")
+        .next()
+        .and_then(|e| e["port"].as_u64())
+        .expect("port");
+    let link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{port}"), &LinkOptions::default())
+        .await
+        .expect("link");
+    assert!(
+        wait_until(Duration::from_secs(5), || link.telemetry().connected).await,
+        "never heard the pymavlink vehicle"
+    );
+    assert_eq!(link.telemetry().mode, "AUTO.LOITER");
+
+    link.command(Command::Takeoff { altitude: 1.0 });
+    assert!(
+        wait_until(Duration::from_secs(15), || {
+            let t = link.telemetry();
+            t.armed && t.mode == "OFFBOARD" && t.airborne
+        })
+        .await,
+        "not armed, OFFBOARD and airborne: {:?}",
+        link.telemetry()
+    );
+    assert_eq!(link.telemetry().battery_v, Some(15.8));
+
+    // Arena: 0.3 m/s east, 0.2 m/s south → NED vx (north) −0.2, vy (east) +0.3.
+    link.command(Command::Velocity {
+        velocity: Arena3::new(0.3, -0.2, 0.0),
+        altitude: 1.0,
+    });
+    let moving = |e: &Value| (f(e, "vx") + 0.2).abs() < 1e-6 && (f(e, "vy") - 0.3).abs() < 1e-6;
+    assert!(
+        wait_until(Duration::from_secs(5), || ev(&snapshot(), "setpoint")
+            .any(moving))
+        .await,
+        "no NED velocity setpoint for the arena command"
+    );
+    link.command(Command::Land);
+    assert!(
+        wait_until(Duration::from_secs(20), || has("done")).await,
+        "the vehicle did not land"
+    );
+    assert!(
+        wait_until(Duration::from_secs(3), || !link.telemetry().armed).await,
+        "still armed after landing"
+    );
+    link.close();
+
+    let events = snapshot();
+    assert!(has("gcs_heartbeat"), "no GCS heartbeat seen");
+    let setpoints: Vec<&Value> = ev(&events, "setpoint").collect();
+    assert!(setpoints.len() > 20, "only {} setpoints", setpoints.len());
+    for s in &setpoints {
+        assert_eq!(s["type_mask"].as_u64(), Some(0x09C7), "{s}");
+        assert_eq!(s["frame"].as_u64(), Some(1), "not MAV_FRAME_LOCAL_NED: {s}");
+        assert!(f(s, "vz").abs() <= 0.5 + 1e-6, "vz not clamped: {s}");
+        assert_eq!(s["target"], serde_json::json!([1, 1]));
+    }
+    let commands: Vec<&Value> = ev(&events, "command").collect();
+    let first = |id: u64| {
+        commands
+            .iter()
+            .find(|c| c["command"].as_u64() == Some(id))
+            .copied()
+            .unwrap_or_else(|| panic!("command {id} never sent: {commands:?}"))
+    };
+    let set_mode = first(176);
+    let arm = first(400);
+    let land = first(21);
+    assert_eq!(set_mode["params"][0].as_f64(), Some(1.0));
+    assert_eq!(set_mode["params"][1].as_f64(), Some(6.0));
+    assert_eq!(arm["params"][0].as_f64(), Some(1.0));
+    let t = |e: &Value| f(e, "t");
+    assert!(
+        t(set_mode) - t(setpoints[0]) >= 0.9,
+        "OFFBOARD requested {:.2} s after the first setpoint",
+        t(set_mode) - t(setpoints[0])
+    );
+    assert!(t(arm) >= t(set_mode));
+    let flying = setpoints
+        .iter()
+        .find(|e| moving(e))
+        .expect("velocity setpoint");
+    assert!(
+        t(land) > t(flying),
+        "landed before flying the velocity command"
+    );
+    // No setpoint before OFFBOARD was accepted was ever anything but a zero-velocity hold.
+    let offboard = ev(&events, "offboard").next().expect("offboard accepted");
+    for s in setpoints.iter().filter(|s| t(s) < t(offboard)) {
+        assert_eq!((f(s, "vx"), f(s, "vy")), (0.0, 0.0), "{s}");
+    }
+    assert!(
+        ev(&events, "bad_data").next().is_none(),
+        "pymavlink saw bad data"
+    );
+}
