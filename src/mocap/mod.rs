@@ -8,6 +8,7 @@
 
 pub mod natnet;
 pub mod vrpn;
+pub mod watch;
 
 use std::time::Instant;
 
@@ -45,6 +46,134 @@ pub struct MocapStats {
     /// Malformed, truncated or oversized packets, counted and dropped.
     pub dropped: u64,
     pub frames: u64,
+}
+
+/// Why a pure codec could not decode a buffer. Shared by the VRPN and NatNet codecs.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WireError {
+    /// More bytes are needed: a normal outcome on a stream, a truncated datagram otherwise.
+    #[error("incomplete: {needed} more bytes needed")]
+    Incomplete { needed: usize },
+    /// The bytes can never form a valid message.
+    #[error("invalid {what}")]
+    Invalid { what: &'static str },
+    /// A length field exceeds the hard cap.
+    #[error("{what} of {len} bytes exceeds the cap of {cap}")]
+    TooLong {
+        what: &'static str,
+        len: usize,
+        cap: usize,
+    },
+}
+
+/// Counters shared between a server's tasks and its owner.
+#[derive(Debug, Default)]
+pub(crate) struct SharedStats {
+    pub packets: std::sync::atomic::AtomicU64,
+    pub dropped: std::sync::atomic::AtomicU64,
+    pub frames: std::sync::atomic::AtomicU64,
+}
+
+impl SharedStats {
+    pub fn packet(&self) {
+        self.packets
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    pub fn drop_one(&self) {
+        self.dropped
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    pub fn frame(&self) {
+        self.frames
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    pub fn snapshot(&self) -> MocapStats {
+        use std::sync::atomic::Ordering::Relaxed;
+        MocapStats {
+            packets: self.packets.load(Relaxed),
+            dropped: self.dropped.load(Relaxed),
+            frames: self.frames.load(Relaxed),
+        }
+    }
+}
+
+/// Splits `scheme://[name@]host[:port][?query]` into its parts (no validation of the host).
+pub(crate) struct UriParts<'a> {
+    pub name: Option<&'a str>,
+    pub host: &'a str,
+    pub port: Option<u16>,
+    pub query: Vec<(&'a str, &'a str)>,
+}
+
+pub(crate) fn split_uri<'a>(uri: &'a str, scheme: &str) -> Result<UriParts<'a>, MocapError> {
+    let bad = |why: &str| MocapError::BadUri {
+        uri: uri.to_string(),
+        why: why.to_string(),
+    };
+    let rest = uri
+        .strip_prefix(scheme)
+        .and_then(|r| r.strip_prefix("://"))
+        .ok_or_else(|| bad("wrong scheme"))?;
+    let (authority, query) = match rest.split_once('?') {
+        Some((a, q)) => (a, q),
+        None => (rest, ""),
+    };
+    let authority = authority.trim_end_matches('/');
+    let (name, hostport) = match authority.split_once('@') {
+        Some((n, h)) => (Some(n), h),
+        None => (None, authority),
+    };
+    let (host, port) = match hostport.rsplit_once(':') {
+        Some((h, p)) => (
+            h,
+            Some(p.parse::<u16>().map_err(|_| bad("port is not a number"))?),
+        ),
+        None => (hostport, None),
+    };
+    if host.is_empty() {
+        return Err(bad("missing host"));
+    }
+    if matches!(name, Some(n) if n.is_empty() || n.len() > 100) {
+        return Err(bad("sender name must be 1..=100 bytes"));
+    }
+    let mut pairs = Vec::new();
+    for kv in query.split('&').filter(|s| !s.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| bad("query item without '='"))?;
+        pairs.push((k, v));
+    }
+    Ok(UriParts {
+        name,
+        host,
+        port,
+        query: pairs,
+    })
+}
+
+/// Resolves `host:port` to one IPv4 socket address.
+pub(crate) async fn resolve(
+    uri: &str,
+    host: &str,
+    port: u16,
+) -> Result<std::net::SocketAddr, MocapError> {
+    let addrs = tokio::net::lookup_host((host, port))
+        .await
+        .map_err(|source| MocapError::Io {
+            uri: uri.to_string(),
+            source,
+        })?;
+    let mut first = None;
+    for a in addrs {
+        if a.is_ipv4() {
+            return Ok(a);
+        }
+        first.get_or_insert(a);
+    }
+    first.ok_or_else(|| MocapError::BadUri {
+        uri: uri.to_string(),
+        why: format!("host '{host}' does not resolve"),
+    })
 }
 
 /// A mocap source chosen by URI: `vrpn://`, `vrpn+tcp://` or `natnet://`.
