@@ -154,15 +154,15 @@ async fn cflib_decodes_what_the_link_sends() {
     let decoded = cflib_decode(&log);
     assert_eq!(decoded.len(), log.len());
     for (d, raw) in decoded.iter().zip(&log) {
-        assert_eq!(
-            d["identical"], true,
+        assert!(
+            d["identical"].as_bool() == Some(true),
             "cflib encodes {raw:02x?} differently: {d}"
         );
         assert_eq!(
             d["header"], d["raw_header"],
             "link bits as cflib sets them: {d}"
         );
-        assert_eq!(d["size_valid"], true, "{d}");
+        assert!(d["size_valid"].as_bool() == Some(true), "{d}");
     }
     let first = |kind: &str| {
         decoded
@@ -181,7 +181,7 @@ async fn cflib_decodes_what_the_link_sends() {
     let t = first("takeoff");
     assert_eq!((t["port"].as_u64(), t["type"].as_u64()), (Some(8), Some(7)));
     assert_eq!(f(&t, "height"), 1.0);
-    assert_eq!(t["use_current_yaw"], true);
+    assert_eq!(t["use_current_yaw"].as_bool(), Some(true));
     assert!((f(&t, "duration") - 0.5 / 0.3).abs() < 1e-3, "{t}");
 
     let v = first("velocity_world");

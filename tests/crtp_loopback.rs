@@ -237,10 +237,10 @@ async fn the_commander_watchdog_levels_out_then_shuts_down() {
     assert!(wait_for(Duration::from_secs(5), || !rig.sim.status().armed).await);
     let off = rig.sim.status().motors_off_at.expect("motors off");
     // Level-out begins 0.5 s after the last setpoint, shutdown at 2 s: 1.5 s later.
+    let after = off - levelled.sim_time;
     assert!(
-        off - levelled.sim_time > 0.9 && off - levelled.sim_time < 1.7,
-        "{off} vs {}",
-        levelled.sim_time
+        (0.9..1.7).contains(&after),
+        "motors off {after} s after level-out"
     );
     assert!(wait_for(Duration::from_secs(5), || rig.body().position.z == 0.0).await);
     assert!(!rig.sim.status().emergency_stopped);
@@ -318,7 +318,7 @@ fn hostile(rng: &mut rand::rngs::StdRng) -> Vec<Vec<u8>> {
         let len = rng.random_range(2..64usize);
         let mut b: Vec<u8> = (0..len).map(|_| rng.random()).collect();
         // Keep random bytes off the e-stop and setpoint types that are valid by chance.
-        if b.len() >= 2 && b.len() <= 31 {
+        if (2..=31).contains(&b.len()) {
             b[0] = packet::header(rng.random_range(6..=8), rng.random_range(0..2));
             b[1] = 0xEE;
             b.truncate(2 + rng.random_range(0..2));

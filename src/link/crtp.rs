@@ -45,7 +45,7 @@ const OUTBOX: usize = 256;
 
 enum Transport {
     Udp { sock: UdpSocket, peer: SocketAddr },
-    Radio(radio::Radio),
+    Radio(Box<radio::Radio>),
 }
 
 /// What the reader got.
@@ -172,7 +172,7 @@ impl CrtpLink {
                 })?;
             Transport::Udp { sock, peer }
         } else if uri.starts_with("radio://") {
-            Transport::Radio(radio::Radio::open(uri).await?)
+            Transport::Radio(Box::new(radio::Radio::open(uri).await?))
         } else {
             return Err(LinkError::BadUri {
                 uri: uri.to_string(),

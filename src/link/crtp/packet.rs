@@ -160,7 +160,6 @@ pub fn hl_stop(group: u8) -> Vec<u8> {
 }
 
 /// High-level go-to (protocol ≥ 8) `<BBBBfffff>`.
-#[allow(clippy::too_many_arguments)]
 pub fn hl_go_to(
     group: u8,
     relative: bool,
