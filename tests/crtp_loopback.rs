@@ -181,6 +181,9 @@ async fn emergency_stop_cuts_the_motors_within_one_control_period() {
     let (arrived, off) = (s.estop_at.unwrap(), s.motors_off_at.expect("motors off"));
     assert!(off - arrived <= 0.1, "{arrived} -> {off}");
     assert!(!s.armed && s.emergency_stopped);
+    let t = rig.link.telemetry();
+    assert_eq!(t.mode, "stopped");
+    assert!(!t.armed, "{t:?}");
     assert!(wait_for(Duration::from_secs(1), || !rig.body().armed).await);
     assert!(wait_for(Duration::from_secs(5), || rig.body().position.z == 0.0).await);
     // It stays stopped: a takeoff is refused.
@@ -290,9 +293,10 @@ async fn a_dead_drone_shows_as_disconnected_after_the_loss_timeout() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn twenty_percent_loss_still_flies() {
+async fn twenty_percent_loss_and_latency_still_fly() {
     let rig = Rig::new(LinkOptions::default(), false).await;
     rig.sim.faults.set_loss(0.2);
+    rig.sim.faults.set_latency(Duration::from_millis(50));
     rig.take_off(1.0).await;
     let start = rig.body().position;
     rig.link.command(Command::Velocity {
@@ -339,31 +343,36 @@ async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
     let attacker = UdpSocket::bind(any_port()).await.unwrap();
     let before = rig.sim.status();
     let link_addr = SocketAddr::from(([127, 0, 0, 1], rig.link.local_addr().unwrap().port()));
-    for b in &junk {
-        attacker.send_to(b, rig.sim.addr).await.unwrap();
-        attacker.send_to(b, link_addr).await.unwrap();
+    let bad = |s: &dacoop::sim::crazyflie::SimCfStatus| s.packets_malformed + s.packets_ignored;
+    let base = bad(&before);
+    let mut sent = 0u64;
+    // In batches, waiting for each to be counted: a burst would overflow the sockets'
+    // receive buffers and the kernel, not our code, would drop the rest.
+    for batch in junk.chunks(16) {
+        for b in batch {
+            attacker.send_to(b, rig.sim.addr).await.unwrap();
+            attacker.send_to(b, link_addr).await.unwrap();
+        }
+        sent += batch.len() as u64;
+        assert!(
+            wait_for(Duration::from_secs(3), || bad(&rig.sim.status())
+                >= base + sent)
+            .await,
+            "sent {sent}: {:?}",
+            rig.sim.status()
+        );
+        assert!(
+            wait_for(Duration::from_secs(3), || rig
+                .link
+                .telemetry()
+                .packets_dropped
+                >= sent)
+            .await,
+            "sent {sent}: {:?}",
+            rig.link.telemetry()
+        );
     }
-    let n = junk.len() as u64;
-    // Empty datagrams may not be delivered as packets by every stack; count the rest.
-    assert!(
-        wait_for(Duration::from_secs(3), || {
-            let s = rig.sim.status();
-            s.packets_malformed + s.packets_ignored
-                >= before.packets_malformed + before.packets_ignored + n - 1
-        })
-        .await,
-        "{:?}",
-        rig.sim.status()
-    );
     assert!(rig.sim.status().packets_malformed > before.packets_malformed + 20);
-    assert!(
-        wait_for(Duration::from_secs(3), || rig
-            .link
-            .telemetry()
-            .packets_dropped
-            >= n - 1)
-        .await
-    );
     // Still flying, under control, at altitude.
     // Let 0.3 s of physics run, so any setpoint slipped in would show.
     let t = rig.sim.status().sim_time;

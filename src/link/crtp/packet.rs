@@ -223,6 +223,32 @@ pub fn emergency_stop_watchdog() -> Vec<u8> {
     )
 }
 
+/// Supervisor command channel (port 9) and its commands (cflib `supervisor.py`,
+/// CRTP protocol ≥ 12; the localization forms above are the older, still-accepted ones).
+pub mod supervisor {
+    pub const COMMAND_CH: u8 = 1;
+    pub const EMERGENCY_STOP: u8 = 3;
+    pub const EMERGENCY_STOP_WATCHDOG: u8 = 4;
+}
+
+/// Emergency stop on the supervisor port (protocol ≥ 12).
+pub fn supervisor_emergency_stop() -> Vec<u8> {
+    packet(
+        port::SUPERVISOR,
+        supervisor::COMMAND_CH,
+        &[&[supervisor::EMERGENCY_STOP]],
+    )
+}
+
+/// Emergency-stop watchdog on the supervisor port (protocol ≥ 12).
+pub fn supervisor_emergency_stop_watchdog() -> Vec<u8> {
+    packet(
+        port::SUPERVISOR,
+        supervisor::COMMAND_CH,
+        &[&[supervisor::EMERGENCY_STOP_WATCHDOG]],
+    )
+}
+
 /// Link-control echo (port 15, channel 0): the Crazyflie sends it back.
 pub fn link_echo() -> Vec<u8> {
     vec![header(port::LINKCTRL, 0)]
@@ -530,6 +556,17 @@ pub fn decode(buf: &[u8]) -> Result<Incoming, DecodeError> {
                 .collect();
             Incoming::PackedExtPos { items }
         }
+        (port::SUPERVISOR, supervisor::COMMAND_CH) => match kind()? {
+            supervisor::EMERGENCY_STOP => {
+                want("supervisor emergency stop", d, 1)?;
+                Incoming::EmergencyStop
+            }
+            supervisor::EMERGENCY_STOP_WATCHDOG => {
+                want("supervisor emergency-stop watchdog", d, 1)?;
+                Incoming::EmergencyStopWatchdog
+            }
+            _ => Incoming::Unhandled { port, channel },
+        },
         (port::LINKCTRL, 0) => Incoming::Echo,
         (port, channel) => Incoming::Unhandled { port, channel },
     })
@@ -609,6 +646,9 @@ mod tests {
         );
         assert_eq!(emergency_stop(), hex("6d 03"));
         assert_eq!(emergency_stop_watchdog(), hex("6d 04"));
+        // cflib supervisor.py: header(SUPERVISOR, SUPERVISOR_CH_COMMAND), data (3,) / (4,).
+        assert_eq!(supervisor_emergency_stop(), hex("9d 03"));
+        assert_eq!(supervisor_emergency_stop_watchdog(), hex("9d 04"));
         assert_eq!(link_echo(), hex("fc"));
         let p = ext_pose([1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0]);
         assert_eq!(
@@ -716,6 +756,14 @@ mod tests {
             decode(&emergency_stop_watchdog()),
             Ok(Incoming::EmergencyStopWatchdog)
         );
+        assert_eq!(
+            decode(&supervisor_emergency_stop()),
+            Ok(Incoming::EmergencyStop)
+        );
+        assert_eq!(
+            decode(&supervisor_emergency_stop_watchdog()),
+            Ok(Incoming::EmergencyStopWatchdog)
+        );
         assert_eq!(decode(&link_echo()), Ok(Incoming::Echo));
         assert_eq!(decode(&[0xFF]), Ok(Incoming::Null));
         let packed = packed_ext_pos(&[PackedPosition {
@@ -759,6 +807,8 @@ mod tests {
             ext_pose([1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0]),
             emergency_stop(),
             emergency_stop_watchdog(),
+            supervisor_emergency_stop(),
+            supervisor_emergency_stop_watchdog(),
             packed_ext_pos(&[PackedPosition {
                 id: 1,
                 position: [1.0, 2.0, 3.0],
