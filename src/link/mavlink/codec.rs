@@ -59,7 +59,9 @@ pub enum DecodeError {
     BadPayload { msgid: u32, why: String },
 }
 
-/// The outcome of scanning the front of a buffer.
+/// The outcome of scanning the front of a buffer. Short-lived, so the size difference
+/// between its variants does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Scan {
     /// Need more bytes (the frame so far is `have` of `need`).
     Incomplete { have: usize, need: usize },
