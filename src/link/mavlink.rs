@@ -237,6 +237,13 @@ impl DroneLink for MavlinkLink {
     }
 
     fn forward_pose(&self, position: Arena3, orientation: [f64; 4], at: Instant) {
+        if ![position.x, position.y, position.z]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            tracing::debug!(uri = %self.uri, "non-finite pose not forwarded");
+            return;
+        }
         let ned = position.to_ned();
         let rpy = control::ned_euler(orientation);
         {

@@ -226,8 +226,19 @@ pub const RETRY: Duration = Duration::from_millis(500);
 /// The vertical velocity (m/s, up) that holds `target` from `z`.
 pub fn altitude_hold(target: f64, z: Option<f64>) -> f64 {
     match z {
-        Some(z) => (ALT_KP * (target - z)).clamp(-VZ_LIMIT, VZ_LIMIT),
-        None => 0.0,
+        Some(z) if z.is_finite() && target.is_finite() => {
+            (ALT_KP * (target - z)).clamp(-VZ_LIMIT, VZ_LIMIT)
+        }
+        _ => 0.0,
+    }
+}
+
+/// A non-finite component (a NaN from upstream) becomes 0: never stream NaN.
+fn finite(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        0.0
     }
 }
 
@@ -385,7 +396,7 @@ impl Controller {
         match stream {
             Some((vel, vz_up)) => {
                 self.streaming_since.get_or_insert(now);
-                let ned = Arena3::new(vel.x, vel.y, vz_up).to_ned();
+                let ned = Arena3::new(finite(vel.x), finite(vel.y), finite(vz_up)).to_ned();
                 let ms = now.saturating_duration_since(self.epoch).as_millis() as u32;
                 out.push(velocity_setpoint(
                     ts,
@@ -592,6 +603,78 @@ mod tests {
         let later = t0 + Duration::from_millis(50);
         let v = px4_vehicle(later, px4_custom_mode(6, 0), false);
         assert!(c.tick(&v, later).is_empty());
+    }
+
+    #[test]
+    fn px4_land_stops_streaming_once_accepted() {
+        let t0 = Instant::now();
+        let mut c = Controller::new(t0);
+        let mut v = px4_vehicle(t0, px4_custom_mode(6, 0), true);
+        c.set_command(Command::Hover, t0);
+        assert_eq!(c.tick(&v, t0).len(), 1);
+        let t1 = t0 + Duration::from_millis(100);
+        c.set_command(Command::Land, t1);
+        let out = c.tick(&v, t1);
+        assert!(out.iter().any(
+            |m| matches!(m, MavMessage::COMMAND_LONG(k) if k.command == MavCmd::MAV_CMD_NAV_LAND)
+        ));
+        assert!(out
+            .iter()
+            .any(|m| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_))));
+        let t2 = t1 + Duration::from_millis(50);
+        v.apply(
+            1,
+            1,
+            &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: MavCmd::MAV_CMD_NAV_LAND,
+                result: MavResult::MAV_RESULT_ACCEPTED,
+            }),
+            t2,
+        );
+        assert!(c.tick(&v, t2 + Duration::from_millis(100)).is_empty());
+    }
+
+    #[test]
+    fn other_ground_stations_and_other_systems_do_not_change_the_vehicle_state() {
+        let t0 = Instant::now();
+        let mut v = px4_vehicle(t0, px4_custom_mode(6, 0), true);
+        let gcs = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            mavtype: MavType::MAV_TYPE_GCS,
+            ..Default::default()
+        });
+        v.apply(255, 190, &gcs, t0);
+        let other = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            ..Default::default()
+        });
+        v.apply(7, 1, &other, t0);
+        assert!(v.armed);
+        assert_eq!(v.mode(), "OFFBOARD");
+        assert_eq!(v.target, Some((1, 1)));
+    }
+
+    #[test]
+    fn nan_inputs_never_reach_the_wire() {
+        let t0 = Instant::now();
+        let mut c = Controller::new(t0);
+        let mut v = px4_vehicle(t0, px4_custom_mode(6, 0), true);
+        v.local_z = Some((f64::NAN, t0));
+        c.set_command(
+            Command::Velocity {
+                velocity: Arena3::new(f64::NAN, 0.2, 0.0),
+                altitude: 1.0,
+            },
+            t0,
+        );
+        let Some(MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp)) = c.tick(&v, t0).pop() else {
+            panic!("no setpoint");
+        };
+        assert!(
+            sp.vx.is_finite() && sp.vy.is_finite() && sp.vz.is_finite(),
+            "{sp:?}"
+        );
+        assert_eq!((sp.vx, sp.vy, sp.vz), (0.2, 0.0, 0.0));
     }
 
     #[test]
