@@ -48,13 +48,25 @@ pub struct PoseSample {
 }
 
 /// Latest poses by body name, shared between the mocap task and the control loop.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct PoseBoard {
     inner: Arc<Mutex<HashMap<String, PoseSample>>>,
     frames: Arc<Mutex<(u64, Option<Instant>, MocapStats)>>,
+    /// Bumped on every frame; the control loop waits on it.
+    seq: Arc<watch::Sender<u64>>,
+}
+
+impl Default for PoseBoard {
+    fn default() -> Self {
+        PoseBoard { inner: Arc::default(), frames: Arc::default(), seq: Arc::new(watch::channel(0).0) }
+    }
 }
 
 impl PoseBoard {
+    /// A receiver that sees every new frame.
+    pub fn frame_events(&self) -> watch::Receiver<u64> {
+        self.seq.subscribe()
+    }
     pub fn get(&self, body: &str) -> Option<PoseSample> {
         self.inner
             .lock()
@@ -408,10 +420,10 @@ pub async fn run_mission(
         let pursuit_start = Instant::now();
         let mut next_tick = Instant::now();
         let mut stale_since: Vec<Option<Instant>> = vec![None; members.len()];
+        let mut frames = board.frame_events();
         loop {
             // Tick on the first mocap frame after the deadline, or at the deadline plus a
             // period if mocap is silent (so that safety still runs).
-            let (frame_seq, _, _) = board.frames();
             let deadline = tokio::time::Instant::from_std(next_tick);
             tokio::select! {
                 _ = tokio::time::sleep_until(deadline) => {}
@@ -421,12 +433,10 @@ pub async fn run_mission(
             if handle.is_estopped() || handle.is_aborted() {
                 break;
             }
-            let wait_frame_until = Instant::now() + period;
-            while board.frames().0 == frame_seq
-                && Instant::now() < wait_frame_until
-                && !handle.is_estopped()
-            {
-                tokio::time::sleep(Duration::from_millis(1)).await;
+            frames.borrow_and_update();
+            tokio::select! {
+                _ = tokio::time::timeout(period, frames.changed()) => {}
+                _ = handle.estop.notified() => {}
             }
             if handle.is_estopped() {
                 break;
@@ -806,8 +816,11 @@ async fn mocap_loop(uri: String, axes: AxisConvention, board: PoseBoard, links: 
                         }
                     }
                     board.set_all(samples);
-                    let mut f = board.frames.lock().unwrap_or_else(|p| p.into_inner());
-                    *f = (f.0 + 1, Some(frame.received), client.stats());
+                    {
+                        let mut f = board.frames.lock().unwrap_or_else(|p| p.into_inner());
+                        *f = (f.0 + 1, Some(frame.received), client.stats());
+                    }
+                    board.seq.send_modify(|s| *s += 1);
                 }
                 Err(e) => {
                     tracing::warn!(%uri, error = %e, "mocap read failed; reconnecting");

@@ -106,6 +106,9 @@ struct Shared {
     outbox: mpsc::Sender<Vec<u8>>,
     shutdown: watch::Sender<bool>,
     estop_watchdog: AtomicBool,
+    /// Wakes the control task when a new command arrives, so a setpoint goes out at once
+    /// rather than at the next tick.
+    wake: tokio::sync::Notify,
 }
 
 impl Shared {
@@ -188,6 +191,7 @@ impl CrtpLink {
         let (outbox, rx) = mpsc::channel(OUTBOX);
         let (shutdown, _) = watch::channel(false);
         let shared = Arc::new(Shared {
+            wake: tokio::sync::Notify::new(),
             uri: uri.to_string(),
             opts: opts.clone(),
             state: Mutex::new(State {
@@ -370,6 +374,7 @@ async fn control(shared: Arc<Shared>) {
         tokio::select! {
             _ = &mut stop => break,
             _ = tick.tick() => {}
+            _ = shared.wake.notified() => {}
         }
         let now = Instant::now();
         let mut out = Vec::new();
@@ -419,6 +424,7 @@ impl DroneLink for CrtpLink {
             s.cmd_seq += 1;
         }
         drop(s);
+        self.shared.wake.notify_one();
         if cmd == Command::EmergencyStop {
             // Now, not at the next tick; the control loop repeats it.
             for _ in 0..REPEATS {
