@@ -177,6 +177,12 @@ impl NatNetClient {
                 "no NatNet model definitions; bodies are unnamed until they come"
             );
         }
+        if u.multicast.is_none() {
+            // Frames come to the socket that sends keep-alives.
+            let mut ka = Vec::new();
+            codec::encode_packet(&mut ka, codec::NAT_KEEPALIVE, &[]);
+            c.cmd.send_to(&ka, server).await.map_err(&err)?;
+        }
         if let Some(group) = u.multicast {
             let port = u
                 .data_port
@@ -514,6 +520,16 @@ impl NatNetServer {
             }
             None => None,
         };
+        // Clients such as libmotioncapture bind the advertised data port even in unicast,
+        // so it must differ from the command port: Motive's layout (data = command + 1)
+        // for a fixed port, else a port that was free a moment ago.
+        let data_port = match opts.multicast {
+            Some(m) => m.port(),
+            None if bind.port() != 0 => addr.port().wrapping_add(1),
+            None => std::net::UdpSocket::bind((Ipv4Addr::UNSPECIFIED, 0))?
+                .local_addr()?
+                .port(),
+        };
         let group = match opts.multicast {
             Some(SocketAddr::V4(g)) => g.ip().octets(),
             _ => [0; 4],
@@ -523,7 +539,7 @@ impl NatNetServer {
             app_version: [3, 1, 0, 0],
             natnet_version: [version.major, version.minor, 0, 0],
             clock_frequency: 1_000_000,
-            data_port: opts.multicast.map(|m| m.port()).unwrap_or(addr.port()),
+            data_port,
             multicast: opts.multicast.is_some(),
             group,
         };
@@ -605,10 +621,9 @@ impl NatNetServer {
             );
             return;
         }
-        let clients: Vec<SocketAddr> = lock(&inner.clients).clone();
         let latency = self.faults.latency();
         let mut targets: Vec<(bool, SocketAddr)> =
-            clients.into_iter().map(|c| (false, c)).collect();
+            lock(&inner.clients).iter().map(|c| (false, *c)).collect();
         if let Some((_, g)) = &inner.mcast {
             targets.push((true, *g));
         }
@@ -675,7 +690,14 @@ async fn command_loop(inner: Arc<ServerInner>, faults: Arc<Faults>, mut stop: wa
         }
         match id {
             codec::NAT_CONNECT => {
-                inner.add_client(from);
+                // Unicast streams to the advertised data port at the client's address
+                // (libmotioncapture listens there and reads model definitions on its
+                // command socket, so frames must not arrive there before it asks);
+                // clients that send keep-alives also get frames at the keep-alive's source
+                // (the NatNet SDK, PyPI natnet, ours).
+                if inner.mcast.is_none() {
+                    inner.add_client(SocketAddr::new(from.ip(), inner.info.data_port));
+                }
                 let mut out = Vec::with_capacity(4 + codec::SERVER_INFO_LEN);
                 inner.info.encode(&mut out);
                 inner.reply(from, &out).await;

@@ -1,0 +1,225 @@
+//! Real third-party mocap clients read our simulated servers: PyPI `motioncapture`
+//! (libmotioncapture's bindings: its `vrpn` and `optitrack` backends) and PyPI `natnet`.
+//! The peer runs as `tests/support/mocap_peer.py` and prints the bodies it saw as JSON.
+//!
+//! A missing Python package skips the test with a message, unless `CI` is set: then it
+//! fails.
+
+use std::io::Read;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dacoop::mocap::natnet::{NatNetServer, NatNetServerOptions};
+use dacoop::mocap::vrpn::VrpnServer;
+use dacoop::mocap::RigidBody;
+use tokio::task::JoinHandle;
+
+fn bodies() -> Vec<RigidBody> {
+    vec![
+        RigidBody {
+            name: "cf1".into(),
+            position: [1.25, -0.5, 0.75],
+            orientation: [0.0, 0.0, 0.0, 1.0],
+        },
+        RigidBody {
+            name: "cf2".into(),
+            position: [-2.0, 3.5, 1.0],
+            orientation: [0.0, 0.0, 0.70710677, 0.70710677],
+        },
+    ]
+}
+
+fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Whether `module` imports; a missing one is a skip locally and a failure under CI.
+fn require(module: &str, test: &str) -> bool {
+    let ok = Command::new(python())
+        .args(["-c", &format!("import {module}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok {
+        if std::env::var_os("CI").is_some() {
+            panic!("{test}: Python package '{module}' is missing (pip install {module})");
+        }
+        println!("SKIP {test}: Python package '{module}' is not installed (pip install {module})");
+    }
+    ok
+}
+
+/// Runs the peer script (killed after 30 s) and parses its JSON.
+fn run_peer(args: &[String]) -> serde_json::Value {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/support/mocap_peer.py");
+    let mut child = Command::new(python())
+        .arg(script)
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start python");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("peer {args:?} did not finish");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut out = String::new();
+    let mut err = String::new();
+    child.stdout.take().map(|mut s| s.read_to_string(&mut out));
+    child.stderr.take().map(|mut s| s.read_to_string(&mut err));
+    assert!(
+        status.success(),
+        "peer {args:?} failed: {status}\n{err}\n{out}"
+    );
+    let line = out
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or_else(|| {
+            panic!("peer {args:?} printed no JSON\nstdout: {out}\nstderr: {err}");
+        });
+    serde_json::from_str(line).expect("peer JSON")
+}
+
+async fn peer(args: Vec<String>) -> serde_json::Value {
+    tokio::task::spawn_blocking(move || run_peer(&args))
+        .await
+        .expect("peer thread")
+}
+
+fn assert_bodies(v: &serde_json::Value, tol: f64) {
+    for b in bodies() {
+        let got = &v["bodies"][&b.name];
+        assert!(got.is_object(), "peer did not see {}: {v}", b.name);
+        for i in 0..3 {
+            let x = got["position"][i].as_f64().expect("number");
+            assert!(
+                (x - b.position[i]).abs() <= tol,
+                "{}: {got} vs {b:?}",
+                b.name
+            );
+        }
+        for i in 0..4 {
+            let q = got["rotation"][i].as_f64().expect("number");
+            assert!(
+                (q - b.orientation[i]).abs() <= tol,
+                "{}: {got} vs {b:?}",
+                b.name
+            );
+        }
+    }
+}
+
+fn publish_vrpn(s: Arc<VrpnServer>) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        let b = bodies();
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        loop {
+            tick.tick().await;
+            s.publish(&b).await;
+        }
+    })
+}
+
+fn publish_natnet(s: Arc<NatNetServer>) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        let b = bodies();
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        loop {
+            tick.tick().await;
+            s.publish(&b).await;
+        }
+    })
+}
+
+fn args(mode: &str, port: u16) -> Vec<String> {
+    vec![
+        mode.into(),
+        "127.0.0.1".into(),
+        port.to_string(),
+        "cf1".into(),
+        "cf2".into(),
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn motioncapture_vrpn_reads_our_vrpn_server() {
+    if !require("motioncapture", "motioncapture_vrpn_reads_our_vrpn_server") {
+        return;
+    }
+    let s = Arc::new(
+        VrpnServer::bind("127.0.0.1:0".parse().unwrap())
+            .await
+            .unwrap(),
+    );
+    let p = publish_vrpn(s.clone());
+    let v = peer(args("motioncapture-vrpn", s.addr.port())).await;
+    p.abort();
+    // libmotioncapture hands positions over as f32.
+    assert_bodies(&v, 1e-5);
+}
+
+async fn motioncapture_optitrack(version: (u8, u8)) {
+    let s = Arc::new(
+        NatNetServer::bind(
+            "127.0.0.1:0".parse().unwrap(),
+            NatNetServerOptions {
+                version,
+                multicast: None,
+            },
+        )
+        .await
+        .unwrap(),
+    );
+    let p = publish_natnet(s.clone());
+    let v = peer(args("motioncapture-optitrack", s.addr.port())).await;
+    p.abort();
+    assert_bodies(&v, 1e-5);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn motioncapture_optitrack_reads_our_natnet_server() {
+    if !require(
+        "motioncapture",
+        "motioncapture_optitrack_reads_our_natnet_server",
+    ) {
+        return;
+    }
+    motioncapture_optitrack((3, 1)).await;
+    motioncapture_optitrack((4, 1)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn natnet_py_reads_our_natnet_server() {
+    if !require("natnet", "natnet_py_reads_our_natnet_server") {
+        return;
+    }
+    for version in [(3, 1), (4, 1)] {
+        let s = Arc::new(
+            NatNetServer::bind(
+                "127.0.0.1:0".parse().unwrap(),
+                NatNetServerOptions {
+                    version,
+                    multicast: None,
+                },
+            )
+            .await
+            .unwrap(),
+        );
+        let p = publish_natnet(s.clone());
+        let v = peer(args("natnet", s.addr.port())).await;
+        p.abort();
+        assert_bodies(&v, 1e-5);
+    }
+}
