@@ -396,12 +396,25 @@ async fn natnet_hostile_packets_are_counted_and_frames_flow() {
         unreachable!()
     };
     let port = n.local_addr().unwrap().port();
+    // A well-formed but spoofed server info announcing another version must not switch
+    // the client's parser.
+    let mut spoof = Vec::new();
+    dacoop::mocap::natnet::codec::ServerInfo {
+        app_name: "Evil".into(),
+        app_version: [1, 0, 0, 0],
+        natnet_version: [3, 1, 0, 0],
+        clock_frequency: 0,
+        data_port: 0,
+        multicast: false,
+        group: [0; 4],
+    }
+    .encode(&mut spoof);
     let before = c.stats().dropped;
-    for d in &hostile {
+    for d in hostile.iter().chain([&spoof]) {
         junk.send_to(d, ("127.0.0.1", port)).unwrap();
     }
     tokio::time::timeout(WAIT, async {
-        while c.stats().dropped < before + hostile.len() as u64 {
+        while c.stats().dropped < before + hostile.len() as u64 + 1 {
             c.next_frame().await.unwrap();
         }
     })

@@ -221,14 +221,14 @@ impl NatNetClient {
                     r = self.cmd.recv_from(&mut self.cbuf) => r,
                     _ = tokio::time::sleep_until(retry) => break,
                 };
-                let n = match r {
-                    Ok((n, _)) => n,
+                let (n, from) = match r {
+                    Ok(x) => x,
                     // ICMP port unreachable: the server is not up yet.
                     Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
                     Err(e) => return Err(io_err(&self.uri)(e)),
                 };
                 let buf = std::mem::take(&mut self.cbuf);
-                let got = self.handle(buf.get(..n).unwrap_or(&[]));
+                let got = self.handle(buf.get(..n).unwrap_or(&[]), from);
                 self.cbuf = buf;
                 if got.map(|(id, _)| id) == Some(want) {
                     return Ok(true);
@@ -239,7 +239,7 @@ impl NatNetClient {
     }
 
     /// Handles one datagram; returns its id and, for a frame, the frame.
-    fn handle(&mut self, d: &[u8]) -> Option<(u16, Option<MocapFrame>)> {
+    fn handle(&mut self, d: &[u8], from: SocketAddr) -> Option<(u16, Option<MocapFrame>)> {
         self.stats.packets += 1;
         let (id, p) = match codec::split_packet(d) {
             Ok(x) => x,
@@ -249,6 +249,12 @@ impl NatNetClient {
                 return None;
             }
         };
+        if matches!(id, codec::NAT_SERVERINFO | codec::NAT_MODELDEF) && from != self.server {
+            // Replies come from the server's command socket; anything else is spoofed.
+            self.stats.dropped += 1;
+            tracing::debug!(uri = %self.uri, %from, id, "NatNet reply from a stranger");
+            return None;
+        }
         match id {
             codec::NAT_SERVERINFO => match ServerInfo::decode(p) {
                 Ok(info) => {
@@ -342,8 +348,8 @@ impl NatNetClient {
     pub async fn next_frame(&mut self) -> Result<MocapFrame, MocapError> {
         loop {
             enum Got {
-                Cmd(usize),
-                Data(usize),
+                Cmd(usize, SocketAddr),
+                Data(usize, SocketAddr),
                 Tick,
             }
             let unicast = self.data.is_none();
@@ -352,7 +358,7 @@ impl NatNetClient {
                 let dbuf = &mut self.dbuf;
                 tokio::select! {
                     r = self.cmd.recv_from(&mut self.cbuf) => match r {
-                        Ok((n, _)) => Got::Cmd(n),
+                        Ok((n, a)) => Got::Cmd(n, a),
                         Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Got::Tick,
                         Err(e) => return Err(io_err(&self.uri)(e)),
                     },
@@ -361,7 +367,7 @@ impl NatNetClient {
                             Some(d) => d.recv_from(dbuf).await,
                             None => std::future::pending().await,
                         }
-                    } => Got::Data(r.map_err(io_err(&self.uri))?.0),
+                    } => { let (n, a) = r.map_err(io_err(&self.uri))?; Got::Data(n, a) }
                     _ = tokio::time::sleep_until(self.next_keepalive), if unicast => Got::Tick,
                 }
             };
@@ -375,15 +381,15 @@ impl NatNetClient {
                     }
                     None
                 }
-                Got::Cmd(n) => {
+                Got::Cmd(n, from) => {
                     let buf = std::mem::take(&mut self.cbuf);
-                    let r = self.handle(buf.get(..n).unwrap_or(&[]));
+                    let r = self.handle(buf.get(..n).unwrap_or(&[]), from);
                     self.cbuf = buf;
                     r.and_then(|(_, f)| f)
                 }
-                Got::Data(n) => {
+                Got::Data(n, from) => {
                     let buf = std::mem::take(&mut self.dbuf);
-                    let r = self.handle(buf.get(..n).unwrap_or(&[]));
+                    let r = self.handle(buf.get(..n).unwrap_or(&[]), from);
                     self.dbuf = buf;
                     r.and_then(|(_, f)| f)
                 }

@@ -71,7 +71,7 @@ struct PeerTables {
 }
 
 impl PeerTables {
-    /// Records a description; false when it is malformed.
+    /// Records a description; an error when it is malformed or its id is out of range.
     fn describe(&mut self, m: &Message<'_>) -> Result<(), WireError> {
         let id = usize::try_from(m.header.sender).map_err(|_| WireError::Invalid {
             what: "negative described id",
@@ -863,9 +863,7 @@ async fn serve_conn(
             inner.stats.packet();
             match m.header.type_id {
                 codec::TYPE_SENDER_DESCRIPTION | codec::TYPE_TYPE_DESCRIPTION => {
-                    if tables.describe(&m).is_err() {
-                        inner.stats.drop_one();
-                    }
+                    let _ = tables.describe(&m).map_err(|_| inner.stats.drop_one());
                 }
                 codec::TYPE_UDP_DESCRIPTION => match codec::decode_udp_description(&m) {
                     Ok(mut a) => {
