@@ -2,6 +2,14 @@
 //! (libmotioncapture's bindings: its `vrpn` and `optitrack` backends) and PyPI `natnet`.
 //! The peer runs as `tests/support/mocap_peer.py` and prints the bodies it saw as JSON.
 //!
+//! How the peers connect (checked with strace): motioncapture's `vrpn` backend takes
+//! `hostname = "host:port"` and makes a VRPN UDP call-back connection (UDP `"<ip> <port>\0"`
+//! to the server, TCP back, then a UDP description), listing one body per described
+//! sender; its `optitrack` backend takes `hostname` and `port_command`, sends connect and
+//! model-definition requests from an ephemeral socket and then binds the data port the
+//! server info advertises (unicast), so no fixed port is needed; PyPI `natnet` takes a
+//! `command_port` and reads unicast frames on the socket that sends keep-alives.
+//!
 //! A missing Python package skips the test with a message, unless `CI` is set: then it
 //! fails.
 
