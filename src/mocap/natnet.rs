@@ -177,6 +177,12 @@ impl NatNetClient {
                 "no NatNet model definitions; bodies are unnamed until they come"
             );
         }
+        if u.multicast.is_none() {
+            // Frames come to the socket that sends keep-alives.
+            let mut ka = Vec::new();
+            codec::encode_packet(&mut ka, codec::NAT_KEEPALIVE, &[]);
+            c.cmd.send_to(&ka, server).await.map_err(&err)?;
+        }
         if let Some(group) = u.multicast {
             let port = u
                 .data_port
@@ -215,14 +221,14 @@ impl NatNetClient {
                     r = self.cmd.recv_from(&mut self.cbuf) => r,
                     _ = tokio::time::sleep_until(retry) => break,
                 };
-                let n = match r {
-                    Ok((n, _)) => n,
+                let (n, from) = match r {
+                    Ok(x) => x,
                     // ICMP port unreachable: the server is not up yet.
                     Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
                     Err(e) => return Err(io_err(&self.uri)(e)),
                 };
                 let buf = std::mem::take(&mut self.cbuf);
-                let got = self.handle(buf.get(..n).unwrap_or(&[]));
+                let got = self.handle(buf.get(..n).unwrap_or(&[]), from);
                 self.cbuf = buf;
                 if got.map(|(id, _)| id) == Some(want) {
                     return Ok(true);
@@ -233,7 +239,7 @@ impl NatNetClient {
     }
 
     /// Handles one datagram; returns its id and, for a frame, the frame.
-    fn handle(&mut self, d: &[u8]) -> Option<(u16, Option<MocapFrame>)> {
+    fn handle(&mut self, d: &[u8], from: SocketAddr) -> Option<(u16, Option<MocapFrame>)> {
         self.stats.packets += 1;
         let (id, p) = match codec::split_packet(d) {
             Ok(x) => x,
@@ -243,6 +249,12 @@ impl NatNetClient {
                 return None;
             }
         };
+        if matches!(id, codec::NAT_SERVERINFO | codec::NAT_MODELDEF) && from != self.server {
+            // Replies come from the server's command socket; anything else is spoofed.
+            self.stats.dropped += 1;
+            tracing::debug!(uri = %self.uri, %from, id, "NatNet reply from a stranger");
+            return None;
+        }
         match id {
             codec::NAT_SERVERINFO => match ServerInfo::decode(p) {
                 Ok(info) => {
@@ -336,8 +348,8 @@ impl NatNetClient {
     pub async fn next_frame(&mut self) -> Result<MocapFrame, MocapError> {
         loop {
             enum Got {
-                Cmd(usize),
-                Data(usize),
+                Cmd(usize, SocketAddr),
+                Data(usize, SocketAddr),
                 Tick,
             }
             let unicast = self.data.is_none();
@@ -346,7 +358,7 @@ impl NatNetClient {
                 let dbuf = &mut self.dbuf;
                 tokio::select! {
                     r = self.cmd.recv_from(&mut self.cbuf) => match r {
-                        Ok((n, _)) => Got::Cmd(n),
+                        Ok((n, a)) => Got::Cmd(n, a),
                         Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Got::Tick,
                         Err(e) => return Err(io_err(&self.uri)(e)),
                     },
@@ -355,7 +367,7 @@ impl NatNetClient {
                             Some(d) => d.recv_from(dbuf).await,
                             None => std::future::pending().await,
                         }
-                    } => Got::Data(r.map_err(io_err(&self.uri))?.0),
+                    } => { let (n, a) = r.map_err(io_err(&self.uri))?; Got::Data(n, a) }
                     _ = tokio::time::sleep_until(self.next_keepalive), if unicast => Got::Tick,
                 }
             };
@@ -369,15 +381,15 @@ impl NatNetClient {
                     }
                     None
                 }
-                Got::Cmd(n) => {
+                Got::Cmd(n, from) => {
                     let buf = std::mem::take(&mut self.cbuf);
-                    let r = self.handle(buf.get(..n).unwrap_or(&[]));
+                    let r = self.handle(buf.get(..n).unwrap_or(&[]), from);
                     self.cbuf = buf;
                     r.and_then(|(_, f)| f)
                 }
-                Got::Data(n) => {
+                Got::Data(n, from) => {
                     let buf = std::mem::take(&mut self.dbuf);
-                    let r = self.handle(buf.get(..n).unwrap_or(&[]));
+                    let r = self.handle(buf.get(..n).unwrap_or(&[]), from);
                     self.dbuf = buf;
                     r.and_then(|(_, f)| f)
                 }
@@ -514,6 +526,16 @@ impl NatNetServer {
             }
             None => None,
         };
+        // Clients such as libmotioncapture bind the advertised data port even in unicast,
+        // so it must differ from the command port: Motive's layout (data = command + 1)
+        // for a fixed port, else a port that was free a moment ago.
+        let data_port = match opts.multicast {
+            Some(m) => m.port(),
+            None if bind.port() != 0 => addr.port().wrapping_add(1),
+            None => std::net::UdpSocket::bind((Ipv4Addr::UNSPECIFIED, 0))?
+                .local_addr()?
+                .port(),
+        };
         let group = match opts.multicast {
             Some(SocketAddr::V4(g)) => g.ip().octets(),
             _ => [0; 4],
@@ -523,7 +545,7 @@ impl NatNetServer {
             app_version: [3, 1, 0, 0],
             natnet_version: [version.major, version.minor, 0, 0],
             clock_frequency: 1_000_000,
-            data_port: opts.multicast.map(|m| m.port()).unwrap_or(addr.port()),
+            data_port,
             multicast: opts.multicast.is_some(),
             group,
         };
@@ -605,10 +627,9 @@ impl NatNetServer {
             );
             return;
         }
-        let clients: Vec<SocketAddr> = lock(&inner.clients).clone();
         let latency = self.faults.latency();
         let mut targets: Vec<(bool, SocketAddr)> =
-            clients.into_iter().map(|c| (false, c)).collect();
+            lock(&inner.clients).iter().map(|c| (false, *c)).collect();
         if let Some((_, g)) = &inner.mcast {
             targets.push((true, *g));
         }
@@ -675,7 +696,14 @@ async fn command_loop(inner: Arc<ServerInner>, faults: Arc<Faults>, mut stop: wa
         }
         match id {
             codec::NAT_CONNECT => {
-                inner.add_client(from);
+                // Unicast streams to the advertised data port at the client's address
+                // (libmotioncapture listens there and reads model definitions on its
+                // command socket, so frames must not arrive there before it asks);
+                // clients that send keep-alives also get frames at the keep-alive's source
+                // (the NatNet SDK, PyPI natnet, ours).
+                if inner.mcast.is_none() {
+                    inner.add_client(SocketAddr::new(from.ip(), inner.info.data_port));
+                }
                 let mut out = Vec::with_capacity(4 + codec::SERVER_INFO_LEN);
                 inner.info.encode(&mut out);
                 inner.reply(from, &out).await;
