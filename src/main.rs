@@ -46,6 +46,8 @@ enum Command {
     Sim(SimArgs),
     /// Export a mission recording to CSV.
     Export(ExportArgs),
+    /// Control-loop latency and memory with N simulated drones at 100 Hz mocap.
+    BenchLoop(BenchLoopArgs),
     /// Motion-capture tools.
     Mocap {
         #[command(subcommand)]
@@ -68,6 +70,19 @@ struct SimArgs {
     /// Gateway config (TOML) naming the fleet and mocap addresses.
     #[arg(long)]
     config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BenchLoopArgs {
+    /// Drones in the fleet (N − 1 pursuers, alternating MAVLink and CRTP, and an evader).
+    #[arg(long, default_value_t = 4)]
+    drones: usize,
+    /// Seconds of pursuit to measure.
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Mocap rate (Hz).
+    #[arg(long, default_value_t = 100.0)]
+    mocap_hz: f64,
 }
 
 #[derive(Args)]
@@ -176,6 +191,7 @@ fn main() -> ExitCode {
         Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a, true))),
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cmd_sim(a))),
         Command::Export(a) => cmd_export(a),
+        Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cmd_bench_loop(a))),
         Command::Mocap {
             command: MocapCommand::Watch { uri, seconds },
         } => runtime().and_then(|rt| {
@@ -360,5 +376,65 @@ fn cmd_export(a: ExportArgs) -> anyhow::Result<ExitCode> {
     for f in dacoop::record::export_csv(&a.recording, &a.out)? {
         println!("{}", f.display());
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Peak and current resident memory of this process (kB), from /proc.
+fn memory_kb() -> (Option<u64>, Option<u64>) {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse().ok())
+    };
+    (field("VmHWM:"), field("VmRSS:"))
+}
+
+async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
+    if a.drones < 3 {
+        bail!("--drones must be at least 3 (two pursuers and an evader)");
+    }
+    if !(a.seconds > 0.0 && a.mocap_hz > 0.0) {
+        bail!("--seconds and --mocap-hz must be positive");
+    }
+    let tmp = std::env::temp_dir().join(format!("dacoop-bench-{}", std::process::id()));
+    let mut text = format!(
+        "arena = \"boundary-only\"\npolicy = \"apf\"\napf_lambda = 4000.0\nmax_duration_s = {}\nrecordings_dir = \"{}\"\n\
+         [mocap]\nuri = \"vrpn://127.0.0.1:3883\"\nsim_rate_hz = {}\n[safety]\nsetup_timeout_s = 60.0\n",
+        a.seconds,
+        tmp.display(),
+        a.mocap_hz
+    );
+    for i in 0..a.drones - 1 {
+        let link = if i % 2 == 0 {
+            "udpout:127.0.0.1:1"
+        } else {
+            "udp://127.0.0.1:1"
+        };
+        text += &format!("[[drone]]\nname = \"p{i}\"\nrole = \"pursuer\"\nlink = \"{link}\"\n");
+    }
+    text += "[[drone]]\nname = \"evader\"\nrole = \"evader\"\nlink = \"udpout:127.0.0.1:1\"\n";
+    let cfg = GatewayConfig::parse(&text, std::path::Path::new("<bench-loop>"))?;
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
+    let fleet = SimFleet::start(&cfg, &arena, true).await?;
+    let summary = run_mission(&fleet.config, arena, policy, MissionHandle::new()).await?;
+    drop(fleet);
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (peak, rss) = memory_kb();
+    let out = serde_json::json!({
+        "drones": a.drones,
+        "mocap_hz": a.mocap_hz,
+        "pursuit_steps": summary.pursuit_steps,
+        "outcome": summary.outcome,
+        "loop_latency_p50_ms": summary.loop_latency_p50_ms,
+        "loop_latency_p99_ms": summary.loop_latency_p99_ms,
+        "peak_rss_mb_gateway_and_sim": peak.map(|k| k as f64 / 1024.0),
+        "rss_mb_gateway_and_sim": rss.map(|k| k as f64 / 1024.0),
+        "mocap_frames": summary.mocap.frames,
+    });
+    println!("{out}");
     Ok(ExitCode::SUCCESS)
 }

@@ -116,7 +116,9 @@ pub struct SafetyConfig {
     /// Setpoints never lead closer than this to the boundary (m).
     #[serde(default = "default_geofence_margin")]
     pub geofence_margin_m: f64,
-    /// Two drones closer than this: both hover (m).
+    /// Inside this distance (m) two airborne drones may not close in on each other; inside
+    /// half of it both hover. Above the core's 0.2 m pursuer collision distance plus a
+    /// braking distance.
     #[serde(default = "default_min_sep")]
     pub min_separation_m: f64,
     /// A link unheard for this long is lost (s): the mission aborts.
@@ -134,7 +136,7 @@ fn default_geofence_margin() -> f64 {
     0.15
 }
 fn default_min_sep() -> f64 {
-    0.15
+    0.25
 }
 fn default_link_loss() -> f64 {
     2.0
@@ -151,6 +153,34 @@ impl Default for SafetyConfig {
             min_separation_m: default_min_sep(),
             link_loss_s: default_link_loss(),
             setup_timeout_s: default_setup_timeout(),
+        }
+    }
+}
+
+/// Dynamics of the simulated vehicles (`--sim` and `dacoop sim` only).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// Velocity-tracking time constant (s).
+    #[serde(default = "default_tau")]
+    pub tau_s: f64,
+    /// Acceleration limit (m/s²).
+    #[serde(default = "default_accel")]
+    pub accel_limit_mps2: f64,
+}
+
+fn default_tau() -> f64 {
+    0.1
+}
+fn default_accel() -> f64 {
+    4.0
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            tau_s: default_tau(),
+            accel_limit_mps2: default_accel(),
         }
     }
 }
@@ -192,6 +222,9 @@ pub struct GatewayConfig {
     pub mocap: MocapConfig,
     #[serde(default)]
     pub safety: SafetyConfig,
+    /// The simulated vehicles' dynamics.
+    #[serde(default)]
+    pub sim: SimConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
 }
@@ -291,6 +324,10 @@ impl GatewayConfig {
         positive("safety.stale_land_s", self.safety.stale_land_s)?;
         positive("safety.link_loss_s", self.safety.link_loss_s)?;
         positive("safety.setup_timeout_s", self.safety.setup_timeout_s)?;
+        positive("sim.accel_limit_mps2", self.sim.accel_limit_mps2)?;
+        if !(self.sim.tau_s.is_finite() && self.sim.tau_s >= 0.0) {
+            return Err(bad("sim.tau_s", format!("{}: must be ≥ 0", self.sim.tau_s)));
+        }
         if !(self.mocap.sim_dropout >= 0.0 && self.mocap.sim_dropout < 1.0) {
             return Err(bad(
                 "mocap.sim_dropout",

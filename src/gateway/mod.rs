@@ -58,7 +58,11 @@ pub struct PoseBoard {
 
 impl Default for PoseBoard {
     fn default() -> Self {
-        PoseBoard { inner: Arc::default(), frames: Arc::default(), seq: Arc::new(watch::channel(0).0) }
+        PoseBoard {
+            inner: Arc::default(),
+            frames: Arc::default(),
+            seq: Arc::new(watch::channel(0).0),
+        }
     }
 }
 
@@ -700,8 +704,8 @@ async fn wait_or_estop(handle: &MissionHandle, d: Duration) {
 }
 
 /// Never lead a drone out of the geofence (the boundary shrunk by the margin): the outward
-/// component is removed near it, and a drone already outside hovers (then the stale/abort
-/// rules land it). Two drones closer than the minimum separation both hover.
+/// component is removed near it, and a drone already outside hovers. Never let two
+/// airborne drones close in on each other inside the minimum separation.
 pub fn safety_filter(
     arena: &Arena,
     cfg: &GatewayConfig,
@@ -724,14 +728,32 @@ pub fn safety_filter(
             hover[i] = true;
         }
     }
+    // Separation: closer than the minimum, neither may close in on the other (the
+    // approaching component is removed); closer than half of it, both hover.
+    let sep = cfg.safety.min_separation_m;
     for i in 0..positions.len() {
-        for j in i + 1..positions.len() {
-            if let (Some(a), Some(b)) = (positions[i], positions[j]) {
-                let d = ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt();
-                if d < cfg.safety.min_separation_m && a.z > 0.05 && b.z > 0.05 {
-                    hover[i] = true;
-                    hover[j] = true;
-                }
+        for j in 0..positions.len() {
+            let (Some(a), Some(b)) = (positions[i], positions[j]) else {
+                continue;
+            };
+            if i == j || a.z <= 0.05 || b.z <= 0.05 {
+                continue;
+            }
+            let (dx, dy) = (b.x - a.x, b.y - a.y);
+            let d = (dx * dx + dy * dy).sqrt();
+            if d >= sep || d == 0.0 {
+                continue;
+            }
+            if d < sep / 2.0 {
+                hover[i] = true;
+                continue;
+            }
+            let (ux, uy) = (dx / d, dy / d);
+            let v = &mut setpoints[i];
+            let towards = v.x * ux + v.y * uy;
+            if towards > 0.0 {
+                v.x -= towards * ux;
+                v.y -= towards * uy;
             }
         }
     }

@@ -269,7 +269,7 @@ impl DroneLink for MavlinkLink {
     fn telemetry(&self) -> Telemetry {
         let now = Instant::now();
         let v = self.shared.vehicle();
-        let since = v.last_heartbeat.map(|t| now.saturating_duration_since(t));
+        let since = v.last_message.map(|t| now.saturating_duration_since(t));
         Telemetry {
             uri: self.uri.clone(),
             connected: since.is_some_and(|d| d < self.loss_timeout),

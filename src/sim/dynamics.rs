@@ -17,7 +17,7 @@ pub struct DynamicsParams {
 impl Default for DynamicsParams {
     fn default() -> Self {
         DynamicsParams {
-            tau: 0.15,
+            tau: 0.1,
             accel_limit: 4.0,
             max_speed: 2.0,
         }

@@ -108,6 +108,11 @@ impl SimFleet {
         let reset = World::reset(arena, n_p, &mut crate::validate::episode_rng(cfg.seed, 0));
         let mut next_p = 0;
         let local = |port: u16| SocketAddr::from(([127, 0, 0, 1], port));
+        let dynamics = super::dynamics::DynamicsParams {
+            tau: cfg.sim.tau_s,
+            accel_limit: cfg.sim.accel_limit_mps2,
+            ..Default::default()
+        };
         for (i, d) in cfg.drones.iter().enumerate() {
             let start_mm = match d.role {
                 Role::Pursuer => {
@@ -168,7 +173,11 @@ impl SimFleet {
                 || uri.starts_with("udpout:")
                 || uri.starts_with("serial:")
             {
-                let v = SimMav::spawn(
+                let tuning = super::px4::SimMavTuning {
+                    dynamics,
+                    ..Default::default()
+                };
+                let v = SimMav::spawn_with(
                     bind,
                     SimMavOptions {
                         name: body.clone(),
@@ -176,6 +185,7 @@ impl SimFleet {
                         start,
                         ardupilot: false,
                     },
+                    tuning,
                     registry.clone(),
                 )
                 .await
@@ -184,13 +194,14 @@ impl SimFleet {
                 vehicles.push(Box::new(v));
                 out
             } else {
-                let v = SimCf::spawn(
+                let v = SimCf::spawn_with_dynamics(
                     bind,
                     SimCfOptions {
                         name: body.clone(),
                         start,
                     },
                     registry.clone(),
+                    dynamics,
                 )
                 .await
                 .map_err(bind_err)?;

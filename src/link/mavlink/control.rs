@@ -97,6 +97,9 @@ pub struct VehicleState {
     pub armed: bool,
     pub custom_mode: u32,
     pub last_heartbeat: Option<Instant>,
+    /// When the vehicle last sent any valid message (liveness: heartbeats come at 1 Hz,
+    /// position at 10-30 Hz, so a lost link shows in a fraction of a second).
+    pub last_message: Option<Instant>,
     pub landed_state: MavLandedState,
     /// Altitude above the local origin from LOCAL_POSITION_NED (m, up).
     pub local_z: Option<(f64, Instant)>,
@@ -116,6 +119,7 @@ impl Default for VehicleState {
             armed: false,
             custom_mode: 0,
             last_heartbeat: None,
+            last_message: None,
             landed_state: MavLandedState::MAV_LANDED_STATE_UNDEFINED,
             local_z: None,
             mocap_z: None,
@@ -145,6 +149,7 @@ impl VehicleState {
         if self.target.map(|(s, _)| s) != Some(sys) {
             return;
         }
+        self.last_message = Some(now);
         match msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.autopilot = match hb.autopilot {
