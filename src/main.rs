@@ -400,9 +400,19 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
         bail!("--seconds and --mocap-hz must be positive");
     }
     let tmp = std::env::temp_dir().join(format!("dacoop-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).context("creating a temporary directory")?;
+    // A hall large enough that a big swarm does not collide within the measurement.
+    let arena_file = tmp.join("hall.toml");
+    std::fs::write(
+        &arena_file,
+        "[boundary]\nmin = [0.0, 0.0]\nmax = [14.0, 14.0]\n[spawn]\npursuer_spacing = 1.2\n\
+         pursuers = { min = [0.5, 0.5], max = [13.5, 6.0] }\nevader = { min = [6.0, 12.5], max = [8.0, 13.0] }\n",
+    )
+    .context("writing the bench arena")?;
     let mut text = format!(
-        "arena = \"boundary-only\"\npolicy = \"apf\"\napf_lambda = 4000.0\nmax_duration_s = {}\nrecordings_dir = \"{}\"\n\
+        "arena = \"{}\"\npolicy = \"apf\"\napf_lambda = 4000.0\nmax_duration_s = {}\nrecordings_dir = \"{}\"\n\
          [mocap]\nuri = \"vrpn://127.0.0.1:3883\"\nsim_rate_hz = {}\n[safety]\nsetup_timeout_s = 60.0\n",
+        arena_file.display(),
         a.seconds,
         tmp.display(),
         a.mocap_hz
