@@ -63,6 +63,9 @@ start = [0.5, 4.5]
     GatewayConfig::parse(&text, Path::new("test.toml")).expect("test config")
 }
 
+/// The simulated VRPN server (its port is replaced by the fleet's).
+const VRPN: &str = "vrpn://127.0.0.1:3883";
+
 fn authors(fx: &Path) -> String {
     fx.join("policies/dacoop_a_authors.onnx")
         .to_string_lossy()
@@ -148,13 +151,7 @@ async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
     let fx = need_fixtures!();
     let _one = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let run = start(config(
-        tmp.path(),
-        "vrpn://127.0.0.1:3883",
-        &authors(&fx),
-        "",
-    ))
-    .await;
+    let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     let s = run.mission.await.unwrap();
     assert!(
         matches!(s.outcome.as_str(), "captured" | "timeout" | "collision"),
@@ -226,13 +223,7 @@ async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
     let fx = need_fixtures!();
     let _one = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let run = start(config(
-        tmp.path(),
-        "vrpn://127.0.0.1:3883",
-        &authors(&fx),
-        "",
-    ))
-    .await;
+    let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     for d in &run.fleet.drones {
         d.faults.set_loss(0.2);
     }
@@ -254,13 +245,7 @@ async fn a_mocap_blackout_makes_the_drones_hover_then_land() {
     let fx = need_fixtures!();
     let _one = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let run = start(config(
-        tmp.path(),
-        "vrpn://127.0.0.1:3883",
-        &authors(&fx),
-        "",
-    ))
-    .await;
+    let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let before: Vec<_> = run.fleet.registry.snapshot();
@@ -292,13 +277,7 @@ async fn a_dead_link_aborts_and_the_rest_land() {
     let fx = need_fixtures!();
     let _one = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let run = start(config(
-        tmp.path(),
-        "vrpn://127.0.0.1:3883",
-        &authors(&fx),
-        "",
-    ))
-    .await;
+    let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
     run.fleet.drone("p2").unwrap().faults.set_dead(true);
     let s = run.mission.await.unwrap();
@@ -312,13 +291,7 @@ async fn emergency_stop_stops_every_drone_within_one_control_period() {
     let fx = need_fixtures!();
     let _one = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let run = start(config(
-        tmp.path(),
-        "vrpn://127.0.0.1:3883",
-        &authors(&fx),
-        "",
-    ))
-    .await;
+    let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
     assert!(run.fleet.registry.snapshot().iter().all(|(_, s)| s.armed));
     let t = Instant::now();
