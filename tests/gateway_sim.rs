@@ -74,10 +74,10 @@ fn authors(fx: &Path) -> String {
 
 /// Missions run one at a time: each is a real-time flight of seven simulated components,
 /// and six at once on two cores would test the scheduler rather than the gateway.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+async fn serial() -> tokio::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().await
 }
 
 struct Run {
@@ -149,7 +149,7 @@ fn assert_landed_safely(s: &MissionSummary) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     let s = run.mission.await.unwrap();
@@ -206,7 +206,7 @@ async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_natnet_mission_runs_and_lands() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), "natnet://127.0.0.1", &authors(&fx), "")).await;
     let s = run.mission.await.unwrap();
@@ -221,7 +221,7 @@ async fn a_natnet_mission_runs_and_lands() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     for d in &run.fleet.drones {
@@ -243,7 +243,7 @@ async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mocap_blackout_makes_the_drones_hover_then_land() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
@@ -275,7 +275,7 @@ async fn a_mocap_blackout_makes_the_drones_hover_then_land() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_dead_link_aborts_and_the_rest_land() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
@@ -289,7 +289,7 @@ async fn a_dead_link_aborts_and_the_rest_land() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn emergency_stop_stops_every_drone_within_one_control_period() {
     let fx = need_fixtures!();
-    let _one = serial();
+    let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     wait_phase(&run.handle, Phase::Pursuing, Duration::from_secs(30)).await;
