@@ -6,11 +6,14 @@ use dacoop::policy::{Decisions, OnnxPolicy, Policy};
 use dacoop::pursuit::{EnvConfig, Mode, World};
 use dacoop::validate::episode_rng;
 
+/// Pursuer starts and the evader's start (mm).
+type Start = (Vec<(f64, f64)>, (f64, f64));
+
 fn main() {
     let arena = Arena::load(&std::env::args().nth(1).unwrap_or("training".into())).unwrap();
     let m = OnnxPolicy::load("../shared/fixtures/policies/dacoop_a_authors.onnx").unwrap();
     let env = EnvConfig::default();
-    let cands: Vec<(Vec<(f64, f64)>, (f64, f64))> = vec![
+    let cands: Vec<Start> = vec![
         (
             vec![(600.0, 3300.0), (1200.0, 3500.0), (1800.0, 3300.0)],
             (1000.0, 4600.0),
