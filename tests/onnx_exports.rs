@@ -110,3 +110,50 @@ fn an_opset_13_conversion_loads() {
     assert!(m.fixed_batch().is_none());
     passes_policy_vectors(&fx, &p);
 }
+
+/// Our own network of the DACOOP-A architecture (seeded random weights, not the authors'),
+/// exported by torch's TorchScript exporter and by its newer dynamo exporter
+/// (`tests/support/export_arch.py`, torch 2.15): both load and reproduce torch's outputs.
+#[test]
+fn torchscript_and_dynamo_exports_of_our_own_network_reproduce_torch() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/policies");
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        root.join("arch_reference.json"),
+        tmp.path().join("policy.json"),
+    )
+    .unwrap();
+    for name in ["arch_torchscript.onnx", "arch_dynamo.onnx"] {
+        let model = root.join(name);
+        let m = dacoop::policy::OnnxPolicy::load(model.to_str().unwrap()).unwrap();
+        assert!(
+            m.fixed_batch().is_none(),
+            "{name}: batch axis should be symbolic"
+        );
+        let out = dacoop(&[
+            "conformance",
+            tmp.path().to_str().unwrap(),
+            "--policy",
+            model.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{name}: {}", stdout(&out));
+        assert_eq!(stdout(&out).trim_end(), "16 passed, 0 failed", "{name}");
+    }
+    // The two exports agree on observations neither was exported with.
+    let a = dacoop::policy::OnnxPolicy::load(root.join("arch_torchscript.onnx").to_str().unwrap())
+        .unwrap();
+    let b =
+        dacoop::policy::OnnxPolicy::load(root.join("arch_dynamo.onnx").to_str().unwrap()).unwrap();
+    let obs: Vec<f32> = (0..50 * 9)
+        .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+        .collect();
+    let (qa, aa) = a.infer(2, &obs).unwrap();
+    let (qb, ab) = b.infer(2, &obs).unwrap();
+    let diff = qa
+        .iter()
+        .zip(&qb)
+        .chain(aa.iter().zip(&ab))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(diff < 1e-4, "exports disagree by {diff}");
+}

@@ -35,6 +35,9 @@ pub struct OnnxPolicy {
     fixed_batch: Option<usize>,
     /// The model's neighbour count when its input width is fixed.
     fixed_k: Option<usize>,
+    /// The model's own symbolic batch dimension (e.g. `batch`), reused when preparing so
+    /// that shapes the exporter wrote inside the graph still unify.
+    batch_symbol: Option<TDim>,
     plans: Mutex<HashMap<usize, (Arc<Plan>, &'static str)>>,
 }
 
@@ -60,21 +63,21 @@ impl OnnxPolicy {
             what: what.to_string(),
             why,
         };
-        let bytes = std::fs::read(path).map_err(|e| PolicyError::Read {
+        // Opened first for a plain "cannot read" error; parsed by path so that tract finds
+        // weights an exporter stored beside the model (ONNX external data).
+        std::fs::File::open(path).map_err(|e| PolicyError::Read {
             path: path.to_string(),
             message: e.to_string(),
         })?;
-        let model = catch_unwind(AssertUnwindSafe(|| {
-            tract_onnx::onnx().model_for_read(&mut bytes.as_slice())
-        }))
-        .map_err(|_| PolicyError::Read {
-            path: path.to_string(),
-            message: "the ONNX parser panicked: not a valid model".into(),
-        })?
-        .map_err(|e| PolicyError::Read {
-            path: path.to_string(),
-            message: format!("not a loadable ONNX model: {}", first_line(&e)),
-        })?;
+        let model = catch_unwind(AssertUnwindSafe(|| tract_onnx::onnx().model_for_path(path)))
+            .map_err(|_| PolicyError::Read {
+                path: path.to_string(),
+                message: "the ONNX parser panicked: not a valid model".into(),
+            })?
+            .map_err(|e| PolicyError::Read {
+                path: path.to_string(),
+                message: format!("not a loadable ONNX model: {}", first_line(&e)),
+            })?;
         let inputs = model
             .input_outlets()
             .map_err(|e| shape_err("inputs", e.to_string()))?;
@@ -111,10 +114,12 @@ impl OnnxPolicy {
                 ));
             }
         }
+        let mut batch_symbol = None;
         let (fixed_batch, fixed_k) = match fact.shape.rank().concretize() {
             Some(2) => {
                 let dims: Vec<_> = fact.shape.dims().cloned().collect();
                 let batch = dim_value(&dims[0]);
+                batch_symbol = dims[0].concretize().filter(|d| d.as_i64().is_none());
                 let width = dim_value(&dims[1]);
                 let k = match width {
                     Some(w) if w >= 7 && (w - 5) % 2 == 0 => Some((w - 5) / 2),
@@ -146,6 +151,7 @@ impl OnnxPolicy {
             model,
             fixed_batch,
             fixed_k,
+            batch_symbol,
             plans: Mutex::new(HashMap::new()),
         })
     }
@@ -193,7 +199,10 @@ impl OnnxPolicy {
         let mut model = self.model.clone();
         let batch: TDim = match self.fixed_batch {
             Some(b) => (b as i64).into(),
-            None => model.symbols.sym("B").into(),
+            None => self
+                .batch_symbol
+                .clone()
+                .unwrap_or_else(|| model.symbols.sym("B").into()),
         };
         let width: TDim = ((5 + 2 * k) as i64).into();
         model
