@@ -2,13 +2,7 @@
 
 mod common;
 
-use common::{assert_one_line_error, dacoop};
-
-fn write(dir: &std::path::Path, name: &str, text: &str) -> String {
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p.to_str().unwrap().to_string()
-}
+use common::{assert_one_line_error, dacoop, write};
 
 #[test]
 fn malformed_arena_toml_names_the_file_and_the_place() {

@@ -2,46 +2,15 @@
 //! (`tests/support/mavlink_vehicle.py`) taken through arm, OFFBOARD, setpoints and land by
 //! our MavlinkLink. Skipped with a message when pymavlink is missing, unless `CI` is set.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command as Process, Stdio};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+mod common;
 
+use std::time::Duration;
+
+use common::{require_python, wait_until, PythonPeer};
 use dacoop::frames::Arena3;
 use dacoop::link::mavlink::MavlinkLink;
 use dacoop::link::{Command, DroneLink, LinkOptions};
 use serde_json::Value;
-
-fn pymavlink_available() -> bool {
-    Process::new("python3")
-        .args(["-c", "import pymavlink.mavutil"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
-/// Kills the Python vehicle however the test ends.
-struct Vehicle(Child);
-impl Drop for Vehicle {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-async fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
-    let end = Instant::now() + timeout;
-    loop {
-        if cond() {
-            return true;
-        }
-        if Instant::now() > end {
-            return false;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
 
 fn ev<'a>(events: &'a [Value], name: &str) -> impl Iterator<Item = &'a Value> + 'a {
     let name = name.to_string();
@@ -54,35 +23,11 @@ fn f(v: &Value, k: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
-    if !pymavlink_available() {
-        if std::env::var_os("CI").is_some() {
-            panic!("pymavlink is required in CI: pip install pymavlink");
-        }
-        eprintln!("SKIPPED mavlink_interop: pymavlink not installed (pip install pymavlink)");
+    if !require_python("pymavlink.mavutil", "pymavlink", "mavlink_interop") {
         return;
     }
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/support/mavlink_vehicle.py"
-    );
-    let mut child = Process::new("python3")
-        .args([script, "60"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start python3");
-    let stdout = child.stdout.take().expect("stdout");
-    let _vehicle = Vehicle(child);
-    let events: Arc<Mutex<Vec<Value>>> = Arc::default();
-    let sink = events.clone();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line) {
-                sink.lock().unwrap_or_else(|p| p.into_inner()).push(v);
-            }
-        }
-    });
-    let snapshot = || events.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let vehicle = PythonPeer::spawn("mavlink_vehicle.py", &["60"]);
+    let snapshot = || vehicle.lines();
     let has = |name: &str| ev(&snapshot(), name).next().is_some();
 
     assert!(

@@ -254,9 +254,7 @@ pub async fn run_mission(
             (Some(uri), Role::Pursuer | Role::Evader) => match link::connect(uri, &link_opts).await
             {
                 Ok(l) => Some(l),
-                Err(e) => {
-                    return finish_early(cfg, &handle, &mut rec, started, format!("{e}"), &ts)
-                }
+                Err(e) => return finish_early(&handle, &mut rec, started, format!("{e}"), &ts),
             },
             _ => None,
         };
@@ -660,7 +658,6 @@ pub async fn run_mission(
 }
 
 fn finish_early(
-    _cfg: &GatewayConfig,
     handle: &MissionHandle,
     rec: &mut Recorder,
     started: Instant,

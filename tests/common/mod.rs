@@ -127,3 +127,97 @@ pub fn rename_value(g: &mut tract_onnx::pb::GraphProto, from: &str, to: &str) {
         }
     }
 }
+
+/// Writes `text` to `dir/name` and returns the path as a string.
+pub fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write test file");
+    p.to_str().expect("utf-8 path").to_string()
+}
+
+/// Whether `python3` can import `module`.
+pub fn python_has(module: &str) -> bool {
+    Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// True when the Python peer `module` is importable. Otherwise: a failure in CI (which
+/// installs it), a printed skip elsewhere (returns false).
+pub fn require_python(module: &str, pip: &str, test: &str) -> bool {
+    if python_has(module) {
+        return true;
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{pip} is required in CI: pip install {pip}");
+    }
+    eprintln!("SKIPPED {test}: {pip} not installed (pip install {pip})");
+    false
+}
+
+/// A Python peer script whose stdout JSON lines are collected as they arrive; killed
+/// however the test ends.
+pub struct PythonPeer {
+    child: std::process::Child,
+    lines: std::sync::Arc<std::sync::Mutex<Vec<serde_json::Value>>>,
+}
+
+impl PythonPeer {
+    /// Starts `tests/support/<script>` with `args`.
+    pub fn spawn(script: &str, args: &[&str]) -> PythonPeer {
+        use std::io::BufRead;
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/support")
+            .join(script);
+        let mut child = Command::new("python3")
+            .arg(path)
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .expect("start python3");
+        let stdout = child.stdout.take().expect("stdout");
+        let lines: std::sync::Arc<std::sync::Mutex<Vec<serde_json::Value>>> = Default::default();
+        let sink = lines.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+            {
+                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
+                    sink.lock().unwrap_or_else(|p| p.into_inner()).push(v);
+                }
+            }
+        });
+        PythonPeer { child, lines }
+    }
+
+    /// The JSON lines received so far.
+    pub fn lines(&self) -> Vec<serde_json::Value> {
+        self.lines.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+}
+
+impl Drop for PythonPeer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `cond` every 10 ms until it holds (true) or `timeout` passes (false).
+pub async fn wait_until(timeout: std::time::Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let end = std::time::Instant::now() + timeout;
+    loop {
+        if cond() {
+            return true;
+        }
+        if std::time::Instant::now() > end {
+            return false;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+}
