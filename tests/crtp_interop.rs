@@ -6,6 +6,10 @@
 //! Needs `pip install cflib`. Without it the tests print a message and pass, unless the
 //! `CI` environment variable is set, where they fail.
 
+mod common;
+
+use common::python;
+
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::{Command as Proc, Stdio};
@@ -24,26 +28,9 @@ fn script() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/support/crtp_cflib.py")
 }
 
-fn python() -> String {
-    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 /// Whether cflib is importable; without it, skip (or fail under CI).
 fn have_cflib() -> bool {
-    let ok = Proc::new(python())
-        .args(["-c", "import cflib.crtp"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        if std::env::var_os("CI").is_some() {
-            panic!("cflib is required under CI: pip install cflib");
-        }
-        eprintln!("SKIPPED: python3 with cflib not found (pip install cflib)");
-    }
-    ok
+    common::require_python("cflib.crtp", "cflib", "crtp_interop")
 }
 
 fn cflib_decode(packets: &[Vec<u8>]) -> Vec<Value> {

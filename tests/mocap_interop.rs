@@ -13,6 +13,10 @@
 //! A missing Python package skips the test with a message, unless `CI` is set: then it
 //! fails.
 
+mod common;
+
+use common::python;
+
 use std::io::Read;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -38,26 +42,9 @@ fn bodies() -> Vec<RigidBody> {
     ]
 }
 
-fn python() -> String {
-    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 /// Whether `module` imports; a missing one is a skip locally and a failure under CI.
 fn require(module: &str, test: &str) -> bool {
-    let ok = Command::new(python())
-        .args(["-c", &format!("import {module}")])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        if std::env::var_os("CI").is_some() {
-            panic!("{test}: Python package '{module}' is missing (pip install {module})");
-        }
-        println!("SKIP {test}: Python package '{module}' is not installed (pip install {module})");
-    }
-    ok
+    common::require_python(module, module, test)
 }
 
 /// Runs the peer script (killed after 30 s) and parses its JSON.

@@ -135,9 +135,14 @@ pub fn write(dir: &Path, name: &str, text: &str) -> String {
     p.to_str().expect("utf-8 path").to_string()
 }
 
-/// Whether `python3` can import `module`.
+/// The Python interpreter the peer tests use: `$PYTHON`, else `python3`.
+pub fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Whether the Python interpreter can import `module`.
 pub fn python_has(module: &str) -> bool {
-    Command::new("python3")
+    Command::new(python())
         .args(["-c", &format!("import {module}")])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -172,7 +177,7 @@ impl PythonPeer {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("tests/support")
             .join(script);
-        let mut child = Command::new("python3")
+        let mut child = Command::new(python())
             .arg(path)
             .args(args)
             .stdout(std::process::Stdio::piped())
