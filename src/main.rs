@@ -429,9 +429,37 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
     let cfg = GatewayConfig::parse(&text, std::path::Path::new("<bench-loop>"))?;
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
-    let fleet = SimFleet::start(&cfg, &arena, true).await?;
-    let summary = run_mission(&fleet.config, arena, policy, MissionHandle::new()).await?;
-    drop(fleet);
+    // The simulated fleet gets its own runtime and threads, as it would be another
+    // process on a lab machine: its 100 Hz tasks must not queue ahead of the control loop
+    // on the gateway's workers.
+    let (cfg_tx, cfg_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let fleet_arena = arena.clone();
+    let fleet_thread = std::thread::spawn(move || -> anyhow::Result<()> {
+        let rt = runtime()?;
+        rt.block_on(async move {
+            match SimFleet::start(&cfg, &fleet_arena, true).await {
+                Ok(fleet) => {
+                    let _ = cfg_tx.send(Ok(fleet.config.clone()));
+                    let _ = stop_rx.await;
+                    drop(fleet);
+                }
+                Err(e) => {
+                    let _ = cfg_tx.send(Err(e));
+                }
+            }
+        });
+        Ok(())
+    });
+    let fleet_cfg = cfg_rx
+        .await
+        .context("the simulated fleet's thread ended")??;
+    let summary = run_mission(&fleet_cfg, arena, policy, MissionHandle::new()).await?;
+    let _ = stop_tx.send(());
+    match fleet_thread.join() {
+        Ok(r) => r?,
+        Err(_) => bail!("the simulated fleet's thread panicked"),
+    }
     let _ = std::fs::remove_dir_all(&tmp);
     let (peak, rss) = memory_kb();
     let out = serde_json::json!({

@@ -45,6 +45,20 @@ fn bad_configs_name_the_key_and_the_file() {
             GOOD.replace("role = \"evader\"", "role = \"pursuer\""),
             vec!["noevader.toml", "evader"],
         ),
+        (
+            "nocapture.toml",
+            GOOD.replace("evader_separation_m = 0.12", "evader_separation_m = 0.25"),
+            vec![
+                "nocapture.toml",
+                "safety.evader_separation_m",
+                "capture radius",
+            ],
+        ),
+        (
+            "negmargin.toml",
+            GOOD.replace("obstacle_margin_m = 0.15", "obstacle_margin_m = -1"),
+            vec!["negmargin.toml", "safety.obstacle_margin_m"],
+        ),
     ];
     for (name, text, needles) in cases {
         let p = write(tmp.path(), name, &text);

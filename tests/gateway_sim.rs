@@ -2,9 +2,11 @@
 //! VRPN and with NatNet, and the faults (packet loss, mocap blackout, a dead link,
 //! emergency stop). Three pursuers (two MAVLink, one CRTP) and an evader drone (MAVLink).
 //!
-//! The live pursuit is chaotic (vehicle lag, mocap noise, scheduling), so from the same
-//! start it captures in most runs but not all (see the README); these tests assert what
-//! must hold in every run.
+//! The live pursuit is chaotic (vehicle lag, mocap noise, scheduling): from most starts the
+//! authors' policy captures in 80–90% of live runs (README, "Live pursuit and vehicle
+//! lag"). These missions start from the end-game of a pursuit, the evader in the
+//! south-west corner with the pursuers round it, where `examples/lag_study.rs` captures in
+//! 494 of 500 runs over vehicle time constants 0.05–0.15 s with timing jitter.
 
 mod common;
 
@@ -18,9 +20,8 @@ use dacoop::gateway::{run_mission, MissionHandle, MissionSummary, Phase};
 use dacoop::policy::{self, Policy};
 use dacoop::sim::fleet::SimFleet;
 
-/// The evader starts near the north-west corner with the pursuers below it: the authors'
-/// policy captures in ~13 s in the reference kinematics (examples/start_search.rs), and
-/// in most live runs within the minute.
+/// The evader starts in the south-west corner with the pursuers on an arc round it
+/// (`lag_study search` with LAG_NEAR=arc, start 69): capture within ~7 s.
 fn config(dir: &Path, mocap: &str, policy: &str, extra: &str) -> GatewayConfig {
     let text = format!(
         r#"
@@ -41,22 +42,22 @@ link_loss_s = 1.5
 name = "p1"
 role = "pursuer"
 link = "udpout:127.0.0.1:1"
-start = [0.4, 3.3]
+start = [0.86, 0.34]
 [[drone]]
 name = "p2"
 role = "pursuer"
 link = "udpout:127.0.0.1:1"
-start = [1.0, 3.3]
+start = [0.75, 0.70]
 [[drone]]
 name = "p3"
 role = "pursuer"
 link = "udp://127.0.0.1:1"
-start = [1.6, 3.3]
+start = [0.43, 0.88]
 [[drone]]
 name = "evader"
 role = "evader"
 link = "udpout:127.0.0.1:1"
-start = [0.5, 4.5]
+start = [0.35, 0.37]
 "#,
         rec = dir.join("rec").display()
     );
@@ -147,17 +148,26 @@ fn assert_landed_safely(s: &MissionSummary) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
+async fn a_vrpn_mission_captures_through_the_whole_state_machine_and_lands() {
     let fx = need_fixtures!();
     let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), VRPN, &authors(&fx), "")).await;
     let s = run.mission.await.unwrap();
+    assert_eq!(s.outcome, "captured", "{s:#?}");
     assert!(
-        matches!(s.outcome.as_str(), "captured" | "timeout" | "collision"),
+        s.capture_time_s.is_some_and(|t| t > 0.5 && t < 30.0),
         "{s:#?}"
     );
-    assert_eq!(s.capture_time_s.is_some(), s.outcome == "captured");
+    // Every pursuer captured; the evader drone was caught.
+    for d in &s.drones {
+        let want = if d.name == "evader" {
+            "caught"
+        } else {
+            "captured"
+        };
+        assert_eq!(d.final_status, want, "{d:#?}");
+    }
     assert!(s.mocap.frames > 100);
     assert_eq!(s.mocap.dropped, 0);
     let phases: Vec<&str> = s.phases.iter().map(|(p, _)| p.as_str()).collect();
@@ -168,7 +178,7 @@ async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
             "ready",
             "taking_off",
             "pursuing",
-            s.outcome.as_str(),
+            "captured",
             "landing",
             "landed"
         ]
@@ -180,7 +190,7 @@ async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
         .iter()
         .filter(|d| d.min_evader_distance_m.is_some())
     {
-        assert!(d.min_evader_distance_m.unwrap() < 1.0, "{d:#?}");
+        assert!(d.min_evader_distance_m.unwrap() < 0.3, "{d:#?}");
         assert!(d.link.as_ref().unwrap().packets_out > 50);
     }
     all_down(&run.fleet, Duration::from_secs(5)).await;
@@ -204,16 +214,14 @@ async fn a_vrpn_mission_runs_the_whole_state_machine_and_lands() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_natnet_mission_runs_and_lands() {
+async fn a_natnet_mission_captures_and_lands() {
     let fx = need_fixtures!();
     let _one = serial().await;
     let tmp = tempfile::tempdir().unwrap();
     let run = start(config(tmp.path(), "natnet://127.0.0.1", &authors(&fx), "")).await;
     let s = run.mission.await.unwrap();
-    assert!(
-        matches!(s.outcome.as_str(), "captured" | "timeout" | "collision"),
-        "{s:#?}"
-    );
+    assert_eq!(s.outcome, "captured", "{s:#?}");
+    assert_landed_safely(&s);
     assert!(s.pursuit_steps > 20 && s.mocap.frames > 100, "{s:#?}");
     all_down(&run.fleet, Duration::from_secs(5)).await;
 }
@@ -228,13 +236,25 @@ async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
         d.faults.set_loss(0.2);
     }
     let s = run.mission.await.unwrap();
+    assert!(
+        matches!(s.outcome.as_str(), "captured" | "aborted"),
+        "{s:#?}"
+    );
     assert_landed_safely(&s);
-    // The links saw the loss and kept going.
+    // Every link lost packets and kept going.
+    for d in &run.fleet.drones {
+        assert!(
+            d.faults.dropped() > 10,
+            "{}: {} dropped",
+            d.name,
+            d.faults.dropped()
+        );
+    }
     assert!(
         s.drones
             .iter()
             .filter_map(|d| d.link.as_ref())
-            .all(|l| l.packets_in > 50),
+            .all(|l| l.packets_in > 10 && l.connected),
         "{s:#?}"
     );
     all_down(&run.fleet, Duration::from_secs(10)).await;
@@ -314,4 +334,40 @@ async fn emergency_stop_stops_every_drone_within_one_control_period() {
     let s = run.mission.await.unwrap();
     assert!(s.emergency_stopped);
     assert_eq!(s.outcome, "aborted");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tracked_evader_is_pursued_from_mocap_alone() {
+    let fx = need_fixtures!();
+    let _one = serial().await;
+    let tmp = tempfile::tempdir().unwrap();
+    // The evader carries markers but no radio: a person or a ground robot, walked here
+    // by the simulated fleet's escape policy.
+    let mut cfg = config(tmp.path(), VRPN, &authors(&fx), "");
+    let ev = cfg.drones.iter_mut().find(|d| d.name == "evader").unwrap();
+    ev.role = dacoop::gateway::config::Role::EvaderTracked;
+    ev.link = None;
+    let run = start(cfg).await;
+    let s = run.mission.await.unwrap();
+    assert!(
+        matches!(s.outcome.as_str(), "captured" | "timeout"),
+        "{s:#?}"
+    );
+    assert_landed_safely(&s);
+    let evader = s.drones.iter().find(|d| d.name == "evader").unwrap();
+    assert!(evader.link.is_none(), "no link to a tracked evader");
+    assert!(evader.pose_updates > 20, "{evader:#?}");
+    // It moved on its own, and the gateway commanded only the pursuers.
+    let lines = dacoop::record::read(s.recording.as_ref().unwrap()).unwrap();
+    let ticks: Vec<_> = lines.iter().filter(|l| l["kind"] == "tick").collect();
+    let at = |t: &serde_json::Value| t["drones"][3]["position"].clone();
+    let (a, b) = (at(ticks[0]), at(ticks[ticks.len() - 1]));
+    let moved = ((a[0].as_f64().unwrap() - b[0].as_f64().unwrap()).powi(2)
+        + (a[1].as_f64().unwrap() - b[1].as_f64().unwrap()).powi(2))
+    .sqrt();
+    assert!(moved > 0.1, "the tracked evader moved {moved} m");
+    for p in s.drones.iter().filter(|d| d.name != "evader") {
+        assert!(p.link.as_ref().unwrap().packets_out > 20, "{p:#?}");
+    }
+    all_down(&run.fleet, Duration::from_secs(10)).await;
 }

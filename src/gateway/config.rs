@@ -116,11 +116,20 @@ pub struct SafetyConfig {
     /// Setpoints never lead closer than this to the boundary (m).
     #[serde(default = "default_geofence_margin")]
     pub geofence_margin_m: f64,
-    /// Inside this distance (m) two airborne drones may not close in on each other; inside
-    /// half of it both hover. Above the core's 0.2 m pursuer collision distance plus a
-    /// braking distance.
+    /// Inside this distance (m) two airborne pursuers may not close in on each other; inside
+    /// half of it both hover. The core's 0.2 m teammate collision distance plus a braking
+    /// distance.
     #[serde(default = "default_min_sep")]
     pub min_separation_m: f64,
+    /// The same between a pursuer and the evader (m). Below the 0.2 m capture radius, or
+    /// no pursuer could ever capture.
+    #[serde(default = "default_evader_sep")]
+    pub evader_separation_m: f64,
+    /// Inside this distance (m) of an obstacle (or wall) sample, a drone may not move
+    /// towards it. The core's 0.1 m obstacle collision distance plus a braking distance;
+    /// 0 turns the standoff off.
+    #[serde(default = "default_obstacle_margin")]
+    pub obstacle_margin_m: f64,
     /// A link unheard for this long is lost (s): the mission aborts.
     #[serde(default = "default_link_loss")]
     pub link_loss_s: f64,
@@ -138,6 +147,12 @@ fn default_geofence_margin() -> f64 {
 fn default_min_sep() -> f64 {
     0.25
 }
+fn default_evader_sep() -> f64 {
+    0.12
+}
+fn default_obstacle_margin() -> f64 {
+    0.15
+}
 fn default_link_loss() -> f64 {
     2.0
 }
@@ -151,6 +166,8 @@ impl Default for SafetyConfig {
             stale_land_s: default_stale_land(),
             geofence_margin_m: default_geofence_margin(),
             min_separation_m: default_min_sep(),
+            evader_separation_m: default_evader_sep(),
+            obstacle_margin_m: default_obstacle_margin(),
             link_loss_s: default_link_loss(),
             setup_timeout_s: default_setup_timeout(),
         }
@@ -325,6 +342,28 @@ impl GatewayConfig {
         positive("safety.link_loss_s", self.safety.link_loss_s)?;
         positive("safety.setup_timeout_s", self.safety.setup_timeout_s)?;
         positive("sim.accel_limit_mps2", self.sim.accel_limit_mps2)?;
+        for (key, v) in [
+            ("safety.geofence_margin_m", self.safety.geofence_margin_m),
+            ("safety.min_separation_m", self.safety.min_separation_m),
+            (
+                "safety.evader_separation_m",
+                self.safety.evader_separation_m,
+            ),
+            ("safety.obstacle_margin_m", self.safety.obstacle_margin_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(key, format!("{v}: must be ≥ 0")));
+            }
+        }
+        if self.safety.evader_separation_m >= 0.2 {
+            return Err(bad(
+                "safety.evader_separation_m",
+                format!(
+                    "{}: must be below the 0.2 m capture radius, or no pursuer can capture",
+                    self.safety.evader_separation_m
+                ),
+            ));
+        }
         if !(self.sim.tau_s.is_finite() && self.sim.tau_s >= 0.0) {
             return Err(bad("sim.tau_s", format!("{}: must be ≥ 0", self.sim.tau_s)));
         }

@@ -80,6 +80,8 @@ pub struct Faults {
     pub latency_ms: std::sync::atomic::AtomicU32,
     /// A dead component neither sends nor answers (a drone that died, a mocap blackout).
     pub dead: std::sync::atomic::AtomicBool,
+    /// Packets dropped by `loss_ppm` so far.
+    pub dropped: std::sync::atomic::AtomicU64,
 }
 
 impl Faults {
@@ -110,6 +112,15 @@ impl Faults {
     /// Whether to drop this packet (draws from `rng`).
     pub fn drop_packet<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> bool {
         let ppm = self.loss_ppm.load(std::sync::atomic::Ordering::Relaxed);
-        ppm > 0 && rng.random_range(0..1_000_000u32) < ppm
+        let drop = ppm > 0 && rng.random_range(0..1_000_000u32) < ppm;
+        if drop {
+            self.dropped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        drop
+    }
+    /// Packets dropped by the loss probability so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(std::sync::atomic::Ordering::Relaxed)
     }
 }
