@@ -15,5 +15,6 @@ pub mod mocap;
 pub mod policy;
 pub mod pursuit;
 pub mod record;
+pub mod server;
 pub mod sim;
 pub mod validate;

@@ -40,8 +40,9 @@ enum Command {
     Conformance(ConformanceArgs),
     /// Fly one mission and print a JSON summary (default: the built-in fleet, simulated).
     Run(RunArgs),
-    /// The gateway service: connect the fleet and fly a mission; Ctrl-C lands, twice stops.
-    Serve(RunArgs),
+    /// The gateway service: connect the fleet, serve the dashboard and the REST API, fly
+    /// missions on request. Ctrl-C lands the fleet and exits.
+    Serve(ServeArgs),
     /// Run the simulated fleet alone, on the addresses the config names.
     Sim(SimArgs),
     /// Export a mission recording to CSV.
@@ -63,6 +64,23 @@ struct RunArgs {
     /// Run the loopback simulated fleet in this process and point every URI at it.
     #[arg(long)]
     sim: bool,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Gateway config (TOML); default: the built-in three pursuers and an evader drone.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run the loopback simulated fleet in this process and point every URI at it.
+    #[arg(long)]
+    sim: bool,
+    /// Address of the dashboard and REST API.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    bind: std::net::SocketAddr,
+    /// Token for mutating requests and the live stream (or DACOOP_TOKEN, or [server]
+    /// token); required when --bind is not a loopback address.
+    #[arg(long)]
+    token: Option<String>,
 }
 
 #[derive(Args)]
@@ -187,8 +205,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Validate(a) => cmd_validate(a),
         Command::Conformance(a) => cmd_conformance(a),
-        Command::Run(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a, false))),
-        Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a, true))),
+        Command::Run(a) => runtime().and_then(|rt| rt.block_on(cmd_run(a))),
+        Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cmd_serve(a))),
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cmd_sim(a))),
         Command::Export(a) => cmd_export(a),
         Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cmd_bench_loop(a))),
@@ -315,7 +333,7 @@ fn load_config(path: &Option<PathBuf>) -> anyhow::Result<GatewayConfig> {
     })
 }
 
-async fn cmd_run(a: RunArgs, serve: bool) -> anyhow::Result<ExitCode> {
+async fn cmd_run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
@@ -338,16 +356,74 @@ async fn cmd_run(a: RunArgs, serve: bool) -> anyhow::Result<ExitCode> {
             }
         }
     });
-    if serve {
-        eprintln!(
-            "dacoop serve: {} drones, mocap {}, recordings in {}",
-            cfg.drones.len(),
-            cfg.mocap.uri,
-            cfg.recordings_dir.display()
-        );
-    }
     let summary = run_mission(&cfg, arena, policy, handle).await?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn cmd_serve(a: ServeArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = load_config(&a.config)?;
+    let token = a
+        .token
+        .clone()
+        .or_else(|| std::env::var("DACOOP_TOKEN").ok())
+        .or_else(|| cfg.server.token.clone())
+        .filter(|t| !t.is_empty());
+    if !a.bind.ip().is_loopback() && token.is_none() {
+        return Err(dacoop::server::ServerError::NoToken(a.bind).into());
+    }
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    // The configured policy must load before anything flies.
+    policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
+    let _fleet = if a.sim {
+        let fleet = SimFleet::start(&cfg, &arena, true).await?;
+        cfg = fleet.config.clone();
+        Some(fleet)
+    } else {
+        None
+    };
+    let fleet = Arc::new(dacoop::gateway::Fleet::connect(&cfg).await?);
+    let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), token);
+    let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(dacoop::server::serve(
+        app.clone(),
+        a.bind,
+        bound_tx,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let Ok(addr) = bound_rx.await else {
+        return match server.await {
+            Ok(Err(e)) => Err(e.into()),
+            _ => bail!("the web server did not start"),
+        };
+    };
+    println!("dacoop serve: dashboard and API at http://{addr}/");
+    eprintln!(
+        "{} drones, mocap {}, recordings in {}; Ctrl-C lands the fleet and exits",
+        cfg.drones.len(),
+        cfg.mocap.uri,
+        cfg.recordings_dir.display()
+    );
+    tokio::signal::ctrl_c()
+        .await
+        .context("waiting for Ctrl-C")?;
+    eprintln!("interrupt: landing (again to emergency-stop)");
+    let app2 = app.clone();
+    tokio::select! {
+        _ = app.shutdown() => {}
+        r = tokio::signal::ctrl_c() => {
+            if r.is_ok() {
+                eprintln!("interrupt: emergency stop");
+                app2.emergency_stop();
+                tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            }
+        }
+    }
+    let _ = stop_tx.send(());
+    fleet.close();
     Ok(ExitCode::SUCCESS)
 }
 

@@ -43,7 +43,7 @@ pub enum Role {
 }
 
 /// One drone (or tracked evader) of the fleet.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DroneConfig {
     pub name: String,
@@ -68,7 +68,7 @@ impl DroneConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct MocapConfig {
     /// `vrpn://host:3883`, `vrpn+tcp://host:3883` or `natnet://host`.
@@ -107,7 +107,7 @@ fn default_natnet_version() -> String {
     "4.1".into()
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafetyConfig {
     /// A drone whose mocap is stale hovers, and lands after this long (s).
@@ -175,7 +175,7 @@ impl Default for SafetyConfig {
 }
 
 /// Dynamics of the simulated vehicles (`--sim` and `dacoop sim` only).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimConfig {
     /// Velocity-tracking time constant (s).
@@ -203,7 +203,7 @@ impl Default for SimConfig {
 }
 
 /// The whole file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GatewayConfig {
     /// A built-in arena name or an arena file (relative paths are relative to this file).
@@ -242,8 +242,21 @@ pub struct GatewayConfig {
     /// The simulated vehicles' dynamics.
     #[serde(default)]
     pub sim: SimConfig,
+    /// The web server of `dacoop serve`.
+    #[serde(default)]
+    pub server: ServerConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
+}
+
+/// `[server]`: access to the REST API and dashboard.
+#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Required for mutating requests and the live stream when bound to a non-loopback
+    /// address (never shown by the API).
+    #[serde(default, skip_serializing)]
+    pub token: Option<String>,
 }
 
 fn default_arena() -> String {
@@ -316,7 +329,8 @@ impl GatewayConfig {
         Ok(cfg)
     }
 
-    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+    /// Checks every value; errors name the key.
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |key: &str, message: String| ConfigError::Invalid {
             path: path.to_path_buf(),
             key: key.into(),

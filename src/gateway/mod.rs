@@ -45,6 +45,8 @@ pub struct PoseSample {
     pub position: Arena3,
     pub orientation: [f64; 4],
     pub received: Instant,
+    /// Updates of this body so far (for rates).
+    pub seq: u64,
 }
 
 /// Latest poses by body name, shared between the mocap task and the control loop.
@@ -80,7 +82,10 @@ impl PoseBoard {
     }
     fn set_all(&self, samples: impl IntoIterator<Item = (String, PoseSample)>) {
         let mut m = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        m.extend(samples);
+        for (name, mut s) in samples {
+            s.seq = m.get(&name).map_or(1, |p| p.seq + 1);
+            m.insert(name, s);
+        }
     }
     /// Frames received, when the last one arrived, and the source's counters.
     pub fn frames(&self) -> (u64, Option<Instant>, MocapStats) {
@@ -88,9 +93,47 @@ impl PoseBoard {
     }
 }
 
+/// What the last control tick decided, for live displays.
+#[derive(Debug, Clone, Serialize)]
+pub struct LiveTick {
+    /// Pursuit step.
+    pub step: u32,
+    /// Per fleet member (config order): velocity setpoint (m/s) and the command sent.
+    pub setpoints: Vec<Option<[f64; 2]>>,
+    pub commands: Vec<Option<&'static str>>,
+    /// Per pursuer (fleet order among pursuers).
+    pub pursuers: Vec<LivePursuer>,
+}
+
+/// One pursuer's decision in a tick.
+#[derive(Debug, Clone, Serialize)]
+pub struct LivePursuer {
+    pub name: String,
+    pub heading: [f64; 2],
+    pub status: crate::pursuit::PursuerStatus,
+    pub lambda: f64,
+    pub eta: f64,
+    pub action: Option<u8>,
+    /// Attention score per teammate, by name.
+    pub attention: Vec<AttentionScore>,
+    pub f_inter: [f64; 2],
+    pub f_inter_plain: [f64; 2],
+    pub f_attract: [f64; 2],
+    pub f_repulse: [f64; 2],
+}
+
+/// A pursuer's attention on one teammate.
+#[derive(Debug, Clone, Serialize)]
+pub struct AttentionScore {
+    pub to: String,
+    pub score: f64,
+}
+
 /// Commands from outside (the API, a signal handler, a test) to a running mission.
 #[derive(Clone)]
 pub struct MissionHandle {
+    id: Option<String>,
+    live: Arc<watch::Sender<Option<Arc<LiveTick>>>>,
     state: watch::Sender<MissionState>,
     estop: Arc<tokio::sync::Notify>,
     estopped: Arc<std::sync::atomic::AtomicBool>,
@@ -101,6 +144,8 @@ pub struct MissionHandle {
 impl Default for MissionHandle {
     fn default() -> Self {
         MissionHandle {
+            id: None,
+            live: Arc::new(watch::channel(None).0),
             state: watch::channel(MissionState::default()).0,
             estop: Arc::default(),
             estopped: Arc::default(),
@@ -113,6 +158,24 @@ impl Default for MissionHandle {
 impl MissionHandle {
     pub fn new() -> MissionHandle {
         MissionHandle::default()
+    }
+    /// A handle whose mission (and recording) gets this id.
+    pub fn with_id(id: &str) -> MissionHandle {
+        MissionHandle {
+            id: Some(id.to_string()),
+            ..MissionHandle::default()
+        }
+    }
+    /// The last tick's decisions, while pursuing (None before the first tick).
+    pub fn live(&self) -> watch::Receiver<Option<Arc<LiveTick>>> {
+        self.live.subscribe()
+    }
+    /// Wakes everyone subscribed to the state (e.g. once the mission's task has ended).
+    pub fn touch(&self) {
+        self.state.send_modify(|_| {});
+    }
+    pub fn is_emergency_stopped(&self) -> bool {
+        self.is_estopped()
     }
     /// Emergency stop: every drone's motors off, from any state.
     pub fn emergency_stop(&self) {
@@ -146,6 +209,99 @@ impl MissionHandle {
 
 /// Each fleet member's mocap body name and link (None for a tracked evader).
 type FleetLinks = Arc<Vec<(String, Option<Arc<dyn DroneLink>>)>>;
+
+/// The connected fleet: a link per drone and the mocap stream, kept open across missions.
+pub struct Fleet {
+    pub board: PoseBoard,
+    links: FleetLinks,
+    names: Vec<String>,
+    roles: Vec<Role>,
+    mocap_task: tokio::task::JoinHandle<()>,
+}
+
+impl Fleet {
+    /// Opens every drone's link and starts reading mocap (reconnecting on errors). Links
+    /// report `connected` once the drone is heard.
+    pub async fn connect(cfg: &GatewayConfig) -> Result<Fleet, GatewayError> {
+        let link_opts = LinkOptions {
+            rate_hz: cfg.rate_hz,
+            loss_timeout: Duration::from_secs_f64(cfg.safety.link_loss_s),
+            ..LinkOptions::default()
+        };
+        let mut links = Vec::new();
+        for d in &cfg.drones {
+            let link = match (&d.link, d.role) {
+                (Some(uri), Role::Pursuer | Role::Evader) => Some(Arc::<dyn DroneLink>::from(
+                    link::connect(uri, &link_opts)
+                        .await
+                        .map_err(|e| GatewayError::Setup(format!("{}: {e}", d.name)))?,
+                )),
+                _ => None,
+            };
+            links.push((d.body().to_string(), link));
+        }
+        let links: FleetLinks = Arc::new(links);
+        let board = PoseBoard::default();
+        let mocap_task = tokio::spawn(mocap_loop(
+            cfg.mocap.uri.clone(),
+            cfg.axes(),
+            board.clone(),
+            links.clone(),
+        ));
+        Ok(Fleet {
+            board,
+            links,
+            names: cfg.drones.iter().map(|d| d.name.clone()).collect(),
+            roles: cfg.drones.iter().map(|d| d.role).collect(),
+            mocap_task,
+        })
+    }
+
+    /// Drone names, in config order.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+    pub fn roles(&self) -> &[Role] {
+        &self.roles
+    }
+    /// The drone's link, if it has one (a tracked evader has none).
+    pub fn link(&self, name: &str) -> Option<&Arc<dyn DroneLink>> {
+        let i = self.names.iter().position(|n| n == name)?;
+        self.links[i].1.as_ref()
+    }
+    /// The latest mocap pose of a drone's body.
+    pub fn pose(&self, name: &str) -> Option<PoseSample> {
+        let i = self.names.iter().position(|n| n == name)?;
+        self.board.get(&self.links[i].0)
+    }
+    pub fn body(&self, name: &str) -> Option<&str> {
+        let i = self.names.iter().position(|n| n == name)?;
+        Some(&self.links[i].0)
+    }
+    /// Gives every drone with a link this command.
+    pub fn command_all(&self, c: Command) {
+        for l in self.links.iter().filter_map(|(_, l)| l.as_ref()) {
+            l.command(c);
+        }
+    }
+    /// Motors off on every drone, now.
+    pub fn emergency_stop(&self) {
+        self.command_all(Command::EmergencyStop);
+    }
+    /// Closes the links and stops reading mocap.
+    pub fn close(&self) {
+        self.mocap_task.abort();
+        for l in self.links.iter().filter_map(|(_, l)| l.as_ref()) {
+            l.close();
+        }
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        self.mocap_task.abort();
+    }
+}
 
 /// Per-drone statistics in the summary.
 #[derive(Debug, Clone, Serialize)]
@@ -190,7 +346,6 @@ struct Member {
     name: String,
     body: String,
     role: Role,
-    link: Option<Box<dyn DroneLink>>,
     last_pos: Option<Arena3>,
     distance: f64,
     min_evader: f64,
@@ -208,8 +363,8 @@ fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
     sorted.get(i).copied()
 }
 
-/// Runs one mission: connect, take off, pursue, land. Returns the summary; the recording
-/// is written as it goes.
+/// Runs one mission on a fleet of its own: connect, take off, pursue, land, close.
+/// Returns the summary; the recording is written as it goes.
 pub async fn run_mission(
     cfg: &GatewayConfig,
     arena: Arc<Arena>,
@@ -217,13 +372,57 @@ pub async fn run_mission(
     handle: MissionHandle,
 ) -> Result<MissionSummary, GatewayError> {
     let started = Instant::now();
-    let id = format!("mission-{}", chrono_like_stamp());
+    let fleet = match Fleet::connect(cfg).await {
+        Ok(f) => f,
+        Err(GatewayError::Setup(why)) => {
+            let id = handle
+                .id
+                .clone()
+                .unwrap_or_else(|| format!("mission-{}", chrono_like_stamp()));
+            let mut rec = Recorder::create(&cfg.recordings_dir, &id)?;
+            let t0 = Instant::now();
+            return finish_early(&handle, &mut rec, started, why, &move || {
+                t0.elapsed().as_secs_f64()
+            });
+        }
+        Err(e) => return Err(e),
+    };
+    let summary = fly_mission(&fleet, cfg, arena, policy, handle).await;
+    fleet.close();
+    summary
+}
+
+/// Flies one mission with a connected fleet: wait for links and mocap, take off, pursue,
+/// land. The fleet stays connected. `cfg` must name the same drones as the fleet's.
+pub async fn fly_mission(
+    fleet: &Fleet,
+    cfg: &GatewayConfig,
+    arena: Arc<Arena>,
+    policy: Arc<dyn Policy>,
+    handle: MissionHandle,
+) -> Result<MissionSummary, GatewayError> {
+    let started = Instant::now();
+    let id = handle
+        .id
+        .clone()
+        .unwrap_or_else(|| format!("mission-{}", chrono_like_stamp()));
     let mut rec = Recorder::create(&cfg.recordings_dir, &id)?;
     let t0 = Instant::now();
     let ts = move || t0.elapsed().as_secs_f64();
     rec.write(&json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name, "policy": policy.describe(),
         "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
         "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() }))?;
+    if fleet.names.len() != cfg.drones.len()
+        || fleet
+            .names
+            .iter()
+            .zip(&cfg.drones)
+            .any(|(n, d)| *n != d.name)
+    {
+        return Err(GatewayError::Setup(
+            "the mission's drones differ from the connected fleet's".into(),
+        ));
+    }
 
     let n_p = cfg
         .drones
@@ -239,30 +438,18 @@ pub async fn run_mission(
         ..EnvConfig::default()
     };
 
-    // Connecting.
+    // Connecting: wait for every link and every body.
     handle.set_phase(Phase::Connecting, "start");
     rec.write(&json!({"kind": "event", "t_s": ts(), "event": "connecting", "detail": {}}))?;
-    let board = PoseBoard::default();
-    let link_opts = LinkOptions {
-        rate_hz: cfg.rate_hz,
-        loss_timeout: Duration::from_secs_f64(cfg.safety.link_loss_s),
-        ..LinkOptions::default()
-    };
-    let mut members = Vec::new();
-    for d in &cfg.drones {
-        let link = match (&d.link, d.role) {
-            (Some(uri), Role::Pursuer | Role::Evader) => match link::connect(uri, &link_opts).await
-            {
-                Ok(l) => Some(l),
-                Err(e) => return finish_early(&handle, &mut rec, started, format!("{e}"), &ts),
-            },
-            _ => None,
-        };
-        members.push(Member {
+    let board = fleet.board.clone();
+    let links = fleet.links.clone();
+    let mut members: Vec<Member> = cfg
+        .drones
+        .iter()
+        .map(|d| Member {
             name: d.name.clone(),
             body: d.body().to_string(),
             role: d.role,
-            link,
             last_pos: None,
             distance: 0.0,
             min_evader: f64::INFINITY,
@@ -270,26 +457,8 @@ pub async fn run_mission(
             max_gap: Duration::ZERO,
             last_seen: None,
             status: "connecting".into(),
-        });
-    }
-    let links: FleetLinks = Arc::new(
-        members
-            .iter_mut()
-            .map(|m| {
-                (
-                    m.body.clone(),
-                    m.link.take().map(Arc::<dyn DroneLink>::from),
-                )
-            })
-            .collect(),
-    );
-    let mocap_task = tokio::spawn(mocap_loop(
-        cfg.mocap.uri.clone(),
-        cfg.axes(),
-        board.clone(),
-        links.clone(),
-    ));
-
+        })
+        .collect();
     let flying: Vec<usize> = (0..members.len())
         .filter(|&i| links[i].1.is_some())
         .collect();
@@ -524,6 +693,9 @@ pub async fn run_mission(
             if let Some(at) = frame_at {
                 latencies.push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);
             }
+            handle.live.send_replace(Some(Arc::new(live_tick(
+                &out, &members, &pursuers, &setpoints, &hover, &flying,
+            ))));
             // Statistics and the recording.
             for (i, m) in members.iter_mut().enumerate() {
                 if let Some(p) = positions[i] {
@@ -634,7 +806,6 @@ pub async fn run_mission(
             }
         }
     }
-    mocap_task.abort();
     let mocap = board.frames().2;
     latencies.sort_by(|a, b| a.total_cmp(b));
     let drones = members
@@ -652,9 +823,6 @@ pub async fn run_mission(
             final_status: m.status.clone(),
         })
         .collect();
-    for l in links.iter().filter_map(|(_, l)| l.as_ref()) {
-        l.close();
-    }
     let summary = MissionSummary {
         outcome: outcome.unwrap_or_else(|| "aborted".into()),
         reason,
@@ -809,6 +977,60 @@ fn remove_approach(v: &mut Arena3, dx: f64, dy: f64) {
     }
 }
 
+fn live_tick(
+    out: &control::TickOutput,
+    members: &[Member],
+    pursuers: &[usize],
+    setpoints: &[Arena3],
+    hover: &[bool],
+    flying: &[usize],
+) -> LiveTick {
+    let v2 = |v: crate::geom::Vec2| [v.x, v.y];
+    let names: Vec<&str> = pursuers.iter().map(|&i| members[i].name.as_str()).collect();
+    LiveTick {
+        step: out.t,
+        setpoints: (0..members.len())
+            .map(|i| {
+                flying
+                    .contains(&i)
+                    .then(|| [setpoints[i].x, setpoints[i].y])
+            })
+            .collect(),
+        commands: (0..members.len())
+            .map(|i| {
+                flying
+                    .contains(&i)
+                    .then_some(if hover[i] { "hover" } else { "velocity" })
+            })
+            .collect(),
+        pursuers: (0..pursuers.len())
+            .map(|k| {
+                let a = &out.apf[k];
+                let mates = names.iter().enumerate().filter(|(j, _)| *j != k);
+                LivePursuer {
+                    name: names[k].to_string(),
+                    heading: v2(a.heading),
+                    status: out.status[k],
+                    lambda: out.lambda[k],
+                    eta: out.eta[k],
+                    action: out.actions[k],
+                    attention: mates
+                        .zip(&out.attention[k])
+                        .map(|((_, n), s)| AttentionScore {
+                            to: n.to_string(),
+                            score: *s,
+                        })
+                        .collect(),
+                    f_inter: v2(a.inter),
+                    f_inter_plain: v2(out.plain_inter[k]),
+                    f_attract: v2(a.attract),
+                    f_repulse: v2(a.repulse),
+                }
+            })
+            .collect(),
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn tick_line(
     t: f64,
@@ -872,6 +1094,7 @@ async fn mocap_loop(uri: String, axes: AxisConvention, board: PoseBoard, links: 
                                     position: axes.to_arena(b.position),
                                     orientation: b.orientation,
                                     received: frame.received,
+                                    seq: 0,
                                 },
                             )
                         })

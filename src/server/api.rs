@@ -1,0 +1,818 @@
+//! The REST handlers. Each carries its OpenAPI description (`#[utoipa::path]`), and
+//! [`routes`] registers handler and description together, so the document cannot drift
+//! from the routes.
+
+use std::path::{Path as FsPath, PathBuf};
+use std::sync::Arc;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use axum::body::Bytes;
+use axum::extract::{FromRequest, FromRequestParts, Request, State};
+use axum::http::request::Parts;
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::{lock, ApiError, App, ErrorBody, MissionEntry};
+use crate::arena::Shape;
+use crate::gateway::config::Role;
+use crate::gateway::{fly_mission, MissionHandle, Phase};
+use crate::link::Command;
+
+type AppState = State<Arc<App>>;
+type ApiResult<T> = Result<T, ApiError>;
+
+pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
+    OpenApiRouter::with_openapi(<ApiDoc as utoipa::OpenApi>::openapi())
+        .routes(routes!(health))
+        .routes(routes!(config))
+        .routes(routes!(arena))
+        .routes(routes!(policy))
+        .routes(routes!(fleet))
+        .routes(routes!(drone))
+        .routes(routes!(takeoff_all))
+        .routes(routes!(land_all))
+        .routes(routes!(drone_takeoff))
+        .routes(routes!(drone_land))
+        .routes(routes!(emergency_stop))
+        .routes(routes!(missions, create_mission))
+        .routes(routes!(mission))
+        .routes(routes!(start_mission))
+        .routes(routes!(abort_mission))
+        .routes(routes!(recordings))
+        .routes(routes!(recording, delete_recording))
+        .routes(routes!(super::live::live))
+}
+
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(
+        title = "dacoop gateway",
+        description = "Fly DACOOP-A cooperative pursuits: fleet, missions, recordings, live stream. See docs/api.md."
+    ),
+    components(schemas(ErrorBody, super::LiveFrame))
+)]
+struct ApiDoc;
+
+// ---------------------------------------------------------------------------------------
+// Extractors whose rejections are JSON errors.
+
+/// A request body: empty, or JSON (checked by the handler's `parse`).
+pub(super) struct Body(HeaderMap, Bytes);
+
+impl<S: Send + Sync> FromRequest<S> for Body {
+    type Rejection = ApiError;
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        let headers = req.headers().clone();
+        let bytes = Bytes::from_request(req, state)
+            .await
+            .map_err(|r| ApiError::new(r.status(), r.body_text()))?;
+        Ok(Body(headers, bytes))
+    }
+}
+
+impl Body {
+    /// The body as `T`; an empty body is `T::default()`.
+    fn parse<T: DeserializeOwned + Default>(&self) -> ApiResult<T> {
+        if self.1.iter().all(u8::is_ascii_whitespace) {
+            return Ok(T::default());
+        }
+        let json = self
+            .0
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.starts_with("application/json"));
+        if !json {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "the body must be JSON (Content-Type: application/json)",
+            ));
+        }
+        let de = &mut serde_json::Deserializer::from_slice(&self.1);
+        let v: T = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            if path == "." || path.is_empty() {
+                ApiError::bad_request(format!("body: {inner}"))
+            } else {
+                ApiError::bad_request(format!("body: {path}: {inner}"))
+            }
+        })?;
+        Ok(v)
+    }
+}
+
+/// The last path segment's parameter (a drone name, mission or recording id).
+pub(super) struct Id(String);
+
+impl<S: Send + Sync> FromRequestParts<S> for Id {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        let axum::extract::Path(v) =
+            axum::extract::Path::<String>::from_request_parts(parts, state)
+                .await
+                .map_err(|r| ApiError::bad_request(r.body_text()))?;
+        Ok(Id(v))
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Views.
+
+#[derive(Serialize, ToSchema)]
+pub struct Health {
+    status: String,
+    version: String,
+    uptime_s: f64,
+}
+
+/// The arena, in metres.
+#[derive(Serialize, ToSchema)]
+pub struct ArenaView {
+    name: String,
+    boundary: RectView,
+    obstacles: Vec<ObstacleView>,
+    /// The surface samples the potential field and the collision checks use.
+    samples: Vec<[f64; 2]>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct RectView {
+    min: [f64; 2],
+    max: [f64; 2],
+}
+
+#[derive(Serialize, ToSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ObstacleView {
+    Rect { min: [f64; 2], max: [f64; 2] },
+    Circle { center: [f64; 2], radius: f64 },
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct PolicyView {
+    /// `apf` or a model path, as configured.
+    spec: String,
+    kind: String,
+    description: String,
+}
+
+/// One drone: its link and its mocap body.
+#[derive(Serialize, ToSchema)]
+pub struct DroneView {
+    pub(super) name: String,
+    /// `pursuer`, `evader` or `evader-tracked`.
+    pub(super) role: String,
+    pub(super) link: Option<String>,
+    pub(super) body: String,
+    pub(super) connected: bool,
+    /// 1 when heard within 0.2 s, falling to 0 at the link-loss timeout.
+    pub(super) link_quality: f64,
+    pub(super) battery_v: Option<f64>,
+    pub(super) mode: Option<String>,
+    pub(super) armed: Option<bool>,
+    pub(super) airborne: Option<bool>,
+    pub(super) position: Option<[f64; 3]>,
+    pub(super) pose_age_ms: Option<f64>,
+    pub(super) pose_rate_hz: f64,
+    pub(super) packets_in: u64,
+    pub(super) packets_out: u64,
+    pub(super) packets_dropped: u64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct MocapView {
+    pub(super) uri: String,
+    pub(super) frames: u64,
+    pub(super) rate_hz: f64,
+    /// Malformed packets counted and dropped.
+    pub(super) dropped: u64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct FleetView {
+    drones: Vec<DroneView>,
+    mocap: MocapView,
+}
+
+#[derive(Deserialize, Default, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TakeoffBody {
+    /// Metres; default: the configured flight altitude.
+    altitude_m: Option<f64>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Accepted {
+    /// The drones the command went to.
+    drones: Vec<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Stopped {
+    stopped: Vec<String>,
+}
+
+/// Mission parameters; every field is optional and defaults to the configuration.
+#[derive(Debug, Clone, Deserialize, Serialize, Default, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MissionParams {
+    /// `apf` or an ONNX model path on the server.
+    pub policy: Option<String>,
+    pub max_duration_s: Option<f64>,
+    pub seed: Option<u64>,
+    pub pursuer_speed_mps: Option<f64>,
+    pub evader_speed_mps: Option<f64>,
+    pub altitude_m: Option<f64>,
+    pub rate_hz: Option<f64>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct MissionView {
+    id: String,
+    /// The parameters in effect (defaults filled in).
+    params: MissionParams,
+    /// `created`, then the mission's phases: `connecting`, `ready`, `taking_off`,
+    /// `pursuing`, `captured` | `timeout` | `collision` | `aborted`, `landing`, `landed`,
+    /// or `emergency_stopped`.
+    phase: String,
+    /// Phases entered, with seconds since the start.
+    history: Vec<(String, f64)>,
+    /// `captured`, `timeout`, `collision` or `aborted`, once it ended.
+    outcome: Option<String>,
+    /// As `dacoop run` prints it, once it ended.
+    #[schema(value_type = Option<Object>)]
+    summary: Option<crate::gateway::MissionSummary>,
+    /// The recording's id (see /recordings), once started.
+    recording: Option<String>,
+    /// Why it could not fly, if it could not.
+    error: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct MissionList {
+    missions: Vec<MissionView>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct RecordingView {
+    id: String,
+    bytes: u64,
+    modified_unix_s: f64,
+    /// The mission it records, when the server flew it.
+    mission: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct RecordingList {
+    recordings: Vec<RecordingView>,
+}
+
+// ---------------------------------------------------------------------------------------
+// Handlers.
+
+#[utoipa::path(get, path = "/api/v1/health", responses((status = 200, body = Health)))]
+async fn health(State(app): AppState) -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        uptime_s: app.started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The configuration in effect (the token is never shown).
+#[utoipa::path(get, path = "/api/v1/config", responses((status = 200, body = Object)))]
+async fn config(State(app): AppState) -> Json<serde_json::Value> {
+    Json(serde_json::to_value(&app.cfg).unwrap_or_default())
+}
+
+#[utoipa::path(get, path = "/api/v1/arena", responses((status = 200, body = ArenaView)))]
+async fn arena(State(app): AppState) -> Json<ArenaView> {
+    let a = &app.arena;
+    let m = |v: crate::geom::Vec2| [v.x / 1000.0, v.y / 1000.0];
+    Json(ArenaView {
+        name: a.name.clone(),
+        boundary: RectView {
+            min: m(a.boundary.min),
+            max: m(a.boundary.max),
+        },
+        obstacles: a
+            .obstacles
+            .iter()
+            .map(|o| match o {
+                Shape::Rect(r) => ObstacleView::Rect {
+                    min: m(r.min),
+                    max: m(r.max),
+                },
+                Shape::Circle(c) => ObstacleView::Circle {
+                    center: m(c.center),
+                    radius: c.radius / 1000.0,
+                },
+            })
+            .collect(),
+        samples: a.samples().iter().map(|&p| m(p)).collect(),
+    })
+}
+
+#[utoipa::path(get, path = "/api/v1/policy", responses((status = 200, body = PolicyView)))]
+async fn policy(State(app): AppState) -> Json<PolicyView> {
+    let spec = app.cfg.policy.clone();
+    let kind = if spec == "apf" { "apf" } else { "onnx" };
+    let description = if spec == "apf" {
+        format!(
+            "fixed-parameter APF baseline, λ {}, η {}",
+            app.cfg.apf_lambda, app.cfg.apf_eta
+        )
+    } else {
+        format!("ONNX model {spec}")
+    };
+    Json(PolicyView {
+        spec,
+        kind: kind.into(),
+        description,
+    })
+}
+
+pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
+    let d = &app.cfg.drones[i];
+    let tel = app.fleet.link(&d.name).map(|l| l.telemetry());
+    let pose = app.fleet.pose(&d.name);
+    let now = Instant::now();
+    let loss = app.cfg.safety.link_loss_s;
+    let quality = tel
+        .as_ref()
+        .map_or(0.0, |t| match (t.connected, t.last_heard_s) {
+            (true, Some(s)) if s <= 0.2 => 1.0,
+            (true, Some(s)) => (1.0 - (s - 0.2) / (loss - 0.2).max(1e-3)).clamp(0.0, 1.0),
+            _ => 0.0,
+        });
+    let tracked = d.role == Role::EvaderTracked;
+    DroneView {
+        name: d.name.clone(),
+        role: serde_json::to_value(d.role)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default(),
+        link: d.link.clone(),
+        body: d.body().to_string(),
+        connected: tel.as_ref().is_some_and(|t| t.connected) || tracked,
+        link_quality: if tracked { 1.0 } else { quality },
+        battery_v: tel.as_ref().and_then(|t| t.battery_v),
+        mode: tel
+            .as_ref()
+            .map(|t| t.mode.clone())
+            .filter(|m| !m.is_empty()),
+        armed: tel.as_ref().map(|t| t.armed),
+        airborne: tel.as_ref().map(|t| t.airborne),
+        position: pose.map(|p| [p.position.x, p.position.y, p.position.z]),
+        pose_age_ms: pose.map(|p| now.duration_since(p.received).as_secs_f64() * 1000.0),
+        pose_rate_hz: lock(&app.rates).get(&d.name).copied().unwrap_or(0.0),
+        packets_in: tel.as_ref().map_or(0, |t| t.packets_in),
+        packets_out: tel.as_ref().map_or(0, |t| t.packets_out),
+        packets_dropped: tel.as_ref().map_or(0, |t| t.packets_dropped),
+    }
+}
+
+pub(super) fn mocap_view(app: &App) -> MocapView {
+    let (frames, _, stats) = app.fleet.board.frames();
+    MocapView {
+        uri: app.cfg.mocap.uri.clone(),
+        frames,
+        rate_hz: lock(&app.rates).get("").copied().unwrap_or(0.0),
+        dropped: stats.dropped,
+    }
+}
+
+#[utoipa::path(get, path = "/api/v1/fleet", responses((status = 200, body = FleetView)))]
+async fn fleet(State(app): AppState) -> Json<FleetView> {
+    Json(FleetView {
+        drones: (0..app.cfg.drones.len())
+            .map(|i| drone_view(&app, i))
+            .collect(),
+        mocap: mocap_view(&app),
+    })
+}
+
+fn drone_index(app: &App, name: &str) -> ApiResult<usize> {
+    app.cfg
+        .drones
+        .iter()
+        .position(|d| d.name == name)
+        .ok_or_else(|| ApiError::not_found(format!("no drone '{name}'")))
+}
+
+#[utoipa::path(get, path = "/api/v1/fleet/{name}",
+    params(("name" = String, Path, description = "drone name")),
+    responses((status = 200, body = DroneView), (status = 404, body = ErrorBody)))]
+async fn drone(State(app): AppState, Id(name): Id) -> ApiResult<Json<DroneView>> {
+    let i = drone_index(&app, &name)?;
+    Ok(Json(drone_view(&app, i)))
+}
+
+fn takeoff_altitude(app: &App, body: &Body) -> ApiResult<f64> {
+    let b: TakeoffBody = body.parse()?;
+    let alt = b.altitude_m.unwrap_or(app.cfg.altitude_m);
+    if !(alt.is_finite() && alt > 0.05 && alt <= 10.0) {
+        return Err(ApiError::bad_request(format!(
+            "altitude_m: {alt}: between 0.05 and 10 m"
+        )));
+    }
+    Ok(alt)
+}
+
+fn no_mission_running(app: &App) -> ApiResult<()> {
+    match app.running() {
+        Some((id, _)) => Err(ApiError::conflict(format!(
+            "mission '{id}' is flying; abort it first"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// Every drone with a link takes off and holds.
+#[utoipa::path(post, path = "/api/v1/fleet/takeoff", request_body(content = Option<TakeoffBody>),
+    responses((status = 202, body = Accepted), (status = 409, body = ErrorBody)))]
+async fn takeoff_all(State(app): AppState, body: Body) -> ApiResult<Response> {
+    let altitude = takeoff_altitude(&app, &body)?;
+    no_mission_running(&app)?;
+    let names = with_links(&app, None);
+    app.fleet.command_all(Command::Takeoff { altitude });
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: names })).into_response())
+}
+
+/// Every drone lands; a running mission is aborted first (it lands the fleet itself).
+#[utoipa::path(post, path = "/api/v1/fleet/land", responses((status = 202, body = Accepted)))]
+async fn land_all(State(app): AppState, body: Body) -> ApiResult<Response> {
+    let _: serde_json::Value = body
+        .parse::<Option<serde_json::Value>>()?
+        .unwrap_or_default();
+    if let Some((_, h)) = app.running() {
+        h.abort();
+    } else {
+        app.fleet.command_all(Command::Land);
+    }
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(Accepted {
+            drones: with_links(&app, None),
+        }),
+    )
+        .into_response())
+}
+
+fn with_links(app: &App, only: Option<&str>) -> Vec<String> {
+    app.fleet
+        .names()
+        .iter()
+        .filter(|n| only.is_none_or(|o| o == n.as_str()) && app.fleet.link(n).is_some())
+        .cloned()
+        .collect()
+}
+
+fn drone_link(app: &App, name: &str) -> ApiResult<Arc<dyn crate::link::DroneLink>> {
+    drone_index(app, name)?;
+    app.fleet.link(name).cloned().ok_or_else(|| {
+        ApiError::conflict(format!(
+            "'{name}' is tracked only: it has no link to command"
+        ))
+    })
+}
+
+#[utoipa::path(post, path = "/api/v1/fleet/{name}/takeoff",
+    params(("name" = String, Path, description = "drone name")),
+    request_body(content = Option<TakeoffBody>),
+    responses((status = 202, body = Accepted), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
+    let link = drone_link(&app, &name)?;
+    let altitude = takeoff_altitude(&app, &body)?;
+    no_mission_running(&app)?;
+    link.command(Command::Takeoff { altitude });
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: vec![name] })).into_response())
+}
+
+/// One drone lands; during a mission this aborts the mission (the whole fleet lands).
+#[utoipa::path(post, path = "/api/v1/fleet/{name}/land",
+    params(("name" = String, Path, description = "drone name")),
+    responses((status = 202, body = Accepted), (status = 404, body = ErrorBody)))]
+async fn drone_land(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
+    let link = drone_link(&app, &name)?;
+    let _ = body.parse::<Option<serde_json::Value>>()?;
+    if let Some((_, h)) = app.running() {
+        h.abort();
+        return Ok((
+            StatusCode::ACCEPTED,
+            Json(Accepted {
+                drones: with_links(&app, None),
+            }),
+        )
+            .into_response());
+    }
+    link.command(Command::Land);
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: vec![name] })).into_response())
+}
+
+/// Motors off on every drone at once, from any state; a running mission ends.
+#[utoipa::path(post, path = "/api/v1/emergency-stop", responses((status = 200, body = Stopped)))]
+async fn emergency_stop(State(app): AppState) -> Json<Stopped> {
+    app.emergency_stop();
+    tracing::warn!("emergency stop requested over the API");
+    Json(Stopped {
+        stopped: with_links(&app, None),
+    })
+}
+
+fn phase_name(p: Phase) -> String {
+    serde_json::to_value(p)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
+}
+
+fn mission_view(e: &MissionEntry) -> MissionView {
+    let st = e.handle.state();
+    let phase = match (e.started, st.phase) {
+        (false, _) => "created".into(),
+        // Started, and its task about to enter the first phase.
+        (true, Phase::Idle) => "connecting".into(),
+        (true, p) => phase_name(p),
+    };
+    MissionView {
+        id: e.id.clone(),
+        params: e.params.clone(),
+        phase,
+        history: st.history.clone(),
+        outcome: e.summary.as_ref().map(|s| s.outcome.clone()),
+        summary: e.summary.clone(),
+        recording: e.started.then(|| e.id.clone()),
+        error: e.error.clone(),
+    }
+}
+
+#[utoipa::path(get, path = "/api/v1/missions", responses((status = 200, body = MissionList)))]
+async fn missions(State(app): AppState) -> Json<MissionList> {
+    let m = lock(&app.missions);
+    Json(MissionList {
+        missions: m.iter().rev().map(mission_view).collect(),
+    })
+}
+
+static MISSION_COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Creates a mission (it does not fly until started).
+#[utoipa::path(post, path = "/api/v1/missions", request_body(content = Option<MissionParams>),
+    responses((status = 201, body = MissionView), (status = 400, body = ErrorBody)))]
+async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response> {
+    let p: MissionParams = body.parse()?;
+    let mut cfg = app.cfg.clone();
+    if let Some(v) = &p.policy {
+        cfg.policy = v.clone();
+    }
+    let set = |slot: &mut f64, v: Option<f64>| {
+        if let Some(v) = v {
+            *slot = v;
+        }
+    };
+    set(&mut cfg.max_duration_s, p.max_duration_s);
+    set(&mut cfg.pursuer_speed_mps, p.pursuer_speed_mps);
+    set(&mut cfg.evader_speed_mps, p.evader_speed_mps);
+    set(&mut cfg.altitude_m, p.altitude_m);
+    set(&mut cfg.rate_hz, p.rate_hz);
+    if let Some(s) = p.seed {
+        cfg.seed = s;
+    }
+    cfg.validate(FsPath::new("mission parameters"))
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let (spec, lambda, eta) = (cfg.policy.clone(), cfg.apf_lambda, cfg.apf_eta);
+    let k = cfg
+        .drones
+        .iter()
+        .filter(|d| d.role == Role::Pursuer)
+        .count()
+        - 1;
+    let policy = tokio::task::spawn_blocking(move || {
+        let policy = crate::policy::from_spec(&spec, lambda, eta, false)?;
+        policy.runner(k)?;
+        Ok::<_, crate::policy::PolicyError>(policy)
+    })
+    .await
+    .map_err(|e| ApiError::bad_request(format!("policy: {e}")))?
+    .map_err(|e| ApiError::bad_request(format!("policy: {e}")))?;
+    let now = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
+    let n = MISSION_COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let id = format!("mission-{}-{:03}-{n}", now.as_secs(), now.subsec_millis());
+    let resolved = MissionParams {
+        policy: Some(cfg.policy.clone()),
+        max_duration_s: Some(cfg.max_duration_s),
+        seed: Some(cfg.seed),
+        pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
+        evader_speed_mps: Some(cfg.evader_speed_mps),
+        altitude_m: Some(cfg.altitude_m),
+        rate_hz: Some(cfg.rate_hz),
+    };
+    let entry = MissionEntry {
+        id: id.clone(),
+        params: resolved,
+        cfg,
+        policy,
+        handle: MissionHandle::with_id(&id),
+        started: false,
+        summary: None,
+        error: None,
+    };
+    let view = mission_view(&entry);
+    lock(&app.missions).push(entry);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, format!("/api/v1/missions/{id}"))],
+        Json(view),
+    )
+        .into_response())
+}
+
+fn find_mission<T>(
+    app: &App,
+    id: &str,
+    f: impl FnOnce(&mut MissionEntry) -> ApiResult<T>,
+) -> ApiResult<T> {
+    let mut m = lock(&app.missions);
+    let e = m
+        .iter_mut()
+        .find(|e| e.id == id)
+        .ok_or_else(|| ApiError::not_found(format!("no mission '{id}'")))?;
+    f(e)
+}
+
+#[utoipa::path(get, path = "/api/v1/missions/{id}",
+    params(("id" = String, Path, description = "mission id")),
+    responses((status = 200, body = MissionView), (status = 404, body = ErrorBody)))]
+async fn mission(State(app): AppState, Id(id): Id) -> ApiResult<Json<MissionView>> {
+    find_mission(&app, &id, |e| Ok(Json(mission_view(e))))
+}
+
+/// Starts flying a created mission: connect, take off, pursue, land.
+#[utoipa::path(post, path = "/api/v1/missions/{id}/start",
+    params(("id" = String, Path, description = "mission id")),
+    responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
+    let _ = body.parse::<Option<serde_json::Value>>()?;
+    let (cfg, policy, handle) = {
+        let mut running = lock(&app.running);
+        let out = find_mission(&app, &id, |e| {
+            if e.started {
+                return Err(ApiError::conflict(format!(
+                    "mission '{id}' was already started"
+                )));
+            }
+            if let Some(other) = running.as_ref() {
+                return Err(ApiError::conflict(format!("mission '{other}' is flying")));
+            }
+            e.started = true;
+            Ok((e.cfg.clone(), e.policy.clone(), e.handle.clone()))
+        })?;
+        *running = Some(id.clone());
+        out
+    };
+    let app2 = app.clone();
+    let id2 = id.clone();
+    tokio::spawn(async move {
+        let arena = app2.arena.clone();
+        let r = fly_mission(&app2.fleet, &cfg, arena, policy, handle).await;
+        {
+            let mut m = lock(&app2.missions);
+            if let Some(e) = m.iter_mut().find(|e| e.id == id2) {
+                match r {
+                    Ok(s) => e.summary = Some(s),
+                    Err(err) => e.error = Some(err.to_string()),
+                }
+            }
+        }
+        *lock(&app2.running) = None;
+        // Wake anyone waiting on the mission's state (the phase no longer changes).
+        if let Some(e) = lock(&app2.missions).iter().find(|e| e.id == id2) {
+            e.handle.touch();
+        }
+    });
+    let v = find_mission(&app, &id, |e| Ok(mission_view(e)))?;
+    Ok((StatusCode::ACCEPTED, Json(v)).into_response())
+}
+
+/// Ends the pursuit; the fleet hovers, then lands.
+#[utoipa::path(post, path = "/api/v1/missions/{id}/abort",
+    params(("id" = String, Path, description = "mission id")),
+    responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn abort_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
+    let _ = body.parse::<Option<serde_json::Value>>()?;
+    let v = find_mission(&app, &id, |e| Ok(mission_view(e)))?;
+    match app.running() {
+        Some((rid, h)) if rid == id => {
+            h.abort();
+            Ok((StatusCode::ACCEPTED, Json(v)).into_response())
+        }
+        _ => Err(ApiError::conflict(format!("mission '{id}' is not flying"))),
+    }
+}
+
+fn recordings_dir(app: &App) -> PathBuf {
+    app.cfg.recordings_dir.clone()
+}
+
+/// A recording's file, for an id that names one; ids are file stems, never paths.
+fn recording_path(app: &App, id: &str) -> ApiResult<PathBuf> {
+    let ok = !id.is_empty()
+        && id.len() <= 128
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        && !id.starts_with('.');
+    if !ok {
+        return Err(ApiError::bad_request(format!(
+            "'{id}' is not a recording id (letters, digits, - _ .)"
+        )));
+    }
+    let p = recordings_dir(app).join(format!("{id}.jsonl"));
+    if !p.is_file() {
+        return Err(ApiError::not_found(format!("no recording '{id}'")));
+    }
+    Ok(p)
+}
+
+#[utoipa::path(get, path = "/api/v1/recordings", responses((status = 200, body = RecordingList)))]
+async fn recordings(State(app): AppState) -> ApiResult<Json<RecordingList>> {
+    let dir = recordings_dir(&app);
+    let known: Vec<String> = lock(&app.missions).iter().map(|e| e.id.clone()).collect();
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(&dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.extension().and_then(|x| x.to_str()) != Some("jsonl") {
+                continue;
+            }
+            let Some(id) = p.file_stem().and_then(|x| x.to_str()).map(String::from) else {
+                continue;
+            };
+            let Ok(meta) = e.metadata() else { continue };
+            let modified = meta
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
+                .map_or(0.0, |d| d.as_secs_f64());
+            out.push(RecordingView {
+                mission: known.contains(&id).then(|| id.clone()),
+                id,
+                bytes: meta.len(),
+                modified_unix_s: modified,
+            });
+        }
+    }
+    out.sort_by(|a, b| b.modified_unix_s.total_cmp(&a.modified_unix_s));
+    Ok(Json(RecordingList { recordings: out }))
+}
+
+/// The recording as JSON lines.
+#[utoipa::path(get, path = "/api/v1/recordings/{id}",
+    params(("id" = String, Path, description = "recording id")),
+    responses((status = 200, content_type = "application/x-ndjson", body = String),
+              (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+async fn recording(State(app): AppState, Id(id): Id) -> ApiResult<Response> {
+    let p = recording_path(&app, &id)?;
+    let bytes = tokio::fs::read(&p)
+        .await
+        .map_err(|e| ApiError::not_found(format!("recording '{id}': {e}")))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-ndjson".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{id}.jsonl\""),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+#[utoipa::path(delete, path = "/api/v1/recordings/{id}",
+    params(("id" = String, Path, description = "recording id")),
+    responses((status = 204), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn delete_recording(State(app): AppState, Id(id): Id) -> ApiResult<Response> {
+    let p = recording_path(&app, &id)?;
+    if app.running().is_some_and(|(r, _)| r == id) {
+        return Err(ApiError::conflict(format!(
+            "recording '{id}' belongs to the mission flying now"
+        )));
+    }
+    std::fs::remove_file(&p).map_err(|e| {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            format!("cannot delete recording '{id}': {e}"),
+        )
+    })?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}

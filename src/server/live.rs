@@ -1,0 +1,193 @@
+//! The live stream: one frame at 20 Hz, built once and sent to every client as a
+//! Server-Sent Event.
+
+use std::collections::HashMap;
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::{Request, State};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::api::{drone_view, mocap_view};
+use super::{lock, ApiError, App};
+use crate::gateway::{LivePursuer, Phase};
+
+/// Frames per second of the stream.
+pub const LIVE_HZ: u32 = 20;
+
+/// One frame of the live stream (`event: frame`).
+#[derive(Serialize, ToSchema)]
+pub struct LiveFrame {
+    /// Seconds since the server started.
+    t_s: f64,
+    mission: Option<LiveMission>,
+    drones: Vec<LiveDrone>,
+    /// The last control tick's decisions; empty outside a pursuit.
+    #[schema(value_type = Vec<Object>)]
+    pursuers: Vec<LivePursuer>,
+    mocap: LiveMocap,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LiveMission {
+    id: String,
+    phase: String,
+    step: u32,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LiveDrone {
+    name: String,
+    role: String,
+    position: Option<[f64; 3]>,
+    pose_age_ms: Option<f64>,
+    /// Velocity setpoint (m/s) of the last tick, while pursuing.
+    setpoint: Option<[f64; 2]>,
+    /// `velocity` or `hover`, while pursuing.
+    command: Option<String>,
+    connected: bool,
+    link_quality: f64,
+    armed: Option<bool>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LiveMocap {
+    frames: u64,
+    rate_hz: f64,
+    /// Bodies whose pose is older than the stale limit.
+    stale: Vec<String>,
+}
+
+fn frame(app: &App) -> LiveFrame {
+    let running = app.running();
+    let tick = running
+        .as_ref()
+        .and_then(|(_, h)| h.live().borrow().clone());
+    let phase = running.as_ref().map(|(_, h)| h.state().phase);
+    let pursuing = phase == Some(Phase::Pursuing);
+    let stale_ms = app.cfg.mocap.stale_ms as f64;
+    let mut stale = Vec::new();
+    let drones = (0..app.cfg.drones.len())
+        .map(|i| {
+            let v = drone_view(app, i);
+            if v.pose_age_ms.is_none_or(|a| a > stale_ms) {
+                stale.push(v.name.clone());
+            }
+            let t = tick.as_ref().filter(|_| pursuing);
+            LiveDrone {
+                setpoint: t.and_then(|t| t.setpoints.get(i).copied().flatten()),
+                command: t.and_then(|t| t.commands.get(i).copied().flatten().map(String::from)),
+                name: v.name,
+                role: v.role,
+                position: v.position,
+                pose_age_ms: v.pose_age_ms,
+                connected: v.connected,
+                link_quality: v.link_quality,
+                armed: v.armed,
+            }
+        })
+        .collect();
+    let m = mocap_view(app);
+    LiveFrame {
+        t_s: app.started.elapsed().as_secs_f64(),
+        mission: running.as_ref().map(|(id, h)| LiveMission {
+            id: id.clone(),
+            phase: serde_json::to_value(h.state().phase)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
+            step: tick.as_ref().map_or(0, |t| t.step),
+        }),
+        drones,
+        pursuers: tick
+            .filter(|_| pursuing)
+            .map(|t| t.pursuers.clone())
+            .unwrap_or_default(),
+        mocap: LiveMocap {
+            frames: m.frames,
+            rate_hz: m.rate_hz,
+            stale,
+        },
+    }
+}
+
+/// Builds a frame at 20 Hz while anyone listens, and refreshes the pose and mocap rates
+/// once a second.
+pub(super) async fn produce(app: Arc<App>) {
+    let mut tick = tokio::time::interval(Duration::from_millis(1000 / LIVE_HZ as u64));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut window = Instant::now();
+    let mut seqs: HashMap<String, u64> = HashMap::new();
+    let mut frames0 = app.fleet.board.frames().0;
+    loop {
+        tick.tick().await;
+        let dt = window.elapsed().as_secs_f64();
+        if dt >= 1.0 {
+            let mut rates = HashMap::new();
+            for n in app.fleet.names() {
+                let seq = app.fleet.pose(n).map_or(0, |p| p.seq);
+                let prev = seqs.insert(n.clone(), seq).unwrap_or(seq);
+                rates.insert(n.clone(), (seq - prev.min(seq)) as f64 / dt);
+            }
+            let f = app.fleet.board.frames().0;
+            rates.insert(String::new(), (f - frames0.min(f)) as f64 / dt);
+            frames0 = f;
+            *lock(&app.rates) = rates;
+            window = Instant::now();
+        }
+        if app.live.receiver_count() == 0 {
+            continue;
+        }
+        if let Ok(json) = serde_json::to_string(&frame(&app)) {
+            let _ = app.live.send(json.into());
+        }
+    }
+}
+
+/// The live stream as Server-Sent Events: `event: frame`, data a `LiveFrame`, at 20 Hz
+/// (`?hz=N` sends every k-th frame for a lower rate, 1–20).
+#[utoipa::path(get, path = "/api/v1/live",
+    params(("hz" = Option<u32>, Query, description = "frames per second, 1–20 (default 20)"),
+           ("token" = Option<String>, Query, description = "the server's token, when it has one")),
+    responses((status = 200, content_type = "text/event-stream", body = LiveFrame),
+              (status = 400, body = super::ErrorBody), (status = 401, body = super::ErrorBody)))]
+pub(super) async fn live(State(app): State<Arc<App>>, req: Request) -> Result<Response, ApiError> {
+    let mut hz = LIVE_HZ;
+    for kv in req.uri().query().unwrap_or("").split('&') {
+        if let Some(v) = kv.strip_prefix("hz=") {
+            hz = v
+                .parse()
+                .ok()
+                .filter(|h| (1..=LIVE_HZ).contains(h))
+                .ok_or_else(|| {
+                    ApiError::bad_request(format!("hz: '{v}': a whole number from 1 to 20"))
+                })?;
+        }
+    }
+    let every = (LIVE_HZ / hz).max(1) as u64;
+    let rx = app.live.subscribe();
+    let stream = futures_util::stream::unfold((rx, 0u64), move |(mut rx, n)| async move {
+        let mut n = n;
+        loop {
+            match rx.recv().await {
+                Ok(json) => {
+                    n += 1;
+                    if n % every == 0 {
+                        let ev = Event::default().event("frame").data(&*json);
+                        return Some((Ok::<_, Infallible>(ev), (rx, n)));
+                    }
+                }
+                // A slow client skips frames rather than holding the others up.
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    });
+    Ok(Sse::new(stream)
+        .keep_alive(KeepAlive::default())
+        .into_response())
+}

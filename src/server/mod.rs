@@ -1,0 +1,350 @@
+//! The web side of `dacoop serve`: the REST API under `/api/v1` (with its OpenAPI
+//! document generated from these handlers), the live stream (Server-Sent Events) and the
+//! embedded dashboard.
+//!
+//! Owns: HTTP, access control, the list of missions and which one runs. Must not touch:
+//! the mission logic itself (`gateway::fly_mission`), wire protocols. See docs/api.md.
+
+mod api;
+mod live;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::http::{header, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::Router;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::arena::Arena;
+use crate::gateway::config::GatewayConfig;
+use crate::gateway::{Fleet, MissionHandle, MissionSummary};
+use crate::policy::Policy;
+
+pub use api::{DroneView, MissionParams};
+pub use live::LiveFrame;
+
+/// Largest request body accepted (bytes).
+pub const MAX_BODY: usize = 64 * 1024;
+
+/// Why the server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error(
+        "refusing to serve on {0} without a token: bound beyond loopback, every mutating request \
+         needs one (--token, DACOOP_TOKEN or [server] token)"
+    )]
+    NoToken(SocketAddr),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+}
+
+/// An error answered as JSON: `{"error": {"code", "message"}}`.
+#[derive(Debug)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+/// The body of every error response.
+#[derive(Serialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// `bad_request`, `unauthorized`, `not_found`, `method_not_allowed`, `conflict`,
+    /// `payload_too_large`, `unsupported_media_type` or `unavailable`.
+    pub code: String,
+    pub message: String,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, message: impl Into<String>) -> ApiError {
+        let code = match status {
+            StatusCode::BAD_REQUEST => "bad_request",
+            StatusCode::UNAUTHORIZED => "unauthorized",
+            StatusCode::NOT_FOUND => "not_found",
+            StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
+            StatusCode::CONFLICT => "conflict",
+            StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",
+            StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
+            StatusCode::SERVICE_UNAVAILABLE => "unavailable",
+            s if s.is_client_error() => "bad_request",
+            _ => "internal",
+        };
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+    pub fn bad_request(m: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::BAD_REQUEST, m)
+    }
+    pub fn not_found(m: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::NOT_FOUND, m)
+    }
+    pub fn conflict(m: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::CONFLICT, m)
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code.into(),
+                message: self.message,
+            },
+        };
+        (self.status, axum::Json(body)).into_response()
+    }
+}
+
+/// One mission the server knows of.
+pub(crate) struct MissionEntry {
+    pub id: String,
+    pub params: MissionParams,
+    pub cfg: GatewayConfig,
+    pub policy: Arc<dyn Policy>,
+    pub handle: MissionHandle,
+    pub started: bool,
+    pub summary: Option<MissionSummary>,
+    pub error: Option<String>,
+}
+
+/// Everything the handlers share.
+pub struct App {
+    pub(crate) cfg: GatewayConfig,
+    pub(crate) arena: Arc<Arena>,
+    pub(crate) fleet: Arc<Fleet>,
+    pub(crate) missions: Mutex<Vec<MissionEntry>>,
+    /// The id of the mission flying now.
+    pub(crate) running: Mutex<Option<String>>,
+    pub(crate) token: Option<String>,
+    pub(crate) started: Instant,
+    pub(crate) rates: Mutex<HashMap<String, f64>>,
+    pub(crate) live: tokio::sync::broadcast::Sender<Arc<str>>,
+}
+
+impl App {
+    /// The server state for a connected fleet. `cfg` is the fleet's config (URIs as
+    /// connected).
+    pub fn new(
+        cfg: GatewayConfig,
+        arena: Arc<Arena>,
+        fleet: Arc<Fleet>,
+        token: Option<String>,
+    ) -> Arc<App> {
+        Arc::new(App {
+            cfg,
+            arena,
+            fleet,
+            missions: Mutex::new(Vec::new()),
+            running: Mutex::new(None),
+            token,
+            started: Instant::now(),
+            rates: Mutex::new(HashMap::new()),
+            live: tokio::sync::broadcast::channel(4).0,
+        })
+    }
+
+    /// The running mission's handle, if one is flying.
+    pub fn running(&self) -> Option<(String, MissionHandle)> {
+        let id = lock(&self.running).clone()?;
+        let m = lock(&self.missions);
+        m.iter()
+            .find(|e| e.id == id)
+            .map(|e| (id.clone(), e.handle.clone()))
+    }
+
+    /// Motors off on every drone now, and the running mission (if any) ends.
+    pub fn emergency_stop(&self) {
+        self.fleet.emergency_stop();
+        if let Some((_, h)) = self.running() {
+            h.emergency_stop();
+        }
+    }
+
+    /// Aborts the running mission, if any, and waits until it has ended.
+    pub async fn shutdown(&self) {
+        if let Some((_, h)) = self.running() {
+            h.abort();
+            let mut rx = h.subscribe();
+            while lock(&self.running).is_some() {
+                if rx.changed().await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+}
+
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// The whole HTTP service: API, live stream, dashboard; the OpenAPI document is served at
+/// `/api/v1/openapi.json`.
+pub fn router(app: Arc<App>) -> Router {
+    let (api, doc) = api::routes().split_for_parts();
+    let doc_json: Arc<str> = serde_json::to_string_pretty(&doc)
+        .unwrap_or_else(|_| "{}".into())
+        .into();
+    let api = api.route(
+        "/api/v1/openapi.json",
+        axum::routing::get(move || {
+            let d = doc_json.clone();
+            async move { ([(header::CONTENT_TYPE, "application/json")], d.to_string()) }
+        }),
+    );
+    api.route("/", axum::routing::get(dashboard_index))
+        .route("/app.js", axum::routing::get(dashboard_js))
+        .route("/style.css", axum::routing::get(dashboard_css))
+        .fallback(fallback)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn_with_state(app.clone(), access))
+        .layer(DefaultBodyLimit::max(MAX_BODY))
+        .with_state(app)
+}
+
+/// Builds the live frames and the rate counters (what [`serve`] runs beside the router).
+pub async fn live_producer(app: Arc<App>) {
+    live::produce(app).await
+}
+
+/// One drone's state as `GET /api/v1/fleet/{name}` shows it (`i` in config order).
+pub fn drone_state(app: &App, i: usize) -> DroneView {
+    api::drone_view(app, i)
+}
+
+/// The OpenAPI document, as served.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    api::routes().split_for_parts().1
+}
+
+async fn fallback(req: Request) -> ApiError {
+    ApiError::not_found(format!("no route {} {}", req.method(), req.uri().path()))
+}
+
+async fn method_not_allowed(req: Request) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        format!("{} is not allowed on {}", req.method(), req.uri().path()),
+    )
+}
+
+/// Mutating requests and the live stream need the token, when one is configured.
+async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
+    let Some(token) = &app.token else {
+        return next.run(req).await;
+    };
+    let path = req.uri().path();
+    let live = path == "/api/v1/live";
+    let reads = matches!(*req.method(), Method::GET | Method::HEAD);
+    if reads && !live {
+        return next.run(req).await;
+    }
+    let bearer = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::to_owned);
+    let query = live
+        .then(|| {
+            req.uri().query().and_then(|q| {
+                q.split('&')
+                    .find_map(|kv| kv.strip_prefix("token=").map(str::to_owned))
+            })
+        })
+        .flatten();
+    let ok = [bearer, query]
+        .iter()
+        .flatten()
+        .any(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+    if ok {
+        next.run(req).await
+    } else {
+        ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "this request needs the server's token: Authorization: Bearer <token>",
+        )
+        .into_response()
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn dashboard_index() -> impl IntoResponse {
+    (
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        include_str!("../../web/index.html"),
+    )
+}
+
+async fn dashboard_js() -> impl IntoResponse {
+    (
+        [
+            (header::CONTENT_TYPE, "text/javascript; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        include_str!("../../web/app.js"),
+    )
+}
+
+async fn dashboard_css() -> impl IntoResponse {
+    (
+        [
+            (header::CONTENT_TYPE, "text/css; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        include_str!("../../web/style.css"),
+    )
+}
+
+/// Binds `addr` (refusing a non-loopback address without a token) and serves until
+/// `shutdown` resolves. Returns the bound address through `bound` as soon as it listens.
+pub async fn serve(
+    app: Arc<App>,
+    addr: SocketAddr,
+    bound: tokio::sync::oneshot::Sender<SocketAddr>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    if !addr.ip().is_loopback() && app.token.is_none() {
+        return Err(ServerError::NoToken(addr));
+    }
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|source| ServerError::Bind { addr, source })?;
+    let local = listener
+        .local_addr()
+        .map_err(|source| ServerError::Bind { addr, source })?;
+    let _ = bound.send(local);
+    let producer = tokio::spawn(live::produce(app.clone()));
+    // Live streams never end on their own, so shutting down does not wait for clients.
+    let r = tokio::select! {
+        r = axum::serve(listener, router(app)) => {
+            r.map_err(|source| ServerError::Bind { addr: local, source })
+        }
+        _ = shutdown => Ok(()),
+    };
+    producer.abort();
+    r
+}
