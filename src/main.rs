@@ -49,6 +49,11 @@ enum Command {
     Export(ExportArgs),
     /// Control-loop latency and memory with N simulated drones at 100 Hz mocap.
     BenchLoop(BenchLoopArgs),
+    /// Live-stream and REST load on `serve` with N simulated drones, from a second process.
+    BenchApi(BenchApiArgs),
+    /// The load generator of bench-api (live-stream and REST clients).
+    #[command(hide = true)]
+    Load(LoadArgs),
     /// Motion-capture tools.
     Mocap {
         #[command(subcommand)]
@@ -101,6 +106,35 @@ struct BenchLoopArgs {
     /// Mocap rate (Hz).
     #[arg(long, default_value_t = 100.0)]
     mocap_hz: f64,
+}
+
+#[derive(Args)]
+struct BenchApiArgs {
+    /// Drones in the fleet (N − 1 pursuers and an evader).
+    #[arg(long, default_value_t = 50)]
+    drones: usize,
+    /// Live-stream clients.
+    #[arg(long, default_value_t = 10)]
+    clients: usize,
+    /// REST clients, each looping on GET /api/v1/fleet.
+    #[arg(long, default_value_t = 4)]
+    rest_clients: usize,
+    /// Seconds per measurement.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    addr: std::net::SocketAddr,
+    #[arg(long, default_value_t = 10)]
+    live: usize,
+    #[arg(long, default_value_t = 4)]
+    rest: usize,
+    #[arg(long, default_value = "/api/v1/fleet")]
+    path: String,
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
 }
 
 #[derive(Args)]
@@ -210,6 +244,15 @@ fn main() -> ExitCode {
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cmd_sim(a))),
         Command::Export(a) => cmd_export(a),
         Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cmd_bench_loop(a))),
+        Command::BenchApi(a) => runtime().and_then(|rt| rt.block_on(cmd_bench_api(a))),
+        Command::Load(a) => runtime().and_then(|rt| {
+            rt.block_on(async {
+                let r =
+                    dacoop::server::load::run(a.addr, a.live, a.rest, &a.path, a.seconds).await?;
+                println!("{r}");
+                Ok(ExitCode::SUCCESS)
+            })
+        }),
         Command::Mocap {
             command: MocapCommand::Watch { uri, seconds },
         } => runtime().and_then(|rt| {
@@ -468,16 +511,21 @@ fn memory_kb() -> (Option<u64>, Option<u64>) {
     (field("VmHWM:"), field("VmRSS:"))
 }
 
-async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
-    if a.drones < 3 {
+/// The benchmarks' fleet: N − 1 pursuers (alternating MAVLink and CRTP) and an evader
+/// drone in a 14 × 14 m hall, so that a big swarm does not collide within the measurement.
+fn bench_config(
+    drones: usize,
+    seconds: f64,
+    mocap_hz: f64,
+    tmp: &std::path::Path,
+) -> anyhow::Result<GatewayConfig> {
+    if drones < 3 {
         bail!("--drones must be at least 3 (two pursuers and an evader)");
     }
-    if !(a.seconds > 0.0 && a.mocap_hz > 0.0) {
+    if !(seconds > 0.0 && mocap_hz > 0.0) {
         bail!("--seconds and --mocap-hz must be positive");
     }
-    let tmp = std::env::temp_dir().join(format!("dacoop-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).context("creating a temporary directory")?;
-    // A hall large enough that a big swarm does not collide within the measurement.
+    std::fs::create_dir_all(tmp).context("creating a temporary directory")?;
     let arena_file = tmp.join("hall.toml");
     std::fs::write(
         &arena_file,
@@ -489,11 +537,11 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
         "arena = \"{}\"\npolicy = \"apf\"\napf_lambda = 4000.0\nmax_duration_s = {}\nrecordings_dir = \"{}\"\n\
          [mocap]\nuri = \"vrpn://127.0.0.1:3883\"\nsim_rate_hz = {}\n[safety]\nsetup_timeout_s = 60.0\n",
         arena_file.display(),
-        a.seconds,
+        seconds,
         tmp.display(),
-        a.mocap_hz
+        mocap_hz
     );
-    for i in 0..a.drones - 1 {
+    for i in 0..drones - 1 {
         let link = if i % 2 == 0 {
             "udpout:127.0.0.1:1"
         } else {
@@ -502,19 +550,29 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
         text += &format!("[[drone]]\nname = \"p{i}\"\nrole = \"pursuer\"\nlink = \"{link}\"\n");
     }
     text += "[[drone]]\nname = \"evader\"\nrole = \"evader\"\nlink = \"udpout:127.0.0.1:1\"\n";
-    let cfg = GatewayConfig::parse(&text, std::path::Path::new("<bench-loop>"))?;
-    let arena = Arc::new(Arena::load(&cfg.arena)?);
-    let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
-    // The simulated fleet gets its own runtime and threads, as it would be another
-    // process on a lab machine: its 100 Hz tasks must not queue ahead of the control loop
-    // on the gateway's workers.
+    Ok(GatewayConfig::parse(
+        &text,
+        std::path::Path::new("<bench>"),
+    )?)
+}
+
+/// The simulated fleet on its own runtime and threads (named `sim-fleet`), as it would be
+/// another process on a lab machine: its 100 Hz tasks must not queue ahead of the
+/// gateway's. Returns the rewritten config and a stop handle.
+async fn fleet_thread(
+    cfg: GatewayConfig,
+    arena: Arc<Arena>,
+) -> anyhow::Result<(GatewayConfig, impl FnOnce() -> anyhow::Result<()>)> {
     let (cfg_tx, cfg_rx) = tokio::sync::oneshot::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let fleet_arena = arena.clone();
-    let fleet_thread = std::thread::spawn(move || -> anyhow::Result<()> {
-        let rt = runtime()?;
+    let thread = std::thread::spawn(move || -> anyhow::Result<()> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .thread_name("sim-fleet")
+            .build()
+            .context("starting the simulated fleet's runtime")?;
         rt.block_on(async move {
-            match SimFleet::start(&cfg, &fleet_arena, true).await {
+            match SimFleet::start(&cfg, &arena, true).await {
                 Ok(fleet) => {
                     let _ = cfg_tx.send(Ok(fleet.config.clone()));
                     let _ = stop_rx.await;
@@ -527,15 +585,27 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
         });
         Ok(())
     });
-    let fleet_cfg = cfg_rx
+    let cfg = cfg_rx
         .await
         .context("the simulated fleet's thread ended")??;
+    let stop = move || {
+        let _ = stop_tx.send(());
+        match thread.join() {
+            Ok(r) => r,
+            Err(_) => bail!("the simulated fleet's thread panicked"),
+        }
+    };
+    Ok((cfg, stop))
+}
+
+async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
+    let tmp = std::env::temp_dir().join(format!("dacoop-bench-{}", std::process::id()));
+    let cfg = bench_config(a.drones, a.seconds, a.mocap_hz, &tmp)?;
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
+    let (fleet_cfg, stop) = fleet_thread(cfg, arena.clone()).await?;
     let summary = run_mission(&fleet_cfg, arena, policy, MissionHandle::new()).await?;
-    let _ = stop_tx.send(());
-    match fleet_thread.join() {
-        Ok(r) => r?,
-        Err(_) => bail!("the simulated fleet's thread panicked"),
-    }
+    stop()?;
     let _ = std::fs::remove_dir_all(&tmp);
     let (peak, rss) = memory_kb();
     let out = serde_json::json!({
@@ -550,5 +620,110 @@ async fn cmd_bench_loop(a: BenchLoopArgs) -> anyhow::Result<ExitCode> {
         "mocap_frames": summary.mocap.frames,
     });
     println!("{out}");
+    Ok(ExitCode::SUCCESS)
+}
+
+/// CPU seconds used so far by this process's threads, except the simulated fleet's.
+fn gateway_cpu_s() -> f64 {
+    let mut ticks = 0u64;
+    if let Ok(rd) = std::fs::read_dir("/proc/self/task") {
+        for t in rd.flatten() {
+            let Ok(stat) = std::fs::read_to_string(t.path().join("stat")) else {
+                continue;
+            };
+            let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else {
+                continue;
+            };
+            if stat[open + 1..close].starts_with("sim-fleet") {
+                continue;
+            }
+            let f: Vec<&str> = stat[close + 1..].split_whitespace().collect();
+            // utime and stime: fields 14 and 15 of stat(5), 12 and 13 after the name.
+            ticks += f.get(11).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0)
+                + f.get(12).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+        }
+    }
+    ticks as f64 / 100.0 // USER_HZ
+}
+
+async fn cmd_bench_api(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
+    let tmp = std::env::temp_dir().join(format!("dacoop-bench-api-{}", std::process::id()));
+    let cfg = bench_config(a.drones, 3.0 * a.seconds + 30.0, 100.0, &tmp)?;
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    let (cfg, stop) = fleet_thread(cfg, arena.clone()).await?;
+    let fleet = Arc::new(dacoop::gateway::Fleet::connect(&cfg).await?);
+    let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), None);
+    let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
+    let (stop_srv, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(dacoop::server::serve(
+        app.clone(),
+        "127.0.0.1:0".parse()?,
+        bound_tx,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let addr = bound_rx.await.context("the web server did not start")?;
+    // A mission in flight, so that the stream carries every pursuer's decisions.
+    let (code, body) =
+        dacoop::server::load::request(addr, "POST", "/api/v1/missions", "{}").await?;
+    if code != 201 {
+        bail!("creating the bench mission: {code} {body}");
+    }
+    let id = serde_json::from_str::<serde_json::Value>(&body)?["id"]
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
+    dacoop::server::load::request(addr, "POST", &format!("/api/v1/missions/{id}/start"), "")
+        .await?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let (_, m) =
+            dacoop::server::load::request(addr, "GET", &format!("/api/v1/missions/{id}"), "")
+                .await?;
+        if m.contains("\"phase\":\"pursuing\"") {
+            break;
+        }
+        if std::time::Instant::now() > deadline {
+            bail!("the bench mission never started pursuing: {m}");
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    // The gateway's CPU without clients, then with the load from a second process.
+    let (c0, t0) = (gateway_cpu_s(), std::time::Instant::now());
+    tokio::time::sleep(std::time::Duration::from_secs_f64(a.seconds)).await;
+    let idle = (gateway_cpu_s() - c0) / t0.elapsed().as_secs_f64();
+    let (c1, t1) = (gateway_cpu_s(), std::time::Instant::now());
+    let out = tokio::process::Command::new(std::env::current_exe()?)
+        .args([
+            "load",
+            &addr.to_string(),
+            "--live",
+            &a.clients.to_string(),
+            "--rest",
+            &a.rest_clients.to_string(),
+            "--seconds",
+            &a.seconds.to_string(),
+        ])
+        .output()
+        .await
+        .context("running the load process")?;
+    let busy = (gateway_cpu_s() - c1) / t1.elapsed().as_secs_f64();
+    if !out.status.success() {
+        bail!(
+            "the load process failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let mut report: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    report["drones"] = a.drones.into();
+    report["gateway_cpu_percent_no_clients"] = (idle * 100.0).into();
+    report["gateway_cpu_percent_under_load"] = (busy * 100.0).into();
+    app.shutdown().await;
+    let _ = stop_srv.send(());
+    fleet.close();
+    stop()?;
+    let _ = std::fs::remove_dir_all(&tmp);
+    println!("{report}");
     Ok(ExitCode::SUCCESS)
 }

@@ -451,13 +451,32 @@
     });
     es.addEventListener('error', () => {
       if (es.readyState === EventSource.CLOSED) {
-        // the server refused the stream (e.g. 401) or it is gone: retry ourselves
+        // the server refused the stream (e.g. 401) or it is gone: find out why, retry ourselves
         setLiveState('closed', 'retrying in 3 s');
         reconnectTimer = setTimeout(connectLive, 3000);
+        diagnoseLive(url);
       } else {
         setLiveState('reconnecting');
       }
     });
+  }
+
+  async function diagnoseLive(url) {
+    const ctl = new AbortController();
+    try {
+      const res = await fetch(url, { headers: { Accept: 'text/event-stream' }, signal: ctl.signal, cache: 'no-store' });
+      if (!res.ok) {
+        let e = null;
+        try { e = JSON.parse(await res.text()).error; } catch (err) { e = null; }
+        const err = new ApiError(res.status, (e && e.code) || 'http_' + res.status, (e && e.message) || res.statusText);
+        showError('live stream GET /api/v1/live', err);
+        setLiveState('closed', `${err.status} ${err.code}; retrying`);
+      }
+    } catch (e) {
+      if (e.name !== 'AbortError') setLiveState('closed', 'server unreachable; retrying');
+    } finally {
+      ctl.abort();
+    }
   }
 
   setInterval(() => {
@@ -562,7 +581,7 @@
     try {
       const data = await api('GET', '/api/v1/missions');
       S.missions = data.missions || [];
-      const key = JSON.stringify(S.missions.map((m) => [m.id, m.phase, m.outcome, m.summary && m.summary.capture_time_s, m.recording]));
+      const key = JSON.stringify(S.missions.map((m) => [m.id, m.phase, m.outcome, m.summary && m.summary.capture_time_s, m.summary && m.summary.reason, m.error, m.recording]));
       if (key !== S.missionsKey) {
         S.missionsKey = key;
         renderMissions();
@@ -591,7 +610,8 @@
       tr.append(
         el('td', { class: 'name', title: m.id }, m.id),
         el('td', { 'data-col': 'phase' }, m.phase),
-        el('td', { 'data-col': 'outcome', class: m.outcome ? 'outcome-' + m.outcome : 'muted' }, m.outcome || '—'),
+        el('td', { 'data-col': 'outcome', class: m.outcome ? 'outcome-' + m.outcome : 'muted', title: s.reason || m.error || '' },
+          (m.outcome || '—') + (s.reason ? ` (${s.reason})` : '') + (m.error ? ` — ${typeof m.error === 'string' ? m.error : JSON.stringify(m.error)}` : '')),
         el('td', { 'data-col': 'capture', class: 'num' }, isNum(s.capture_time_s) ? `${s.capture_time_s.toFixed(1)} s` : '—'),
         el('td', { 'data-col': 'duration', class: 'num' }, isNum(s.duration_s) ? `${s.duration_s.toFixed(1)} s` : '—'),
       );
@@ -1002,7 +1022,6 @@
       axes.append(sv('line', { x1: x, x2: x, y1: m.t, y2: H - m.b, class: 'gridline' }));
       axes.append(sv('text', { x, y: H - 6, class: 'tick tick-x' }, t.toFixed(td)));
     }
-    axes.append(sv('text', { x: W - m.r, y: H - 6, class: 'tick tick-unit' }, 's'));
     svgNode.append(axes);
     // event markers
     for (const e of r.events) {

@@ -39,7 +39,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(land_all))
         .routes(routes!(drone_takeoff))
         .routes(routes!(drone_land))
-        .routes(routes!(emergency_stop))
+        .routes(routes!(emergency_stop, release_emergency_stop))
         .routes(routes!(missions, create_mission))
         .routes(routes!(mission))
         .routes(routes!(start_mission))
@@ -198,6 +198,8 @@ pub struct MocapView {
 pub struct FleetView {
     drones: Vec<DroneView>,
     mocap: MocapView,
+    /// After an emergency stop nothing takes off until an operator releases it.
+    emergency_stop_latched: bool,
 }
 
 #[derive(Deserialize, Default, ToSchema)]
@@ -395,6 +397,7 @@ async fn fleet(State(app): AppState) -> Json<FleetView> {
             .map(|i| drone_view(&app, i))
             .collect(),
         mocap: mocap_view(&app),
+        emergency_stop_latched: app.estop_latched(),
     })
 }
 
@@ -425,6 +428,18 @@ fn takeoff_altitude(app: &App, body: &Body) -> ApiResult<f64> {
     Ok(alt)
 }
 
+/// Nothing takes off while an emergency stop is latched.
+fn not_latched(app: &App) -> ApiResult<()> {
+    if app.estop_latched() {
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "an emergency stop is latched: check every drone (a Crazyflie must be restarted \
+             after one), then release it with DELETE /api/v1/emergency-stop",
+        ));
+    }
+    Ok(())
+}
+
 fn no_mission_running(app: &App) -> ApiResult<()> {
     match app.running() {
         Some((id, _)) => Err(ApiError::conflict(format!(
@@ -440,6 +455,7 @@ fn no_mission_running(app: &App) -> ApiResult<()> {
 async fn takeoff_all(State(app): AppState, body: Body) -> ApiResult<Response> {
     let altitude = takeoff_altitude(&app, &body)?;
     no_mission_running(&app)?;
+    not_latched(&app)?;
     let names = with_links(&app, None);
     app.fleet.command_all(Command::Takeoff { altitude });
     Ok((StatusCode::ACCEPTED, Json(Accepted { drones: names })).into_response())
@@ -491,6 +507,7 @@ async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiRes
     let link = drone_link(&app, &name)?;
     let altitude = takeoff_altitude(&app, &body)?;
     no_mission_running(&app)?;
+    not_latched(&app)?;
     link.command(Command::Takeoff { altitude });
     Ok((StatusCode::ACCEPTED, Json(Accepted { drones: vec![name] })).into_response())
 }
@@ -523,6 +540,22 @@ async fn emergency_stop(State(app): AppState) -> Json<Stopped> {
     tracing::warn!("emergency stop requested over the API");
     Json(Stopped {
         stopped: with_links(&app, None),
+    })
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Latch {
+    emergency_stop_latched: bool,
+}
+
+/// Releases a latched emergency stop: the operator has checked the drones.
+#[utoipa::path(delete, path = "/api/v1/emergency-stop", responses((status = 200, body = Latch)))]
+async fn release_emergency_stop(State(app): AppState) -> Json<Latch> {
+    app.estop_latched
+        .store(false, std::sync::atomic::Ordering::SeqCst);
+    tracing::warn!("emergency stop released over the API");
+    Json(Latch {
+        emergency_stop_latched: false,
     })
 }
 
@@ -662,6 +695,7 @@ async fn mission(State(app): AppState, Id(id): Id) -> ApiResult<Json<MissionView
     responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
     let _ = body.parse::<Option<serde_json::Value>>()?;
+    not_latched(&app)?;
     let (cfg, policy, handle) = {
         let mut running = lock(&app.running);
         let out = find_mission(&app, &id, |e| {

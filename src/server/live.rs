@@ -62,6 +62,40 @@ pub struct LiveMocap {
     stale: Vec<String>,
 }
 
+/// Rounds to `d` decimals: the stream carries what a display needs, not f64 noise.
+fn r(x: f64, d: i32) -> f64 {
+    let k = 10f64.powi(d);
+    (x * k).round() / k
+}
+
+fn r2(v: [f64; 2], d: i32) -> [f64; 2] {
+    [r(v[0], d), r(v[1], d)]
+}
+
+fn rounded(p: &LivePursuer) -> LivePursuer {
+    let mut q = p.clone();
+    q.heading = r2(p.heading, 4);
+    for f in [
+        &mut q.f_inter,
+        &mut q.f_inter_plain,
+        &mut q.f_attract,
+        &mut q.f_repulse,
+    ] {
+        let m = f[0].abs().max(f[1].abs());
+        // Four significant digits.
+        let d = if m > 0.0 {
+            3 - m.log10().floor() as i32
+        } else {
+            0
+        };
+        *f = r2(*f, d.clamp(0, 12));
+    }
+    for a in &mut q.attention {
+        a.score = r(a.score, 4);
+    }
+    q
+}
+
 fn frame(app: &App) -> LiveFrame {
     let running = app.running();
     let tick = running
@@ -79,14 +113,16 @@ fn frame(app: &App) -> LiveFrame {
             }
             let t = tick.as_ref().filter(|_| pursuing);
             LiveDrone {
-                setpoint: t.and_then(|t| t.setpoints.get(i).copied().flatten()),
+                setpoint: t
+                    .and_then(|t| t.setpoints.get(i).copied().flatten())
+                    .map(|v| r2(v, 4)),
                 command: t.and_then(|t| t.commands.get(i).copied().flatten().map(String::from)),
                 name: v.name,
                 role: v.role,
-                position: v.position,
-                pose_age_ms: v.pose_age_ms,
+                position: v.position.map(|p| [r(p[0], 4), r(p[1], 4), r(p[2], 4)]),
+                pose_age_ms: v.pose_age_ms.map(|a| r(a, 2)),
+                link_quality: r(v.link_quality, 3),
                 connected: v.connected,
-                link_quality: v.link_quality,
                 armed: v.armed,
             }
         })
@@ -105,11 +141,11 @@ fn frame(app: &App) -> LiveFrame {
         drones,
         pursuers: tick
             .filter(|_| pursuing)
-            .map(|t| t.pursuers.clone())
+            .map(|t| t.pursuers.iter().map(rounded).collect())
             .unwrap_or_default(),
         mocap: LiveMocap {
             frames: m.frames,
-            rate_hz: m.rate_hz,
+            rate_hz: r(m.rate_hz, 1),
             stale,
         },
     }

@@ -7,6 +7,7 @@
 
 mod api;
 mod live;
+pub mod load;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -136,6 +137,8 @@ pub struct App {
     pub(crate) started: Instant,
     pub(crate) rates: Mutex<HashMap<String, f64>>,
     pub(crate) live: tokio::sync::broadcast::Sender<Arc<str>>,
+    /// Set by an emergency stop; until an operator releases it, nothing takes off.
+    pub(crate) estop_latched: std::sync::atomic::AtomicBool,
 }
 
 impl App {
@@ -157,6 +160,7 @@ impl App {
             started: Instant::now(),
             rates: Mutex::new(HashMap::new()),
             live: tokio::sync::broadcast::channel(4).0,
+            estop_latched: std::sync::atomic::AtomicBool::new(false),
         })
     }
 
@@ -171,10 +175,17 @@ impl App {
 
     /// Motors off on every drone now, and the running mission (if any) ends.
     pub fn emergency_stop(&self) {
+        self.estop_latched
+            .store(true, std::sync::atomic::Ordering::SeqCst);
         self.fleet.emergency_stop();
         if let Some((_, h)) = self.running() {
             h.emergency_stop();
         }
+    }
+
+    /// Whether an emergency stop is latched (see `DELETE /api/v1/emergency-stop`).
+    pub fn estop_latched(&self) -> bool {
+        self.estop_latched.load(std::sync::atomic::Ordering::SeqCst)
     }
 
     /// Aborts the running mission, if any, and waits until it has ended.

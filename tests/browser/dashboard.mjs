@@ -1,0 +1,349 @@
+// Browser end-to-end test of the dashboard against a running `dacoop serve --sim`.
+//
+//   node tests/browser/dashboard.mjs http://127.0.0.1:PORT SCREENSHOT_DIR
+//
+// Prints "dashboard e2e: ok" and exits 0 when every check passes; otherwise prints what
+// failed and exits 1. Synchronises only by polling for conditions, never by fixed sleeps.
+// It ends with an emergency stop, which a (simulated) Crazyflie keeps latched until it is
+// restarted: run it against a freshly started `dacoop serve --sim`.
+import fs from 'node:fs';
+import path from 'node:path';
+import { chromium } from 'playwright-core';
+
+const CHROMIUM = '/usr/bin/chromium';
+const LAPTOP = { width: 1366, height: 768 };
+const TABLET = { width: 768, height: 1024 };
+const TERMINAL = ['captured', 'timeout', 'collision', 'aborted', 'landing', 'landed', 'emergency_stopped'];
+
+const [base0, shotDir] = process.argv.slice(2);
+if (!base0 || !shotDir) {
+  console.error('usage: node tests/browser/dashboard.mjs http://127.0.0.1:PORT SCREENSHOT_DIR');
+  process.exit(2);
+}
+const ORIGIN = new URL(base0).origin;
+// a token (for a server bound to a non-loopback address) goes in the page URL, as a user would
+const TOKEN = new URL(base0).searchParams.get('token') || process.env.DACOOP_TOKEN || null;
+const PAGE_URL = ORIGIN + '/' + (TOKEN ? '?token=' + encodeURIComponent(TOKEN) : '');
+fs.mkdirSync(shotDir, { recursive: true });
+
+class CheckFailed extends Error {}
+const fail = (msg) => { throw new CheckFailed(msg); };
+const log = (msg) => console.log(`  - ${msg}`);
+const sleepTick = (ms) => new Promise((r) => setTimeout(r, ms)); // polling interval only
+
+// Polls fn until it returns {ok: true, value}; fails with desc and the last detail after timeoutMs.
+async function poll(desc, fn, timeoutMs, intervalMs = 200) {
+  const t0 = Date.now();
+  let last = '';
+  for (;;) {
+    let r;
+    try {
+      r = await fn();
+    } catch (e) {
+      if (e instanceof CheckFailed) throw e;
+      r = { ok: false, detail: e.message };
+    }
+    if (r && r.ok) return r.value;
+    if (r && r.detail != null) last = String(r.detail);
+    if (Date.now() - t0 > timeoutMs) fail(`${desc}: not within ${(timeoutMs / 1000).toFixed(0)} s${last ? ` (last seen: ${last})` : ''}`);
+    await sleepTick(intervalMs);
+  }
+}
+
+async function getJson(p) {
+  let res;
+  try {
+    res = await fetch(ORIGIN + p, { headers: { Accept: 'application/json' } });
+  } catch (e) {
+    fail(`GET ${p}: ${e.message} (is \`dacoop serve --sim\` running at ${ORIGIN}?)`);
+  }
+  const text = await res.text();
+  if (res.status !== 200) fail(`GET ${p}: HTTP ${res.status}: ${text.slice(0, 300)}`);
+  try {
+    return JSON.parse(text);
+  } catch (e) {
+    return fail(`GET ${p}: not JSON: ${text.slice(0, 200)}`);
+  }
+}
+
+const pageErrors = [];
+let page;
+
+async function uiErrors() {
+  try {
+    return (await page.locator('[data-testid="errors"] [data-testid="error"] .error-msg').allTextContents()).join(' | ');
+  } catch (e) {
+    return '';
+  }
+}
+
+async function shot(name) {
+  const file = path.join(shotDir, name);
+  await page.screenshot({ path: file });
+  log(`screenshot ${file}`);
+}
+
+async function phaseText() {
+  return (await page.getByTestId('mission-phase').textContent() || '').trim();
+}
+
+async function markerPositions(names) {
+  return page.evaluate((names) => {
+    const svg = document.querySelector('[data-testid="arena"]');
+    const out = { t: Number(svg.dataset.t), pos: {} };
+    for (const n of names) {
+      const g = svg.querySelector(`g.drone[data-drone="${CSS.escape(n)}"]`);
+      out.pos[n] = g && g.dataset.x !== undefined ? [Number(g.dataset.x), Number(g.dataset.y)] : null;
+    }
+    return out;
+  }, names);
+}
+
+async function main() {
+  if (!fs.existsSync(CHROMIUM)) fail(`${CHROMIUM} does not exist (apt-get install chromium)`);
+  const health = await getJson('/api/v1/health');
+  if (health.status !== 'ok') fail(`GET /api/v1/health: status ${JSON.stringify(health.status)}, expected "ok"`);
+  const arena = await getJson('/api/v1/arena');
+  const fleet0 = await getJson('/api/v1/fleet');
+  const drones = fleet0.drones || [];
+  if (!drones.length) fail('GET /api/v1/fleet lists no drone');
+  const pursuers = drones.filter((d) => d.role === 'pursuer').map((d) => d.name);
+  if (pursuers.length < 2) fail(`the fleet has ${pursuers.length} pursuer(s); the test needs at least 2`);
+  const running = ((await getJson('/api/v1/missions')).missions || []).filter((m) => !['created', ...TERMINAL].includes(m.phase));
+  if (running.length) fail(`a mission is already running (${running[0].id}, ${running[0].phase}); start the test on an idle server`);
+
+  const browser = await chromium.launch({
+    executablePath: CHROMIUM,
+    args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+      '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+  });
+  try {
+    const context = await browser.newContext({ viewport: LAPTOP });
+    page = await context.newPage();
+    page.on('pageerror', (e) => pageErrors.push(e.message));
+    page.setDefaultTimeout(15000);
+
+    // ---------------------------------------------------------------- 1. dashboard
+    console.log('1. dashboard');
+    await page.goto(PAGE_URL, { waitUntil: 'domcontentloaded' });
+    const nObs = (arena.obstacles || []).length;
+    await poll(`arena SVG shows the ${nObs} obstacles of GET /api/v1/arena`, async () => {
+      const n = await page.locator('[data-testid="arena"] .obstacle').count();
+      return { ok: n === nObs, detail: `${n} obstacle(s) drawn` };
+    }, 10000);
+    const kinds = await page.locator('[data-testid="arena"] .obstacle').evaluateAll((ns) => ns.map((n) => n.dataset.kind));
+    const want = (arena.obstacles || []).map((o) => o.kind);
+    if (JSON.stringify(kinds) !== JSON.stringify(want)) fail(`obstacle kinds drawn ${JSON.stringify(kinds)}, arena has ${JSON.stringify(want)}`);
+    log(`arena '${arena.name}': ${nObs} obstacles drawn`);
+    for (const d of drones) {
+      const row = page.locator(`[data-testid="fleet-table"] tbody tr[data-drone="${d.name}"]`);
+      try {
+        await row.waitFor({ state: 'visible', timeout: 10000 });
+      } catch (e) {
+        fail(`fleet table has no row for drone '${d.name}' of GET /api/v1/fleet (UI errors: ${await uiErrors() || 'none'})`);
+      }
+      const role = (await row.locator('td[data-col="role"]').textContent()).trim();
+      if (role !== d.role) fail(`fleet table row '${d.name}': role '${role}', API says '${d.role}'`);
+    }
+    log(`fleet table: ${drones.map((d) => d.name).join(', ')}`);
+    await poll('live stream connected', async () => {
+      const s = await page.getByTestId('live-state').getAttribute('data-state');
+      return { ok: s === 'open', detail: await page.getByTestId('live-state').textContent() };
+    }, 10000);
+    if (!(await page.getByTestId('estop').isVisible())) fail('emergency-stop button is not visible');
+    await shot('01-dashboard.png');
+
+    // ---------------------------------------------------------------- 2. mission
+    console.log('2. mission');
+    const before = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
+    await page.getByTestId('mission-max-duration').fill('60');
+    // A policy with attention (the apf baseline has none: all its scores are 0).
+    const policy = process.env.DACOOP_TEST_POLICY;
+    if (policy) await page.getByTestId('mission-policy').fill(policy);
+    await page.getByTestId('mission-start').click();
+    const mission = await poll('the new mission appears in GET /api/v1/missions', async () => {
+      const ms = (await getJson('/api/v1/missions')).missions || [];
+      const m = ms.find((x) => !before.has(x.id));
+      const errs = await uiErrors();
+      if (!m && errs) fail(`starting the mission failed in the UI: ${errs}`);
+      return { ok: !!m, value: m };
+    }, 10000);
+    if (!mission.params || mission.params.max_duration_s !== 60) fail(`mission ${mission.id}: params.max_duration_s is ${JSON.stringify(mission.params && mission.params.max_duration_s)}, the form said 60`);
+    log(`mission ${mission.id} created with max_duration_s 60`);
+    await poll("mission phase shows 'pursuing'", async () => {
+      const p = await phaseText();
+      if (TERMINAL.includes(p)) {
+        const ds = (await getJson('/api/v1/fleet')).drones || [];
+        fail(`mission phase became '${p}' before 'pursuing' (UI errors: ${await uiErrors() || 'none'}; fleet: ${ds.map((d) => `${d.name} mode ${d.mode} armed ${d.armed}`).join(', ')})`);
+      }
+      return { ok: p === 'pursuing', detail: p };
+    }, 90000, 100);
+    log('phase: pursuing');
+
+    // pursuers move between two frames a second apart
+    const a = await poll('arena shows pursuer markers with positions', async () => {
+      const m = await markerPositions(pursuers);
+      const missing = pursuers.filter((n) => !m.pos[n]);
+      return { ok: !missing.length && Number.isFinite(m.t), value: m, detail: `missing ${missing.join(', ')}` };
+    }, 10000, 100);
+    const b = await poll('a live frame one second later', async () => {
+      const m = await markerPositions(pursuers);
+      return { ok: m.t >= a.t + 1.0, value: m, detail: `t ${a.t} → ${m.t}` };
+    }, 10000, 50);
+    const still = pursuers.filter((n) => !b.pos[n] || Math.hypot(b.pos[n][0] - a.pos[n][0], b.pos[n][1] - a.pos[n][1]) < 0.01);
+    if (still.length) fail(`pursuers did not move between t=${a.t} s and t=${b.t} s: ${still.map((n) => `${n} ${JSON.stringify(a.pos[n])} → ${JSON.stringify(b.pos[n])}`).join('; ')}`);
+    log(`pursuers moved in ${(b.t - a.t).toFixed(2)} s: ${pursuers.map((n) => `${n} ${Math.hypot(b.pos[n][0] - a.pos[n][0], b.pos[n][1] - a.pos[n][1]).toFixed(3)} m`).join(', ')}`);
+
+    // attention arrows: at least one per pursuer, each to a teammate
+    await poll('at least one .attention-arrow per pursuer', async () => {
+      const arrows = await page.locator('[data-testid="arena"] .attention-arrow').evaluateAll((ns) => ns.map((n) => [n.dataset.from, n.dataset.to]));
+      const lacking = pursuers.filter((p) => !arrows.some(([f]) => f === p));
+      const wrong = arrows.filter(([f, t]) => !pursuers.includes(f) || !pursuers.includes(t) || f === t);
+      if (wrong.length) fail(`attention arrows not between two different pursuers: ${JSON.stringify(wrong)}`);
+      return { ok: !lacking.length, detail: `no arrow from ${lacking.join(', ')}; ${arrows.length} arrow(s)` };
+    }, 10000, 100);
+    if (policy) {
+      await poll('attention arrows carry non-zero scores from the policy', async () => {
+        const scores = await page.locator('[data-testid="arena"] .attention-arrow').evaluateAll((ns) => ns.map((n) => Number(n.dataset.score)));
+        return { ok: scores.length > 0 && scores.some((x) => x > 0.01), detail: JSON.stringify(scores) };
+      }, 10000, 100);
+    }
+    const counts = await page.evaluate(() => ['attention-arrow', 'force-apfa', 'force-plain', 'heading-arrow']
+      .map((c) => `${c} ${document.querySelectorAll('[data-testid="arena"] .' + c).length}`).join(', '));
+    log(`arrows drawn: ${counts}`);
+    // the attention layer toggle hides and shows the arrows
+    await page.getByTestId('layer-attention').uncheck();
+    await poll('attention layer hidden by its toggle', async () => ({ ok: !(await page.locator('[data-testid="arena"] .attention-arrow').first().isVisible()) }), 5000, 100);
+    await page.getByTestId('layer-attention').check();
+    await poll('attention layer shown again by its toggle', async () => ({ ok: await page.locator('[data-testid="arena"] .attention-arrow').first().isVisible() }), 5000, 100);
+    await shot('02-pursuit.png');
+
+    await page.setViewportSize(TABLET);
+    await poll('tablet layout: arena fits the width', async () => {
+      const box = await page.getByTestId('arena').boundingBox();
+      return { ok: box && box.width <= TABLET.width && box.width > TABLET.width * 0.6, detail: JSON.stringify(box) };
+    }, 5000, 100);
+    const ebox = await page.getByTestId('estop').boundingBox();
+    if (!ebox || ebox.x < 0 || ebox.y < 0 || ebox.x + ebox.width > TABLET.width || ebox.y + ebox.height > TABLET.height) fail(`tablet layout: the emergency stop is not fully in view: ${JSON.stringify(ebox)}`);
+    const sw = await page.evaluate(() => document.documentElement.scrollWidth);
+    if (sw > TABLET.width + 1) fail(`tablet layout: the page scrolls sideways (scrollWidth ${sw} px)`);
+    await shot('03-tablet.png');
+    await page.setViewportSize(LAPTOP);
+
+    // ---------------------------------------------------------------- 3. emergency stop
+    console.log('3. emergency stop');
+    const tStop = Date.now();
+    await page.getByTestId('estop').click();
+    await poll('emergency-stop result shown', async () => {
+      const cls = await page.getByTestId('estop-result').getAttribute('class');
+      const text = await page.getByTestId('estop-result').textContent();
+      if (/\bbad\b/.test(cls || '')) fail(`emergency stop failed in the UI: ${text}`);
+      return { ok: /\bok\b/.test(cls || ''), detail: text };
+    }, 5000, 50);
+    log(`UI: ${(await page.getByTestId('estop-result').textContent()).trim()}`);
+    await poll("mission phase shows 'emergency_stopped'", async () => {
+      const p = await phaseText();
+      return { ok: p === 'emergency_stopped', detail: p };
+    }, 10000, 100);
+    const down = await poll('every drone disarmed (armed false, or null for a tracked evader) and below z 0.05 m', async () => {
+      const ds = (await getJson('/api/v1/fleet')).drones || [];
+      const bad = ds.filter((d) => {
+        const armedOk = d.armed === false || (d.armed === null && d.role === 'evader-tracked');
+        const zOk = Array.isArray(d.position) && d.position[2] < 0.05;
+        return !armedOk || !zOk;
+      });
+      return { ok: !bad.length, value: ds, detail: bad.map((d) => `${d.name} armed ${d.armed} position ${JSON.stringify(d.position)}`).join('; ') };
+    }, Math.max(500, 5000 - (Date.now() - tStop)), 100);
+    log(`within ${((Date.now() - tStop) / 1000).toFixed(1)} s: ${down.map((d) => `${d.name} armed ${d.armed} z ${d.position[2].toFixed(3)}`).join(', ')}`);
+    await poll('fleet table shows every drone disarmed', async () => {
+      const armed = await page.locator('[data-testid="fleet-table"] tbody td[data-col="armed"]').allTextContents();
+      return { ok: armed.length === drones.length && armed.every((a) => a.trim() !== 'ARMED'), detail: armed.join(', ') };
+    }, 5000, 100);
+    // an API error is shown to the user: aborting a mission that is not running is a 409
+    await page.getByTestId('mission-abort').click();
+    await poll('the 409 of aborting a stopped mission is shown in the errors panel', async () => {
+      const errs = await uiErrors();
+      return { ok: /409 conflict/.test(errs), detail: errs || 'no error shown' };
+    }, 5000, 100);
+    log(`API error shown: ${(await uiErrors()).split(' | ').find((e) => /409/.test(e))}`);
+    const after = await getJson(`/api/v1/missions/${encodeURIComponent(mission.id)}`);
+    if (after.phase !== 'emergency_stopped') fail(`GET /api/v1/missions/${mission.id}: phase '${after.phase}', expected 'emergency_stopped'`);
+    await shot('04-estopped.png');
+
+    // ---------------------------------------------------------------- 4. replay
+    console.log('4. replay');
+    const recs = await poll('a recording in GET /api/v1/recordings', async () => {
+      const r = ((await getJson('/api/v1/recordings')).recordings || []).slice();
+      return { ok: r.length > 0, value: r };
+    }, 10000);
+    recs.sort((x, y) => (y.modified_unix_s || 0) - (x.modified_unix_s || 0));
+    const rec = recs[0];
+    if (after.recording && rec.id !== after.recording) log(`note: newest recording ${rec.id}, the mission's is ${after.recording}`);
+    log(`newest recording ${rec.id} (${rec.bytes} bytes)`);
+    await page.getByTestId('recordings-refresh').click();
+    const replayBtn = page.getByTestId(`replay-${rec.id}`);
+    try {
+      await replayBtn.waitFor({ state: 'visible', timeout: 10000 });
+    } catch (e) {
+      fail(`no Replay button [data-testid="replay-${rec.id}"] in the recordings list`);
+    }
+    await replayBtn.click();
+    await poll('replay mode on the arena', async () => {
+      const mode = await page.getByTestId('arena').getAttribute('data-mode');
+      const errs = await uiErrors();
+      if (mode !== 'replay' && /recording|replay/.test(errs)) fail(`replay failed: ${errs}`);
+      return { ok: mode === 'replay' && (await page.getByTestId('replay-slider').isVisible()), detail: `data-mode ${mode}` };
+    }, 15000);
+    const slider = page.getByTestId('replay-slider');
+    const max = Number(await slider.getAttribute('max'));
+    if (!(max >= 2)) fail(`replay slider has ${max + 1} position(s); the recording should have many ticks`);
+    const t0 = await page.getByTestId('arena').getAttribute('data-t');
+    const sbox = await slider.boundingBox();
+    await slider.click({ position: { x: sbox.width * 0.6, y: sbox.height / 2 } });
+    const value = await poll('the slider moved', async () => {
+      const v = Number(await slider.inputValue());
+      return { ok: v > 0, value: v, detail: `value ${v}` };
+    }, 5000, 100);
+    await poll('the arena shows the replayed time', async () => {
+      const t = await page.getByTestId('arena').getAttribute('data-t');
+      return { ok: t !== t0, detail: `data-t ${t0} → ${t}` };
+    }, 5000, 100);
+    log(`slider at ${value}/${max}: ${(await page.getByTestId('replay-time').textContent()).trim()}`);
+    const names = drones.map((d) => d.name);
+    await poll('the replay draws every drone', async () => {
+      const m = await markerPositions(names);
+      const missing = names.filter((n) => !m.pos[n]);
+      return { ok: !missing.length, detail: `missing ${missing.join(', ')}` };
+    }, 5000, 100);
+    for (const [id, what, min] of [['plot-distance', 'distance plot', pursuers.length], ['plot-attention', 'attention plot', pursuers.length]]) {
+      await poll(`${what} has data (${min} path(s) with points)`, async () => {
+        const ds = await page.locator(`[data-testid="${id}"] path.plot-line`).evaluateAll((ns) => ns.map((n) => n.getAttribute('d') || ''));
+        const withPoints = ds.filter((d) => (d.match(/L/g) || []).length >= 1);
+        return { ok: withPoints.length >= min, detail: `${withPoints.length} of ${ds.length} path(s) with points` };
+      }, 5000, 100);
+    }
+    log('distance and attention plots drawn');
+    await shot('05-replay.png');
+
+    if (pageErrors.length) fail(`uncaught errors in the page: ${pageErrors.join(' | ')}`);
+  } catch (e) {
+    try {
+      await page.screenshot({ path: path.join(shotDir, 'failure.png') });
+      console.error(`  (screenshot of the failure: ${path.join(shotDir, 'failure.png')})`);
+    } catch (e2) { /* no page */ }
+    throw e;
+  } finally {
+    await browser.close();
+  }
+}
+
+try {
+  await main();
+  console.log('dashboard e2e: ok');
+  process.exit(0);
+} catch (e) {
+  const msg = e instanceof CheckFailed ? e.message : (e && e.stack) || String(e);
+  console.error(`dashboard e2e: FAILED: ${msg}`);
+  if (pageErrors.length) console.error(`page errors: ${pageErrors.join(' | ')}`);
+  process.exit(1);
+}

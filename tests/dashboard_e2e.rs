@@ -1,0 +1,104 @@
+//! The dashboard in headless Chromium (Playwright, `tests/browser/dashboard.mjs`) against
+//! `dacoop serve --sim`: open it, start a mission, see the pursuers move and the attention
+//! arrows, emergency-stop and see every drone stopped, replay the recording. Screenshots
+//! are kept in `target/test-artifacts/dashboard/`.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+struct Killed(Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Chromium and the Playwright library, or None (a printed skip outside CI; a failure in
+/// CI, which installs both).
+fn browser() -> Option<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let ok = Path::new("/usr/bin/chromium").exists()
+        && root
+            .join("tests/browser/node_modules/playwright-core")
+            .exists()
+        && Command::new("node").arg("--version").output().is_ok();
+    if ok {
+        return Some(());
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("the browser test needs /usr/bin/chromium, node and `npm ci --prefix tests/browser` (.ci/run installs them)");
+    }
+    eprintln!(
+        "SKIPPED dashboard e2e: needs /usr/bin/chromium, node and `npm ci --prefix tests/browser`"
+    );
+    None
+}
+
+#[test]
+fn the_dashboard_flies_a_mission_in_a_real_browser() {
+    let fx = need_fixtures!();
+    if browser().is_none() {
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Killed(
+        Command::new(env!("CARGO_BIN_EXE_dacoop"))
+            .args(["serve", "--sim", "--bind", "127.0.0.1:0"])
+            .current_dir(work.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start dacoop serve"),
+    );
+    // The first stdout line names the URL.
+    let mut line = String::new();
+    BufReader::new(serve.0.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no URL in {line:?}"))
+        .trim_end_matches('/')
+        .to_string();
+    let shots = root.join("target/test-artifacts/dashboard");
+    std::fs::create_dir_all(&shots).unwrap();
+    let out = Command::new("node")
+        .arg(root.join("tests/browser/dashboard.mjs"))
+        .arg(&url)
+        .arg(&shots)
+        .env(
+            "DACOOP_TEST_POLICY",
+            fx.join("policies/dacoop_a_authors.onnx"),
+        )
+        .output()
+        .expect("run node");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "dashboard e2e failed:\n{text}");
+    assert!(text.contains("dashboard e2e: ok"), "{text}");
+    for s in [
+        "01-dashboard.png",
+        "02-pursuit.png",
+        "04-estopped.png",
+        "05-replay.png",
+    ] {
+        let p = shots.join(s);
+        assert!(
+            std::fs::metadata(&p).is_ok_and(|m| m.len() > 1000),
+            "screenshot {} missing",
+            p.display()
+        );
+    }
+    // The server is still up after the emergency stop.
+    assert!(serve.0.try_wait().unwrap().is_none(), "dacoop serve exited");
+}
