@@ -277,7 +277,7 @@ async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Respon
         .then(|| {
             req.uri().query().and_then(|q| {
                 q.split('&')
-                    .find_map(|kv| kv.strip_prefix("token=").map(str::to_owned))
+                    .find_map(|kv| kv.strip_prefix("token=").map(percent_decode))
             })
         })
         .flatten();
@@ -294,6 +294,31 @@ async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Respon
         )
         .into_response()
     }
+}
+
+/// `%XX` escapes and `+` of a query value, decoded (invalid escapes are kept as they are).
+fn percent_decode(v: &str) -> String {
+    let hex = |c: u8| (c as char).to_digit(16).map(|d| d as u8);
+    let b = v.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        match (
+            b[i],
+            b.get(i + 1).copied().and_then(hex),
+            b.get(i + 2).copied().and_then(hex),
+        ) {
+            (b'%', Some(h), Some(l)) => {
+                out.push(h * 16 + l);
+                i += 3;
+                continue;
+            }
+            (b'+', _, _) => out.push(b' '),
+            (c, _, _) => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
@@ -358,4 +383,14 @@ pub async fn serve(
     };
     producer.abort();
     r
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn query_tokens_are_percent_decoded() {
+        assert_eq!(super::percent_decode("a%2Bb%20c+d"), "a+b c d");
+        assert_eq!(super::percent_decode("%zz%4"), "%zz%4");
+        assert_eq!(super::percent_decode("é%C3%A9"), "éé");
+    }
 }
