@@ -17,4 +17,5 @@ pub mod pursuit;
 pub mod record;
 pub mod server;
 pub mod sim;
+pub mod train;
 pub mod validate;
