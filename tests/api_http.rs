@@ -4,41 +4,11 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts `dacoop serve --sim` on a free loopback port in `dir`; returns it and its URL.
-fn serve(dir: &Path, extra: &[&str]) -> (Killed, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dacoop"))
-        .args(["serve", "--sim", "--bind", "127.0.0.1:0"])
-        .args(extra)
-        .current_dir(dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .trim_end_matches('/')
-        .to_string();
-    (Killed(child), url)
-}
+use common::Serve;
 
 /// A plain HTTP/1.0 GET: (status line, headers and body as text).
 fn get(url: &str, path: &str) -> (String, String) {
@@ -54,7 +24,8 @@ fn get(url: &str, path: &str) -> (String, String) {
 #[test]
 fn the_scripting_example_flies_a_mission_and_downloads_its_recording() {
     let work = tempfile::tempdir().unwrap();
-    let (_serve, url) = serve(work.path(), &[]);
+    let serve = Serve::start(work.path(), &[]);
+    let url = serve.url.clone();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/mission.py");
     let out = Command::new(common::python())
         .arg(&script)
@@ -107,7 +78,8 @@ fn the_scripting_example_flies_a_mission_and_downloads_its_recording() {
 #[test]
 fn with_a_token_the_script_needs_it() {
     let work = tempfile::tempdir().unwrap();
-    let (_serve, url) = serve(work.path(), &["--token", "t0ken"]);
+    let serve = Serve::start(work.path(), &["--token", "t0ken"]);
+    let url = serve.url.clone();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/mission.py");
     let out = Command::new(common::python())
         .arg(&script)

@@ -5,18 +5,10 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use common::Serve;
 
 /// Chromium and the Playwright library, or None (a printed skip outside CI; a failure in
 /// CI, which installs both).
@@ -47,26 +39,8 @@ fn the_dashboard_flies_a_mission_in_a_real_browser() {
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let work = tempfile::tempdir().unwrap();
-    let mut serve = Killed(
-        Command::new(env!("CARGO_BIN_EXE_dacoop"))
-            .args(["serve", "--sim", "--bind", "127.0.0.1:0"])
-            .current_dir(work.path())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("start dacoop serve"),
-    );
-    // The first stdout line names the URL.
-    let mut line = String::new();
-    BufReader::new(serve.0.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .trim_end_matches('/')
-        .to_string();
+    let mut serve = Serve::start(work.path(), &[]);
+    let url = serve.url.clone();
     let shots = root.join("target/test-artifacts/dashboard");
     std::fs::create_dir_all(&shots).unwrap();
     let out = Command::new("node")
@@ -100,5 +74,5 @@ fn the_dashboard_flies_a_mission_in_a_real_browser() {
         );
     }
     // The server is still up after the emergency stop.
-    assert!(serve.0.try_wait().unwrap().is_none(), "dacoop serve exited");
+    assert!(serve.running(), "dacoop serve exited");
 }

@@ -264,19 +264,20 @@ impl Fleet {
     pub fn roles(&self) -> &[Role] {
         &self.roles
     }
+    fn index(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
     /// The drone's link, if it has one (a tracked evader has none).
     pub fn link(&self, name: &str) -> Option<&Arc<dyn DroneLink>> {
-        let i = self.names.iter().position(|n| n == name)?;
-        self.links[i].1.as_ref()
+        self.links[self.index(name)?].1.as_ref()
     }
     /// The latest mocap pose of a drone's body.
     pub fn pose(&self, name: &str) -> Option<PoseSample> {
-        let i = self.names.iter().position(|n| n == name)?;
-        self.board.get(&self.links[i].0)
+        self.board.get(&self.links[self.index(name)?].0)
     }
+    /// The drone's mocap body name.
     pub fn body(&self, name: &str) -> Option<&str> {
-        let i = self.names.iter().position(|n| n == name)?;
-        Some(&self.links[i].0)
+        Some(&self.links[self.index(name)?].0)
     }
     /// Gives every drone with a link this command.
     pub fn command_all(&self, c: Command) {

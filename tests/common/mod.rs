@@ -226,3 +226,49 @@ pub async fn wait_until(timeout: std::time::Duration, mut cond: impl FnMut() -> 
         tokio::time::sleep(std::time::Duration::from_millis(10)).await;
     }
 }
+
+/// A `dacoop serve --sim` process on a free loopback port, killed when dropped.
+pub struct Serve {
+    child: std::process::Child,
+    /// `http://127.0.0.1:PORT`, as the server printed it.
+    pub url: String,
+}
+
+impl Serve {
+    /// Starts it in `dir` (its recordings go there) with `extra` arguments.
+    pub fn start(dir: &Path, extra: &[&str]) -> Serve {
+        use std::io::BufRead;
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dacoop"))
+            .args(["serve", "--sim", "--bind", "127.0.0.1:0"])
+            .args(extra)
+            .current_dir(dir)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("start dacoop serve");
+        // The first stdout line names the URL.
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().expect("piped stdout"))
+            .read_line(&mut line)
+            .expect("read the server's first line");
+        let url = line
+            .split_whitespace()
+            .find(|w| w.starts_with("http://"))
+            .unwrap_or_else(|| panic!("no URL in {line:?}"))
+            .trim_end_matches('/')
+            .to_string();
+        Serve { child, url }
+    }
+
+    /// Whether the process is still running.
+    pub fn running(&mut self) -> bool {
+        self.child.try_wait().is_ok_and(|s| s.is_none())
+    }
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
