@@ -1,13 +1,15 @@
 //! Policies: what picks each pursuer's APF-A parameters (λ, η) and attention scores.
 //!
-//! Owns: the [`Policy`] trait, the ONNX runtime (tract) and the baselines that need no
-//! model. Must not touch: the pursuit model's state (policies see observations only).
+//! Owns: the [`Policy`] trait, the ONNX runtime (tract), the ONNX exporter of trained
+//! weights ([`export`]) and the baselines that need no model. Must not touch: the pursuit
+//! model's state (policies see observations only).
 //!
 //! A [`Policy`] is shared between threads; each thread asks it for a [`Runner`], which
 //! holds that thread's scratch state and decides for a whole batch of observations in one
 //! call.
 
 mod baseline;
+pub mod export;
 mod onnx;
 
 pub use baseline::{FixedApf, PlainApf};
