@@ -8,22 +8,23 @@
 //! The parameters keep the names of the authors' `state_dict` (PyTorch `nn.Linear`: weight
 //! `[out, in]`, `y = x·Wᵀ + b`). Their roles in the network of REFERENCE.md:
 //!
-//! | name        | shape      | role                                                    |
-//! |-------------|------------|---------------------------------------------------------|
-//! | `layer1`    | `[128, 2]` | f_e, the embedding of each neighbour (+ReLU)            |
-//! | `key`       | `[64, 128]`| key of each embedding (+ReLU)                           |
-//! | `attention` | `[1, 197]` | score of `[key 64, mean embedding 128, local 5]`        |
-//! | `layer2`    | `[128,133]`| hidden layer on `[local 5, weighted embedding 128]` (+ReLU) |
-//! | `layer3`    | `[64, 128]`| advantage hidden layer (+ReLU)                          |
-//! | `layer5`    | `[24, 64]` | advantage A                                             |
-//! | `layer4`    | `[64, 128]`| value hidden layer (+ReLU)                              |
-//! | `layer6`    | `[1, 64]`  | value V; Q = V + A − mean(A)                            |
+//! | name        | shape       | role (REFERENCE.md)                                      |
+//! |-------------|-------------|----------------------------------------------------------|
+//! | `layer1`    | `[128, 2]`  | f_e, the embedding of each neighbour (+ReLU)             |
+//! | `key`       | `[64, 128]` | key of each embedding (+ReLU)                            |
+//! | `attention` | `[1, 197]`  | score of `[key 64, mean embedding 128, local 5]`         |
+//! | `layer2`    | `[128, 133]`| hidden on `[local 5, weighted embedding 128]` (+ReLU)    |
+//! | `layer3`    | `[64, 128]` | advantage hidden (+ReLU)                                 |
+//! | `layer5`    | `[24, 64]`  | advantage A                                              |
+//! | `layer4`    | `[64, 128]` | value hidden (+ReLU)                                     |
+//! | `layer6`    | `[1, 64]`   | value V; Q = V + A − mean(A)                             |
 //!
 //! The graph is the authors' (opset 17): `layer1`, `key` and `attention` as MatMul with
-//! the transposed weight `[in, out]` plus Add of the bias, the rest as Gemm with
-//! `transB = 1`. The input is `obs [batch, 5 + 2K]`, the outputs `q [batch, 24]` and
-//! `attention [batch, K]`; K is read from the observation width when the model runs
-//! ([`write_onnx`]) or fixed in the declared shapes ([`write_onnx_fixed_k`]).
+//! the transposed weight `[in, out]` (named `onnx::MatMul_*` by the authors' exporter,
+//! `<layer>.weight_t` here) plus Add of the bias, the rest as Gemm with `transB = 1`. The
+//! input is `obs [batch, 5 + 2K]`, the outputs `q [batch, 24]` and `attention [batch, K]`;
+//! K is read from the observation width when the model runs ([`write_onnx`]) or fixed in
+//! the declared shapes ([`write_onnx_fixed_k`]).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
