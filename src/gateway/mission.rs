@@ -55,6 +55,15 @@ impl Phase {
 }
 
 /// The phase and its history (phase name, seconds since the mission started).
+/// The name serde gives a unit variant (`Phase::TakingOff` → `taking_off`), as the API and
+/// the recordings spell it.
+pub fn serde_name<T: Serialize>(v: T) -> String {
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
+}
+
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct MissionState {
     pub phase: Phase,
@@ -74,11 +83,8 @@ impl MissionState {
         let t0 = *self.started.get_or_insert_with(std::time::Instant::now);
         self.phase = phase;
         self.reason = why.to_string();
-        let name = serde_json::to_value(phase)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default();
-        self.history.push((name, t0.elapsed().as_secs_f64()));
+        self.history
+            .push((serde_name(phase), t0.elapsed().as_secs_f64()));
     }
 }
 

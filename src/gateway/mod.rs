@@ -26,7 +26,7 @@ use crate::policy::Policy;
 use crate::pursuit::{EnvConfig, Outcome};
 use crate::record::Recorder;
 use config::{GatewayConfig, Role};
-pub use mission::{MissionState, Phase};
+pub use mission::{serde_name, MissionState, Phase};
 
 /// Why a mission could not run at all (as opposed to ending aborted).
 #[derive(Debug, thiserror::Error)]
@@ -174,9 +174,6 @@ impl MissionHandle {
     pub fn touch(&self) {
         self.state.send_modify(|_| {});
     }
-    pub fn is_emergency_stopped(&self) -> bool {
-        self.is_estopped()
-    }
     /// Emergency stop: every drone's motors off, from any state.
     pub fn emergency_stop(&self) {
         self.estopped
@@ -215,7 +212,6 @@ pub struct Fleet {
     pub board: PoseBoard,
     links: FleetLinks,
     names: Vec<String>,
-    roles: Vec<Role>,
     mocap_task: tokio::task::JoinHandle<()>,
 }
 
@@ -252,7 +248,6 @@ impl Fleet {
             board,
             links,
             names: cfg.drones.iter().map(|d| d.name.clone()).collect(),
-            roles: cfg.drones.iter().map(|d| d.role).collect(),
             mocap_task,
         })
     }
@@ -260,9 +255,6 @@ impl Fleet {
     /// Drone names, in config order.
     pub fn names(&self) -> &[String] {
         &self.names
-    }
-    pub fn roles(&self) -> &[Role] {
-        &self.roles
     }
     fn index(&self, name: &str) -> Option<usize> {
         self.names.iter().position(|n| n == name)
@@ -274,10 +266,6 @@ impl Fleet {
     /// The latest mocap pose of a drone's body.
     pub fn pose(&self, name: &str) -> Option<PoseSample> {
         self.board.get(&self.links[self.index(name)?].0)
-    }
-    /// The drone's mocap body name.
-    pub fn body(&self, name: &str) -> Option<&str> {
-        Some(&self.links[self.index(name)?].0)
     }
     /// Gives every drone with a link this command.
     pub fn command_all(&self, c: Command) {
@@ -739,10 +727,7 @@ pub async fn fly_mission(
                     capture_time = Some(pursuit_start.elapsed().as_secs_f64());
                 }
                 for (k, &i) in pursuers.iter().enumerate() {
-                    members[i].status = serde_json::to_value(out.status[k])
-                        .ok()
-                        .and_then(|v| v.as_str().map(String::from))
-                        .unwrap_or_default();
+                    members[i].status = mission::serde_name(out.status[k]);
                 }
                 members[evader].status = if o == Outcome::Captured {
                     "caught"

@@ -105,6 +105,11 @@ impl Body {
         })?;
         Ok(v)
     }
+
+    /// A body the handler does not use: empty, or JSON.
+    fn check(&self) -> ApiResult<()> {
+        self.parse::<Option<serde_json::Value>>().map(|_| ())
+    }
 }
 
 /// The last path segment's parameter (a drone name, mission or recording id).
@@ -356,10 +361,7 @@ pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
     let tracked = d.role == Role::EvaderTracked;
     DroneView {
         name: d.name.clone(),
-        role: serde_json::to_value(d.role)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default(),
+        role: crate::gateway::serde_name(d.role),
         link: d.link.clone(),
         body: d.body().to_string(),
         connected: tel.as_ref().is_some_and(|t| t.connected) || tracked,
@@ -464,9 +466,7 @@ async fn takeoff_all(State(app): AppState, body: Body) -> ApiResult<Response> {
 /// Every drone lands; a running mission is aborted first (it lands the fleet itself).
 #[utoipa::path(post, path = "/api/v1/fleet/land", responses((status = 202, body = Accepted)))]
 async fn land_all(State(app): AppState, body: Body) -> ApiResult<Response> {
-    let _: serde_json::Value = body
-        .parse::<Option<serde_json::Value>>()?
-        .unwrap_or_default();
+    body.check()?;
     if let Some((_, h)) = app.running() {
         h.abort();
     } else {
@@ -518,7 +518,7 @@ async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiRes
     responses((status = 202, body = Accepted), (status = 404, body = ErrorBody)))]
 async fn drone_land(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
     let link = drone_link(&app, &name)?;
-    let _ = body.parse::<Option<serde_json::Value>>()?;
+    body.check()?;
     if let Some((_, h)) = app.running() {
         h.abort();
         return Ok((
@@ -559,20 +559,13 @@ async fn release_emergency_stop(State(app): AppState) -> Json<Latch> {
     })
 }
 
-fn phase_name(p: Phase) -> String {
-    serde_json::to_value(p)
-        .ok()
-        .and_then(|v| v.as_str().map(String::from))
-        .unwrap_or_default()
-}
-
 fn mission_view(e: &MissionEntry) -> MissionView {
     let st = e.handle.state();
     let phase = match (e.started, st.phase) {
         (false, _) => "created".into(),
         // Started, and its task about to enter the first phase.
         (true, Phase::Idle) => "connecting".into(),
-        (true, p) => phase_name(p),
+        (true, p) => crate::gateway::serde_name(p),
     };
     MissionView {
         id: e.id.clone(),
@@ -694,7 +687,7 @@ async fn mission(State(app): AppState, Id(id): Id) -> ApiResult<Json<MissionView
     params(("id" = String, Path, description = "mission id")),
     responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
-    let _ = body.parse::<Option<serde_json::Value>>()?;
+    body.check()?;
     not_latched(&app)?;
     let (cfg, policy, handle) = {
         let mut running = lock(&app.running);
@@ -742,7 +735,7 @@ async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResul
     params(("id" = String, Path, description = "mission id")),
     responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn abort_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
-    let _ = body.parse::<Option<serde_json::Value>>()?;
+    body.check()?;
     let v = find_mission(&app, &id, |e| Ok(mission_view(e)))?;
     match app.running() {
         Some((rid, h)) if rid == id => {

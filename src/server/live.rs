@@ -130,12 +130,9 @@ fn frame(app: &App) -> LiveFrame {
     let m = mocap_view(app);
     LiveFrame {
         t_s: app.started.elapsed().as_secs_f64(),
-        mission: running.as_ref().map(|(id, h)| LiveMission {
+        mission: running.as_ref().map(|(id, _)| LiveMission {
             id: id.clone(),
-            phase: serde_json::to_value(h.state().phase)
-                .ok()
-                .and_then(|v| v.as_str().map(String::from))
-                .unwrap_or_default(),
+            phase: phase.map(crate::gateway::serde_name).unwrap_or_default(),
             step: tick.as_ref().map_or(0, |t| t.step),
         }),
         drones,
