@@ -16,7 +16,11 @@ fn main() {
         weights: vec![1.0; n],
         width: w,
     };
-    let mut l = Learner::new(LearnerConfig::default()).unwrap();
+    let mut l = Learner::new(
+        LearnerConfig::default(),
+        &dacoop::policy::export::NetWeights::random(1),
+    )
+    .unwrap();
     for _ in 0..50 {
         l.learn(&b).unwrap();
     }

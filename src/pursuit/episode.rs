@@ -3,7 +3,7 @@
 
 use rand::Rng;
 
-use super::apf::{apf_heading, ApfInput, ApfOutput, ApfParams};
+use super::apf::{apf_heading, turn_limit, ApfInput, ApfOutput, ApfParams};
 use super::evader::{evader_decision, EvaderDecision, EvaderMemory};
 use super::observation::{obs_width, observe_into};
 use super::EnvConfig;
@@ -255,6 +255,47 @@ impl World {
         self.t += 1;
         let last_distance = self.evader_distance.clone();
         let (apf, evader) = self.plan(arena, cfg, params, attention, rng);
+        self.advance(arena, cfg, mode, apf, evader, &last_distance)
+    }
+
+    /// Advances one step with each pursuer turning towards a heading of its own (within
+    /// the turn limit) instead of its APF-A heading: the action space of the paper's ME
+    /// and D3QN-att comparisons. The reported `apf` outputs carry the headings flown.
+    pub fn step_headings<R: Rng + ?Sized>(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        mode: Mode,
+        desired: &[Vec2],
+        rng: &mut R,
+    ) -> StepReport {
+        self.t += 1;
+        let last_distance = self.evader_distance.clone();
+        let n = self.n();
+        let params = vec![
+            ApfParams {
+                lambda: 0.0,
+                eta: 0.0
+            };
+            n
+        ];
+        let attention = vec![0.0; n * n.saturating_sub(1)];
+        let (mut apf, evader) = self.plan(arena, cfg, &params, &attention, rng);
+        for (i, out) in apf.iter_mut().enumerate() {
+            out.heading = turn_limit(self.headings[i], desired[i], cfg.turn_limit);
+        }
+        self.advance(arena, cfg, mode, apf, evader, &last_distance)
+    }
+
+    fn advance(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        mode: Mode,
+        apf: Vec<ApfOutput>,
+        evader: EvaderDecision,
+        last_distance: &[f64],
+    ) -> StepReport {
         let step_len = cfg.pursuer_speed * cfg.dt;
         for (i, out) in apf.iter().enumerate() {
             if !self.status[i].is_done() {
@@ -266,7 +307,7 @@ impl World {
             self.evader += evader.velocity * cfg.dt;
             self.evader_mem.heading = evader.velocity;
         }
-        let (rewards, collided, outcome) = self.assess(arena, cfg, mode, &last_distance);
+        let (rewards, collided, outcome) = self.assess(arena, cfg, mode, last_distance);
         StepReport {
             rewards,
             collided,

@@ -1,9 +1,595 @@
-//! DACOOP-A training (REFERENCE.md, "Training"): the attention Q-network and its learner
-//! (D3QN with double-Q targets, the dueling head, the KL regulariser against the target
-//! network), on candle with autodiff.
+//! DACOOP-A training (REFERENCE.md, "Training"): D3QN with double-Q targets and the
+//! dueling head, prioritised replay on a sum tree, the attention module, APF-A weighted by
+//! attention, the KL regulariser against the target network, reward normalisation, the ε
+//! schedule and training-mode collisions; and the paper's comparisons (`--algo`).
 //!
-//! Owns: the network's training-side definition, the loss and optimiser. Must not touch:
-//! the environment (`pursuit`), inference at run time (`policy`, which loads the exported
-//! ONNX).
+//! Owns: the training loop, its checkpoints, learning curve and exports. Must not touch:
+//! the environment's rules (`pursuit`), inference at run time (`policy`, which loads the
+//! exported ONNX).
+//!
+//! One round: `parallel_episodes` episodes run in parallel with the current network
+//! (exported to ONNX and run by tract, as `validate` and the gateway run it), their
+//! transitions enter the replay in episode order, then `learn_steps_per_episode` learning
+//! steps per episode run on one thread. Everything random is seeded, and nothing depends
+//! on the thread count, so a seed gives the same policy on any machine of this kind;
+//! a run resumed from a checkpoint goes on exactly as if it had not stopped.
 
+pub mod checkpoint;
+pub mod config;
 pub mod net;
+mod plot;
+pub mod replay;
+pub mod rollout;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::arena::Arena;
+use crate::policy::export::{write_onnx, NetWeights};
+use crate::policy::{OnnxPolicy, PolicyError};
+use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome};
+
+pub use config::{ActionSpace, Algo, TrainConfig};
+use net::{Learner, LearnerConfig};
+use replay::{Replay, Transition};
+use rollout::{Rollout, RolloutOptions};
+
+/// Why training stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{0}")]
+    Config(String),
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error("{0}")]
+    Export(#[from] crate::policy::export::ExportError),
+    #[error("network: {0}")]
+    Net(#[from] candle_core::Error),
+    #[error("{0}")]
+    Checkpoint(String),
+}
+
+/// One row of the learning curve: a validation checkpoint and the training since the
+/// previous one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CurveRow {
+    pub episode: usize,
+    pub env_steps: u64,
+    pub learning_steps: u64,
+    pub epsilon: f64,
+    pub wall_s: f64,
+    /// Training episodes since the previous row that ended in capture.
+    pub train_success: f64,
+    pub train_collisions_per_episode: f64,
+    /// Mean raw return per pursuer.
+    pub train_return: f64,
+    /// Mean loss of the learning steps since the previous row (NaN before learning).
+    pub loss: f64,
+    pub val_success: f64,
+    pub val_collision: f64,
+    pub val_timeout: f64,
+}
+
+const CSV_HEADER: &str = "episode,env_steps,learning_steps,epsilon,wall_s,train_success,train_collisions_per_episode,train_return,loss,val_success,val_collision,val_timeout";
+
+impl CurveRow {
+    fn csv(&self) -> String {
+        format!(
+            "{},{},{},{:.4},{:.1},{:.4},{:.4},{:.3},{:.6},{:.4},{:.4},{:.4}",
+            self.episode,
+            self.env_steps,
+            self.learning_steps,
+            self.epsilon,
+            self.wall_s,
+            self.train_success,
+            self.train_collisions_per_episode,
+            self.train_return,
+            self.loss,
+            self.val_success,
+            self.val_collision,
+            self.val_timeout
+        )
+    }
+}
+
+/// Training since the last curve row.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+struct Window {
+    episodes: usize,
+    successes: usize,
+    collisions: u64,
+    returns: f64,
+    loss_sum: f64,
+    losses: u64,
+}
+
+/// Running standard deviation of the raw rewards (Welford).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+struct RewardScale {
+    count: u64,
+    mean: f64,
+    m2: f64,
+}
+
+impl RewardScale {
+    fn normalise(&mut self, r: f64, clip: f64) -> f32 {
+        self.count += 1;
+        let d = r - self.mean;
+        self.mean += d / self.count as f64;
+        self.m2 += d * (r - self.mean);
+        let std = (self.m2 / self.count as f64).sqrt();
+        let scaled = if self.count > 1 && std > 1e-8 {
+            r / std
+        } else {
+            r
+        };
+        scaled.clamp(-clip, clip) as f32
+    }
+}
+
+/// A ChaCha8 stream's position, for checkpoints.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+struct RngState {
+    seed: [u8; 32],
+    stream: u64,
+    /// u128 as a decimal string (JSON has no 128-bit integers).
+    word_pos: String,
+}
+
+impl RngState {
+    fn of(r: &ChaCha8Rng) -> RngState {
+        RngState {
+            seed: r.get_seed(),
+            stream: r.get_stream(),
+            word_pos: r.get_word_pos().to_string(),
+        }
+    }
+
+    fn rng(&self) -> Result<ChaCha8Rng, String> {
+        let mut r = ChaCha8Rng::from_seed(self.seed);
+        r.set_stream(self.stream);
+        r.set_word_pos(
+            self.word_pos
+                .parse()
+                .map_err(|_| format!("bad random-stream position {:?}", self.word_pos))?,
+        );
+        Ok(r)
+    }
+}
+
+/// The run's state besides tensors, stored as JSON in the checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+struct RunState {
+    config: TrainConfig,
+    episode: usize,
+    learning_steps: u64,
+    env_steps: u64,
+    adam_t: u64,
+    wall_s: f64,
+    collect_s: f64,
+    learn_s: f64,
+    scale: RewardScale,
+    sampler: RngState,
+    replay_next: usize,
+    replay_max_priority: f64,
+    window: Window,
+    rows: Vec<CurveRow>,
+    best: Option<(usize, f64)>,
+}
+
+/// Progress, after every round.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub episode: usize,
+    pub episodes: usize,
+    pub epsilon: f64,
+    pub learning_steps: u64,
+    pub memory: usize,
+    pub last_validation: Option<f64>,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    pub algo: &'static str,
+    pub seed: u64,
+    pub episodes: usize,
+    pub env_steps: u64,
+    pub learning_steps: u64,
+    pub wall_s: f64,
+    /// Environment steps per second of collection time (all collection threads).
+    pub env_steps_per_s: f64,
+    /// Learning steps per second of learning time.
+    pub learning_steps_per_s: f64,
+    pub final_policy: PathBuf,
+    pub best_policy: Option<PathBuf>,
+    pub best_episode: Option<usize>,
+    pub best_val_success: Option<f64>,
+    pub final_val_success: Option<f64>,
+    pub curve_csv: PathBuf,
+    pub curve_png: PathBuf,
+    pub resumed_from: Option<usize>,
+}
+
+/// The file names in a run's directory.
+pub struct RunFiles {
+    pub dir: PathBuf,
+}
+
+impl RunFiles {
+    pub fn checkpoint(&self) -> PathBuf {
+        self.dir.join("checkpoint.safetensors")
+    }
+    pub fn csv(&self) -> PathBuf {
+        self.dir.join("curve.csv")
+    }
+    pub fn png(&self) -> PathBuf {
+        self.dir.join("curve.png")
+    }
+    pub fn final_policy(&self) -> PathBuf {
+        self.dir.join("policy.onnx")
+    }
+    pub fn best_policy(&self) -> PathBuf {
+        self.dir.join("best.onnx")
+    }
+    pub fn snapshot(&self, episode: usize) -> PathBuf {
+        self.dir
+            .join("checkpoints")
+            .join(format!("ep-{episode:06}.onnx"))
+    }
+    fn acting(&self) -> PathBuf {
+        self.dir.join("checkpoints").join("acting.onnx")
+    }
+}
+
+fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Write {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// The first top-level key where two configs differ.
+fn first_difference(a: &TrainConfig, b: &TrainConfig) -> Option<String> {
+    let (a, b) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
+    let (a, b) = (a.as_object()?, b.as_object()?);
+    a.iter()
+        .find(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| format!("{k} (the run has {v}, now {})", b[k]))
+}
+
+struct Trainer<'a> {
+    cfg: TrainConfig,
+    files: RunFiles,
+    arena: Arc<Arena>,
+    env: EnvConfig,
+    learner: Learner,
+    replay: Replay,
+    run: RunState,
+    sampler: ChaCha8Rng,
+    pool: &'a rayon::ThreadPool,
+}
+
+/// How to run: resume or start, and where to stop early.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions {
+    /// Go on with the run in the output directory (refused otherwise when one is there).
+    pub resume: bool,
+    /// Stop at the first checkpoint at or after this episode (as an interrupted run).
+    pub stop_after: Option<usize>,
+}
+
+/// Trains as `cfg` says into `out`. Collection and validation run on `pool`; learning
+/// runs on the calling thread.
+pub fn train(
+    cfg: &TrainConfig,
+    out: &Path,
+    opts: RunOptions,
+    pool: &rayon::ThreadPool,
+    progress: &dyn Fn(&Progress),
+) -> Result<TrainSummary, TrainError> {
+    cfg.check().map_err(TrainError::Config)?;
+    let arena = Arc::new(Arena::load(&cfg.arena).map_err(|e| TrainError::Config(e.to_string()))?);
+    let files = RunFiles {
+        dir: out.to_path_buf(),
+    };
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(write_err(out))?;
+    let width = obs_width(cfg.pursuers - 1);
+    let learner_cfg = LearnerConfig {
+        gamma: cfg.gamma,
+        lr: cfg.lr,
+        kl_weight: if cfg.algo.kl() { cfg.kl_weight } else { 0.0 },
+        mean_embedding: cfg.algo.mean_embedding(),
+    };
+    let mut replay = Replay::new(cfg.memory, width, cfg.priority_alpha, cfg.priority_eps);
+    let ckpt = files.checkpoint();
+    let (learner, run, sampler, resumed_from) = if ckpt.exists() {
+        if !opts.resume {
+            return Err(TrainError::Config(format!(
+                "{} holds a training run ({}); pass --resume to go on with it, or choose another --out",
+                out.display(),
+                ckpt.display()
+            )));
+        }
+        let (json, state, arrays) = checkpoint::load(&ckpt).map_err(TrainError::Checkpoint)?;
+        let run: RunState = serde_json::from_str(&json)
+            .map_err(|e| TrainError::Checkpoint(format!("{}: run state: {e}", ckpt.display())))?;
+        if let Some(d) = first_difference(&run.config, cfg) {
+            return Err(TrainError::Config(format!(
+                "cannot resume {}: the config differs in {d}",
+                out.display()
+            )));
+        }
+        replay
+            .restore(
+                arrays.obs,
+                arrays.next_obs,
+                arrays.actions,
+                arrays.rewards,
+                arrays.done,
+                arrays.priorities,
+                run.replay_next,
+                run.replay_max_priority,
+            )
+            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
+        let learner = Learner::restore(learner_cfg, &state)?;
+        let sampler = run
+            .sampler
+            .rng()
+            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
+        let from = run.episode;
+        (learner, run, sampler, Some(from))
+    } else {
+        let init = NetWeights::random(cfg.seed);
+        let learner = Learner::new(learner_cfg, &init)?;
+        let mut sampler = ChaCha8Rng::seed_from_u64(cfg.seed);
+        sampler.set_stream(1);
+        let run = RunState {
+            config: cfg.clone(),
+            episode: 0,
+            learning_steps: 0,
+            env_steps: 0,
+            adam_t: 0,
+            wall_s: 0.0,
+            collect_s: 0.0,
+            learn_s: 0.0,
+            scale: RewardScale::default(),
+            sampler: RngState::of(&sampler),
+            replay_next: 0,
+            replay_max_priority: 1.0,
+            window: Window::default(),
+            rows: Vec::new(),
+            best: None,
+        };
+        (learner, run, sampler, None)
+    };
+    let mut t = Trainer {
+        cfg: cfg.clone(),
+        files,
+        arena,
+        env: EnvConfig::default(),
+        learner,
+        replay,
+        run,
+        sampler,
+        pool,
+    };
+    t.write_curve()?;
+    t.run(opts.stop_after, progress)?;
+    t.summary(resumed_from)
+}
+
+impl Trainer<'_> {
+    fn rollout_options(&self, mode: Mode, seed: u64, collect: bool) -> RolloutOptions<'_> {
+        RolloutOptions {
+            arena: &self.arena,
+            env: &self.env,
+            pursuers: self.cfg.pursuers,
+            mode,
+            actions: self.cfg.algo.actions(),
+            seed,
+            collect,
+        }
+    }
+
+    /// The current online network, exported and loaded back as the runtime loads it.
+    fn export(&self, path: &Path) -> Result<OnnxPolicy, TrainError> {
+        write_onnx(&self.learner.weights()?, path)?;
+        Ok(OnnxPolicy::load(&path.to_string_lossy())?)
+    }
+
+    fn run(
+        &mut self,
+        stop_after: Option<usize>,
+        progress: &dyn Fn(&Progress),
+    ) -> Result<(), TrainError> {
+        let cfg = self.cfg.clone();
+        while self.run.episode < cfg.episodes {
+            let started = Instant::now();
+            let first = self.run.episode;
+            let next_validation = (first / cfg.validate_every + 1) * cfg.validate_every;
+            let last = (first + cfg.parallel_episodes)
+                .min(cfg.episodes)
+                .min(next_validation);
+            let policy = self.export(&self.files.acting())?;
+            let indices: Vec<(usize, f64)> = (first..last).map(|i| (i, cfg.epsilon(i))).collect();
+            let opts = self.rollout_options(Mode::Training, cfg.seed, true);
+            let t0 = Instant::now();
+            let rollouts = self
+                .pool
+                .install(|| rollout::run(&policy, &opts, &indices))?;
+            self.run.collect_s += t0.elapsed().as_secs_f64();
+            for r in &rollouts {
+                self.store(r);
+            }
+            self.run.episode = last;
+            if self.replay.len() >= cfg.learning_starts() {
+                let t1 = Instant::now();
+                let beta = cfg.beta(last);
+                for _ in 0..(last - first) * cfg.learn_steps_per_episode {
+                    self.learn_step(beta)?;
+                }
+                self.run.learn_s += t1.elapsed().as_secs_f64();
+            }
+            self.run.wall_s += started.elapsed().as_secs_f64();
+            let at_checkpoint = last % cfg.validate_every == 0 || last == cfg.episodes;
+            if at_checkpoint {
+                let t2 = Instant::now();
+                self.checkpoint()?;
+                self.run.wall_s += t2.elapsed().as_secs_f64();
+            }
+            progress(&Progress {
+                episode: last,
+                episodes: cfg.episodes,
+                epsilon: cfg.epsilon(last.saturating_sub(1)),
+                learning_steps: self.run.learning_steps,
+                memory: self.replay.len(),
+                last_validation: self.run.rows.last().map(|r| r.val_success),
+            });
+            if at_checkpoint && stop_after.is_some_and(|s| last >= s) {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    fn store(&mut self, r: &Rollout) {
+        let w = &mut self.run.window;
+        w.episodes += 1;
+        w.successes += (r.outcome == Outcome::Captured) as usize;
+        w.collisions += r.collisions as u64;
+        w.returns += r.mean_return;
+        self.run.env_steps += r.steps as u64;
+        for t in &r.transitions {
+            let reward = self.run.scale.normalise(t.reward, self.cfg.reward_clip);
+            self.replay.push(&Transition {
+                obs: t.obs.clone(),
+                action: t.action,
+                reward,
+                next_obs: t.next_obs.clone(),
+                done: t.done,
+            });
+        }
+    }
+
+    fn learn_step(&mut self, beta: f64) -> Result<(), TrainError> {
+        let Some(sample) = self.replay.sample(self.cfg.batch, beta, &mut self.sampler) else {
+            return Ok(());
+        };
+        let report = self.learner.learn(&sample.batch)?;
+        self.replay.update(&sample.slots, &report.td_abs);
+        self.run.learning_steps += 1;
+        if report.loss.is_finite() {
+            self.run.window.loss_sum += report.loss as f64;
+            self.run.window.losses += 1;
+        }
+        if self.run.learning_steps % self.cfg.target_sync == 0 {
+            self.learner.sync_target()?;
+        }
+        Ok(())
+    }
+
+    /// Validates the current network, appends a curve row, keeps the best export and
+    /// writes a resumable checkpoint.
+    fn checkpoint(&mut self) -> Result<(), TrainError> {
+        let cfg = self.cfg.clone();
+        let ep = self.run.episode;
+        let snapshot = self.files.snapshot(ep);
+        let policy = self.export(&snapshot)?;
+        let opts = self.rollout_options(Mode::Validation, cfg.validation_seed, false);
+        let indices: Vec<(usize, f64)> = (0..cfg.validation_episodes).map(|i| (i, 0.0)).collect();
+        let results = self
+            .pool
+            .install(|| rollout::run(&policy, &opts, &indices))?;
+        let n = results.len().max(1) as f64;
+        let frac = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as f64 / n;
+        let w = std::mem::take(&mut self.run.window);
+        let we = w.episodes.max(1) as f64;
+        let row = CurveRow {
+            episode: ep,
+            env_steps: self.run.env_steps,
+            learning_steps: self.run.learning_steps,
+            epsilon: cfg.epsilon(ep.saturating_sub(1)),
+            wall_s: self.run.wall_s,
+            train_success: w.successes as f64 / we,
+            train_collisions_per_episode: w.collisions as f64 / we,
+            train_return: w.returns / we,
+            loss: if w.losses > 0 {
+                w.loss_sum / w.losses as f64
+            } else {
+                f64::NAN
+            },
+            val_success: frac(Outcome::Captured),
+            val_collision: frac(Outcome::Collision),
+            val_timeout: frac(Outcome::Timeout),
+        };
+        if self.run.best.is_none_or(|(_, s)| row.val_success >= s) {
+            let best = self.files.best_policy();
+            std::fs::copy(&snapshot, &best).map_err(write_err(&best))?;
+            self.run.best = Some((ep, row.val_success));
+        }
+        self.run.rows.push(row);
+        self.write_curve()?;
+        if ep == cfg.episodes {
+            let fin = self.files.final_policy();
+            std::fs::copy(&snapshot, &fin).map_err(write_err(&fin))?;
+        }
+        self.run.sampler = RngState::of(&self.sampler);
+        self.run.replay_next = self.replay.next;
+        self.run.replay_max_priority = self.replay.max_priority;
+        let state = self.learner.state()?;
+        self.run.adam_t = state.adam_t;
+        let json = serde_json::to_string(&self.run)
+            .map_err(|e| TrainError::Checkpoint(format!("run state: {e}")))?;
+        checkpoint::save(&self.files.checkpoint(), &json, &state, &self.replay)
+            .map_err(TrainError::Checkpoint)
+    }
+
+    /// Rewrites the CSV and the PNG from the rows so far (a resumed run's files are the
+    /// checkpoint's, never half a row more).
+    fn write_curve(&self) -> Result<(), TrainError> {
+        let csv = self.files.csv();
+        let mut text = String::from(CSV_HEADER);
+        text.push('\n');
+        for r in &self.run.rows {
+            text.push_str(&r.csv());
+            text.push('\n');
+        }
+        std::fs::write(&csv, text).map_err(write_err(&csv))?;
+        let png = self.files.png();
+        plot::curve(&png, &self.run.rows).map_err(write_err(&png))
+    }
+
+    fn summary(&self, resumed_from: Option<usize>) -> Result<TrainSummary, TrainError> {
+        let r = &self.run;
+        let rate = |n: u64, s: f64| if s > 0.0 { n as f64 / s } else { 0.0 };
+        Ok(TrainSummary {
+            algo: self.cfg.algo.name(),
+            seed: self.cfg.seed,
+            episodes: r.episode,
+            env_steps: r.env_steps,
+            learning_steps: r.learning_steps,
+            wall_s: r.wall_s,
+            env_steps_per_s: rate(r.env_steps, r.collect_s),
+            learning_steps_per_s: rate(r.learning_steps, r.learn_s),
+            final_policy: self.files.final_policy(),
+            best_policy: r.best.map(|_| self.files.best_policy()),
+            best_episode: r.best.map(|b| b.0),
+            best_val_success: r.best.map(|b| b.1),
+            final_val_success: r.rows.last().map(|x| x.val_success),
+            curve_csv: self.files.csv(),
+            curve_png: self.files.png(),
+            resumed_from,
+        })
+    }
+}

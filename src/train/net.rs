@@ -5,8 +5,12 @@
 //! `layer2` (5+128→128), `layer3`/`layer5` the advantage stream (128→64→24),
 //! `layer4`/`layer6` the value stream (128→64→1).
 
-use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{linear, Linear, Optimizer, VarBuilder, VarMap};
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{linear, Linear, VarBuilder, VarMap};
+
+use crate::policy::export::NetWeights;
 
 /// Width of the local part of an observation.
 pub const LOCAL: usize = 5;
@@ -27,11 +31,13 @@ pub struct QNet {
     layer4: Linear,
     layer5: Linear,
     layer6: Linear,
+    mean_embedding: bool,
 }
 
 impl QNet {
-    /// Creates (or looks up) the parameters under `vb`.
-    pub fn new(vb: VarBuilder) -> candle_core::Result<QNet> {
+    /// Creates (or looks up) the parameters under `vb`; `mean_embedding` averages the
+    /// neighbours instead of attending (the attention layer is then unused).
+    pub fn new(vb: VarBuilder, mean_embedding: bool) -> candle_core::Result<QNet> {
         Ok(QNet {
             layer1: linear(2, EMBED, vb.pp("layer1"))?,
             key: linear(EMBED, KEY, vb.pp("key"))?,
@@ -41,6 +47,7 @@ impl QNet {
             layer4: linear(HIDDEN, STREAM, vb.pp("layer4"))?,
             layer5: linear(STREAM, ACTIONS, vb.pp("layer5"))?,
             layer6: linear(STREAM, 1, vb.pp("layer6"))?,
+            mean_embedding,
         })
     }
 
@@ -51,18 +58,22 @@ impl QNet {
         let local = obs.narrow(1, 0, LOCAL)?;
         let nb = obs.narrow(1, LOCAL, 2 * k)?.reshape((b, k, 2))?;
         let e = self.layer1.forward(&nb)?.relu()?; // [B, K, 128]
-        let mean_e = e.mean(1)?; // [B, 128]
-        let key = self.key.forward(&e)?.relu()?; // [B, K, 64]
-        let att_in = Tensor::cat(
-            &[
-                key,
-                mean_e.unsqueeze(1)?.broadcast_as((b, k, EMBED))?,
-                local.unsqueeze(1)?.broadcast_as((b, k, LOCAL))?,
-            ],
-            2,
-        )?;
-        let scores = self.attention.forward(&att_in)?.squeeze(2)?; // [B, K]
-        let alpha = candle_nn::ops::softmax(&scores, 1)?;
+        let alpha = if self.mean_embedding {
+            Tensor::ones((b, k), DType::F32, obs.device())?.affine(1.0 / k as f64, 0.0)?
+        } else {
+            let mean_e = e.mean(1)?; // [B, 128]
+            let key = self.key.forward(&e)?.relu()?; // [B, K, 64]
+            let att_in = Tensor::cat(
+                &[
+                    key,
+                    mean_e.unsqueeze(1)?.broadcast_as((b, k, EMBED))?,
+                    local.unsqueeze(1)?.broadcast_as((b, k, LOCAL))?,
+                ],
+                2,
+            )?;
+            let scores = self.attention.forward(&att_in)?.squeeze(2)?; // [B, K]
+            candle_nn::ops::softmax(&scores, 1)?
+        };
         let weighted = e.broadcast_mul(&alpha.unsqueeze(2)?)?.sum(1)?; // [B, 128]
         let h = self
             .layer2
@@ -98,6 +109,8 @@ pub struct LearnerConfig {
     pub lr: f64,
     /// Weight of KL(α_target ‖ α_online) in the loss; 0 for the `no-kl` comparison.
     pub kl_weight: f64,
+    /// Average the neighbour embeddings instead of attending (DACOOP, ME).
+    pub mean_embedding: bool,
 }
 
 impl Default for LearnerConfig {
@@ -106,6 +119,7 @@ impl Default for LearnerConfig {
             gamma: 0.99,
             lr: 3e-5,
             kl_weight: 0.05,
+            mean_embedding: false,
         }
     }
 }
@@ -118,38 +132,143 @@ pub struct StepReport {
     pub td_abs: Vec<f32>,
 }
 
-/// A named parameter: name, shape, row-major data.
-pub type Parameter = (String, Vec<usize>, Vec<f32>);
+/// Everything a learner needs to go on exactly where it stopped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerState {
+    pub online: NetWeights,
+    pub target: NetWeights,
+    /// Adam's first and second moments per parameter, and its step count.
+    pub adam_m: NetWeights,
+    pub adam_v: NetWeights,
+    pub adam_t: u64,
+}
+
+/// Adam as PyTorch has it (β 0.9, 0.999, ε 1e-8, no weight decay), with its state out in
+/// the open for checkpoints.
+struct Adam {
+    lr: f64,
+    t: u64,
+    vars: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl Adam {
+    const B1: f64 = 0.9;
+    const B2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    fn new(vars: &VarMap, lr: f64) -> candle_core::Result<Adam> {
+        let vars = sorted_vars(vars);
+        let zeros = |v: &Var| v.as_tensor().zeros_like();
+        Ok(Adam {
+            lr,
+            t: 0,
+            m: vars
+                .iter()
+                .map(|(_, v)| zeros(v))
+                .collect::<Result<_, _>>()?,
+            v: vars
+                .iter()
+                .map(|(_, v)| zeros(v))
+                .collect::<Result<_, _>>()?,
+            vars,
+        })
+    }
+
+    fn step(&mut self, loss: &Tensor) -> candle_core::Result<()> {
+        let grads = loss.backward()?;
+        self.t += 1;
+        let bc1 = 1.0 - Self::B1.powi(self.t as i32);
+        let bc2 = 1.0 - Self::B2.powi(self.t as i32);
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let m = ((&self.m[i] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
+            let v = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
+            let denom = (v.sqrt()? / bc2.sqrt())?.affine(1.0, Self::EPS)?;
+            let delta = ((&m / denom)? * (self.lr / bc1))?;
+            var.set(&var.as_tensor().sub(&delta)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(())
+    }
+}
+
+fn sorted_vars(vars: &VarMap) -> Vec<(String, Var)> {
+    let data = vars.data().lock().unwrap_or_else(|p| p.into_inner());
+    let mut v: Vec<(String, Var)> = data.iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn to_weights(named: &[(String, Tensor)]) -> candle_core::Result<NetWeights> {
+    let mut tensors = BTreeMap::new();
+    for (name, t) in named {
+        tensors.insert(
+            name.clone(),
+            (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?),
+        );
+    }
+    Ok(NetWeights { tensors })
+}
+
+fn tensor_of(w: &NetWeights, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+    let (shape, data) = w
+        .tensors
+        .get(name)
+        .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))?;
+    Tensor::from_slice(data, shape.as_slice(), dev)
+}
+
+fn load_vars(vars: &[(String, Var)], w: &NetWeights, dev: &Device) -> candle_core::Result<()> {
+    for (name, var) in vars {
+        let t = tensor_of(w, name, dev)?;
+        if t.dims() != var.as_tensor().dims() {
+            return Err(candle_core::Error::Msg(format!(
+                "parameter {name}: shape {:?}, the network has {:?}",
+                t.dims(),
+                var.as_tensor().dims()
+            )));
+        }
+        var.set(&t)?;
+    }
+    Ok(())
+}
 
 /// The online and target networks and the optimiser.
 pub struct Learner {
     pub cfg: LearnerConfig,
-    online_vars: VarMap,
+    online_vars: Vec<(String, Var)>,
     online: QNet,
-    target_vars: VarMap,
+    target_vars: Vec<(String, Var)>,
     target: QNet,
-    opt: candle_nn::AdamW,
+    opt: Adam,
     device: Device,
 }
 
 impl Learner {
-    /// Fresh networks (PyTorch's default initialisation, as candle's `linear`); the
-    /// target starts as a copy of the online network.
-    pub fn new(cfg: LearnerConfig) -> candle_core::Result<Learner> {
+    /// Networks starting from `init` (both online and target), Adam fresh.
+    pub fn new(cfg: LearnerConfig, init: &NetWeights) -> candle_core::Result<Learner> {
         let device = Device::Cpu;
-        let online_vars = VarMap::new();
-        let online = QNet::new(VarBuilder::from_varmap(&online_vars, DType::F32, &device))?;
-        let target_vars = VarMap::new();
-        let target = QNet::new(VarBuilder::from_varmap(&target_vars, DType::F32, &device))?;
-        let opt = candle_nn::AdamW::new(
-            online_vars.all_vars(),
-            candle_nn::ParamsAdamW {
-                lr: cfg.lr,
-                weight_decay: 0.0,
-                ..Default::default()
-            },
+        let online_map = VarMap::new();
+        let online = QNet::new(
+            VarBuilder::from_varmap(&online_map, DType::F32, &device),
+            cfg.mean_embedding,
         )?;
-        let mut l = Learner {
+        let target_map = VarMap::new();
+        let target = QNet::new(
+            VarBuilder::from_varmap(&target_map, DType::F32, &device),
+            cfg.mean_embedding,
+        )?;
+        let online_vars = sorted_vars(&online_map);
+        let target_vars = sorted_vars(&target_map);
+        load_vars(&online_vars, init, &device)?;
+        load_vars(&target_vars, init, &device)?;
+        let opt = Adam::new(&online_map, cfg.lr)?;
+        Ok(Learner {
             cfg,
             online_vars,
             online,
@@ -157,27 +276,13 @@ impl Learner {
             target,
             opt,
             device,
-        };
-        l.sync_target()?;
-        Ok(l)
+        })
     }
 
     /// Copies the online parameters into the target network.
     pub fn sync_target(&mut self) -> candle_core::Result<()> {
-        let online = self
-            .online_vars
-            .data()
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
-        let target = self
-            .target_vars
-            .data()
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
-        for (name, var) in online.iter() {
-            if let Some(t) = target.get(name) {
-                t.set(&var.as_tensor().copy()?)?;
-            }
+        for ((_, o), (_, t)) in self.online_vars.iter().zip(&self.target_vars) {
+            t.set(&o.as_tensor().copy()?)?;
         }
         Ok(())
     }
@@ -214,7 +319,7 @@ impl Learner {
         let q_sa = q.gather(&actions, 1)?.squeeze(1)?;
         let td = (q_sa - y)?;
         let mut loss = (td.sqr()? * &weights)?.mean_all()?;
-        if self.cfg.kl_weight > 0.0 {
+        if self.cfg.kl_weight > 0.0 && !self.cfg.mean_embedding {
             let (_, alpha_t) = self.target.forward(&obs)?;
             let p = alpha_t.detach();
             let eps = 1e-8;
@@ -223,31 +328,66 @@ impl Learner {
                 .mean_all()?;
             loss = (loss + kl.affine(self.cfg.kl_weight, 0.0)?)?;
         }
-        self.opt.backward_step(&loss)?;
+        self.opt.step(&loss)?;
         Ok(StepReport {
             loss: loss.to_scalar()?,
             td_abs: td.abs()?.to_vec1()?,
         })
     }
 
-    /// The online network's parameters by name: shape and row-major data.
-    pub fn parameters(&self) -> candle_core::Result<Vec<Parameter>> {
-        let vars = self
+    /// The online network's weights in the runtime's layout. With mean embedding the
+    /// attention layer is zeroed, so that its softmax is uniform: the mean.
+    pub fn weights(&self) -> candle_core::Result<NetWeights> {
+        let named: Vec<(String, Tensor)> = self
             .online_vars
-            .data()
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
-        let mut out = Vec::new();
-        for (name, v) in vars.iter() {
-            let t = v.as_tensor();
-            out.push((
-                name.clone(),
-                t.dims().to_vec(),
-                t.flatten_all()?.to_vec1::<f32>()?,
-            ));
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect();
+        let mut w = to_weights(&named)?;
+        if self.cfg.mean_embedding {
+            for (name, (_, data)) in w.tensors.iter_mut() {
+                if name.starts_with("attention.") {
+                    data.iter_mut().for_each(|x| *x = 0.0);
+                }
+            }
         }
-        out.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(out)
+        Ok(w)
+    }
+
+    /// The whole learner state, for a checkpoint.
+    pub fn state(&self) -> candle_core::Result<LearnerState> {
+        let named = |vars: &[(String, Var)]| -> Vec<(String, Tensor)> {
+            vars.iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+                .collect()
+        };
+        let moments = |ts: &[Tensor]| -> Vec<(String, Tensor)> {
+            self.opt
+                .vars
+                .iter()
+                .zip(ts)
+                .map(|((n, _), t)| (n.clone(), t.clone()))
+                .collect()
+        };
+        Ok(LearnerState {
+            online: to_weights(&named(&self.online_vars))?,
+            target: to_weights(&named(&self.target_vars))?,
+            adam_m: to_weights(&moments(&self.opt.m))?,
+            adam_v: to_weights(&moments(&self.opt.v))?,
+            adam_t: self.opt.t,
+        })
+    }
+
+    /// A learner that goes on from `state`.
+    pub fn restore(cfg: LearnerConfig, state: &LearnerState) -> candle_core::Result<Learner> {
+        let mut l = Learner::new(cfg, &state.online)?;
+        load_vars(&l.target_vars, &state.target, &l.device)?;
+        for (i, (name, _)) in l.opt.vars.iter().enumerate() {
+            l.opt.m[i] = tensor_of(&state.adam_m, name, &l.device)?;
+            l.opt.v[i] = tensor_of(&state.adam_v, name, &l.device)?;
+        }
+        l.opt.t = state.adam_t;
+        Ok(l)
     }
 }
 
@@ -276,7 +416,7 @@ mod tests {
 
     #[test]
     fn shapes_dueling_head_and_attention() {
-        let l = Learner::new(LearnerConfig::default()).unwrap();
+        let l = Learner::new(LearnerConfig::default(), &NetWeights::random(1)).unwrap();
         for k in [1, 2, 5] {
             let b = batch(4, k, 1);
             let (q, a) = l.act(&b.obs, b.width).unwrap();
@@ -301,10 +441,13 @@ mod tests {
 
     #[test]
     fn the_loss_falls_on_a_fixed_batch() {
-        let mut l = Learner::new(LearnerConfig {
-            lr: 1e-3,
-            ..LearnerConfig::default()
-        })
+        let mut l = Learner::new(
+            LearnerConfig {
+                lr: 1e-3,
+                ..LearnerConfig::default()
+            },
+            &NetWeights::random(2),
+        )
         .unwrap();
         let b = batch(128, 2, 3);
         let first = l.learn(&b).unwrap().loss;
@@ -320,10 +463,13 @@ mod tests {
 
     #[test]
     fn syncing_makes_the_target_equal_the_online_network() {
-        let mut l = Learner::new(LearnerConfig {
-            lr: 1e-2,
-            ..LearnerConfig::default()
-        })
+        let mut l = Learner::new(
+            LearnerConfig {
+                lr: 1e-2,
+                ..LearnerConfig::default()
+            },
+            &NetWeights::random(3),
+        )
         .unwrap();
         let b = batch(32, 2, 4);
         l.learn(&b).unwrap();
@@ -346,5 +492,54 @@ mod tests {
         );
         l.sync_target().unwrap();
         assert_eq!(diff(&l), 0.0);
+    }
+
+    #[test]
+    fn a_restored_learner_goes_on_exactly_as_the_original() {
+        let cfg = LearnerConfig {
+            lr: 1e-3,
+            ..LearnerConfig::default()
+        };
+        let mut a = Learner::new(cfg.clone(), &NetWeights::random(4)).unwrap();
+        let b1 = batch(64, 2, 5);
+        let b2 = batch(64, 2, 6);
+        for _ in 0..3 {
+            a.learn(&b1).unwrap();
+        }
+        let saved = a.state().unwrap();
+        assert_eq!(saved.adam_t, 3);
+        let mut b = Learner::restore(cfg, &saved).unwrap();
+        assert_eq!(b.state().unwrap(), saved);
+        let (la, lb) = (a.learn(&b2).unwrap(), b.learn(&b2).unwrap());
+        assert_eq!(la.loss, lb.loss);
+        assert_eq!(a.weights().unwrap(), b.weights().unwrap());
+        // A fresh Adam would have stepped differently.
+        let mut c = Learner::new(a.cfg.clone(), &saved.online).unwrap();
+        c.learn(&b2).unwrap();
+        assert_ne!(c.weights().unwrap(), b.weights().unwrap());
+    }
+
+    #[test]
+    fn mean_embedding_attends_uniformly_and_exports_as_the_mean() {
+        let cfg = LearnerConfig {
+            mean_embedding: true,
+            lr: 1e-3,
+            ..LearnerConfig::default()
+        };
+        let mut l = Learner::new(cfg, &NetWeights::random(5)).unwrap();
+        let b = batch(16, 3, 7);
+        l.learn(&b).unwrap();
+        let (_, a) = l.act(&b.obs, b.width).unwrap();
+        assert!(a.iter().all(|&x| (x - 1.0 / 3.0).abs() < 1e-6), "{a:?}");
+        let w = l.weights().unwrap();
+        let att = &w.tensors["attention.weight"].1;
+        assert!(att.iter().all(|&x| x == 0.0));
+        // The attention layer is unused, so a step leaves it where it started.
+        let init = NetWeights::random(5);
+        assert_eq!(
+            l.state().unwrap().online.tensors["attention.weight"],
+            init.tensors["attention.weight"]
+        );
+        assert_ne!(w.tensors["layer1.weight"], init.tensors["layer1.weight"]);
     }
 }

@@ -1,0 +1,280 @@
+//! Episodes for training and checkpoint validation, in parallel on the pursuit core that
+//! `validate` runs: each episode draws the environment from `validate::episode_rng(seed,
+//! index)`, so a validation-mode rollout with ε = 0 is the very episode `dacoop validate`
+//! runs for that seed and index.
+//!
+//! Owns: ε-greedy exploration and the per-pursuer transitions of an episode. Must not
+//! touch: the replay or the learner (the trainer stores what comes back, in episode order).
+
+use rand::Rng;
+use rayon::prelude::*;
+
+use super::config::ActionSpace;
+use crate::arena::Arena;
+use crate::geom::Vec2;
+use crate::policy::{Decisions, Policy, PolicyError};
+use crate::pursuit::{decode_action, obs_width, EnvConfig, Mode, Outcome, NUM_ACTIONS};
+use crate::validate::episode_rng;
+
+/// What a batch of episodes runs.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutOptions<'a> {
+    pub arena: &'a Arena,
+    pub env: &'a EnvConfig,
+    pub pursuers: usize,
+    pub mode: Mode,
+    pub actions: ActionSpace,
+    pub seed: u64,
+    /// Keep each pursuer's transitions (training).
+    pub collect: bool,
+}
+
+/// One pursuer's transition with its raw reward.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawTransition {
+    pub obs: Vec<f32>,
+    pub action: u8,
+    pub reward: f64,
+    pub next_obs: Vec<f32>,
+    pub done: bool,
+}
+
+/// One episode.
+#[derive(Debug, Clone)]
+pub struct Rollout {
+    pub index: usize,
+    pub outcome: Outcome,
+    pub steps: u32,
+    /// Collisions (training mode goes on after them).
+    pub collisions: u32,
+    /// Sum of raw rewards of active pursuers over the episode, divided by the pursuer count.
+    pub mean_return: f64,
+    pub transitions: Vec<RawTransition>,
+}
+
+/// ε-greedy draws come from their own stream, so that exploration never shifts the
+/// environment's.
+const EXPLORATION_STREAM: u64 = 0x5eed_e9b1_0000_0000;
+
+/// Runs episodes `indices` of `policy`, each with its ε, in parallel (rayon); results in
+/// the order given.
+pub fn run(
+    policy: &dyn Policy,
+    opts: &RolloutOptions<'_>,
+    indices: &[(usize, f64)],
+) -> Result<Vec<Rollout>, PolicyError> {
+    indices
+        .par_iter()
+        .map(|&(index, epsilon)| episode(policy, opts, index, epsilon))
+        .collect()
+}
+
+/// The heading of action `a` in the headings action space: 15° steps from +x.
+pub fn action_heading(a: u8) -> Vec2 {
+    let th = a as f64 * std::f64::consts::TAU / NUM_ACTIONS as f64;
+    Vec2::new(th.cos(), th.sin())
+}
+
+fn episode(
+    policy: &dyn Policy,
+    opts: &RolloutOptions<'_>,
+    index: usize,
+    epsilon: f64,
+) -> Result<Rollout, PolicyError> {
+    let n = opts.pursuers;
+    let k = n - 1;
+    let width = obs_width(k);
+    let mut runner = policy.runner(k)?;
+    let mut rng = episode_rng(opts.seed, index);
+    let mut explore = episode_rng(opts.seed ^ EXPLORATION_STREAM, index);
+    let mut world = crate::pursuit::World::reset(opts.arena, n, &mut rng);
+    let mut obs64 = vec![0.0f64; n * width];
+    let mut obs = vec![0.0f32; n * width];
+    let mut next = vec![0.0f32; n * width];
+    let mut decisions = Decisions::default();
+    let mut actions = vec![0u8; n];
+    let mut params = Vec::with_capacity(n);
+    let mut attention = vec![0.0f64; n * k];
+    let mut headings = vec![Vec2::zeros(); n];
+    let mut transitions = Vec::new();
+    let (mut collisions, mut total) = (0u32, 0.0f64);
+    world.observe(opts.env.perception, &mut obs64);
+    for (o, v) in obs.iter_mut().zip(&obs64) {
+        *o = *v as f32;
+    }
+    loop {
+        decisions.clear();
+        runner.decide(&obs, &mut decisions)?;
+        params.clear();
+        for i in 0..n {
+            let greedy = decisions.actions.get(i).copied().flatten().unwrap_or(0);
+            actions[i] = if epsilon > 0.0 && explore.random::<f64>() < epsilon {
+                explore.random_range(0..NUM_ACTIONS as u8)
+            } else {
+                greedy
+            };
+            params.push(decode_action(actions[i] as usize));
+            headings[i] = action_heading(actions[i]);
+        }
+        match opts.actions {
+            ActionSpace::ApfA => attention.copy_from_slice(&decisions.attention[..n * k]),
+            ActionSpace::PlainApf | ActionSpace::Headings => attention.fill(0.0),
+        }
+        let active: Vec<bool> = world.status.iter().map(|s| !s.is_done()).collect();
+        let report = match opts.actions {
+            ActionSpace::Headings => {
+                world.step_headings(opts.arena, opts.env, opts.mode, &headings, &mut rng)
+            }
+            _ => world.step(
+                opts.arena, opts.env, opts.mode, &params, &attention, &mut rng,
+            ),
+        };
+        collisions += report.collided.iter().filter(|&&c| c).count() as u32;
+        total += (0..n)
+            .filter(|&i| active[i])
+            .map(|i| report.rewards[i])
+            .sum::<f64>();
+        world.observe(opts.env.perception, &mut obs64);
+        for (o, v) in next.iter_mut().zip(&obs64) {
+            *o = *v as f32;
+        }
+        if opts.collect {
+            for i in (0..n).filter(|&i| active[i]) {
+                transitions.push(RawTransition {
+                    obs: obs[i * width..(i + 1) * width].to_vec(),
+                    action: actions[i],
+                    reward: report.rewards[i],
+                    next_obs: next[i * width..(i + 1) * width].to_vec(),
+                    done: world.status[i].is_done(),
+                });
+            }
+        }
+        std::mem::swap(&mut obs, &mut next);
+        if let Some(outcome) = report.outcome {
+            return Ok(Rollout {
+                index,
+                outcome,
+                steps: world.t,
+                collisions,
+                mean_return: total / n as f64,
+                transitions,
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::policy::export::{write_onnx, NetWeights};
+    use crate::policy::OnnxPolicy;
+    use crate::validate;
+
+    fn policy(seed: u64) -> (tempfile::TempDir, OnnxPolicy) {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("p.onnx");
+        write_onnx(&NetWeights::random(seed), &p).unwrap();
+        let pol = OnnxPolicy::load(p.to_str().unwrap()).unwrap();
+        (dir, pol)
+    }
+
+    #[test]
+    fn a_greedy_validation_rollout_is_the_episode_validate_runs() {
+        let (_d, pol) = policy(11);
+        let arena = Arc::new(Arena::load("training").unwrap());
+        let env = EnvConfig::default();
+        let opts = RolloutOptions {
+            arena: &arena,
+            env: &env,
+            pursuers: 3,
+            mode: Mode::Validation,
+            actions: ActionSpace::ApfA,
+            seed: 5,
+            collect: false,
+        };
+        let idx: Vec<(usize, f64)> = (0..16).map(|i| (i, 0.0)).collect();
+        let ours = run(&pol, &opts, &idx).unwrap();
+        let theirs = validate::run(
+            &pol,
+            &validate::Options {
+                episodes: 16,
+                seed: 5,
+                pursuers: 3,
+                arena: arena.clone(),
+                env: env.clone(),
+                record: None,
+            },
+            &|_| {},
+        )
+        .unwrap();
+        for (a, b) in ours.iter().zip(&theirs.results) {
+            assert_eq!((a.index, a.outcome, a.steps), (b.index, b.outcome, b.steps));
+        }
+        assert_eq!(ours.len(), 16);
+    }
+
+    #[test]
+    fn training_rollouts_go_on_after_collisions_and_keep_active_pursuers_only() {
+        let (_d, pol) = policy(12);
+        let arena = Arena::load("training").unwrap();
+        let env = EnvConfig::default();
+        let opts = RolloutOptions {
+            arena: &arena,
+            env: &env,
+            pursuers: 3,
+            mode: Mode::Training,
+            actions: ActionSpace::ApfA,
+            seed: 3,
+            collect: true,
+        };
+        let idx: Vec<(usize, f64)> = (0..6).map(|i| (i, 1.0)).collect();
+        let rs = run(&pol, &opts, &idx).unwrap();
+        // Random actions collide often; training mode never ends an episode for it.
+        assert!(rs.iter().any(|r| r.collisions > 0));
+        for r in &rs {
+            assert_ne!(r.outcome, Outcome::Collision);
+            // Each pursuer contributes one transition per step while active and none
+            // after its last (done) one: at most 3 per step, exactly one done each.
+            assert!(r.transitions.len() <= 3 * r.steps as usize);
+            assert_eq!(r.transitions.iter().filter(|t| t.done).count(), 3);
+            assert!(r
+                .transitions
+                .iter()
+                .all(|t| t.obs.len() == 9 && t.action < 24));
+            if r.outcome == Outcome::Timeout {
+                assert_eq!(r.steps, env.max_steps);
+            }
+        }
+        // ε = 1 explores: many different actions.
+        let mut seen = [false; 24];
+        for t in rs.iter().flat_map(|r| &r.transitions) {
+            seen[t.action as usize] = true;
+        }
+        assert!(seen.iter().filter(|&&s| s).count() > 20);
+        // The same indices give the same episodes.
+        let again = run(&pol, &opts, &idx).unwrap();
+        assert_eq!(rs[2].transitions, again[2].transitions);
+    }
+
+    #[test]
+    fn heading_actions_turn_towards_their_direction() {
+        assert!((action_heading(0) - Vec2::new(1.0, 0.0)).norm() < 1e-12);
+        assert!((action_heading(6) - Vec2::new(0.0, 1.0)).norm() < 1e-12);
+        let (_d, pol) = policy(13);
+        let arena = Arena::load("training").unwrap();
+        let env = EnvConfig::default();
+        let opts = RolloutOptions {
+            arena: &arena,
+            env: &env,
+            pursuers: 3,
+            mode: Mode::Training,
+            actions: ActionSpace::Headings,
+            seed: 4,
+            collect: true,
+        };
+        let r = &run(&pol, &opts, &[(0, 0.5)]).unwrap()[0];
+        assert!(!r.transitions.is_empty());
+    }
+}

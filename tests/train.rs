@@ -1,0 +1,214 @@
+//! `dacoop train`: a short run end to end (curve, plot, exports that the runtime flies),
+//! determinism for a seed, exact resumption, the paper's comparisons, and bad input.
+
+mod common;
+
+use std::path::Path;
+
+use common::{assert_one_line_error, dacoop, json, stderr, stdout, write};
+
+/// A few episodes, a small memory, learning from the first round.
+const SMALL: &str = "[train]
+episodes = 4
+parallel_episodes = 2
+memory = 3000
+learning_starts = 500
+learn_steps_per_episode = 15
+batch = 32
+validate_every = 2
+validation_episodes = 4
+epsilon_decay = 0.2
+";
+
+fn train(dir: &Path, config: &str, out: &str, extra: &[&str]) -> std::process::Output {
+    let cfg = write(dir, "train.toml", config);
+    let out = dir.join(out);
+    let mut args = vec!["train", "--config", &cfg, "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    dacoop(&args)
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(o.status.success(), "train failed: {}", stderr(o));
+}
+
+/// The curve without its wall-clock column.
+fn curve_without_time(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("curve.csv")).unwrap();
+    text.lines()
+        .map(|l| {
+            let mut f: Vec<&str> = l.split(',').collect();
+            f.remove(4);
+            f.join(",")
+        })
+        .collect()
+}
+
+#[test]
+fn a_short_run_writes_its_curve_plot_and_a_policy_the_runtime_flies() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = train(dir.path(), SMALL, "run", &["--json"]);
+    ok(&o);
+    let s = json(&o);
+    let run = dir.path().join("run");
+    assert_eq!(s["episodes"], 4);
+    assert_eq!(s["algo"], "dacoop-a");
+    assert!(s["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(s["learning_steps_per_s"].as_f64().unwrap() > 0.0);
+
+    let text = std::fs::read_to_string(run.join("curve.csv")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 3, "header and two checkpoints: {text}");
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let col = |row: &str, name: &str| -> f64 {
+        let i = header.iter().position(|h| *h == name).unwrap();
+        row.split(',').nth(i).unwrap().parse().unwrap()
+    };
+    assert_eq!(col(lines[1], "episode"), 2.0);
+    assert_eq!(col(lines[2], "episode"), 4.0);
+    // ε after episodes 1 and 3 (0-based), 0.2 per episode.
+    assert!((col(lines[1], "epsilon") - 0.8).abs() < 1e-9);
+    assert!((col(lines[2], "epsilon") - 0.4).abs() < 1e-9);
+    // Two rounds of two episodes, 15 learning steps per episode each once the memory
+    // holds 500 transitions (the first round already does: 3 pursuers, ≥ 200 steps).
+    assert_eq!(col(lines[2], "learning_steps"), 60.0);
+    assert_eq!(s["learning_steps"], 60);
+    assert!(col(lines[2], "loss").is_finite());
+    let v = col(lines[2], "val_success")
+        + col(lines[2], "val_collision")
+        + col(lines[2], "val_timeout");
+    assert!((v - 1.0).abs() < 1e-9, "validation outcomes add up: {v}");
+
+    // The plot is a real PNG of the promised size.
+    let decoder = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(run.join("curve.png")).unwrap(),
+    ));
+    let reader = decoder.read_info().unwrap();
+    assert_eq!((reader.info().width, reader.info().height), (900, 600));
+
+    // The exports load in the runtime and fly validation episodes.
+    for model in ["policy.onnx", "best.onnx", "checkpoints/ep-000002.onnx"] {
+        let p = run.join(model);
+        let v = json(&dacoop(&[
+            "validate",
+            "--policy",
+            p.to_str().unwrap(),
+            "--episodes",
+            "8",
+            "--json",
+        ]));
+        assert_eq!(v["episodes"], 8, "{model}");
+        let total = v["successes"].as_u64().unwrap()
+            + v["collisions"].as_u64().unwrap()
+            + v["timeouts"].as_u64().unwrap();
+        assert_eq!(total, 8);
+    }
+    // The export is the trained network, not its initialisation.
+    let trained = dacoop::policy::export::read_onnx_weights(&run.join("policy.onnx")).unwrap();
+    let first =
+        dacoop::policy::export::read_onnx_weights(&run.join("checkpoints/ep-000002.onnx")).unwrap();
+    assert_ne!(trained, first);
+    assert_ne!(trained, dacoop::policy::export::NetWeights::random(1));
+}
+
+#[test]
+fn a_seed_gives_the_same_policy_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    ok(&train(dir.path(), SMALL, "a", &[]));
+    ok(&train(dir.path(), SMALL, "b", &["--threads", "1"]));
+    ok(&train(dir.path(), SMALL, "c", &["--seed", "2"]));
+    let bytes = |run: &str| std::fs::read(dir.path().join(run).join("policy.onnx")).unwrap();
+    assert_eq!(bytes("a"), bytes("b"));
+    assert_ne!(bytes("a"), bytes("c"));
+    assert_eq!(
+        curve_without_time(&dir.path().join("a")),
+        curve_without_time(&dir.path().join("b"))
+    );
+}
+
+#[test]
+fn an_interrupted_run_resumes_exactly_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    ok(&train(dir.path(), SMALL, "straight", &[]));
+    let o = train(dir.path(), SMALL, "cut", &["--stop-after", "2", "--json"]);
+    ok(&o);
+    assert_eq!(json(&o)["episodes"], 2);
+    let cut = dir.path().join("cut");
+    assert!(cut.join("checkpoint.safetensors").exists());
+    assert!(!cut.join("policy.onnx").exists(), "no final policy yet");
+
+    // Not without --resume, and not with another config.
+    let o = train(dir.path(), SMALL, "cut", &[]);
+    assert_one_line_error(&o, &["--resume", "cut"]);
+    let o = train(dir.path(), SMALL, "cut", &["--resume", "--seed", "9"]);
+    assert_one_line_error(&o, &["config differs", "seed"]);
+
+    let o = train(dir.path(), SMALL, "cut", &["--resume", "--json"]);
+    ok(&o);
+    assert_eq!(json(&o)["resumed_from"], 2);
+    let bytes = |run: &str| std::fs::read(dir.path().join(run).join("policy.onnx")).unwrap();
+    assert_eq!(bytes("straight"), bytes("cut"));
+    assert_eq!(
+        curve_without_time(&dir.path().join("straight")),
+        curve_without_time(&cut)
+    );
+}
+
+#[test]
+fn every_comparison_trains_and_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("episodes = 4", "episodes = 2");
+    for algo in [
+        "dacoop-a",
+        "dacoop",
+        "no-kl",
+        "dacoop-att",
+        "me",
+        "d3qn-att",
+    ] {
+        let o = train(dir.path(), &cfg, algo, &["--algo", algo, "--json"]);
+        ok(&o);
+        assert_eq!(json(&o)["algo"], algo);
+        let w =
+            dacoop::policy::export::read_onnx_weights(&dir.path().join(algo).join("policy.onnx"))
+                .unwrap();
+        let attention_zero = w.tensors["attention.weight"].1.iter().all(|&x| x == 0.0)
+            && w.tensors["attention.bias"].1.iter().all(|&x| x == 0.0);
+        // Mean embedding is exported as attention with a uniform softmax.
+        assert_eq!(
+            attention_zero,
+            matches!(algo, "dacoop" | "me"),
+            "{algo}: attention zeroed = {attention_zero}"
+        );
+    }
+    // The comparisons differ from one another in what they learn.
+    let bytes = |run: &str| std::fs::read(dir.path().join(run).join("policy.onnx")).unwrap();
+    assert_ne!(bytes("dacoop-a"), bytes("no-kl"));
+    assert_ne!(bytes("dacoop-a"), bytes("dacoop-att"));
+    assert_ne!(bytes("me"), bytes("dacoop"));
+}
+
+#[test]
+fn bad_configs_and_checkpoints_get_one_clear_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = train(dir.path(), "[train]\nepisods = 3\n", "x", &[]);
+    assert_one_line_error(&o, &["train.toml", "episods"]);
+    let o = train(dir.path(), "[train]\nlr = -1\n", "x", &[]);
+    assert_one_line_error(&o, &["train.lr"]);
+    let o = train(dir.path(), "[train]\narena = \"nowhere\"\n", "x", &[]);
+    assert_one_line_error(&o, &["nowhere"]);
+    let o = dacoop(&["train", "--algo", "dqn", "--out", "x"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("dqn"), "{}", stderr(&o));
+
+    // A damaged checkpoint is named, and nothing else in the run is touched.
+    ok(&train(dir.path(), SMALL, "run", &["--stop-after", "2"]));
+    let run = dir.path().join("run");
+    let ckpt = run.join("checkpoint.safetensors");
+    let curve = std::fs::read(run.join("curve.csv")).unwrap();
+    std::fs::write(&ckpt, b"not a checkpoint").unwrap();
+    let o = train(dir.path(), SMALL, "run", &["--resume"]);
+    assert_one_line_error(&o, &["checkpoint", "checkpoint.safetensors"]);
+    assert_eq!(std::fs::read(run.join("curve.csv")).unwrap(), curve);
+    assert!(stdout(&o).is_empty());
+}
