@@ -174,6 +174,20 @@ fn every_comparison_trains_and_exports() {
                 .unwrap();
         let attention_zero = w.tensors["attention.weight"].1.iter().all(|&x| x == 0.0)
             && w.tensors["attention.bias"].1.iter().all(|&x| x == 0.0);
+        // Heading policies are tagged: the runtime refuses to fly them as APF-A.
+        let model = dir.path().join(algo).join("policy.onnx");
+        let v = dacoop(&[
+            "validate",
+            "--policy",
+            model.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ]);
+        if matches!(algo, "me" | "d3qn-att") {
+            assert_one_line_error(&v, &["policy.onnx", "headings", algo_hint(algo)]);
+        } else {
+            assert!(v.status.success(), "{algo}: {}", stderr(&v));
+        }
         // Mean embedding is exported as attention with a uniform softmax.
         assert_eq!(
             attention_zero,
@@ -186,6 +200,14 @@ fn every_comparison_trains_and_exports() {
     assert_ne!(bytes("dacoop-a"), bytes("no-kl"));
     assert_ne!(bytes("dacoop-a"), bytes("dacoop-att"));
     assert_ne!(bytes("me"), bytes("dacoop"));
+}
+
+fn algo_hint(algo: &str) -> &str {
+    if algo == "me" {
+        "--algo me"
+    } else {
+        "d3qn-att"
+    }
 }
 
 #[test]

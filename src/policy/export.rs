@@ -33,8 +33,8 @@ use prost::Message;
 use rand::{Rng, SeedableRng};
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
+    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 /// Every parameter of the network, by the authors' name, with its shape.
@@ -277,8 +277,27 @@ pub fn model_proto(w: &NetWeights, k: Option<usize>) -> Result<ModelProto, Expor
     })
 }
 
+/// The metadata key naming a model's action space; absent means the 24 (λ, η) pairs the
+/// runtime flies.
+pub const ACTION_SPACE_KEY: &str = "dacoop.action_space";
+
+/// Writes `w` as [`write_onnx`] does, tagged as choosing one of 24 headings (the ME and
+/// D3QN-att comparisons): the runtime refuses such a model rather than fly its actions as
+/// APF-A parameters.
+pub fn write_onnx_headings(w: &NetWeights, path: &Path) -> Result<(), ExportError> {
+    let mut model = model_proto(w, None)?;
+    model.metadata_props.push(StringStringEntryProto {
+        key: ACTION_SPACE_KEY.into(),
+        value: "headings".into(),
+    });
+    write_model(&model, path)
+}
+
 fn write(w: &NetWeights, k: Option<usize>, path: &Path) -> Result<(), ExportError> {
-    let model = model_proto(w, k)?;
+    write_model(&model_proto(w, k)?, path)
+}
+
+fn write_model(model: &ModelProto, path: &Path) -> Result<(), ExportError> {
     std::fs::write(path, model.encode_to_vec()).map_err(|e| ExportError::Write {
         path: path.display().to_string(),
         message: e.to_string(),

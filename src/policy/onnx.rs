@@ -78,6 +78,24 @@ impl OnnxPolicy {
                 path: path.to_string(),
                 message: format!("not a loadable ONNX model: {}", first_line(&e)),
             })?;
+        let action_space = format!(
+            "onnx.metadata_props.{}",
+            crate::policy::export::ACTION_SPACE_KEY
+        );
+        if let Some(tag) = model.properties.get(&action_space) {
+            let tag = tag
+                .to_plain_array_view::<String>()
+                .ok()
+                .and_then(|v| v.iter().next().cloned())
+                .unwrap_or_default();
+            return Err(shape_err(
+                "metadata",
+                format!(
+                    "{} = {tag:?}: the model picks headings (trained with --algo me or d3qn-att); the runtime flies models that pick APF-A parameters",
+                    crate::policy::export::ACTION_SPACE_KEY
+                ),
+            ));
+        }
         let inputs = model
             .input_outlets()
             .map_err(|e| shape_err("inputs", e.to_string()))?;

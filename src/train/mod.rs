@@ -30,7 +30,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::arena::Arena;
-use crate::policy::export::{write_onnx, NetWeights};
+use crate::policy::export::{write_onnx, write_onnx_headings, NetWeights};
 use crate::policy::{OnnxPolicy, PolicyError};
 use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome};
 
@@ -403,8 +403,17 @@ impl Trainer<'_> {
     }
 
     /// The current online network, exported and loaded back as the runtime loads it.
+    /// Heading-action models are tagged as such (the runtime refuses them) and acted on
+    /// here from an untagged copy.
     fn export(&self, path: &Path) -> Result<OnnxPolicy, TrainError> {
-        write_onnx(&self.learner.weights()?, path)?;
+        let w = self.learner.weights()?;
+        if self.cfg.algo.actions() == ActionSpace::Headings {
+            write_onnx_headings(&w, path)?;
+            let acting = self.files.acting();
+            write_onnx(&w, &acting)?;
+            return Ok(OnnxPolicy::load(&acting.to_string_lossy())?);
+        }
+        write_onnx(&w, path)?;
         Ok(OnnxPolicy::load(&path.to_string_lossy())?)
     }
 
