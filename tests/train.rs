@@ -152,6 +152,34 @@ fn an_interrupted_run_resumes_exactly_where_it_stopped() {
         curve_without_time(&dir.path().join("straight")),
         curve_without_time(&cut)
     );
+
+    // A finished run can be extended, not shortened, under a config that agrees with
+    // what it did: here β must keep the horizon it had (4 episodes), and a new learning
+    // rate may start where the run stopped, not before.
+    let o = train(dir.path(), SMALL, "cut", &["--resume", "--episodes", "1"]);
+    assert_one_line_error(&o, &["1 episodes", "4"]);
+    let o = train(dir.path(), SMALL, "cut", &["--resume", "--episodes", "6"]);
+    assert_one_line_error(&o, &["config differs", "beta_episodes"]);
+    let longer = format!("{SMALL}beta_episodes = 4\nlr_after = [[2, 1e-4]]\n");
+    let o = train(dir.path(), &longer, "cut", &["--resume", "--episodes", "6"]);
+    assert_one_line_error(&o, &["config differs", "lr_after", "episode 2"]);
+    let longer = format!("{SMALL}beta_episodes = 4\nlr_after = [[4, 1e-4]]\n");
+    let o = train(
+        dir.path(),
+        &longer,
+        "cut",
+        &["--resume", "--episodes", "6", "--json"],
+    );
+    ok(&o);
+    assert_eq!(json(&o)["episodes"], 6);
+    let rows = curve_without_time(&cut);
+    assert_eq!(rows.len(), 4, "checkpoints at 2, 4 and 6: {rows:?}");
+    assert!(rows[3].starts_with("6,"));
+    assert_ne!(
+        bytes("straight"),
+        bytes("cut"),
+        "policy.onnx is now episode 6's"
+    );
 }
 
 #[test]

@@ -85,6 +85,10 @@ pub struct TrainConfig {
     pub batch: usize,
     pub gamma: f64,
     pub lr: f64,
+    /// Learning-rate steps: `[[episode, lr], …]`, each rate from that episode on.
+    pub lr_after: Vec<(usize, f64)>,
+    /// β reaches 1 at this episode (default: `episodes`).
+    pub beta_episodes: Option<usize>,
     pub target_sync: u64,
     pub priority_alpha: f64,
     pub priority_beta_start: f64,
@@ -117,6 +121,8 @@ impl Default for TrainConfig {
             batch: 128,
             gamma: 0.99,
             lr: 3e-5,
+            lr_after: Vec::new(),
+            beta_episodes: None,
             target_sync: 1000,
             priority_alpha: 0.6,
             priority_beta_start: 0.4,
@@ -159,8 +165,51 @@ impl TrainConfig {
 
     /// β once `done` of the episodes are over: linear from the start value to 1.
     pub fn beta(&self, done: usize) -> f64 {
-        let f = (done as f64 / self.episodes.max(1) as f64).min(1.0);
+        let horizon = self.beta_episodes.unwrap_or(self.episodes).max(1);
+        let f = (done as f64 / horizon as f64).min(1.0);
         self.priority_beta_start + (1.0 - self.priority_beta_start) * f
+    }
+
+    /// Adam's learning rate for the learning steps after episode `i` (0-based).
+    pub fn lr_at(&self, i: usize) -> f64 {
+        self.lr_after
+            .iter()
+            .filter(|(e, _)| *e <= i)
+            .max_by_key(|(e, _)| *e)
+            .map_or(self.lr, |(_, lr)| *lr)
+    }
+
+    /// Whether a run of `self` that has done `done` episodes is also, exactly, the first
+    /// `done` episodes of a run of `new`: every key the same except the schedules' later
+    /// parts and `episodes`. The error names the first key that disagrees.
+    pub fn same_history(&self, new: &TrainConfig, done: usize) -> Result<(), String> {
+        let mut a = self.clone();
+        let mut b = new.clone();
+        for c in [&mut a, &mut b] {
+            c.episodes = 0;
+            c.lr_after.clear();
+            c.beta_episodes = None;
+        }
+        if let Some(d) = first_difference(&a, &b) {
+            return Err(d);
+        }
+        for i in 0..=done {
+            if self.lr_at(i) != new.lr_at(i) && i < done {
+                return Err(format!(
+                    "lr_after (episode {i}: the run learned at {}, now {})",
+                    self.lr_at(i),
+                    new.lr_at(i)
+                ));
+            }
+            if i > 0 && self.beta(i) != new.beta(i) {
+                return Err(format!(
+                    "beta_episodes or episodes (β at episode {i}: the run had {}, now {})",
+                    self.beta(i),
+                    new.beta(i)
+                ));
+            }
+        }
+        Ok(())
     }
 
     pub fn learning_starts(&self) -> usize {
@@ -214,6 +263,16 @@ impl TrainConfig {
                 return Err(format!("train.{k} = {v}: must be positive"));
             }
         }
+        for &(e, lr) in &self.lr_after {
+            if !(lr.is_finite() && lr > 0.0) {
+                return Err(format!(
+                    "train.lr_after: episode {e}: lr {lr} must be positive"
+                ));
+            }
+        }
+        if self.beta_episodes == Some(0) {
+            return Err("train.beta_episodes must be at least 1".into());
+        }
         if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
             return Err(format!(
                 "train.kl_weight = {}: must be 0 or more",
@@ -222,6 +281,15 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+/// The first top-level key where two configs differ.
+pub fn first_difference(a: &TrainConfig, b: &TrainConfig) -> Option<String> {
+    let (a, b) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
+    let (a, b) = (a.as_object()?, b.as_object()?);
+    a.iter()
+        .find(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| format!("{k} (the run has {v}, now {})", b[k]))
 }
 
 #[cfg(test)]
@@ -239,6 +307,52 @@ mod tests {
         assert!((c.beta(2000) - 0.7).abs() < 1e-12);
         assert_eq!(c.beta(9999), 1.0);
         assert_eq!(c.learning_starts(), 1_000_000);
+    }
+
+    #[test]
+    fn a_run_extends_into_a_config_that_agrees_on_its_past() {
+        let old = TrainConfig {
+            episodes: 1400,
+            lr: 2e-4,
+            ..TrainConfig::default()
+        };
+        let new = TrainConfig {
+            episodes: 1700,
+            beta_episodes: Some(1400),
+            lr_after: vec![(1400, 5e-5)],
+            ..old.clone()
+        };
+        assert_eq!(new.lr_at(1399), 2e-4);
+        assert_eq!(new.lr_at(1400), 5e-5);
+        assert_eq!(new.beta(1400), 1.0);
+        assert_eq!(new.beta(1600), 1.0);
+        old.same_history(&new, 1400).unwrap();
+        // Without the β horizon, β would have been lower during the run.
+        let e = old
+            .same_history(
+                &TrainConfig {
+                    beta_episodes: None,
+                    ..new.clone()
+                },
+                1400,
+            )
+            .unwrap_err();
+        assert!(e.contains("beta"), "{e}");
+        // A rate change inside the run's past is another history.
+        let e = old
+            .same_history(
+                &TrainConfig {
+                    lr_after: vec![(1000, 5e-5)],
+                    ..new.clone()
+                },
+                1400,
+            )
+            .unwrap_err();
+        assert!(e.contains("lr_after"), "{e}");
+        let e = old
+            .same_history(&TrainConfig { seed: 9, ..new }, 1400)
+            .unwrap_err();
+        assert!(e.contains("seed"), "{e}");
     }
 
     #[test]

@@ -196,6 +196,8 @@ pub struct Progress {
     pub learning_steps: u64,
     pub memory: usize,
     pub last_validation: Option<f64>,
+    /// The curve row this round's checkpoint wrote, if it wrote one.
+    pub checkpoint: Option<CurveRow>,
 }
 
 /// What a finished run reports.
@@ -259,15 +261,6 @@ fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
-/// The first top-level key where two configs differ.
-fn first_difference(a: &TrainConfig, b: &TrainConfig) -> Option<String> {
-    let (a, b) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
-    let (a, b) = (a.as_object()?, b.as_object()?);
-    a.iter()
-        .find(|(k, v)| b.get(*k) != Some(v))
-        .map(|(k, v)| format!("{k} (the run has {v}, now {})", b[k]))
-}
-
 struct Trainer<'a> {
     cfg: TrainConfig,
     files: RunFiles,
@@ -322,14 +315,25 @@ pub fn train(
             )));
         }
         let (json, state, arrays) = checkpoint::load(&ckpt).map_err(TrainError::Checkpoint)?;
-        let run: RunState = serde_json::from_str(&json)
+        let mut run: RunState = serde_json::from_str(&json)
             .map_err(|e| TrainError::Checkpoint(format!("{}: run state: {e}", ckpt.display())))?;
-        if let Some(d) = first_difference(&run.config, cfg) {
+        // A run may go on under a config that would have done exactly what it did so
+        // far: more episodes, later learning-rate steps, a β horizon that agrees.
+        if cfg.episodes < run.episode {
+            return Err(TrainError::Config(format!(
+                "cannot resume {} with {} episodes: it has run {} already",
+                out.display(),
+                cfg.episodes,
+                run.episode
+            )));
+        }
+        if let Err(d) = run.config.same_history(cfg, run.episode) {
             return Err(TrainError::Config(format!(
                 "cannot resume {}: the config differs in {d}",
                 out.display()
             )));
         }
+        run.config = cfg.clone();
         replay
             .restore(
                 arrays.obs,
@@ -445,6 +449,7 @@ impl Trainer<'_> {
             if self.replay.len() >= cfg.learning_starts() {
                 let t1 = Instant::now();
                 let beta = cfg.beta(last);
+                self.learner.set_lr(cfg.lr_at(first));
                 for _ in 0..(last - first) * cfg.learn_steps_per_episode {
                     self.learn_step(beta)?;
                 }
@@ -464,6 +469,9 @@ impl Trainer<'_> {
                 learning_steps: self.run.learning_steps,
                 memory: self.replay.len(),
                 last_validation: self.run.rows.last().map(|r| r.val_success),
+                checkpoint: at_checkpoint
+                    .then(|| self.run.rows.last().cloned())
+                    .flatten(),
             });
             if at_checkpoint && stop_after.is_some_and(|s| last >= s) {
                 break;

@@ -279,6 +279,12 @@ impl Learner {
         })
     }
 
+    /// Adam's learning rate from the next step on.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+        self.opt.lr = lr;
+    }
+
     /// Copies the online parameters into the target network.
     pub fn sync_target(&mut self) -> candle_core::Result<()> {
         for ((_, o), (_, t)) in self.online_vars.iter().zip(&self.target_vars) {

@@ -880,6 +880,61 @@ fn draw_legend(
     Some(r.intersect(plot))
 }
 
+/// The learning curve of a training run: validation outcomes and training success over
+/// episodes, and the mean training return per pursuer.
+pub fn curve(path: &Path, rows: &[super::CurveRow]) -> std::io::Result<()> {
+    let pick = |f: fn(&super::CurveRow) -> f64| -> Vec<(f64, f64)> {
+        rows.iter().map(|r| (r.episode as f64, f(r))).collect()
+    };
+    let (succ, coll, tout, train, ret) = (
+        pick(|r| r.val_success),
+        pick(|r| r.val_collision),
+        pick(|r| r.val_timeout),
+        pick(|r| r.train_success),
+        pick(|r| r.train_return),
+    );
+    let panels = [
+        Panel {
+            title: "validation outcomes and training success",
+            y_min: 0.0,
+            y_max: 1.0,
+            series: vec![
+                Series {
+                    label: "val success",
+                    rgb: [0, 110, 200],
+                    points: &succ,
+                },
+                Series {
+                    label: "val collision",
+                    rgb: [210, 40, 40],
+                    points: &coll,
+                },
+                Series {
+                    label: "val timeout",
+                    rgb: [230, 150, 0],
+                    points: &tout,
+                },
+                Series {
+                    label: "train success",
+                    rgb: [120, 120, 120],
+                    points: &train,
+                },
+            ],
+        },
+        Panel {
+            title: "training return per pursuer",
+            y_min: f64::NAN,
+            y_max: f64::NAN,
+            series: vec![Series {
+                label: "return",
+                rgb: [30, 140, 60],
+                points: &ret,
+            }],
+        },
+    ];
+    write_png(path, "episode", &panels, 900, 600)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1246,59 +1301,4 @@ mod tests {
         let (t, _) = ticks(-1e300, 1e300, 5);
         assert!(t.len() >= 2 && t.len() <= 12);
     }
-}
-
-/// The learning curve of a training run: validation outcomes and training success over
-/// episodes, and the mean training return per pursuer.
-pub fn curve(path: &Path, rows: &[super::CurveRow]) -> std::io::Result<()> {
-    let pick = |f: fn(&super::CurveRow) -> f64| -> Vec<(f64, f64)> {
-        rows.iter().map(|r| (r.episode as f64, f(r))).collect()
-    };
-    let (succ, coll, tout, train, ret) = (
-        pick(|r| r.val_success),
-        pick(|r| r.val_collision),
-        pick(|r| r.val_timeout),
-        pick(|r| r.train_success),
-        pick(|r| r.train_return),
-    );
-    let panels = [
-        Panel {
-            title: "validation outcomes and training success",
-            y_min: 0.0,
-            y_max: 1.0,
-            series: vec![
-                Series {
-                    label: "val success",
-                    rgb: [0, 110, 200],
-                    points: &succ,
-                },
-                Series {
-                    label: "val collision",
-                    rgb: [210, 40, 40],
-                    points: &coll,
-                },
-                Series {
-                    label: "val timeout",
-                    rgb: [230, 150, 0],
-                    points: &tout,
-                },
-                Series {
-                    label: "train success",
-                    rgb: [120, 120, 120],
-                    points: &train,
-                },
-            ],
-        },
-        Panel {
-            title: "training return per pursuer",
-            y_min: f64::NAN,
-            y_max: f64::NAN,
-            series: vec![Series {
-                label: "return",
-                rgb: [30, 140, 60],
-                points: &ret,
-            }],
-        },
-    ];
-    write_png(path, "episode", &panels, 900, 600)
 }
