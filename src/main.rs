@@ -162,15 +162,16 @@ enum MocapCommand {
 
 #[derive(Args)]
 struct ValidateArgs {
-    /// An ONNX model, or `apf` for the fixed-parameter baseline.
-    #[arg(long, default_value = "apf")]
+    /// `default` (the project's trained policy), an ONNX model, or `apf` for the
+    /// fixed-parameter baseline.
+    #[arg(long, default_value = "default")]
     policy: String,
-    /// λ for the `apf` baseline.
-    #[arg(long, default_value_t = DEFAULT_APF_LAMBDA)]
-    lambda: f64,
-    /// η for the `apf` baseline.
-    #[arg(long, default_value_t = DEFAULT_APF_ETA)]
-    eta: f64,
+    /// λ for the `apf` baseline (default: action 9's, 4000/7).
+    #[arg(long)]
+    lambda: Option<f64>,
+    /// η for the `apf` baseline (default: action 9's, 1e7).
+    #[arg(long)]
+    eta: Option<f64>,
     /// Use the model's actions with plain APF (attention ignored by the field, as in DACOOP).
     #[arg(long)]
     plain_apf: bool,
@@ -217,8 +218,8 @@ struct TrainArgs {
     /// Go on with the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Stop at the first checkpoint at or after this episode, as an interrupted run would.
-    #[arg(long, hide = true)]
+    /// Stop at the first checkpoint at or after this episode (resume later with --resume).
+    #[arg(long)]
     stop_after: Option<usize>,
     /// Collection threads (default: all cores). Learning always runs on one.
     #[arg(long)]
@@ -320,7 +321,18 @@ fn cmd_validate(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             .context("starting worker threads")?;
     }
     let arena = Arc::new(Arena::load(&a.arena)?);
-    let policy = policy::from_spec(&a.policy, a.lambda, a.eta, a.plain_apf)?;
+    if a.policy != "apf" && (a.lambda.is_some() || a.eta.is_some()) {
+        bail!(
+            "--lambda and --eta set the apf baseline's parameters; --policy {} picks its own",
+            a.policy
+        );
+    }
+    let policy = policy::from_spec(
+        &a.policy,
+        a.lambda.unwrap_or(DEFAULT_APF_LAMBDA),
+        a.eta.unwrap_or(DEFAULT_APF_ETA),
+        a.plain_apf,
+    )?;
     let opts = validate::Options {
         episodes: a.episodes,
         seed: a.seed,
@@ -427,6 +439,14 @@ fn cmd_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
             "ε {:.3}  memory {}  learning steps {}  validation {val}",
             p.epsilon, p.memory, p.learning_steps
         ));
+        if let Some(r) = &p.checkpoint {
+            bar.suspend(|| {
+                eprintln!(
+                    "episode {:>5}  validation success {:.2} collision {:.2} timeout {:.2}  training success {:.2}  ε {:.3}  {} learning steps  {:.0} s",
+                    r.episode, r.val_success, r.val_collision, r.val_timeout, r.train_success, r.epsilon, r.learning_steps, r.wall_s
+                )
+            });
+        }
     })?;
     bar.finish_and_clear();
     if a.json {

@@ -221,7 +221,8 @@ async fn state_endpoints_describe_the_fleet_arena_policy_and_config() {
     );
 
     let p = get(r, "/api/v1/policy").await;
-    assert_eq!(p["kind"], "apf");
+    assert_eq!(p["kind"], "onnx");
+    assert_eq!(p["spec"], "default");
     let c = get(r, "/api/v1/config").await;
     assert_eq!(c["drone"].as_array().unwrap().len(), 4);
     assert_eq!(c["rate_hz"], 10.0);
@@ -382,7 +383,10 @@ async fn a_mission_over_rest_flies_streams_and_leaves_a_recording() {
         r,
         Method::POST,
         "/api/v1/missions",
-        Some((JSON, "{\"max_duration_s\": 6, \"seed\": 4}")),
+        Some((
+            JSON,
+            "{\"policy\": \"apf\", \"max_duration_s\": 6, \"seed\": 4}",
+        )),
     )
     .await;
     assert_eq!(m.status, StatusCode::CREATED);

@@ -161,12 +161,23 @@ fn bad_flags_give_one_line() {
         &["--threads"],
     );
     assert_one_line_error(
-        &dacoop(&["validate", "--eta=-1", "--episodes", "1"]),
+        &dacoop(&["validate", "--policy", "apf", "--eta=-1", "--episodes", "1"]),
         &["η"],
     );
     assert_one_line_error(
-        &dacoop(&["validate", "--plain-apf", "--episodes", "1"]),
+        &dacoop(&[
+            "validate",
+            "--policy",
+            "apf",
+            "--plain-apf",
+            "--episodes",
+            "1",
+        ]),
         &["--plain-apf"],
+    );
+    assert_one_line_error(
+        &dacoop(&["validate", "--eta", "1", "--episodes", "1"]),
+        &["--eta", "apf", "default"],
     );
     assert_one_line_error(&dacoop(&["frobnicate"]), &["frobnicate"]);
 }

@@ -33,7 +33,6 @@ fn browser() -> Option<()> {
 
 #[test]
 fn the_dashboard_flies_a_mission_in_a_real_browser() {
-    let fx = need_fixtures!();
     if browser().is_none() {
         return;
     }
@@ -47,10 +46,6 @@ fn the_dashboard_flies_a_mission_in_a_real_browser() {
         .arg(root.join("tests/browser/dashboard.mjs"))
         .arg(&url)
         .arg(&shots)
-        .env(
-            "DACOOP_TEST_POLICY",
-            fx.join("policies/dacoop_a_authors.onnx"),
-        )
         .output()
         .expect("run node");
     let text = format!(

@@ -74,7 +74,10 @@ fn bad_configs_name_the_key_and_the_file() {
 fn the_built_in_default_config_is_valid() {
     let cfg = dacoop::gateway::config::GatewayConfig::builtin();
     assert_eq!(cfg.drones.len(), 4);
-    assert_eq!(cfg.policy, "apf", "the authors' model is never a default");
+    assert_eq!(
+        cfg.policy, "default",
+        "the project's own policy, never the authors' model"
+    );
     let roles: Vec<_> = cfg.drones.iter().map(|d| d.role).collect();
     use dacoop::gateway::config::Role::*;
     assert_eq!(roles, [Pursuer, Pursuer, Pursuer, Evader]);

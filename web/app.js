@@ -719,7 +719,7 @@
     try {
       const p = await api('GET', '/api/v1/policy');
       $('policy-desc').textContent = p.description || p.spec || '';
-      $('mission-policy').placeholder = p.spec || 'apf';
+      $('mission-policy').placeholder = p.spec || 'default';
     } catch (e) {
       showError('GET /api/v1/policy', e);
     }

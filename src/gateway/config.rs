@@ -263,7 +263,7 @@ fn default_arena() -> String {
     "training".into()
 }
 fn default_policy() -> String {
-    "apf".into()
+    crate::policy::DEFAULT_SPEC.into()
 }
 fn default_lambda() -> f64 {
     4000.0 / 7.0

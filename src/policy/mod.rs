@@ -76,8 +76,23 @@ pub trait Runner: Send {
     fn decide(&mut self, obs: &[f32], out: &mut Decisions) -> Result<(), PolicyError>;
 }
 
-/// The policy named on a command line: `apf` (the fixed-parameter baseline) or a path to
-/// an ONNX model, optionally with plain APF (attention ignored by the potential field).
+/// The spec of the project's own policy, `fixtures/policies/default.onnx`, trained by
+/// `dacoop train` (README, "Training") and built into the binary.
+pub const DEFAULT_SPEC: &str = "default";
+
+const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/fixtures/policies/default.onnx"
+));
+
+/// The project's default policy (see [`DEFAULT_SPEC`]).
+pub fn default_policy() -> Result<OnnxPolicy, PolicyError> {
+    OnnxPolicy::from_bytes("default (fixtures/policies/default.onnx)", DEFAULT_MODEL)
+}
+
+/// The policy named on a command line: `default` (the project's trained policy), `apf`
+/// (the fixed-parameter baseline) or a path to an ONNX model, optionally with plain APF
+/// (attention ignored by the potential field).
 pub fn from_spec(
     spec: &str,
     lambda: f64,
@@ -99,7 +114,11 @@ pub fn from_spec(
             params: ApfParams { lambda, eta },
         }));
     }
-    let model = Arc::new(OnnxPolicy::load(spec)?);
+    let model = Arc::new(if spec == DEFAULT_SPEC {
+        default_policy()?
+    } else {
+        OnnxPolicy::load(spec)?
+    });
     if plain_apf {
         Ok(Arc::new(PlainApf { inner: model }))
     } else {

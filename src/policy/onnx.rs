@@ -58,11 +58,6 @@ fn dim_value(d: &GenericFactoid<TDim>) -> Option<usize> {
 impl OnnxPolicy {
     /// Reads and checks a model file. Errors name the input or output that does not fit.
     pub fn load(path: &str) -> Result<OnnxPolicy, PolicyError> {
-        let shape_err = |what: &str, why: String| PolicyError::Shape {
-            path: path.to_string(),
-            what: what.to_string(),
-            why,
-        };
         // Opened first for a plain "cannot read" error; parsed by path so that tract finds
         // weights an exporter stored beside the model (ONNX external data).
         std::fs::File::open(path).map_err(|e| PolicyError::Read {
@@ -78,6 +73,32 @@ impl OnnxPolicy {
                 path: path.to_string(),
                 message: format!("not a loadable ONNX model: {}", first_line(&e)),
             })?;
+        OnnxPolicy::checked(path, model)
+    }
+
+    /// Reads and checks a model held in memory; `label` names it in errors and reports.
+    pub fn from_bytes(label: &str, bytes: &[u8]) -> Result<OnnxPolicy, PolicyError> {
+        let mut reader = std::io::Cursor::new(bytes);
+        let model = catch_unwind(AssertUnwindSafe(|| {
+            tract_onnx::onnx().model_for_read(&mut reader)
+        }))
+        .map_err(|_| PolicyError::Read {
+            path: label.to_string(),
+            message: "the ONNX parser panicked: not a valid model".into(),
+        })?
+        .map_err(|e| PolicyError::Read {
+            path: label.to_string(),
+            message: format!("not a loadable ONNX model: {}", first_line(&e)),
+        })?;
+        OnnxPolicy::checked(label, model)
+    }
+
+    fn checked(path: &str, model: InferenceModel) -> Result<OnnxPolicy, PolicyError> {
+        let shape_err = |what: &str, why: String| PolicyError::Shape {
+            path: path.to_string(),
+            what: what.to_string(),
+            why,
+        };
         let action_space = format!(
             "onnx.metadata_props.{}",
             crate::policy::export::ACTION_SPACE_KEY

@@ -335,6 +335,8 @@ async fn policy(State(app): AppState) -> Json<PolicyView> {
             "fixed-parameter APF baseline, λ {}, η {}",
             app.cfg.apf_lambda, app.cfg.apf_eta
         )
+    } else if spec == crate::policy::DEFAULT_SPEC {
+        "the project's DACOOP-A policy (fixtures/policies/default.onnx)".to_string()
     } else {
         format!("ONNX model {spec}")
     };

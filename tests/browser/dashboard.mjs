@@ -157,7 +157,8 @@ async function main() {
     console.log('2. mission');
     const before = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
     await page.getByTestId('mission-max-duration').fill('60');
-    // A policy with attention (the apf baseline has none: all its scores are 0).
+    // The server's default policy (the project's own) has attention; DACOOP_TEST_POLICY
+    // names another model to fly.
     const policy = process.env.DACOOP_TEST_POLICY;
     if (policy) await page.getByTestId('mission-policy').fill(policy);
     await page.getByTestId('mission-start').click();
