@@ -64,32 +64,14 @@ impl OnnxPolicy {
             path: path.to_string(),
             message: e.to_string(),
         })?;
-        let model = catch_unwind(AssertUnwindSafe(|| tract_onnx::onnx().model_for_path(path)))
-            .map_err(|_| PolicyError::Read {
-                path: path.to_string(),
-                message: "the ONNX parser panicked: not a valid model".into(),
-            })?
-            .map_err(|e| PolicyError::Read {
-                path: path.to_string(),
-                message: format!("not a loadable ONNX model: {}", first_line(&e)),
-            })?;
+        let model = parse(path, || tract_onnx::onnx().model_for_path(path))?;
         OnnxPolicy::checked(path, model)
     }
 
     /// Reads and checks a model held in memory; `label` names it in errors and reports.
     pub fn from_bytes(label: &str, bytes: &[u8]) -> Result<OnnxPolicy, PolicyError> {
         let mut reader = std::io::Cursor::new(bytes);
-        let model = catch_unwind(AssertUnwindSafe(|| {
-            tract_onnx::onnx().model_for_read(&mut reader)
-        }))
-        .map_err(|_| PolicyError::Read {
-            path: label.to_string(),
-            message: "the ONNX parser panicked: not a valid model".into(),
-        })?
-        .map_err(|e| PolicyError::Read {
-            path: label.to_string(),
-            message: format!("not a loadable ONNX model: {}", first_line(&e)),
-        })?;
+        let model = parse(label, || tract_onnx::onnx().model_for_read(&mut reader))?;
         OnnxPolicy::checked(label, model)
     }
 
@@ -489,4 +471,21 @@ impl Runner for OnnxRunner {
             out.attention.extend(att.iter().map(|&v| v as f64));
         })
     }
+}
+
+/// Runs the ONNX parser on `label`'s model: a parse error or a parser panic (tract panics
+/// on some malformed protobufs) becomes a read error naming the model.
+fn parse(
+    label: &str,
+    f: impl FnOnce() -> TractResult<InferenceModel>,
+) -> Result<InferenceModel, PolicyError> {
+    catch_unwind(AssertUnwindSafe(f))
+        .map_err(|_| PolicyError::Read {
+            path: label.to_string(),
+            message: "the ONNX parser panicked: not a valid model".into(),
+        })?
+        .map_err(|e| PolicyError::Read {
+            path: label.to_string(),
+            message: format!("not a loadable ONNX model: {}", first_line(&e)),
+        })
 }
