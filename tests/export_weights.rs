@@ -8,6 +8,7 @@ use dacoop::policy::export::{
     read_onnx_weights, write_onnx, write_onnx_fixed_k, ExportError, NetWeights, PARAMETERS,
 };
 use dacoop::policy::OnnxPolicy;
+use dacoop::train::net::{Learner, LearnerConfig};
 use rand::{Rng, SeedableRng};
 
 /// Observations of width 5 + 2k in the range the environment produces.
@@ -220,4 +221,30 @@ fn an_export_for_four_teammates_computes_the_network() {
     let (want_q, want_a) = forward(&w, &obs3[11 * 4..11 * 5], 3);
     assert!(max_abs_diff(&q[24 * 4..], &want_q) < 1e-4);
     assert!(max_abs_diff(&att[3 * 4..], &want_a) < 1e-5);
+}
+
+#[test]
+fn the_trainer_learns_the_network_the_runtime_flies() {
+    // The learner's candle forward pass (neighbour-major, batched) against the same
+    // plain loops the exports are checked against, for several K and rows.
+    let w = NetWeights::random(7);
+    let learner = Learner::new(LearnerConfig::default(), &w).unwrap();
+    for k in 1..=4 {
+        let rows = 5;
+        let obs = random_obs(rows, k, 10 + k as u64);
+        let (q, att) = learner.act(&obs, 5 + 2 * k).unwrap();
+        assert_eq!((q.len(), att.len()), (rows * 24, rows * k));
+        for (i, r) in obs.chunks(5 + 2 * k).enumerate() {
+            let (want_q, want_a) = forward(&w, r, k);
+            let dq = max_abs_diff(&q[24 * i..24 * (i + 1)], &want_q);
+            let da = max_abs_diff(&att[k * i..k * (i + 1)], &want_a);
+            assert!(
+                dq < 1e-4 && da < 1e-5,
+                "K {k} row {i}: ΔQ {dq}, Δattention {da}"
+            );
+        }
+        if k > 1 {
+            assert!(att.iter().any(|&a| (a - 1.0 / k as f32).abs() > 1e-3));
+        }
+    }
 }

@@ -52,29 +52,60 @@ impl QNet {
     }
 
     /// Q values [B, 24] and attention [B, K] for observations [B, 5 + 2K].
+    ///
+    /// The neighbours are laid out neighbour-major, row `j·B + i` being neighbour `j` of
+    /// sample `i`: every product is then one 2-D matrix product and every per-neighbour
+    /// slice a contiguous block, which keeps a learning step's many small operations
+    /// cheap on the CPU (candle's reductions over a middle axis are slow).
     pub fn forward(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let (b, w) = obs.dims2()?;
         let k = (w - LOCAL) / 2;
         let local = obs.narrow(1, 0, LOCAL)?;
-        let nb = obs.narrow(1, LOCAL, 2 * k)?.reshape((b, k, 2))?;
-        let e = self.layer1.forward(&nb)?.relu()?; // [B, K, 128]
-        let alpha = if self.mean_embedding {
-            Tensor::ones((b, k), DType::F32, obs.device())?.affine(1.0 / k as f64, 0.0)?
+        let columns = (0..k)
+            .map(|j| obs.narrow(1, LOCAL + 2 * j, 2))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let e = self.layer1.forward(&Tensor::cat(&columns, 0)?)?.relu()?; // [K·B, 128]
+        let e_j = (0..k)
+            .map(|j| e.narrow(0, j * b, b))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let alpha_j: Vec<Tensor> = if self.mean_embedding {
+            let uniform = Tensor::full(1.0 / k as f32, (b, 1), obs.device())?;
+            vec![uniform; k]
         } else {
-            let mean_e = e.mean(1)?; // [B, 128]
-            let key = self.key.forward(&e)?.relu()?; // [B, K, 64]
+            let mean_e = (sum(&e_j)? / k as f64)?; // [B, 128]
+            let key = self.key.forward(&e)?.relu()?; // [K·B, 64]
             let att_in = Tensor::cat(
                 &[
                     key,
-                    mean_e.unsqueeze(1)?.broadcast_as((b, k, EMBED))?,
-                    local.unsqueeze(1)?.broadcast_as((b, k, LOCAL))?,
+                    Tensor::cat(&vec![mean_e; k], 0)?,
+                    Tensor::cat(&vec![local.clone(); k], 0)?,
                 ],
-                2,
+                1,
             )?;
-            let scores = self.attention.forward(&att_in)?.squeeze(2)?; // [B, K]
-            candle_nn::ops::softmax(&scores, 1)?
+            let scores = self.attention.forward(&att_in)?; // [K·B, 1]
+            let s_j = (0..k)
+                .map(|j| scores.narrow(0, j * b, b))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            // Softmax over the neighbours; the shift by the maximum changes no value or
+            // gradient, so it is left out of the graph.
+            let mut max = s_j[0].detach();
+            for s in &s_j[1..] {
+                max = max.maximum(&s.detach())?;
+            }
+            let ex = s_j
+                .iter()
+                .map(|s| (s - &max)?.exp())
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let z = sum(&ex)?;
+            ex.iter()
+                .map(|x| x / &z)
+                .collect::<candle_core::Result<Vec<_>>>()?
         };
-        let weighted = e.broadcast_mul(&alpha.unsqueeze(2)?)?.sum(1)?; // [B, 128]
+        let weighted = sum(&e_j
+            .iter()
+            .zip(&alpha_j)
+            .map(|(e, a)| e.broadcast_mul(a))
+            .collect::<candle_core::Result<Vec<_>>>()?)?; // [B, 128]
         let h = self
             .layer2
             .forward(&Tensor::cat(&[local, weighted], 1)?)?
@@ -84,8 +115,17 @@ impl QNet {
         let q = adv
             .broadcast_sub(&adv.mean_keepdim(1)?)?
             .broadcast_add(&val)?;
-        Ok((q, alpha))
+        Ok((q, Tensor::cat(&alpha_j, 1)?))
     }
+}
+
+/// The element-wise sum of equally shaped tensors (at least one).
+fn sum(ts: &[Tensor]) -> candle_core::Result<Tensor> {
+    let mut acc = ts[0].clone();
+    for t in &ts[1..] {
+        acc = (acc + t)?;
+    }
+    Ok(acc)
 }
 
 /// A batch of transitions, row-major.
@@ -144,56 +184,66 @@ pub struct LearnerState {
 }
 
 /// Adam as PyTorch has it (β 0.9, 0.999, ε 1e-8, no weight decay), with its state out in
-/// the open for checkpoints.
+/// the open for checkpoints. The gradients come from candle's autodiff; the update itself
+/// is one plain loop per parameter, far cheaper than a dozen tensor operations each.
 struct Adam {
     lr: f64,
     t: u64,
     vars: Vec<(String, Var)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
 }
 
 impl Adam {
-    const B1: f64 = 0.9;
-    const B2: f64 = 0.999;
-    const EPS: f64 = 1e-8;
+    const B1: f32 = 0.9;
+    const B2: f32 = 0.999;
+    const EPS: f32 = 1e-8;
 
-    fn new(vars: &VarMap, lr: f64) -> candle_core::Result<Adam> {
+    fn new(vars: &VarMap, lr: f64) -> Adam {
         let vars = sorted_vars(vars);
-        let zeros = |v: &Var| v.as_tensor().zeros_like();
-        Ok(Adam {
+        let zeros = |v: &Var| vec![0.0; v.as_tensor().elem_count()];
+        Adam {
             lr,
             t: 0,
-            m: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<Result<_, _>>()?,
-            v: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<Result<_, _>>()?,
+            m: vars.iter().map(|(_, v)| zeros(v)).collect(),
+            v: vars.iter().map(|(_, v)| zeros(v)).collect(),
             vars,
-        })
+        }
     }
 
     fn step(&mut self, loss: &Tensor) -> candle_core::Result<()> {
         let grads = loss.backward()?;
         self.t += 1;
         let bc1 = 1.0 - Self::B1.powi(self.t as i32);
-        let bc2 = 1.0 - Self::B2.powi(self.t as i32);
+        let bc2_sqrt = (1.0 - Self::B2.powi(self.t as i32)).sqrt();
+        let step = self.lr as f32 / bc1;
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let m = ((&self.m[i] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
-            let v = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
-            let denom = (v.sqrt()? / bc2.sqrt())?.affine(1.0, Self::EPS)?;
-            let delta = ((&m / denom)? * (self.lr / bc1))?;
-            var.set(&var.as_tensor().sub(&delta)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            let g = g.flatten_all()?.to_vec1::<f32>()?;
+            let t = var.as_tensor();
+            let mut p = t.flatten_all()?.to_vec1::<f32>()?;
+            let (m, v) = (&mut self.m[i], &mut self.v[i]);
+            for j in 0..p.len() {
+                m[j] = Self::B1 * m[j] + (1.0 - Self::B1) * g[j];
+                v[j] = Self::B2 * v[j] + (1.0 - Self::B2) * g[j] * g[j];
+                p[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + Self::EPS);
+            }
+            var.set(&Tensor::from_vec(p, t.dims(), t.device())?)?;
         }
         Ok(())
+    }
+
+    /// The moments `ms` (`m` or `v`) in the checkpoint layout.
+    fn moments(&self, ms: &[Vec<f32>]) -> NetWeights {
+        let tensors = self
+            .vars
+            .iter()
+            .zip(ms)
+            .map(|((n, var), m)| (n.clone(), (var.as_tensor().dims().to_vec(), m.clone())))
+            .collect();
+        NetWeights { tensors }
     }
 }
 
@@ -221,6 +271,17 @@ fn tensor_of(w: &NetWeights, name: &str, dev: &Device) -> candle_core::Result<Te
         .get(name)
         .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))?;
     Tensor::from_slice(data, shape.as_slice(), dev)
+}
+
+fn moment_of(w: &NetWeights, name: &str, len: usize) -> candle_core::Result<Vec<f32>> {
+    match w.tensors.get(name) {
+        Some((_, data)) if data.len() == len => Ok(data.clone()),
+        Some((_, data)) => Err(candle_core::Error::Msg(format!(
+            "Adam moment {name}: {} values, the parameter has {len}",
+            data.len()
+        ))),
+        None => Err(candle_core::Error::Msg(format!("no Adam moment {name}"))),
+    }
 }
 
 fn load_vars(vars: &[(String, Var)], w: &NetWeights, dev: &Device) -> candle_core::Result<()> {
@@ -267,7 +328,7 @@ impl Learner {
         let target_vars = sorted_vars(&target_map);
         load_vars(&online_vars, init, &device)?;
         load_vars(&target_vars, init, &device)?;
-        let opt = Adam::new(&online_map, cfg.lr)?;
+        let opt = Adam::new(&online_map, cfg.lr);
         Ok(Learner {
             cfg,
             online_vars,
@@ -313,11 +374,17 @@ impl Learner {
         let done = Tensor::from_slice(&b.done, n, dev)?;
         let weights = Tensor::from_slice(&b.weights, n, dev)?;
 
-        // Double-Q target: the online network picks, the target network values.
+        // Double-Q target: the online network picks, the target network values. The target
+        // network's attention on `obs`, for the KL term, comes from the same pass.
+        let kl = self.cfg.kl_weight > 0.0 && !self.cfg.mean_embedding;
         let (q_next_online, _) = self.online.forward(&next)?;
         let best = q_next_online.argmax_keepdim(1)?;
-        let (q_next_target, _) = self.target.forward(&next)?;
-        let v_next = q_next_target.gather(&best, 1)?.squeeze(1)?;
+        let (q_target, alpha_target) = if kl {
+            self.target.forward(&Tensor::cat(&[&next, &obs], 0)?)?
+        } else {
+            self.target.forward(&next)?
+        };
+        let v_next = q_target.narrow(0, 0, n)?.gather(&best, 1)?.squeeze(1)?;
         let not_done = done.affine(-1.0, 1.0)?;
         let y = (rewards + (v_next * not_done)?.affine(self.cfg.gamma, 0.0)?)?.detach();
 
@@ -325,8 +392,8 @@ impl Learner {
         let q_sa = q.gather(&actions, 1)?.squeeze(1)?;
         let td = (q_sa - y)?;
         let mut loss = (td.sqr()? * &weights)?.mean_all()?;
-        if self.cfg.kl_weight > 0.0 && !self.cfg.mean_embedding {
-            let (_, alpha_t) = self.target.forward(&obs)?;
+        if kl {
+            let alpha_t = alpha_target.narrow(0, n, n)?;
             let p = alpha_t.detach();
             let eps = 1e-8;
             let kl = (&p * ((p.affine(1.0, eps)?.log()? - alpha.affine(1.0, eps)?.log()?)?))?
@@ -367,19 +434,11 @@ impl Learner {
                 .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
                 .collect()
         };
-        let moments = |ts: &[Tensor]| -> Vec<(String, Tensor)> {
-            self.opt
-                .vars
-                .iter()
-                .zip(ts)
-                .map(|((n, _), t)| (n.clone(), t.clone()))
-                .collect()
-        };
         Ok(LearnerState {
             online: to_weights(&named(&self.online_vars))?,
             target: to_weights(&named(&self.target_vars))?,
-            adam_m: to_weights(&moments(&self.opt.m))?,
-            adam_v: to_weights(&moments(&self.opt.v))?,
+            adam_m: self.opt.moments(&self.opt.m),
+            adam_v: self.opt.moments(&self.opt.v),
             adam_t: self.opt.t,
         })
     }
@@ -389,8 +448,8 @@ impl Learner {
         let mut l = Learner::new(cfg, &state.online)?;
         load_vars(&l.target_vars, &state.target, &l.device)?;
         for (i, (name, _)) in l.opt.vars.iter().enumerate() {
-            l.opt.m[i] = tensor_of(&state.adam_m, name, &l.device)?;
-            l.opt.v[i] = tensor_of(&state.adam_v, name, &l.device)?;
+            l.opt.m[i] = moment_of(&state.adam_m, name, l.opt.m[i].len())?;
+            l.opt.v[i] = moment_of(&state.adam_v, name, l.opt.v[i].len())?;
         }
         l.opt.t = state.adam_t;
         Ok(l)
