@@ -226,8 +226,8 @@ impl Adam {
             let mut p = t.flatten_all()?.to_vec1::<f32>()?;
             let (m, v) = (&mut self.m[i], &mut self.v[i]);
             for j in 0..p.len() {
-                m[j] = Self::B1 * m[j] + (1.0 - Self::B1) * g[j];
-                v[j] = Self::B2 * v[j] + (1.0 - Self::B2) * g[j] * g[j];
+                m[j] = flush(Self::B1 * m[j] + (1.0 - Self::B1) * g[j]);
+                v[j] = flush(Self::B2 * v[j] + (1.0 - Self::B2) * g[j] * g[j]);
                 p[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + Self::EPS);
             }
             var.set(&Tensor::from_vec(p, t.dims(), t.device())?)?;
@@ -244,6 +244,18 @@ impl Adam {
             .map(|((n, var), m)| (n.clone(), (var.as_tensor().dims().to_vec(), m.clone())))
             .collect();
         NetWeights { tensors }
+    }
+}
+
+/// A subnormal moment as zero. The moments of a parameter whose gradient stays zero (a
+/// dead unit) decay geometrically through the subnormal range, where every CPU operation
+/// on them is many times slower: without this, Adam took a sixth of a learning step late
+/// in a run. A moment below 1.2e-38 moves no parameter anyway (ε is 1e-8).
+fn flush(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
     }
 }
 
@@ -582,6 +594,45 @@ mod tests {
         let mut c = Learner::new(a.cfg.clone(), &saved.online).unwrap();
         c.learn(&b2).unwrap();
         assert_ne!(c.weights().unwrap(), b.weights().unwrap());
+    }
+
+    #[test]
+    fn adam_keeps_no_subnormal_moments() {
+        let cfg = LearnerConfig {
+            lr: 1e-3,
+            ..LearnerConfig::default()
+        };
+        let mut state = Learner::new(cfg.clone(), &NetWeights::random(6))
+            .unwrap()
+            .state()
+            .unwrap();
+        let tiny = f32::MIN_POSITIVE / 64.0;
+        assert!(tiny > 0.0 && !tiny.is_normal());
+        for w in [&mut state.adam_m, &mut state.adam_v] {
+            for (_, data) in w.tensors.values_mut() {
+                data.iter_mut().for_each(|x| *x = tiny);
+            }
+        }
+        let mut l = Learner::restore(cfg, &state).unwrap();
+        // Inputs that leave some parameters without gradient: the neighbour columns are
+        // zero, so layer1's weight gets none (its bias still learns).
+        let mut b = batch(32, 2, 8);
+        for row in b.obs.chunks_mut(9).chain(b.next_obs.chunks_mut(9)) {
+            row[5..].iter_mut().for_each(|x| *x = 0.0);
+        }
+        l.learn(&b).unwrap();
+        let after = l.state().unwrap();
+        let mut zeros = 0;
+        for w in [&after.adam_m, &after.adam_v] {
+            for (name, (_, data)) in &w.tensors {
+                assert!(
+                    data.iter().all(|&x| x == 0.0 || x.is_normal()),
+                    "{name} holds a subnormal moment"
+                );
+                zeros += data.iter().filter(|&&x| x == 0.0).count();
+            }
+        }
+        assert!(zeros > 0, "some moments decayed from subnormal to zero");
     }
 
     #[test]
