@@ -183,6 +183,32 @@ fn an_interrupted_run_resumes_exactly_where_it_stopped() {
 }
 
 #[test]
+fn a_run_stopped_before_it_learned_resumes() {
+    // The first checkpoint comes before any learning step: its mean loss is NaN, which
+    // JSON cannot hold, and the resumed run must still read it back.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL
+        .replace("memory = 3000", "memory = 20000")
+        .replace("learning_starts = 500", "learning_starts = 10000");
+    ok(&train(dir.path(), &cfg, "straight", &[]));
+    ok(&train(dir.path(), &cfg, "cut", &["--stop-after", "2"]));
+    let rows = curve_without_time(&dir.path().join("cut"));
+    let first: Vec<&str> = rows[1].split(',').collect();
+    assert_eq!(
+        (first[2], first[7]),
+        ("0", "NaN"),
+        "no learning by episode 2: {rows:?}"
+    );
+    let o = train(dir.path(), &cfg, "cut", &["--resume", "--json"]);
+    ok(&o);
+    assert_eq!(json(&o)["resumed_from"], 2);
+    assert_eq!(
+        curve_without_time(&dir.path().join("straight")),
+        curve_without_time(&dir.path().join("cut"))
+    );
+}
+
+#[test]
 fn every_comparison_trains_and_exports() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = SMALL.replace("episodes = 4", "episodes = 2");

@@ -74,10 +74,16 @@ pub struct CurveRow {
     /// Mean raw return per pursuer.
     pub train_return: f64,
     /// Mean loss of the learning steps since the previous row (NaN before learning).
+    #[serde(deserialize_with = "nan_if_null")]
     pub loss: f64,
     pub val_success: f64,
     pub val_collision: f64,
     pub val_timeout: f64,
+}
+
+/// JSON has no NaN: serde_json writes one as null, and null reads back as NaN.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 const CSV_HEADER: &str = "episode,env_steps,learning_steps,epsilon,wall_s,train_success,train_collisions_per_episode,train_return,loss,val_success,val_collision,val_timeout";
