@@ -314,12 +314,11 @@ fn recordings_hold_each_episode_with_its_outcome() {
 }
 
 #[test]
-fn the_shipped_default_policy_captures_in_at_least_78_percent_of_1000_episodes() {
+fn the_shipped_default_policy_captures_in_at_least_85_percent_of_1000_episodes() {
     // No --policy: the project's own policy, trained by `dacoop train` (README,
     // "Training"), built into the binary. Seed 0 is not among the trainer's checkpoint
     // validation episodes (seed 1000003), so the checkpoint was not picked on these.
-    // Measured: 0.799 (95% [0.773, 0.823]). The target is 0.85 (issue 5, open): this
-    // floor guards the policy that ships, and rises with the next one.
+    // Measured: 0.867 (95% [0.845, 0.887]); the target is 0.85 (issue 5).
     let v = json(&dacoop(&["validate", "--episodes", "1000", "--json"]));
     assert!(
         v["policy"].as_str().unwrap().contains("default.onnx"),
@@ -329,7 +328,7 @@ fn the_shipped_default_policy_captures_in_at_least_78_percent_of_1000_episodes()
     assert_eq!(v["episodes"], 1000);
     let s = v["success_rate"].as_f64().unwrap();
     assert!(
-        s >= 0.78,
+        s >= 0.85,
         "default policy success {s} over 1000 episodes: {v}"
     );
 }
