@@ -59,6 +59,11 @@ impl QNet {
     /// cheap on the CPU (candle's reductions over a middle axis are slow).
     pub fn forward(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let (b, w) = obs.dims2()?;
+        if w < LOCAL + 2 || (w - LOCAL) % 2 != 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "observations of width {w}: the network needs 5 + 2K, K ≥ 1"
+            )));
+        }
         let k = (w - LOCAL) / 2;
         let local = obs.narrow(1, 0, LOCAL)?;
         let columns = (0..k)
@@ -502,6 +507,11 @@ mod tests {
             for row in a.chunks(k) {
                 assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5, "{row:?}");
             }
+        }
+        // No neighbour, or half of one, is an error rather than a panic or NaN.
+        for w in [5, 8] {
+            let e = l.act(&vec![0.0; 2 * w], w).unwrap_err().to_string();
+            assert!(e.contains(&format!("width {w}")), "{e}");
         }
         // Swapping two neighbours swaps their attention and leaves Q unchanged.
         let b = batch(1, 2, 2);
