@@ -34,8 +34,12 @@ pub const ALT_VZ_MAX: f64 = 0.5;
 /// How many control ticks one-shot commands (takeoff, land, stop) are repeated: UDP and
 /// the radio's broadcast mode have no acknowledgements.
 const REPEATS: u32 = 5;
-/// Link echo period (UDP keepalive).
-const ECHO_PERIOD: Duration = Duration::from_millis(250);
+/// Link echo period (UDP keepalive). Over UDP the echo replies are all the drone sends,
+/// so they alone keep the link alive: at 20 % loss each way a round trip fails 36 % of the
+/// time, and a 1.5 s loss timeout would see all six of its 250 ms echoes fail once in 450
+/// windows — a false "link lost" every few missions. All fifteen 100 ms echoes fail once in
+/// 4 million windows.
+const ECHO_PERIOD: Duration = Duration::from_millis(100);
 /// Emergency-stop watchdog refresh period (the firmware trips after 1 s).
 const ESTOP_WATCHDOG_PERIOD: Duration = Duration::from_millis(500);
 /// A forwarded pose older than this is not used for altitude hold.
@@ -368,13 +372,20 @@ async fn control(shared: Arc<Shared>) {
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut seen_seq = 0;
     let mut repeats_left = 0;
-    let mut last_echo: Option<Instant> = None;
+    // The echo has its own clock: tied to the control tick it would slip to every other
+    // tick whenever the tick came a hair early.
+    let mut echo = tokio::time::interval(ECHO_PERIOD);
+    echo.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut last_wd: Option<Instant> = None;
     loop {
         tokio::select! {
             _ = &mut stop => break,
             _ = tick.tick() => {}
             _ = shared.wake.notified() => {}
+            _ = echo.tick() => {
+                shared.push(packet::link_echo());
+                continue;
+            }
         }
         let now = Instant::now();
         let mut out = Vec::new();
@@ -395,10 +406,6 @@ async fn control(shared: Arc<Shared>) {
                 last_wd = Some(now);
                 out.push(packet::emergency_stop_watchdog());
             }
-        }
-        if last_echo.is_none_or(|t| now.duration_since(t) >= ECHO_PERIOD) {
-            last_echo = Some(now);
-            out.push(packet::link_echo());
         }
         for pk in out {
             shared.push(pk);
