@@ -563,7 +563,7 @@ async fn cmd_serve(a: ServeArgs) -> anyhow::Result<ExitCode> {
     } else {
         None
     };
-    let fleet = Arc::new(dacoop::gateway::Fleet::connect(&cfg).await?);
+    let fleet = dacoop::gateway::Fleet::connect(&cfg).await?;
     let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), token);
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -789,7 +789,7 @@ async fn cmd_bench_api(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
     let cfg = bench_config(a.drones, 3.0 * a.seconds + 30.0, 100.0, &tmp)?;
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let (cfg, stop) = fleet_thread(cfg, arena.clone()).await?;
-    let fleet = Arc::new(dacoop::gateway::Fleet::connect(&cfg).await?);
+    let fleet = dacoop::gateway::Fleet::connect(&cfg).await?;
     let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), None);
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
     let (stop_srv, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -38,7 +38,7 @@ async fn server(token: Option<&str>) -> Server {
     let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
     let sim = SimFleet::start(&cfg, &arena, true).await.unwrap();
     let cfg = sim.config.clone();
-    let fleet = Arc::new(Fleet::connect(&cfg).await.unwrap());
+    let fleet = Fleet::connect(&cfg).await.unwrap();
     let app = App::new(cfg, arena, fleet, token.map(String::from));
     let producer = tokio::spawn(dacoop::server::live_producer(app.clone()));
     Server {

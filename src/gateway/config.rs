@@ -136,6 +136,11 @@ pub struct SafetyConfig {
     /// Connecting and taking off must finish within this long (s).
     #[serde(default = "default_setup_timeout")]
     pub setup_timeout_s: f64,
+    /// Every drone must confirm it is down within this long after the land command (s);
+    /// past it the mission ends `landing_timeout` and nothing takes off until an operator
+    /// releases the hold.
+    #[serde(default = "default_land_timeout")]
+    pub land_timeout_s: f64,
 }
 
 fn default_stale_land() -> f64 {
@@ -159,6 +164,9 @@ fn default_link_loss() -> f64 {
 fn default_setup_timeout() -> f64 {
     30.0
 }
+fn default_land_timeout() -> f64 {
+    30.0
+}
 
 impl Default for SafetyConfig {
     fn default() -> Self {
@@ -170,6 +178,7 @@ impl Default for SafetyConfig {
             obstacle_margin_m: default_obstacle_margin(),
             link_loss_s: default_link_loss(),
             setup_timeout_s: default_setup_timeout(),
+            land_timeout_s: default_land_timeout(),
         }
     }
 }
@@ -355,6 +364,7 @@ impl GatewayConfig {
         positive("safety.stale_land_s", self.safety.stale_land_s)?;
         positive("safety.link_loss_s", self.safety.link_loss_s)?;
         positive("safety.setup_timeout_s", self.safety.setup_timeout_s)?;
+        positive("safety.land_timeout_s", self.safety.land_timeout_s)?;
         positive("sim.accel_limit_mps2", self.sim.accel_limit_mps2)?;
         for (key, v) in [
             ("safety.geofence_margin_m", self.safety.geofence_margin_m),

@@ -1,6 +1,9 @@
 //! The mission state machine: idle → connecting → ready → taking off → pursuing →
-//! captured | timeout | collision | aborted → landing → landed; emergency stop from every
-//! state.
+//! captured | timeout | collision | aborted → landing → landed. A mission that fails (an
+//! error or a panic anywhere in it) goes from wherever it is to landing and ends `failed`;
+//! a landing the drones do not confirm in time ends `landing_timeout`; emergency stop from
+//! every state. The terminal phases are `landed`, `failed`, `landing_timeout` and
+//! `emergency_stopped`.
 
 use serde::Serialize;
 
@@ -22,6 +25,10 @@ pub enum Phase {
     Aborted,
     Landing,
     Landed,
+    /// The mission failed (its error is in the summary) and the fleet has landed.
+    Failed,
+    /// The fleet was told to land and did not confirm it in time: the operator must check.
+    LandingTimeout,
     EmergencyStopped,
 }
 
@@ -33,6 +40,14 @@ impl Phase {
             Outcome::Timeout => Phase::Timeout,
             Outcome::Collision => Phase::Collision,
         }
+    }
+
+    /// Whether the mission is over in this phase (nothing follows it).
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            Phase::Landed | Phase::Failed | Phase::LandingTimeout | Phase::EmergencyStopped
+        )
     }
 
     /// Whether `self → next` is a transition of the machine.
@@ -48,8 +63,10 @@ impl Phase {
                 | (Ready, TakingOff | Aborted)
                 | (TakingOff, Pursuing | Aborted)
                 | (Pursuing, Captured | Timeout | Collision | Aborted)
+                // A failure lands the fleet from wherever the mission is.
+                | (Connecting | Ready | TakingOff | Pursuing, Landing)
                 | (Captured | Timeout | Collision | Aborted, Landing)
-                | (Landing, Landed)
+                | (Landing, Landed | Failed | LandingTimeout)
         )
     }
 }
@@ -109,10 +126,28 @@ mod tests {
         }
         use Phase::*;
         for p in [
-            Idle, Connecting, Ready, TakingOff, Pursuing, Captured, Timeout, Collision, Aborted,
-            Landing, Landed,
+            Idle,
+            Connecting,
+            Ready,
+            TakingOff,
+            Pursuing,
+            Captured,
+            Timeout,
+            Collision,
+            Aborted,
+            Landing,
+            Landed,
+            Failed,
+            LandingTimeout,
         ] {
             assert!(p.allows(EmergencyStopped), "{p:?}");
+        }
+        for p in [Landed, Failed, LandingTimeout, EmergencyStopped] {
+            assert!(p.is_terminal());
+            assert!(!p.allows(Landing), "{p:?} is terminal");
+        }
+        for p in [Connecting, Ready, TakingOff, Pursuing] {
+            assert!(p.allows(Landing), "a failure in {p:?} lands the fleet");
         }
         assert!(
             !EmergencyStopped.allows(Landing),

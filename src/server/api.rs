@@ -21,8 +21,7 @@ use utoipa_axum::routes;
 use super::{lock, ApiError, App, ErrorBody, MissionEntry};
 use crate::arena::Shape;
 use crate::gateway::config::Role;
-use crate::gateway::{fly_mission, MissionHandle, Phase};
-use crate::link::Command;
+use crate::gateway::{supervise, MissionHandle, Phase, Refusal};
 
 type AppState = State<Arc<App>>;
 type ApiResult<T> = Result<T, ApiError>;
@@ -40,6 +39,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(drone_takeoff))
         .routes(routes!(drone_land))
         .routes(routes!(emergency_stop, release_emergency_stop))
+        .routes(routes!(release_landing_hold))
         .routes(routes!(missions, create_mission))
         .routes(routes!(mission))
         .routes(routes!(start_mission))
@@ -205,6 +205,9 @@ pub struct FleetView {
     mocap: MocapView,
     /// After an emergency stop nothing takes off until an operator releases it.
     emergency_stop_latched: bool,
+    /// After a landing nobody confirmed nothing takes off until an operator releases it
+    /// (`DELETE /api/v1/landing-timeout`): why.
+    landing_hold: Option<String>,
 }
 
 #[derive(Deserialize, Default, ToSchema)]
@@ -402,6 +405,7 @@ async fn fleet(State(app): AppState) -> Json<FleetView> {
             .collect(),
         mocap: mocap_view(&app),
         emergency_stop_latched: app.estop_latched(),
+        landing_hold: app.fleet.landing_hold(),
     })
 }
 
@@ -432,24 +436,22 @@ fn takeoff_altitude(app: &App, body: &Body) -> ApiResult<f64> {
     Ok(alt)
 }
 
-/// Nothing takes off while an emergency stop is latched.
-fn not_latched(app: &App) -> ApiResult<()> {
-    if app.estop_latched() {
-        return Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "an emergency stop is latched: check every drone (a Crazyflie must be restarted \
-             after one), then release it with DELETE /api/v1/emergency-stop",
-        ));
-    }
-    Ok(())
-}
-
-fn no_mission_running(app: &App) -> ApiResult<()> {
-    match app.running() {
-        Some((id, _)) => Err(ApiError::conflict(format!(
-            "mission '{id}' is flying; abort it first"
-        ))),
-        None => Ok(()),
+impl From<Refusal> for ApiError {
+    fn from(r: Refusal) -> ApiError {
+        let (status, code) = match r {
+            Refusal::EmergencyStopLatched => (StatusCode::CONFLICT, "emergency_stop_latched"),
+            Refusal::LandingUnconfirmed(_) => (StatusCode::CONFLICT, "landing_unconfirmed"),
+            Refusal::MissionRunning(_) | Refusal::MissionEnding(_) => {
+                (StatusCode::CONFLICT, "conflict")
+            }
+            Refusal::NoDrone(_) => (StatusCode::NOT_FOUND, "not_found"),
+            Refusal::NoLink(_) => (StatusCode::CONFLICT, "conflict"),
+        };
+        ApiError {
+            status,
+            code,
+            message: r.to_string(),
+        }
     }
 }
 
@@ -458,47 +460,25 @@ fn no_mission_running(app: &App) -> ApiResult<()> {
     responses((status = 202, body = Accepted), (status = 409, body = ErrorBody)))]
 async fn takeoff_all(State(app): AppState, body: Body) -> ApiResult<Response> {
     let altitude = takeoff_altitude(&app, &body)?;
-    no_mission_running(&app)?;
-    not_latched(&app)?;
-    let names = with_links(&app, None);
-    app.fleet.command_all(Command::Takeoff { altitude });
-    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: names })).into_response())
+    let drones = app.fleet.takeoff(None, altitude)?;
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
 
 /// Every drone lands; a running mission is aborted first (it lands the fleet itself).
 #[utoipa::path(post, path = "/api/v1/fleet/land", responses((status = 202, body = Accepted)))]
 async fn land_all(State(app): AppState, body: Body) -> ApiResult<Response> {
     body.check()?;
-    if let Some((_, h)) = app.running() {
-        h.abort();
-    } else {
-        app.fleet.command_all(Command::Land);
-    }
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(Accepted {
-            drones: with_links(&app, None),
-        }),
-    )
-        .into_response())
+    let drones = app.fleet.land(None)?;
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
 
-fn with_links(app: &App, only: Option<&str>) -> Vec<String> {
-    app.fleet
-        .names()
+fn with_links(app: &App) -> Vec<String> {
+    let f = &app.fleet;
+    f.names()
         .iter()
-        .filter(|n| only.is_none_or(|o| o == n.as_str()) && app.fleet.link(n).is_some())
+        .filter(|n| f.link(n).is_some())
         .cloned()
         .collect()
-}
-
-fn drone_link(app: &App, name: &str) -> ApiResult<Arc<dyn crate::link::DroneLink>> {
-    drone_index(app, name)?;
-    app.fleet.link(name).cloned().ok_or_else(|| {
-        ApiError::conflict(format!(
-            "'{name}' is tracked only: it has no link to command"
-        ))
-    })
 }
 
 #[utoipa::path(post, path = "/api/v1/fleet/{name}/takeoff",
@@ -506,12 +486,10 @@ fn drone_link(app: &App, name: &str) -> ApiResult<Arc<dyn crate::link::DroneLink
     request_body(content = Option<TakeoffBody>),
     responses((status = 202, body = Accepted), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
-    let link = drone_link(&app, &name)?;
+    drone_index(&app, &name)?;
     let altitude = takeoff_altitude(&app, &body)?;
-    no_mission_running(&app)?;
-    not_latched(&app)?;
-    link.command(Command::Takeoff { altitude });
-    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: vec![name] })).into_response())
+    let drones = app.fleet.takeoff(Some(&name), altitude)?;
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
 
 /// One drone lands; during a mission this aborts the mission (the whole fleet lands).
@@ -519,20 +497,10 @@ async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiRes
     params(("name" = String, Path, description = "drone name")),
     responses((status = 202, body = Accepted), (status = 404, body = ErrorBody)))]
 async fn drone_land(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
-    let link = drone_link(&app, &name)?;
+    drone_index(&app, &name)?;
     body.check()?;
-    if let Some((_, h)) = app.running() {
-        h.abort();
-        return Ok((
-            StatusCode::ACCEPTED,
-            Json(Accepted {
-                drones: with_links(&app, None),
-            }),
-        )
-            .into_response());
-    }
-    link.command(Command::Land);
-    Ok((StatusCode::ACCEPTED, Json(Accepted { drones: vec![name] })).into_response())
+    let drones = app.fleet.land(Some(&name))?;
+    Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
 
 /// Motors off on every drone at once, from any state; a running mission ends.
@@ -541,7 +509,7 @@ async fn emergency_stop(State(app): AppState) -> Json<Stopped> {
     app.emergency_stop();
     tracing::warn!("emergency stop requested over the API");
     Json(Stopped {
-        stopped: with_links(&app, None),
+        stopped: with_links(&app),
     })
 }
 
@@ -551,14 +519,30 @@ pub struct Latch {
 }
 
 /// Releases a latched emergency stop: the operator has checked the drones.
-#[utoipa::path(delete, path = "/api/v1/emergency-stop", responses((status = 200, body = Latch)))]
-async fn release_emergency_stop(State(app): AppState) -> Json<Latch> {
-    app.estop_latched
-        .store(false, std::sync::atomic::Ordering::SeqCst);
+#[utoipa::path(delete, path = "/api/v1/emergency-stop",
+    responses((status = 200, body = Latch), (status = 409, body = ErrorBody)))]
+async fn release_emergency_stop(State(app): AppState) -> ApiResult<Json<Latch>> {
+    app.fleet.release_emergency_stop()?;
     tracing::warn!("emergency stop released over the API");
-    Json(Latch {
+    Ok(Json(Latch {
         emergency_stop_latched: false,
-    })
+    }))
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LandingHold {
+    /// Why the last landing was not confirmed, while that holds takeoffs and starts.
+    landing_hold: Option<String>,
+}
+
+/// Releases the hold a landing nobody confirmed left: the operator has seen every drone
+/// down.
+#[utoipa::path(delete, path = "/api/v1/landing-timeout",
+    responses((status = 200, body = LandingHold), (status = 409, body = ErrorBody)))]
+async fn release_landing_hold(State(app): AppState) -> ApiResult<Json<LandingHold>> {
+    app.fleet.release_landing_hold()?;
+    tracing::warn!("landing hold released over the API");
+    Ok(Json(LandingHold { landing_hold: None }))
 }
 
 fn mission_view(e: &MissionEntry) -> MissionView {
@@ -690,41 +674,32 @@ async fn mission(State(app): AppState, Id(id): Id) -> ApiResult<Json<MissionView
     responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
     body.check()?;
-    not_latched(&app)?;
-    let (cfg, policy, handle) = {
-        let mut running = lock(&app.running);
-        let out = find_mission(&app, &id, |e| {
-            if e.started {
-                return Err(ApiError::conflict(format!(
-                    "mission '{id}' was already started"
-                )));
-            }
-            if let Some(other) = running.as_ref() {
-                return Err(ApiError::conflict(format!("mission '{other}' is flying")));
-            }
-            e.started = true;
-            Ok((e.cfg.clone(), e.policy.clone(), e.handle.clone()))
-        })?;
-        *running = Some(id.clone());
-        out
+    // One step under the fleet's lock: an emergency stop either refuses this start or
+    // stops the mission it starts.
+    let (slot, cfg, policy) = {
+        let mut m = lock(&app.missions);
+        let e = m
+            .iter_mut()
+            .find(|e| e.id == id)
+            .ok_or_else(|| ApiError::not_found(format!("no mission '{id}'")))?;
+        if e.started {
+            return Err(ApiError::conflict(format!(
+                "mission '{id}' was already started"
+            )));
+        }
+        let slot = app.fleet.begin_mission(&id, &e.handle)?;
+        e.started = true;
+        (slot, e.cfg.clone(), e.policy.clone())
     };
     let app2 = app.clone();
     let id2 = id.clone();
     tokio::spawn(async move {
         let arena = app2.arena.clone();
-        let r = fly_mission(&app2.fleet, &cfg, arena, policy, handle).await;
-        {
-            let mut m = lock(&app2.missions);
-            if let Some(e) = m.iter_mut().find(|e| e.id == id2) {
-                match r {
-                    Ok(s) => e.summary = Some(s),
-                    Err(err) => e.error = Some(err.to_string()),
-                }
-            }
-        }
-        *lock(&app2.running) = None;
-        // Wake anyone waiting on the mission's state (the phase no longer changes).
-        if let Some(e) = lock(&app2.missions).iter().find(|e| e.id == id2) {
+        let s = supervise(slot, cfg, arena, policy).await;
+        let mut m = lock(&app2.missions);
+        if let Some(e) = m.iter_mut().find(|e| e.id == id2) {
+            e.error = s.error.clone();
+            e.summary = Some(s);
             e.handle.touch();
         }
     });

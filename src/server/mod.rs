@@ -131,14 +131,10 @@ pub struct App {
     pub(crate) arena: Arc<Arena>,
     pub(crate) fleet: Arc<Fleet>,
     pub(crate) missions: Mutex<Vec<MissionEntry>>,
-    /// The id of the mission flying now.
-    pub(crate) running: Mutex<Option<String>>,
     pub(crate) token: Option<String>,
     pub(crate) started: Instant,
     pub(crate) rates: Mutex<HashMap<String, f64>>,
     pub(crate) live: tokio::sync::broadcast::Sender<Arc<str>>,
-    /// Set by an emergency stop; until an operator releases it, nothing takes off.
-    pub(crate) estop_latched: std::sync::atomic::AtomicBool,
 }
 
 impl App {
@@ -155,45 +151,34 @@ impl App {
             arena,
             fleet,
             missions: Mutex::new(Vec::new()),
-            running: Mutex::new(None),
             token,
             started: Instant::now(),
             rates: Mutex::new(HashMap::new()),
             live: tokio::sync::broadcast::channel(4).0,
-            estop_latched: std::sync::atomic::AtomicBool::new(false),
         })
     }
 
-    /// The running mission's handle, if one is flying.
+    /// The flying mission's id and handle, if one is flying.
     pub fn running(&self) -> Option<(String, MissionHandle)> {
-        let id = lock(&self.running).clone()?;
-        let m = lock(&self.missions);
-        m.iter()
-            .find(|e| e.id == id)
-            .map(|e| (id.clone(), e.handle.clone()))
+        self.fleet.running()
     }
 
-    /// Motors off on every drone now, and the running mission (if any) ends.
+    /// Motors off on every drone now, and the flying mission (if any) ends; latched.
     pub fn emergency_stop(&self) {
-        self.estop_latched
-            .store(true, std::sync::atomic::Ordering::SeqCst);
         self.fleet.emergency_stop();
-        if let Some((_, h)) = self.running() {
-            h.emergency_stop();
-        }
     }
 
     /// Whether an emergency stop is latched (see `DELETE /api/v1/emergency-stop`).
     pub fn estop_latched(&self) -> bool {
-        self.estop_latched.load(std::sync::atomic::Ordering::SeqCst)
+        self.fleet.emergency_stop_latched()
     }
 
-    /// Aborts the running mission, if any, and waits until it has ended.
+    /// Aborts the flying mission, if any, and waits until it has ended (landed).
     pub async fn shutdown(&self) {
         if let Some((_, h)) = self.running() {
             h.abort();
             let mut rx = h.subscribe();
-            while lock(&self.running).is_some() {
+            while self.fleet.running().is_some() {
                 if rx.changed().await.is_err() {
                     break;
                 }

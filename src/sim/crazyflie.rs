@@ -77,6 +77,9 @@ pub struct SimCfStatus {
     pub motors_off_at: Option<f64>,
     /// Who it last heard from (it answers that address).
     pub last_peer: Option<SocketAddr>,
+    /// The firmware's own failsafes that fired, with the height (m) they fired at: the
+    /// commander watchdog cutting the motors, the emergency-stop watchdog.
+    pub failsafes: Vec<(&'static str, f64)>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -292,6 +295,8 @@ impl Cf {
         let t = self.now();
         if let Some(last) = self.estop_wd_last {
             if t - last > ESTOP_WATCHDOG && !self.status.emergency_stopped {
+                let z = self.vehicle.position.z;
+                self.status.failsafes.push(("emergency-stop watchdog", z));
                 self.emergency_stop("emergency-stop watchdog");
             }
         }
@@ -309,6 +314,9 @@ impl Cf {
                 let age = t - at;
                 if age > WATCHDOG_SHUTDOWN {
                     tracing::warn!(name = %self.name, "commander watchdog: motors off");
+                    self.status
+                        .failsafes
+                        .push(("commander watchdog: motors off", here.z));
                     self.motors_off();
                     None
                 } else if age > WATCHDOG_LEVEL_OUT {
@@ -489,6 +497,7 @@ impl SimCf {
                 estop_at: None,
                 motors_off_at: None,
                 last_peer: None,
+                failsafes: Vec::new(),
             },
             estop_wd_last: None,
         };
@@ -650,6 +659,7 @@ mod tests {
                 estop_at: None,
                 motors_off_at: None,
                 last_peer: None,
+                failsafes: Vec::new(),
             },
             estop_wd_last: None,
         }

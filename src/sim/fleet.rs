@@ -52,7 +52,7 @@ pub struct SimFleet {
     /// The config with every URI pointing at the simulated fleet.
     pub config: GatewayConfig,
     tasks: Vec<tokio::task::JoinHandle<()>>,
-    _vehicles: Vec<Box<dyn std::any::Any + Send + Sync>>,
+    vehicles: Vec<(String, Box<dyn std::any::Any + Send + Sync>)>,
 }
 
 impl Drop for SimFleet {
@@ -96,7 +96,7 @@ impl SimFleet {
         let registry = Registry::new();
         let mut config = cfg.clone();
         let mut drones = Vec::new();
-        let mut vehicles: Vec<Box<dyn std::any::Any + Send + Sync>> = Vec::new();
+        let mut vehicles: Vec<(String, Box<dyn std::any::Any + Send + Sync>)> = Vec::new();
         let mut tasks = Vec::new();
 
         // Start positions: given, or the arena's reset rule from the seed.
@@ -191,7 +191,7 @@ impl SimFleet {
                 .await
                 .map_err(bind_err)?;
                 let out = (v.addr, v.faults.clone(), format!("udpout:{}", v.addr));
-                vehicles.push(Box::new(v));
+                vehicles.push((body.clone(), Box::new(v)));
                 out
             } else {
                 let v = SimCf::spawn_with_dynamics(
@@ -206,7 +206,7 @@ impl SimFleet {
                 .await
                 .map_err(bind_err)?;
                 let out = (v.addr, v.faults.clone(), format!("udp://{}", v.addr));
-                vehicles.push(Box::new(v));
+                vehicles.push((body.clone(), Box::new(v)));
                 out
             };
             if loopback {
@@ -281,7 +281,7 @@ impl SimFleet {
             mocap_faults,
             config,
             tasks,
-            _vehicles: vehicles,
+            vehicles: vehicles,
         })
     }
 
@@ -289,6 +289,59 @@ impl SimFleet {
     pub fn drone(&self, name: &str) -> Option<&SimDrone> {
         self.drones.iter().find(|d| d.name == name)
     }
+
+    /// How every simulated vehicle fares: where it is, whether its motors run, and which
+    /// of its own failsafes fired (none, when the gateway commanded everything it did).
+    pub fn report(&self) -> Vec<VehicleReport> {
+        self.vehicles
+            .iter()
+            .filter_map(|(name, v)| {
+                if let Some(m) = v.downcast_ref::<SimMav>() {
+                    let o = m.observed();
+                    let p = m.position();
+                    Some(VehicleReport {
+                        name: name.clone(),
+                        z_m: p.z,
+                        armed: o.armed,
+                        failsafes: o
+                            .failsafe_at
+                            .map(|_| "offboard or ground-station loss: hold, then land".into())
+                            .into_iter()
+                            .collect(),
+                        emergency_stopped: o.kill_at.is_some(),
+                    })
+                } else if let Some(c) = v.downcast_ref::<SimCf>() {
+                    let s = c.status();
+                    Some(VehicleReport {
+                        name: name.clone(),
+                        z_m: s.position.z,
+                        armed: s.armed,
+                        failsafes: s
+                            .failsafes
+                            .iter()
+                            .map(|(what, z)| format!("{what} at {z:.2} m"))
+                            .collect(),
+                        emergency_stopped: s.emergency_stopped,
+                    })
+                } else {
+                    None
+                }
+            })
+            .collect()
+    }
+}
+
+/// One simulated vehicle's state, for tests and `serve --sim`'s exit report.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct VehicleReport {
+    /// Its mocap body name.
+    pub name: String,
+    /// Height (m).
+    pub z_m: f64,
+    pub armed: bool,
+    /// The vehicle's own failsafes that fired (what the gateway did not command).
+    pub failsafes: Vec<String>,
+    pub emergency_stopped: bool,
 }
 
 /// Either mocap server.

@@ -1,0 +1,678 @@
+//! The connected fleet: a link per drone and the mocap stream, kept open across missions,
+//! and the one path every command to a drone takes.
+//!
+//! Owns: the links, the pose board the mocap task fills, the fleet's holds (a latched
+//! emergency stop; a landing nobody confirmed) and which mission flies now, all under one
+//! lock so that a start, a takeoff and an emergency stop are ordered; the setpoint
+//! watchdog; "landed" as the drones confirm it. Must not touch: the pursuit, the mission's
+//! phases (`runner`), HTTP.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard, Weak};
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+
+use super::config::{GatewayConfig, Role};
+use super::{GatewayError, MissionHandle};
+use crate::frames::{Arena3, AxisConvention};
+use crate::link::{self, Command, DroneLink, LinkOptions};
+use crate::mocap::{MocapClient, MocapStats};
+
+/// Below this height (m) mocap counts a drone as on the ground.
+pub const GROUND_Z_M: f64 = 0.05;
+
+/// A velocity setpoint older than this many control periods is replaced by a hover: if
+/// whatever streams setpoints stalls, the drones stop instead of flying on.
+const STALE_SETPOINT_PERIODS: u32 = 3;
+
+/// The latest pose of one body, in the arena frame.
+#[derive(Debug, Clone, Copy)]
+pub struct PoseSample {
+    pub position: Arena3,
+    pub orientation: [f64; 4],
+    pub received: Instant,
+    /// Updates of this body so far (for rates).
+    pub seq: u64,
+}
+
+/// Latest poses by body name, shared between the mocap task and the control loop.
+#[derive(Debug, Clone)]
+pub struct PoseBoard {
+    inner: Arc<Mutex<HashMap<String, PoseSample>>>,
+    frames: Arc<Mutex<(u64, Option<Instant>, MocapStats)>>,
+    /// Bumped on every frame; the control loop waits on it.
+    seq: Arc<watch::Sender<u64>>,
+}
+
+impl Default for PoseBoard {
+    fn default() -> Self {
+        PoseBoard {
+            inner: Arc::default(),
+            frames: Arc::default(),
+            seq: Arc::new(watch::channel(0).0),
+        }
+    }
+}
+
+impl PoseBoard {
+    /// A receiver that sees every new frame.
+    pub fn frame_events(&self) -> watch::Receiver<u64> {
+        self.seq.subscribe()
+    }
+    pub fn get(&self, body: &str) -> Option<PoseSample> {
+        lock(&self.inner).get(body).copied()
+    }
+    fn set_all(&self, samples: impl IntoIterator<Item = (String, PoseSample)>) {
+        let mut m = lock(&self.inner);
+        for (name, mut s) in samples {
+            s.seq = m.get(&name).map_or(1, |p| p.seq + 1);
+            m.insert(name, s);
+        }
+    }
+    /// Frames received, when the last one arrived, and the source's counters.
+    pub fn frames(&self) -> (u64, Option<Instant>, MocapStats) {
+        *lock(&self.frames)
+    }
+}
+
+pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Why the fleet refused a command or a mission start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error(
+        "an emergency stop is latched: check every drone (a Crazyflie must be restarted after \
+         one), then release it (DELETE /api/v1/emergency-stop)"
+    )]
+    EmergencyStopLatched,
+    #[error(
+        "the last landing was not confirmed ({0}): check every drone is down, then release it \
+         (DELETE /api/v1/landing-timeout)"
+    )]
+    LandingUnconfirmed(String),
+    #[error("mission '{0}' is flying; abort it first")]
+    MissionRunning(String),
+    #[error("mission '{0}' is still ending; try again when it has")]
+    MissionEnding(String),
+    #[error("no drone '{0}'")]
+    NoDrone(String),
+    #[error("'{0}' is tracked only: it has no link to command")]
+    NoLink(String),
+}
+
+/// One member of the fleet, in config order.
+struct Member {
+    name: String,
+    body: String,
+    role: Role,
+    link: Option<Arc<dyn DroneLink>>,
+}
+
+/// What the one lock guards.
+#[derive(Default)]
+struct Control {
+    estop_latched: bool,
+    /// Why the last landing was not confirmed, until an operator releases it.
+    landing_hold: Option<String>,
+    /// The mission flying now.
+    mission: Option<(String, MissionHandle)>,
+    /// The last command given to each member, and when (for the setpoint watchdog).
+    sent: Vec<Option<(Command, Instant)>>,
+    /// Bumped by every takeoff, so that a manual landing's watcher knows it was overtaken.
+    takeoffs: u64,
+}
+
+/// How a landing ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Landing {
+    /// Every drone with a link confirmed it is down.
+    Landed,
+    /// These drones did not confirm within the land timeout; the fleet now holds
+    /// takeoffs and starts until an operator releases it.
+    TimedOut(Vec<String>),
+    /// An emergency stop came first.
+    EmergencyStopped,
+}
+
+/// The connected fleet: a link per drone and the mocap stream, kept open across missions.
+pub struct Fleet {
+    pub board: PoseBoard,
+    members: Vec<Member>,
+    names: Vec<String>,
+    control: Mutex<Control>,
+    period: Duration,
+    land_timeout: Duration,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Fleet {
+    /// Opens every drone's link and starts reading mocap (reconnecting on errors) and the
+    /// setpoint watchdog. Links report `connected` once the drone is heard.
+    pub async fn connect(cfg: &GatewayConfig) -> Result<Arc<Fleet>, GatewayError> {
+        let link_opts = LinkOptions {
+            rate_hz: cfg.rate_hz,
+            loss_timeout: Duration::from_secs_f64(cfg.safety.link_loss_s),
+            ..LinkOptions::default()
+        };
+        let mut members = Vec::new();
+        for d in &cfg.drones {
+            let link = match (&d.link, d.role) {
+                (Some(uri), Role::Pursuer | Role::Evader) => Some(Arc::<dyn DroneLink>::from(
+                    link::connect(uri, &link_opts)
+                        .await
+                        .map_err(|e| GatewayError::Setup(format!("{}: {e}", d.name)))?,
+                )),
+                _ => None,
+            };
+            members.push(Member {
+                name: d.name.clone(),
+                body: d.body().to_string(),
+                role: d.role,
+                link,
+            });
+        }
+        let forward: Vec<(String, Arc<dyn DroneLink>)> = members
+            .iter()
+            .filter_map(|m| Some((m.body.clone(), m.link.clone()?)))
+            .collect();
+        let board = PoseBoard::default();
+        let n = members.len();
+        let period = cfg.period();
+        Ok(Arc::new_cyclic(|weak: &Weak<Fleet>| Fleet {
+            tasks: vec![
+                tokio::spawn(mocap_loop(
+                    cfg.mocap.uri.clone(),
+                    cfg.axes(),
+                    board.clone(),
+                    forward,
+                )),
+                tokio::spawn(setpoint_watchdog(weak.clone(), period)),
+            ],
+            board,
+            names: members.iter().map(|m| m.name.clone()).collect(),
+            members,
+            control: Mutex::new(Control {
+                sent: vec![None; n],
+                ..Control::default()
+            }),
+            period,
+            land_timeout: Duration::from_secs_f64(cfg.safety.land_timeout_s),
+        }))
+    }
+
+    /// Drone names, in config order.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+    /// The index of a drone by name.
+    pub fn index(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
+    /// The drone's link, if it has one (a tracked evader has none).
+    pub fn link(&self, name: &str) -> Option<&Arc<dyn DroneLink>> {
+        self.members[self.index(name)?].link.as_ref()
+    }
+    /// The link of member `i`.
+    pub(crate) fn link_at(&self, i: usize) -> Option<&Arc<dyn DroneLink>> {
+        self.members.get(i)?.link.as_ref()
+    }
+    /// The latest mocap pose of a drone's body.
+    pub fn pose(&self, name: &str) -> Option<PoseSample> {
+        self.pose_at(self.index(name)?)
+    }
+    pub(crate) fn pose_at(&self, i: usize) -> Option<PoseSample> {
+        self.board.get(&self.members.get(i)?.body)
+    }
+    /// Members with a link, by index.
+    pub(crate) fn commanded(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.members.len()).filter(|&i| self.members[i].link.is_some())
+    }
+
+    fn control(&self) -> MutexGuard<'_, Control> {
+        lock(&self.control)
+    }
+
+    /// Gives member `i` this command, unless an emergency stop is latched (then only
+    /// `EmergencyStop` and `Land` pass). Returns whether it was given.
+    pub(crate) fn send(&self, i: usize, cmd: Command) -> bool {
+        let mut c = self.control();
+        self.send_locked(&mut c, i, cmd)
+    }
+
+    fn send_locked(&self, c: &mut Control, i: usize, cmd: Command) -> bool {
+        let Some(link) = self.link_at(i) else {
+            return false;
+        };
+        if c.estop_latched && !matches!(cmd, Command::EmergencyStop | Command::Land) {
+            return false;
+        }
+        if let Some(slot) = c.sent.get_mut(i) {
+            *slot = Some((cmd, Instant::now()));
+        }
+        link.command(cmd);
+        true
+    }
+
+    /// Gives every drone with a link this command (subject to the latch, as [`Self::send`]).
+    pub(crate) fn send_all(&self, cmd: Command) {
+        let mut c = self.control();
+        for i in 0..self.members.len() {
+            self.send_locked(&mut c, i, cmd);
+        }
+    }
+
+    /// Motors off on every drone, now, and the flying mission (if any) ends. Latches:
+    /// nothing takes off until [`Self::release_emergency_stop`].
+    pub fn emergency_stop(&self) {
+        let mission = {
+            let mut c = self.control();
+            c.estop_latched = true;
+            for i in 0..self.members.len() {
+                self.send_locked(&mut c, i, Command::EmergencyStop);
+            }
+            c.mission.as_ref().map(|(_, h)| h.clone())
+        };
+        if let Some(h) = mission {
+            h.emergency_stop();
+        }
+    }
+
+    /// Whether an emergency stop is latched.
+    pub fn emergency_stop_latched(&self) -> bool {
+        self.control().estop_latched
+    }
+
+    /// Releases a latched emergency stop (the operator has checked the drones). Refused
+    /// while the stopped mission is still ending.
+    pub fn release_emergency_stop(&self) -> Result<(), Refusal> {
+        let mut c = self.control();
+        if let Some((id, _)) = &c.mission {
+            return Err(Refusal::MissionEnding(id.clone()));
+        }
+        c.estop_latched = false;
+        Ok(())
+    }
+
+    /// Why the last landing was not confirmed, while that holds the fleet.
+    pub fn landing_hold(&self) -> Option<String> {
+        self.control().landing_hold.clone()
+    }
+
+    /// Releases a landing hold (the operator has seen every drone down).
+    pub fn release_landing_hold(&self) -> Result<(), Refusal> {
+        let mut c = self.control();
+        if let Some((id, _)) = &c.mission {
+            return Err(Refusal::MissionEnding(id.clone()));
+        }
+        c.landing_hold = None;
+        Ok(())
+    }
+
+    /// The mission flying now.
+    pub fn running(&self) -> Option<(String, MissionHandle)> {
+        self.control().mission.clone()
+    }
+
+    fn may_fly(c: &Control) -> Result<(), Refusal> {
+        if c.estop_latched {
+            return Err(Refusal::EmergencyStopLatched);
+        }
+        if let Some(why) = &c.landing_hold {
+            return Err(Refusal::LandingUnconfirmed(why.clone()));
+        }
+        if let Some((id, _)) = &c.mission {
+            return Err(Refusal::MissionRunning(id.clone()));
+        }
+        Ok(())
+    }
+
+    /// Makes `handle` the flying mission, unless a hold or another mission forbids it.
+    /// The check and the claim are one step under the fleet's lock, so an emergency stop
+    /// either comes before (and the start is refused) or after (and stops the mission).
+    pub fn begin_mission(
+        self: &Arc<Self>,
+        id: &str,
+        handle: &MissionHandle,
+    ) -> Result<MissionSlot, Refusal> {
+        let mut c = self.control();
+        Self::may_fly(&c)?;
+        c.mission = Some((id.to_string(), handle.clone()));
+        Ok(MissionSlot {
+            fleet: self.clone(),
+            id: id.to_string(),
+            handle: handle.clone(),
+        })
+    }
+
+    fn end_mission(&self, id: &str) {
+        let mut c = self.control();
+        if c.mission.as_ref().is_some_and(|(m, _)| m == id) {
+            c.mission = None;
+        }
+    }
+
+    /// The drones `only` names (one drone, or every drone with a link).
+    fn select(&self, only: Option<&str>) -> Result<Vec<usize>, Refusal> {
+        match only {
+            None => Ok(self.commanded().collect()),
+            Some(name) => {
+                let i = self
+                    .index(name)
+                    .ok_or_else(|| Refusal::NoDrone(name.to_string()))?;
+                if self.members[i].link.is_none() {
+                    return Err(Refusal::NoLink(name.to_string()));
+                }
+                Ok(vec![i])
+            }
+        }
+    }
+
+    /// Manual takeoff of one drone or of all, outside a mission. Refused while a hold or a
+    /// mission is on. Returns the names commanded.
+    pub fn takeoff(&self, only: Option<&str>, altitude: f64) -> Result<Vec<String>, Refusal> {
+        let which = self.select(only)?;
+        let mut c = self.control();
+        Self::may_fly(&c)?;
+        c.takeoffs += 1;
+        for &i in &which {
+            self.send_locked(&mut c, i, Command::Takeoff { altitude });
+        }
+        Ok(which.iter().map(|&i| self.names[i].clone()).collect())
+    }
+
+    /// Manual landing of one drone or of all. During a mission, the mission is aborted
+    /// instead (it lands the whole fleet) and every drone's name is returned. A watcher
+    /// confirms the landing and holds the fleet if it is not confirmed in time.
+    pub fn land(self: &Arc<Self>, only: Option<&str>) -> Result<Vec<String>, Refusal> {
+        let which = self.select(only)?;
+        let mut c = self.control();
+        if let Some((_, h)) = &c.mission {
+            h.abort();
+            return Ok(self.commanded().map(|i| self.names[i].clone()).collect());
+        }
+        for &i in &which {
+            self.send_locked(&mut c, i, Command::Land);
+        }
+        let generation = c.takeoffs;
+        drop(c);
+        let fleet = Arc::downgrade(self);
+        let deadline = Instant::now() + self.land_timeout;
+        let names = which.iter().map(|&i| self.names[i].clone()).collect();
+        tokio::spawn(async move {
+            loop {
+                // Done (overtaken, or down), time to hold, or look again.
+                let done = {
+                    let Some(f) = fleet.upgrade() else { return };
+                    let c = f.control();
+                    let overtaken =
+                        c.takeoffs != generation || c.mission.is_some() || c.estop_latched;
+                    drop(c);
+                    let up = f.not_landed(&which);
+                    if !overtaken && !up.is_empty() && Instant::now() >= deadline {
+                        f.hold_landing(&up);
+                    }
+                    overtaken || up.is_empty() || Instant::now() >= deadline
+                };
+                if done {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        });
+        Ok(names)
+    }
+
+    /// Whether member `i` has confirmed it is down: it reports being on the ground and
+    /// disarmed, or fresh mocap has it below 5 cm and its link last said disarmed.
+    pub fn landed(&self, i: usize) -> bool {
+        let Some(link) = self.link_at(i) else {
+            return true;
+        };
+        let t = link.telemetry();
+        let reports = t.connected && !t.airborne && !t.armed;
+        let stale = self.period * 2 + Duration::from_millis(100);
+        let seen_down = self
+            .pose_at(i)
+            .is_some_and(|p| p.received.elapsed() < stale && p.position.z < GROUND_Z_M);
+        reports || seen_down && !t.armed
+    }
+
+    /// Names of those of `which` that have not confirmed they are down.
+    fn not_landed(&self, which: &[usize]) -> Vec<String> {
+        which
+            .iter()
+            .filter(|&&i| !self.landed(i))
+            .map(|&i| self.names[i].clone())
+            .collect()
+    }
+
+    fn hold_landing(&self, up: &[String]) {
+        let why = format!(
+            "{} not confirmed down after {:.0} s",
+            up.join(", "),
+            self.land_timeout.as_secs_f64()
+        );
+        tracing::error!(%why, "landing not confirmed: takeoffs and missions held");
+        self.control().landing_hold = Some(why);
+    }
+
+    /// Every drone with a link that is not down hovers (zero velocity).
+    pub(crate) fn hover_airborne(&self) {
+        let mut c = self.control();
+        for i in 0..self.members.len() {
+            if self.members[i].link.is_some() && !self.landed(i) {
+                self.send_locked(&mut c, i, Command::Hover);
+            }
+        }
+    }
+
+    /// Every drone with a link lands; waits until each confirms it (see [`Self::landed`])
+    /// or the land timeout passes (then the fleet holds takeoffs and starts until released),
+    /// or an emergency stop comes (latched, or `stop` says so).
+    pub async fn land_and_wait(&self, stop: impl Fn() -> bool) -> Landing {
+        let which: Vec<usize> = self.commanded().collect();
+        self.send_all(Command::Land);
+        let deadline = Instant::now() + self.land_timeout;
+        let mut resent = Instant::now();
+        loop {
+            if self.emergency_stop_latched() || stop() {
+                return Landing::EmergencyStopped;
+            }
+            let up: Vec<usize> = which.iter().copied().filter(|&i| !self.landed(i)).collect();
+            let names = || {
+                up.iter()
+                    .map(|&i| self.names[i].clone())
+                    .collect::<Vec<_>>()
+            };
+            if up.is_empty() {
+                return Landing::Landed;
+            }
+            if Instant::now() >= deadline {
+                self.hold_landing(&names());
+                return Landing::TimedOut(names());
+            }
+            // A lossy radio may have dropped the land command: repeat it now and then.
+            if resent.elapsed() >= Duration::from_secs(1) {
+                for &i in &up {
+                    self.send(i, Command::Land);
+                }
+                resent = Instant::now();
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// For a process that is going away (SIGINT, SIGTERM): the flying mission, if any, is
+    /// aborted and lands the fleet; then whatever is still up (a manual takeoff) lands too.
+    /// Returns once every drone has confirmed it is down, or at the land timeout.
+    pub async fn shutdown(&self) -> Landing {
+        if let Some((_, h)) = self.running() {
+            h.abort();
+            let mut rx = h.subscribe();
+            while self.running().is_some() {
+                // The mission's end touches its state; the timeout only bounds a missed wake.
+                let _ = tokio::time::timeout(Duration::from_millis(100), rx.changed()).await;
+            }
+        }
+        self.land_and_wait(|| false).await
+    }
+
+    /// Closes the links and stops reading mocap.
+    pub fn close(&self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+        for l in self.members.iter().filter_map(|m| m.link.as_ref()) {
+            l.close();
+        }
+    }
+
+    /// Member roles, in config order.
+    pub(crate) fn role(&self, i: usize) -> Option<Role> {
+        self.members.get(i).map(|m| m.role)
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// The claim of the flying mission on the fleet; released when dropped.
+pub struct MissionSlot {
+    pub(crate) fleet: Arc<Fleet>,
+    pub(crate) id: String,
+    pub(crate) handle: MissionHandle,
+}
+
+impl Drop for MissionSlot {
+    fn drop(&mut self) {
+        self.fleet.end_mission(&self.id);
+        // Wake anyone waiting on the mission's state: its phase no longer changes.
+        self.handle.touch();
+    }
+}
+
+/// Replaces velocity setpoints that nobody refreshed for a few control periods with a
+/// hover, so that a stalled mission cannot leave the drones flying on.
+async fn setpoint_watchdog(fleet: Weak<Fleet>, period: Duration) {
+    let limit = period * STALE_SETPOINT_PERIODS;
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let Some(f) = fleet.upgrade() else { return };
+        let mut c = f.control();
+        let now = Instant::now();
+        for i in 0..f.members.len() {
+            let stale = matches!(c.sent.get(i), Some(Some((Command::Velocity { .. }, at)))
+                if now.duration_since(*at) > limit);
+            if stale {
+                tracing::warn!(drone = %f.names[i], "setpoints stopped: hovering");
+                f.send_locked(&mut c, i, Command::Hover);
+            }
+        }
+    }
+}
+
+/// Reads mocap into the board and forwards each drone's pose over its link (at most
+/// 50 Hz per drone). Reconnects after errors.
+async fn mocap_loop(
+    uri: String,
+    axes: AxisConvention,
+    board: PoseBoard,
+    links: Vec<(String, Arc<dyn DroneLink>)>,
+) {
+    let mut last_forward: HashMap<String, Instant> = HashMap::new();
+    loop {
+        let mut client = match MocapClient::connect(&uri).await {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!(%uri, error = %e, "mocap connect failed; retrying");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+        };
+        loop {
+            match client.next_frame().await {
+                Ok(frame) => {
+                    let samples: Vec<(String, PoseSample)> = frame
+                        .bodies
+                        .iter()
+                        .map(|b| {
+                            (
+                                b.name.clone(),
+                                PoseSample {
+                                    position: axes.to_arena(b.position),
+                                    orientation: b.orientation,
+                                    received: frame.received,
+                                    seq: 0,
+                                },
+                            )
+                        })
+                        .filter(|(_, s)| sane(s))
+                        .collect();
+                    for (body, s) in &samples {
+                        if let Some((_, link)) = links.iter().find(|(b, _)| b == body) {
+                            let due = last_forward.get(body).is_none_or(|t| {
+                                frame.received.duration_since(*t) >= Duration::from_millis(20)
+                            });
+                            if due {
+                                link.forward_pose(s.position, s.orientation, s.received);
+                                last_forward.insert(body.clone(), frame.received);
+                            }
+                        }
+                    }
+                    board.set_all(samples);
+                    {
+                        let mut f = lock(&board.frames);
+                        *f = (f.0 + 1, Some(frame.received), client.stats());
+                    }
+                    board.seq.send_modify(|s| *s += 1);
+                }
+                Err(e) => {
+                    tracing::warn!(%uri, error = %e, "mocap read failed; reconnecting");
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Largest coordinate (m) a pose may have: anything beyond is a broken frame.
+const SANE_RANGE_M: f64 = 1000.0;
+
+/// Whether a pose is finite and within range; others never reach the board.
+fn sane(s: &PoseSample) -> bool {
+    let p = s.position;
+    [p.x, p.y, p.z]
+        .iter()
+        .all(|v| v.is_finite() && v.abs() <= SANE_RANGE_M)
+        && s.orientation.iter().all(|q| q.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poses_that_are_not_finite_or_out_of_range_are_not_sane() {
+        let at = |x: f64, q: f64| PoseSample {
+            position: Arena3::new(x, 1.0, 0.5),
+            orientation: [0.0, 0.0, q, 1.0],
+            received: Instant::now(),
+            seq: 0,
+        };
+        assert!(sane(&at(1.0, 0.0)));
+        assert!(!sane(&at(f64::NAN, 0.0)));
+        assert!(!sane(&at(f64::INFINITY, 0.0)));
+        assert!(!sane(&at(2.0e3, 0.0)));
+        assert!(!sane(&at(1.0, f64::NAN)));
+    }
+}

@@ -1,0 +1,683 @@
+//! One mission's flight as a sequence of phases: connect (every link and every body
+//! heard), take off, pursue, land. Every error is returned, never swallowed, so that the
+//! supervisor can land the fleet whatever went wrong; every command goes through the
+//! fleet, so that its latch and its watchdog apply.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+
+use super::config::{GatewayConfig, Role};
+use super::fleet::{Fleet, Landing};
+use super::{control, safety_filter, DroneStats, LivePursuer, LiveTick, MissionHandle};
+use super::{AttentionScore, MissionSummary, Phase};
+use crate::arena::Arena;
+use crate::frames::Arena3;
+use crate::link::Command;
+use crate::policy::{Policy, PolicyError, Runner};
+use crate::pursuit::{EnvConfig, Outcome};
+use crate::record::{RecordError, Recorder};
+
+/// Why a mission failed in flight.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum MissionError {
+    #[error("recording failed: {0}")]
+    Record(#[from] RecordError),
+    #[error("policy failed: {0}")]
+    Policy(#[from] PolicyError),
+    #[error("{0}")]
+    Setup(String),
+    #[error("the mission panicked: {0}")]
+    Panic(String),
+}
+
+/// Whether the mission goes on to its next phase.
+#[derive(Debug, PartialEq)]
+enum Next {
+    Go,
+    /// Stopped: an emergency stop, an abort, or a reason to land (in `Flight::reason`).
+    Stop,
+}
+
+/// A fleet member's statistics during the mission.
+struct Member {
+    name: String,
+    role: Role,
+    last_pos: Option<Arena3>,
+    distance: f64,
+    min_evader: f64,
+    updates: u64,
+    max_gap: Duration,
+    last_seen: Option<Instant>,
+    status: String,
+}
+
+/// One mission in flight.
+struct Flight {
+    fleet: Arc<Fleet>,
+    cfg: GatewayConfig,
+    arena: Arc<Arena>,
+    handle: MissionHandle,
+    rec: Recorder,
+    started: Instant,
+    t0: Instant,
+    members: Vec<Member>,
+    /// Members with a link (commanded), by index.
+    flying: Vec<usize>,
+    env: EnvConfig,
+    outcome: Option<String>,
+    reason: Option<String>,
+    latencies: Vec<f64>,
+    capture_time: Option<f64>,
+    steps: u32,
+}
+
+/// Flies one mission on a fleet it has claimed: connect, take off, pursue, land.
+pub(crate) async fn fly(
+    fleet: Arc<Fleet>,
+    cfg: GatewayConfig,
+    arena: Arc<Arena>,
+    policy: Arc<dyn Policy>,
+    handle: MissionHandle,
+    id: String,
+) -> Result<MissionSummary, MissionError> {
+    let mut f = Flight::new(fleet, cfg, arena, policy.as_ref(), handle, &id)?;
+    // The runner is not `Sync`: it stays out of `Flight`, which phases borrow across awaits.
+    let runner = policy.runner(f.pursuers().len().saturating_sub(1))?;
+    if f.connect().await? == Next::Go && f.take_off().await? == Next::Go {
+        f.pursue(runner).await?;
+    }
+    f.land().await?;
+    f.finish()
+}
+
+impl Flight {
+    fn new(
+        fleet: Arc<Fleet>,
+        cfg: GatewayConfig,
+        arena: Arc<Arena>,
+        policy: &dyn Policy,
+        handle: MissionHandle,
+        id: &str,
+    ) -> Result<Flight, MissionError> {
+        let mut rec = Recorder::create(&cfg.recordings_dir, id)?;
+        rec.write(&json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name,
+            "policy": policy.describe(), "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
+            "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() }))?;
+        let same = fleet.names().len() == cfg.drones.len()
+            && fleet
+                .names()
+                .iter()
+                .zip(&cfg.drones)
+                .all(|(n, d)| *n == d.name);
+        if !same {
+            return Err(MissionError::Setup(
+                "the mission's drones differ from the connected fleet's".into(),
+            ));
+        }
+        let env = EnvConfig {
+            pursuer_speed: cfg.pursuer_speed_mps * 1000.0,
+            evader_speed: cfg.evader_speed_mps * 1000.0,
+            dt: 1.0 / cfg.rate_hz,
+            max_steps: (cfg.max_duration_s * cfg.rate_hz).round() as u32,
+            ..EnvConfig::default()
+        };
+        let members = cfg
+            .drones
+            .iter()
+            .map(|d| Member {
+                name: d.name.clone(),
+                role: d.role,
+                last_pos: None,
+                distance: 0.0,
+                min_evader: f64::INFINITY,
+                updates: 0,
+                max_gap: Duration::ZERO,
+                last_seen: None,
+                status: "connecting".into(),
+            })
+            .collect();
+        let flying = fleet.commanded().collect();
+        Ok(Flight {
+            fleet,
+            cfg,
+            arena,
+            handle,
+            rec,
+            started: Instant::now(),
+            t0: Instant::now(),
+            members,
+            flying,
+            env,
+            outcome: None,
+            reason: None,
+            latencies: Vec::new(),
+            capture_time: None,
+            steps: 0,
+        })
+    }
+
+    /// Pursuer members, by index.
+    fn pursuers(&self) -> Vec<usize> {
+        (0..self.members.len())
+            .filter(|&i| self.members[i].role == Role::Pursuer)
+            .collect()
+    }
+
+    fn ts(&self) -> f64 {
+        self.t0.elapsed().as_secs_f64()
+    }
+
+    fn event(&mut self, event: &str, detail: serde_json::Value) -> Result<(), MissionError> {
+        let line = json!({"kind": "event", "t_s": self.ts(), "event": event, "detail": detail});
+        Ok(self.rec.write(&line)?)
+    }
+
+    /// An emergency stop or an abort has been asked for.
+    fn interrupted(&self) -> bool {
+        self.handle.is_estopped() || self.handle.is_aborted()
+    }
+
+    fn link_lost(&self) -> Option<usize> {
+        self.flying.iter().copied().find(|&i| {
+            self.fleet
+                .link_at(i)
+                .is_some_and(|l| !l.telemetry().connected)
+        })
+    }
+
+    fn fresh(&self, i: usize, stale: Duration) -> bool {
+        self.fleet
+            .pose_at(i)
+            .is_some_and(|p| p.received.elapsed() < stale)
+    }
+
+    /// Connecting: waits for every link and every body.
+    async fn connect(&mut self) -> Result<Next, MissionError> {
+        self.handle.set_phase(Phase::Connecting, "start");
+        self.event("connecting", json!({}))?;
+        let deadline = self.started + Duration::from_secs_f64(self.cfg.safety.setup_timeout_s);
+        let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
+        loop {
+            if self.interrupted() {
+                return Ok(Next::Stop);
+            }
+            let links_up = self.link_lost().is_none();
+            let seen = (0..self.members.len()).all(|i| self.fresh(i, stale));
+            if links_up && seen {
+                return Ok(Next::Go);
+            }
+            if Instant::now() > deadline {
+                let missing: Vec<String> = (0..self.members.len())
+                    .filter(|&i| {
+                        !self.fresh(i, stale)
+                            || self
+                                .fleet
+                                .link_at(i)
+                                .is_some_and(|l| !l.telemetry().connected)
+                    })
+                    .map(|i| self.members[i].name.clone())
+                    .collect();
+                self.reason = Some(format!(
+                    "setup timed out: no link or no mocap for {}",
+                    missing.join(", ")
+                ));
+                return Ok(Next::Stop);
+            }
+            self.wait_or_signal(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Taking off: every drone with a link climbs to the flight altitude.
+    async fn take_off(&mut self) -> Result<Next, MissionError> {
+        self.handle.set_phase(Phase::Ready, "links and mocap up");
+        self.handle.set_phase(Phase::TakingOff, "takeoff");
+        let altitude = self.cfg.altitude_m;
+        self.event("takeoff", json!({"altitude_m": altitude}))?;
+        for &i in &self.flying {
+            self.fleet.send(i, Command::Takeoff { altitude });
+        }
+        let deadline = self.started + Duration::from_secs_f64(self.cfg.safety.setup_timeout_s);
+        loop {
+            if self.interrupted() {
+                return Ok(Next::Stop);
+            }
+            let up = self.flying.iter().all(|&i| {
+                self.fleet
+                    .pose_at(i)
+                    .is_some_and(|p| p.position.z > altitude - 0.1)
+            });
+            if up {
+                return Ok(Next::Go);
+            }
+            if let Some(lost) = self.link_lost() {
+                self.reason = Some(format!(
+                    "link to {} lost during takeoff",
+                    self.members[lost].name
+                ));
+                return Ok(Next::Stop);
+            }
+            if Instant::now() > deadline {
+                self.reason = Some("takeoff timed out".into());
+                return Ok(Next::Stop);
+            }
+            self.wait_or_signal(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Pursuing: a tick per control period until an outcome, an abort, a lost link or
+    /// stale mocap.
+    async fn pursue(&mut self, runner: Box<dyn Runner>) -> Result<(), MissionError> {
+        self.handle.set_phase(Phase::Pursuing, "all airborne");
+        for m in self.members.iter_mut() {
+            m.status = if m.role == Role::Pursuer {
+                "active"
+            } else {
+                "evading"
+            }
+            .into();
+        }
+        self.event("pursuing", json!({}))?;
+        let n = self.members.len();
+        let pursuers = self.pursuers();
+        let Some(evader) = (0..n).find(|&i| self.members[i].role != Role::Pursuer) else {
+            return Err(MissionError::Setup("no evader in the fleet".into()));
+        };
+        let fleet = self.fleet.clone();
+        let pos_mm = |i: usize| {
+            fleet
+                .pose_at(i)
+                .map(|p| p.position.plane_mm())
+                .unwrap_or_default()
+        };
+        let mut pursuit = control::Pursuit::new(
+            self.arena.clone(),
+            self.env.clone(),
+            runner,
+            &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
+            pos_mm(evader),
+            self.cfg.seed,
+        );
+        let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
+        let period = self.cfg.period();
+        let pursuit_start = Instant::now();
+        let mut next_tick = Instant::now();
+        let mut stale_since: Vec<Option<Instant>> = vec![None; n];
+        let mut frames = fleet.board.frame_events();
+        loop {
+            // Tick on the first mocap frame after the deadline, or at the deadline plus a
+            // period if mocap is silent (so that safety still runs).
+            self.wait_until_or_signal(next_tick).await;
+            if self.interrupted() {
+                return Ok(());
+            }
+            frames.borrow_and_update();
+            tokio::select! {
+                _ = tokio::time::timeout(period, frames.changed()) => {}
+                _ = self.handle.estop.notified() => {}
+            }
+            if self.handle.is_estopped() {
+                return Ok(());
+            }
+            next_tick += period;
+            if next_tick < Instant::now() {
+                next_tick = Instant::now() + period;
+            }
+            let (_, frame_at, _) = fleet.board.frames();
+            let now = Instant::now();
+            if let Some(i) = self.link_lost() {
+                self.reason = Some(format!("link to {} lost", self.members[i].name));
+                return Ok(());
+            }
+            // Stale mocap: hover; land (abort) after stale_land_s.
+            let mut hover = vec![false; n];
+            let mut stale_abort = None;
+            for i in 0..n {
+                if self.fresh(i, stale) {
+                    stale_since[i] = None;
+                } else {
+                    let since = *stale_since[i].get_or_insert(now);
+                    hover[i] = true;
+                    if now.duration_since(since).as_secs_f64() >= self.cfg.safety.stale_land_s {
+                        stale_abort = Some(self.members[i].name.clone());
+                    }
+                }
+            }
+            if let Some(name) = stale_abort {
+                self.reason = Some(format!(
+                    "mocap of {name} stale for {} s",
+                    self.cfg.safety.stale_land_s
+                ));
+                return Ok(());
+            }
+            let out = pursuit.tick(
+                &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
+                pos_mm(evader),
+            )?;
+            self.steps = out.t;
+            // Setpoints, through the safety filter.
+            let mut setpoints = vec![Arena3::default(); n];
+            for (k, &i) in pursuers.iter().enumerate() {
+                setpoints[i] = out.pursuer_velocity[k];
+            }
+            if self.members[evader].role == Role::Evader {
+                setpoints[evader] = out.evader_velocity;
+            }
+            let positions: Vec<Option<Arena3>> = (0..n)
+                .map(|i| fleet.pose_at(i).map(|p| p.position))
+                .collect();
+            safety_filter(
+                &self.arena,
+                &self.cfg,
+                &positions,
+                &mut setpoints,
+                &mut hover,
+            );
+            for &i in &self.flying {
+                let cmd = if hover[i] {
+                    Command::Hover
+                } else {
+                    Command::Velocity {
+                        velocity: setpoints[i],
+                        altitude: self.cfg.altitude_m,
+                    }
+                };
+                fleet.send(i, cmd);
+            }
+            if let Some(at) = frame_at {
+                self.latencies
+                    .push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);
+            }
+            self.handle.live.send_replace(Some(Arc::new(live_tick(
+                &out,
+                &self.members,
+                &pursuers,
+                &setpoints,
+                &hover,
+                &self.flying,
+            ))));
+            self.count(&positions);
+            for (k, &i) in pursuers.iter().enumerate() {
+                let d = pursuit.world().evader_distance[k] / 1000.0;
+                self.members[i].min_evader = self.members[i].min_evader.min(d);
+            }
+            let line = tick_line(
+                self.ts(),
+                &out,
+                &self.members,
+                &positions,
+                &setpoints,
+                &hover,
+                &fleet,
+            );
+            self.rec.write(&line)?;
+            if let Some(o) = out.outcome {
+                let name = match o {
+                    Outcome::Captured => "captured",
+                    Outcome::Collision => "collision",
+                    Outcome::Timeout => "timeout",
+                };
+                if o == Outcome::Captured {
+                    self.capture_time = Some(pursuit_start.elapsed().as_secs_f64());
+                }
+                for (k, &i) in pursuers.iter().enumerate() {
+                    self.members[i].status = super::serde_name(out.status[k]);
+                }
+                self.members[evader].status = if o == Outcome::Captured {
+                    "caught"
+                } else {
+                    "free"
+                }
+                .into();
+                self.outcome = Some(name.into());
+                self.handle.set_phase(Phase::from_outcome(o), name);
+                return Ok(());
+            }
+        }
+    }
+
+    /// Distance flown and pose updates, per member.
+    fn count(&mut self, positions: &[Option<Arena3>]) {
+        for (i, m) in self.members.iter_mut().enumerate() {
+            if let Some(p) = positions[i] {
+                if let Some(last) = m.last_pos {
+                    m.distance += ((p.x - last.x).powi(2) + (p.y - last.y).powi(2)).sqrt();
+                }
+                m.last_pos = Some(p);
+            }
+            if let Some(s) = self.fleet.pose_at(i) {
+                if m.last_seen != Some(s.received) {
+                    if let Some(prev) = m.last_seen {
+                        m.max_gap = m.max_gap.max(s.received.duration_since(prev));
+                    }
+                    m.last_seen = Some(s.received);
+                    m.updates += 1;
+                }
+            }
+        }
+    }
+
+    /// Landing: after an emergency stop, motors stay off; otherwise hover for a second,
+    /// land, and wait until every drone confirms it is down.
+    async fn land(&mut self) -> Result<(), MissionError> {
+        if self.handle.is_estopped() {
+            return self.emergency_stopped().await;
+        }
+        if self.outcome.is_none() {
+            self.outcome = Some("aborted".into());
+            let reason = self
+                .reason
+                .get_or_insert_with(|| "aborted by the operator".into())
+                .clone();
+            self.handle.set_phase(Phase::Aborted, &reason);
+            self.event("aborted", json!({"reason": reason}))?;
+        }
+        self.fleet.hover_airborne();
+        self.wait_or_estop(Duration::from_secs(1)).await;
+        if self.handle.is_estopped() {
+            return self.emergency_stopped().await;
+        }
+        self.handle.set_phase(Phase::Landing, "land");
+        self.event("landing", json!({}))?;
+        let handle = self.handle.clone();
+        match self.fleet.land_and_wait(|| handle.is_estopped()).await {
+            Landing::Landed => {
+                self.handle.set_phase(Phase::Landed, "landed");
+                self.event("landed", json!({}))?;
+            }
+            Landing::TimedOut(up) => {
+                let why = format!("not confirmed down: {}", up.join(", "));
+                self.handle.set_phase(Phase::LandingTimeout, &why);
+                self.event("landing_timeout", json!({"drones": up}))?;
+            }
+            Landing::EmergencyStopped => return self.emergency_stopped().await,
+        }
+        Ok(())
+    }
+
+    async fn emergency_stopped(&mut self) -> Result<(), MissionError> {
+        self.fleet.emergency_stop();
+        self.handle
+            .set_phase(Phase::EmergencyStopped, "emergency stop");
+        self.reason = Some("emergency stop".into());
+        self.outcome = Some("aborted".into());
+        self.event("emergency_stop", json!({}))?;
+        // Keep sending it for a moment: radio links may drop packets.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        self.fleet.send_all(Command::EmergencyStop);
+        Ok(())
+    }
+
+    /// The summary, also written as the recording's last line.
+    fn finish(mut self) -> Result<MissionSummary, MissionError> {
+        self.latencies.sort_by(|a, b| a.total_cmp(b));
+        let drones = self
+            .members
+            .iter()
+            .enumerate()
+            .map(|(i, m)| DroneStats {
+                name: m.name.clone(),
+                role: m.role,
+                link: self.fleet.link_at(i).map(|l| l.telemetry()),
+                distance_m: m.distance,
+                min_evader_distance_m: (m.role == Role::Pursuer && m.min_evader.is_finite())
+                    .then_some(m.min_evader),
+                pose_updates: m.updates,
+                max_pose_gap_ms: m.max_gap.as_secs_f64() * 1000.0,
+                final_status: m.status.clone(),
+            })
+            .collect();
+        let summary = MissionSummary {
+            outcome: self.outcome.clone().unwrap_or_else(|| "aborted".into()),
+            reason: self.reason.clone(),
+            duration_s: self.started.elapsed().as_secs_f64(),
+            capture_time_s: self.capture_time,
+            pursuit_steps: self.steps,
+            emergency_stopped: self.handle.is_estopped(),
+            drones,
+            mocap: self.fleet.board.frames().2,
+            recording: Some(self.rec.path().to_path_buf()),
+            loop_latency_p50_ms: quantile(&self.latencies, 0.5),
+            loop_latency_p99_ms: quantile(&self.latencies, 0.99),
+            phases: self.handle.state().history.clone(),
+            error: None,
+        };
+        let line = json!({"kind": "summary", "t_s": self.ts(), "summary": summary});
+        self.rec.write(&line)?;
+        self.rec.flush()?;
+        Ok(summary)
+    }
+
+    async fn wait_or_signal(&self, d: Duration) {
+        tokio::select! {
+            _ = tokio::time::sleep(d) => {}
+            _ = self.handle.estop.notified() => {}
+            _ = self.handle.abort.notified() => {}
+        }
+    }
+
+    async fn wait_until_or_signal(&self, at: Instant) {
+        let deadline = tokio::time::Instant::from_std(at);
+        tokio::select! {
+            _ = tokio::time::sleep_until(deadline) => {}
+            _ = self.handle.estop.notified() => {}
+            _ = self.handle.abort.notified() => {}
+        }
+    }
+
+    async fn wait_or_estop(&self, d: Duration) {
+        tokio::select! {
+            _ = tokio::time::sleep(d) => {}
+            _ = self.handle.estop.notified() => {}
+        }
+    }
+}
+
+fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted.get(i).copied()
+}
+
+fn live_tick(
+    out: &control::TickOutput,
+    members: &[Member],
+    pursuers: &[usize],
+    setpoints: &[Arena3],
+    hover: &[bool],
+    flying: &[usize],
+) -> LiveTick {
+    let v2 = |v: crate::geom::Vec2| [v.x, v.y];
+    let names: Vec<&str> = pursuers.iter().map(|&i| members[i].name.as_str()).collect();
+    LiveTick {
+        step: out.t,
+        setpoints: (0..members.len())
+            .map(|i| {
+                flying
+                    .contains(&i)
+                    .then(|| [setpoints[i].x, setpoints[i].y])
+            })
+            .collect(),
+        commands: (0..members.len())
+            .map(|i| {
+                flying
+                    .contains(&i)
+                    .then_some(if hover[i] { "hover" } else { "velocity" })
+            })
+            .collect(),
+        pursuers: (0..pursuers.len())
+            .map(|k| {
+                let a = &out.apf[k];
+                let mates = names.iter().enumerate().filter(|(j, _)| *j != k);
+                LivePursuer {
+                    name: names[k].to_string(),
+                    heading: v2(a.heading),
+                    status: out.status[k],
+                    lambda: out.lambda[k],
+                    eta: out.eta[k],
+                    action: out.actions[k],
+                    attention: mates
+                        .zip(&out.attention[k])
+                        .map(|((_, n), s)| AttentionScore {
+                            to: n.to_string(),
+                            score: *s,
+                        })
+                        .collect(),
+                    f_inter: v2(a.inter),
+                    f_inter_plain: v2(out.plain_inter[k]),
+                    f_attract: v2(a.attract),
+                    f_repulse: v2(a.repulse),
+                }
+            })
+            .collect(),
+    }
+}
+
+fn tick_line(
+    t: f64,
+    out: &control::TickOutput,
+    members: &[Member],
+    positions: &[Option<Arena3>],
+    setpoints: &[Arena3],
+    hover: &[bool],
+    fleet: &Fleet,
+) -> serde_json::Value {
+    let now = Instant::now();
+    let drones: Vec<_> = members
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let p = positions[i].unwrap_or_default();
+            let age = fleet.pose_at(i).map(|s| now.duration_since(s.received).as_secs_f64() * 1000.0);
+            json!({"name": m.name, "position": [p.x, p.y, p.z], "pose_age_ms": age,
+                   "setpoint": [setpoints[i].x, setpoints[i].y], "command": if hover[i] { "hover" } else { "velocity" }})
+        })
+        .collect();
+    let ps: Vec<_> = (0..out.apf.len())
+        .map(|k| {
+            let a = &out.apf[k];
+            json!({"action": out.actions[k], "lambda": out.lambda[k], "eta": out.eta[k], "attention": out.attention[k],
+                   "observation": out.observations[k], "status": out.status[k],
+                   "heading": [a.heading.x, a.heading.y], "f_attract": [a.attract.x, a.attract.y], "f_repulse": [a.repulse.x, a.repulse.y],
+                   "f_inter": [a.inter.x, a.inter.y], "f_inter_plain": [out.plain_inter[k].x, out.plain_inter[k].y],
+                   "wall_following": a.wall_following})
+        })
+        .collect();
+    json!({"kind": "tick", "t_s": t, "step": out.t, "drones": drones, "pursuers": ps})
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_pick_from_sorted_samples() {
+        let v: Vec<f64> = (1..=100).map(|x| x as f64).collect();
+        assert_eq!(quantile(&v, 0.5), Some(51.0));
+        assert_eq!(quantile(&v, 0.99), Some(99.0));
+        assert_eq!(quantile(&[], 0.5), None);
+    }
+}

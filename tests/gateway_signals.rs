@@ -1,0 +1,350 @@
+//! Shutdown lands: SIGTERM and SIGINT to `dacoop serve --sim` and `dacoop run --sim`,
+//! after a manual takeoff and during a mission, make the gateway land every drone under
+//! command and exit 0; a second signal is the emergency stop. What the simulated vehicles
+//! did is read from the report the process prints as it exits (height, motors, and which
+//! of the vehicles' own failsafes fired: none, when the gateway landed them).
+
+use std::io::{BufRead, Read, Write};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn config(dir: &Path) -> String {
+    let text = format!(
+        r#"
+arena = "training"
+policy = "apf"
+max_duration_s = 60.0
+seed = 3
+recordings_dir = "{rec}"
+[mocap]
+uri = "vrpn://127.0.0.1:3883"
+sim_rate_hz = 100.0
+[safety]
+setup_timeout_s = 20.0
+[[drone]]
+name = "p1"
+role = "pursuer"
+link = "udpout:127.0.0.1:14601"
+start = [0.5, 0.5]
+[[drone]]
+name = "p2"
+role = "pursuer"
+link = "udpout:127.0.0.1:14602"
+start = [1.5, 0.5]
+[[drone]]
+name = "p3"
+role = "pursuer"
+link = "udp://127.0.0.1:19850"
+start = [2.5, 0.5]
+[[drone]]
+name = "evader"
+role = "evader"
+link = "udpout:127.0.0.1:14603"
+start = [1.8, 4.5]
+"#,
+        rec = dir.join("rec").display()
+    );
+    let p = dir.join("gateway.toml");
+    std::fs::write(&p, text).unwrap();
+    p.to_string_lossy().into_owned()
+}
+
+/// A `dacoop` process whose stdout and stderr lines are collected as they come.
+struct Proc {
+    child: Child,
+    out: Arc<Mutex<Vec<String>>>,
+    err: Arc<Mutex<Vec<String>>>,
+}
+
+impl Proc {
+    fn spawn(dir: &Path, args: &[&str]) -> Proc {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dacoop"))
+            .args(args)
+            .current_dir(dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start dacoop");
+        let collect = |r: Box<dyn Read + Send>| {
+            let lines: Arc<Mutex<Vec<String>>> = Arc::default();
+            let sink = lines.clone();
+            std::thread::spawn(move || {
+                for l in std::io::BufReader::new(r).lines().map_while(Result::ok) {
+                    sink.lock().unwrap().push(l);
+                }
+            });
+            lines
+        };
+        let out = collect(Box::new(child.stdout.take().unwrap()));
+        let err = collect(Box::new(child.stderr.take().unwrap()));
+        Proc { child, out, err }
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(ok.success(), "kill -{sig}");
+    }
+
+    fn wait_exit(&mut self, within: Duration) -> std::process::ExitStatus {
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                // Let the reader threads take the last lines.
+                std::thread::sleep(Duration::from_millis(100));
+                return s;
+            }
+            assert!(
+                t.elapsed() < within,
+                "still running after {within:?}; stderr: {:?}",
+                self.err.lock().unwrap()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn stdout(&self) -> String {
+        self.out.lock().unwrap().join("\n")
+    }
+
+    /// The simulated fleet's report, printed as the process exits.
+    fn sim_report(&self) -> Vec<Value> {
+        let err = self.err.lock().unwrap();
+        let line = err
+            .iter()
+            .find_map(|l| l.strip_prefix("simulated fleet at exit: "))
+            .unwrap_or_else(|| panic!("no simulated fleet report in {err:?}"));
+        serde_json::from_str::<Vec<Value>>(line).expect("the report is JSON")
+    }
+
+    /// `http://127.0.0.1:PORT` once `serve` has printed it.
+    fn url(&self) -> String {
+        wait(Duration::from_secs(30), "the server's URL", || {
+            self.out
+                .lock()
+                .unwrap()
+                .iter()
+                .any(|l| l.contains("http://"))
+        });
+        let out = self.out.lock().unwrap();
+        let line = out.iter().find(|l| l.contains("http://")).unwrap();
+        line.split_whitespace()
+            .find(|w| w.starts_with("http://"))
+            .unwrap()
+            .trim_end_matches('/')
+            .to_string()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn wait(within: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !cond() {
+        assert!(t.elapsed() < within, "{what}: not within {within:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// One HTTP/1.1 request as curl sends it: (status, JSON body).
+fn request(url: &str, method: &str, path: &str, body: &str) -> (u16, Value) {
+    let host = url.trim_start_matches("http://");
+    let mut s = std::net::TcpStream::connect(host).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n\
+         Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let json = text
+        .split_once("\r\n\r\n")
+        .and_then(|(_, b)| serde_json::from_str(b).ok())
+        .unwrap_or(Value::Null);
+    (status, json)
+}
+
+fn all_airborne(url: &str) -> bool {
+    let (_, fleet) = request(url, "GET", "/api/v1/fleet", "");
+    fleet["drones"].as_array().is_some_and(|ds| {
+        ds.iter()
+            .all(|d| d["position"][2].as_f64().is_some_and(|z| z > 0.4))
+    })
+}
+
+/// Every vehicle down, motors off, and none of their own failsafes fired.
+fn landed_under_command(report: &[Value]) {
+    assert_eq!(report.len(), 4, "{report:?}");
+    for v in report {
+        assert!(v["z_m"].as_f64().unwrap() < 0.05, "{v}");
+        assert_eq!(v["armed"], false, "{v}");
+        assert_eq!(v["failsafes"], serde_json::json!([]), "{v}");
+        assert_eq!(v["emergency_stopped"], false, "{v}");
+    }
+}
+
+#[test]
+fn sigterm_after_a_manual_takeoff_lands_every_drone_and_exits_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut serve = Proc::spawn(
+        dir.path(),
+        &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
+    );
+    let url = serve.url();
+    let (code, body) = request(&url, "POST", "/api/v1/fleet/takeoff", "{}");
+    assert_eq!(code, 202, "{body}");
+    wait(Duration::from_secs(20), "every drone airborne", || {
+        all_airborne(&url)
+    });
+    serve.signal("TERM");
+    let status = serve.wait_exit(Duration::from_secs(45));
+    assert!(status.success(), "{status:?}");
+    landed_under_command(&serve.sim_report());
+}
+
+#[test]
+fn sigint_during_a_mission_lands_every_drone_and_exits_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut serve = Proc::spawn(
+        dir.path(),
+        &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
+    );
+    let url = serve.url();
+    let (code, m) = request(&url, "POST", "/api/v1/missions", "{}");
+    assert_eq!(code, 201, "{m}");
+    let id = m["id"].as_str().unwrap().to_string();
+    let (code, _) = request(&url, "POST", &format!("/api/v1/missions/{id}/start"), "");
+    assert_eq!(code, 202);
+    wait(Duration::from_secs(30), "pursuing", || {
+        request(&url, "GET", &format!("/api/v1/missions/{id}"), "").1["phase"] == "pursuing"
+    });
+    serve.signal("INT");
+    let status = serve.wait_exit(Duration::from_secs(45));
+    assert!(status.success(), "{status:?}");
+    landed_under_command(&serve.sim_report());
+    // The mission ended aborted and landed, and its recording says so.
+    let rec = dir.path().join("rec").join(format!("{id}.jsonl"));
+    let lines = dacoop::record::read(&rec).unwrap();
+    let last = lines.last().unwrap();
+    assert_eq!(last["kind"], "summary", "{last}");
+    assert_eq!(last["summary"]["outcome"], "aborted");
+    let phases = last["summary"]["phases"].as_array().unwrap();
+    assert_eq!(phases.last().unwrap()[0], "landed", "{phases:?}");
+}
+
+#[test]
+fn a_second_signal_is_the_emergency_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut serve = Proc::spawn(
+        dir.path(),
+        &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
+    );
+    let url = serve.url();
+    let (code, _) = request(&url, "POST", "/api/v1/fleet/takeoff", "{}");
+    assert_eq!(code, 202);
+    wait(Duration::from_secs(20), "every drone airborne", || {
+        all_airborne(&url)
+    });
+    serve.signal("TERM");
+    wait(Duration::from_secs(5), "the landing to begin", || {
+        serve
+            .err
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains("landing"))
+    });
+    serve.signal("TERM");
+    let status = serve.wait_exit(Duration::from_secs(20));
+    assert!(status.success(), "{status:?}");
+    for v in serve.sim_report() {
+        assert_eq!(v["emergency_stopped"], true, "{v}");
+        assert_eq!(v["armed"], false, "{v}");
+    }
+}
+
+#[test]
+fn sigterm_during_dacoop_run_lands_every_drone_and_exits_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut run = Proc::spawn(dir.path(), &["run", "--sim", "--config", &cfg]);
+    // Pursuing: the recording has tick lines.
+    wait(Duration::from_secs(40), "the pursuit", || {
+        std::fs::read_dir(dir.path().join("rec"))
+            .ok()
+            .and_then(|mut d| d.next())
+            .and_then(|e| e.ok())
+            .and_then(|e| std::fs::read_to_string(e.path()).ok())
+            .is_some_and(|t| t.contains("\"pursuing\""))
+    });
+    run.signal("TERM");
+    let status = run.wait_exit(Duration::from_secs(45));
+    assert!(status.success(), "{status:?}");
+    let summary: Value = serde_json::from_str(&run.stdout()).expect("the summary");
+    assert_eq!(summary["outcome"], "aborted", "{summary}");
+    landed_under_command(&run.sim_report());
+}
+
+#[test]
+fn a_file_size_limit_fails_the_mission_safely_instead_of_killing_the_gateway() {
+    // The issue's reproduction: `ulimit -f 40` (40 KiB) under `dacoop run`. The recording
+    // outgrows it mid-pursuit; the mission fails and lands, and the process lives to say so.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let script = format!(
+        "ulimit -f 40 && exec '{}' run --sim --config '{cfg}'",
+        env!("CARGO_BIN_EXE_dacoop")
+    );
+    let out = Command::new("bash")
+        .args(["-c", &script])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let summary: Value = serde_json::from_str(&stdout)
+        .unwrap_or_else(|e| panic!("no summary ({e}); status {:?}; stderr {stderr}", out.status));
+    assert_eq!(summary["outcome"], "failed", "{summary}");
+    assert!(
+        summary["error"]
+            .as_str()
+            .unwrap_or("")
+            .contains("recording"),
+        "{summary}"
+    );
+    let phases: Vec<&str> = summary["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p[0].as_str())
+        .collect();
+    assert!(phases.contains(&"pursuing"), "{phases:?}");
+    assert_eq!(phases.last(), Some(&"failed"), "{phases:?}");
+    assert_eq!(out.status.code(), Some(1), "a failed mission exits 1");
+    let report = stderr
+        .lines()
+        .find_map(|l| l.strip_prefix("simulated fleet at exit: "))
+        .unwrap_or_else(|| panic!("no report in {stderr}"));
+    landed_under_command(&serde_json::from_str::<Vec<Value>>(report).unwrap());
+}
