@@ -1,0 +1,14 @@
+//! The commands of the `dacoop` binary, one a file: each owns its arguments and its `run`.
+
+pub mod bench_api;
+pub mod bench_loop;
+pub mod conformance;
+pub mod export;
+pub mod load;
+pub mod mocap;
+pub mod run;
+pub mod serve;
+pub mod shared;
+pub mod sim;
+pub mod train;
+pub mod validate;

@@ -1,0 +1,97 @@
+//! `dacoop serve`: the gateway service (dashboard, REST API, missions on request).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use clap::Args;
+
+use dacoop::arena::Arena;
+use dacoop::policy;
+use dacoop::sim::fleet::SimFleet;
+
+use super::shared::load_config;
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Gateway config (TOML); default: the built-in three pursuers and an evader drone.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run the loopback simulated fleet in this process and point every URI at it.
+    #[arg(long)]
+    sim: bool,
+    /// Address of the dashboard and REST API.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    bind: std::net::SocketAddr,
+    /// Token for mutating requests and the live stream (or DACOOP_TOKEN, or [server]
+    /// token); required when --bind is not a loopback address.
+    #[arg(long)]
+    token: Option<String>,
+}
+
+pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = load_config(&a.config)?;
+    let token = a
+        .token
+        .clone()
+        .or_else(|| std::env::var("DACOOP_TOKEN").ok())
+        .or_else(|| cfg.server.token.clone())
+        .filter(|t| !t.is_empty());
+    if !a.bind.ip().is_loopback() && token.is_none() {
+        return Err(dacoop::server::ServerError::NoToken(a.bind).into());
+    }
+    let arena = Arc::new(Arena::load(&cfg.arena)?);
+    // The configured policy must load before anything flies.
+    policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
+    let _fleet = if a.sim {
+        let fleet = SimFleet::start(&cfg, &arena, true).await?;
+        cfg = fleet.config.clone();
+        Some(fleet)
+    } else {
+        None
+    };
+    let fleet = Arc::new(dacoop::gateway::Fleet::connect(&cfg).await?);
+    let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), token);
+    let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(dacoop::server::serve(
+        app.clone(),
+        a.bind,
+        bound_tx,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let Ok(addr) = bound_rx.await else {
+        return match server.await {
+            Ok(Err(e)) => Err(e.into()),
+            _ => bail!("the web server did not start"),
+        };
+    };
+    println!("dacoop serve: dashboard and API at http://{addr}/");
+    eprintln!(
+        "{} drones, mocap {}, recordings in {}; Ctrl-C lands the fleet and exits",
+        cfg.drones.len(),
+        cfg.mocap.uri,
+        cfg.recordings_dir.display()
+    );
+    tokio::signal::ctrl_c()
+        .await
+        .context("waiting for Ctrl-C")?;
+    eprintln!("interrupt: landing (again to emergency-stop)");
+    let app2 = app.clone();
+    tokio::select! {
+        _ = app.shutdown() => {}
+        r = tokio::signal::ctrl_c() => {
+            if r.is_ok() {
+                eprintln!("interrupt: emergency stop");
+                app2.emergency_stop();
+                tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            }
+        }
+    }
+    let _ = stop_tx.send(());
+    fleet.close();
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,138 @@
+//! `dacoop validate`: validation-mode episodes of a policy.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use clap::Args;
+
+use dacoop::arena::Arena;
+use dacoop::policy;
+use dacoop::pursuit::EnvConfig;
+use dacoop::validate::{self, Summary};
+
+/// λ of the fixed-parameter `apf` baseline when none is given: action 9's (4000/7), the
+/// pair with the fewest collisions of the 24 in a sweep (README, "Baselines").
+const DEFAULT_APF_LAMBDA: f64 = 4000.0 / 7.0;
+/// η of the fixed-parameter `apf` baseline when none is given (action 9's).
+const DEFAULT_APF_ETA: f64 = 1e7;
+
+#[derive(Args)]
+pub struct ValidateArgs {
+    /// `default` (the project's trained policy), an ONNX model, or `apf` for the
+    /// fixed-parameter baseline.
+    #[arg(long, default_value = "default")]
+    policy: String,
+    /// λ for the `apf` baseline (default: action 9's, 4000/7).
+    #[arg(long)]
+    lambda: Option<f64>,
+    /// η for the `apf` baseline (default: action 9's, 1e7).
+    #[arg(long)]
+    eta: Option<f64>,
+    /// Use the model's actions with plain APF (attention ignored by the field, as in DACOOP).
+    #[arg(long)]
+    plain_apf: bool,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 1000)]
+    episodes: usize,
+    /// Random seed; results for a seed do not depend on the thread count.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A built-in arena (training, boundary-only, circle) or an arena file.
+    #[arg(long, default_value = "training")]
+    arena: String,
+    /// Number of pursuers.
+    #[arg(long, default_value_t = 3)]
+    pursuers: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Write each episode's trajectory as JSON lines into this directory.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if let Some(t) = a.threads {
+        if t == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("starting worker threads")?;
+    }
+    let arena = Arc::new(Arena::load(&a.arena)?);
+    if a.policy != "apf" && (a.lambda.is_some() || a.eta.is_some()) {
+        bail!(
+            "--lambda and --eta set the apf baseline's parameters; --policy {} picks its own",
+            a.policy
+        );
+    }
+    let policy = policy::from_spec(
+        &a.policy,
+        a.lambda.unwrap_or(DEFAULT_APF_LAMBDA),
+        a.eta.unwrap_or(DEFAULT_APF_ETA),
+        a.plain_apf,
+    )?;
+    let opts = validate::Options {
+        episodes: a.episodes,
+        seed: a.seed,
+        pursuers: a.pursuers,
+        arena,
+        env: EnvConfig::default(),
+        record: a.record.clone(),
+    };
+    let bar = indicatif::ProgressBar::new(a.episodes as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let summary = validate::run(policy.as_ref(), &opts, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_summary(&summary);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_summary(s: &Summary) {
+    println!("policy     {}", s.policy);
+    println!(
+        "arena      {}, {} pursuers, seed {}",
+        s.arena, s.pursuers, s.seed
+    );
+    println!(
+        "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",
+        s.episodes, s.wall_s, s.steps_per_s, s.threads
+    );
+    let row = |name: &str, n: usize, r: f64, ci: [f64; 2]| {
+        println!("{name:<10} {r:.3}  95% [{:.3}, {:.3}]  ({n})", ci[0], ci[1]);
+    };
+    row("success", s.successes, s.success_rate, s.success_ci95);
+    row(
+        "collision",
+        s.collisions,
+        s.collision_rate,
+        s.collision_ci95,
+    );
+    row("timeout", s.timeouts, s.timeout_rate, s.timeout_ci95);
+    match (s.mean_capture_time_s, s.capture_time_ci95_s) {
+        (Some(m), Some(ci)) => {
+            println!("capture    {m:.1} s mean  ± {ci:.1} s (successful episodes)")
+        }
+        (Some(m), None) => println!("capture    {m:.1} s mean (one successful episode)"),
+        _ => println!("capture    no successful episode"),
+    }
+}
