@@ -203,11 +203,26 @@ async fn a_recording_that_fails_mid_flight_lands_every_drone_and_the_mission_fai
     let _one = ONE_AT_A_TIME.lock().await;
     let tmp = tempfile::tempdir().unwrap();
     let r = rig(config(tmp.path(), "")).await;
-    // The disk is full: the recording's file is /dev/full, which takes the header into
-    // the buffer and fails the first flush, a second in, with the drones in the air.
+    // The recording's file is a pipe whose reader takes the first seconds of the pursuit
+    // and goes away: the next write fails (EPIPE), as a full disk would, mid-flight.
     let dir = tmp.path().join("rec");
     std::fs::create_dir_all(&dir).unwrap();
-    std::os::unix::fs::symlink("/dev/full", dir.join("m1.jsonl")).unwrap();
+    let fifo = dir.join("m1.jsonl");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let f = std::fs::File::open(&fifo).unwrap();
+        std::io::BufReader::new(f)
+            .lines()
+            .map_while(Result::ok)
+            .filter(|l| l.contains("\"kind\":\"tick\""))
+            .take(10)
+            .count()
+    });
     let handle = MissionHandle::with_id("m1");
     let (s, top) = highest_while(
         &r.sim,
@@ -215,14 +230,15 @@ async fn a_recording_that_fails_mid_flight_lands_every_drone_and_the_mission_fai
     )
     .await;
     let s = s.expect("the mission started");
+    assert_eq!(reader.join().unwrap(), 10, "the reader saw the pursuit begin");
     assert_eq!(s.outcome, "failed", "{s:#?}");
     let err = s.error.clone().unwrap_or_default();
     assert!(
-        err.contains("recording") && err.contains("No space left"),
+        err.contains("recording") && err.contains("Broken pipe"),
         "{err}"
     );
     assert_eq!(phases(&s).last(), Some(&"failed"), "{s:#?}");
-    assert!(phases(&s).contains(&"taking_off"), "{s:#?}");
+    assert!(phases(&s).contains(&"pursuing"), "{s:#?}");
     assert!(
         top > 0.2,
         "the failure found the drones in the air (top {top} m)"

@@ -7,11 +7,11 @@ use std::sync::Arc;
 use clap::Args;
 
 use dacoop::arena::Arena;
-use dacoop::gateway::{run_mission, MissionHandle};
+use dacoop::gateway::{fly_mission, Fleet, MissionHandle};
 use dacoop::policy;
 use dacoop::sim::fleet::SimFleet;
 
-use super::shared::load_config;
+use super::shared::{load_config, report_sim, Signals};
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -27,26 +27,41 @@ pub async fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
-    let _fleet = if a.sim {
+    let mut signals = Signals::install()?;
+    let sim = if a.sim {
         let fleet = SimFleet::start(&cfg, &arena, true).await?;
         cfg = fleet.config.clone();
         Some(fleet)
     } else {
         None
     };
+    let fleet = Fleet::connect(&cfg).await?;
+    // A signal before the mission has claimed the fleet still reaches it: through its handle.
     let handle = MissionHandle::new();
-    let h = handle.clone();
-    tokio::spawn(async move {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            eprintln!("interrupt: aborting, the fleet lands (again to emergency-stop)");
-            h.abort();
-            if tokio::signal::ctrl_c().await.is_ok() {
-                eprintln!("interrupt: emergency stop");
-                h.emergency_stop();
-            }
-        }
+    let (f, h) = (fleet.clone(), handle.clone());
+    let watcher = tokio::spawn(async move {
+        let sig = signals.next().await;
+        eprintln!("{sig}: aborting the mission, the fleet lands (again to emergency-stop)");
+        h.abort();
+        let sig = signals.next().await;
+        eprintln!("{sig}: emergency stop");
+        f.emergency_stop();
     });
-    let summary = run_mission(&cfg, arena, policy, handle).await?;
+    let summary = fly_mission(&fleet, &cfg, arena, policy, handle).await;
+    // Whatever the mission left up (nothing, as it lands before it ends) lands too.
+    if let Ok(s) = &summary {
+        if !s.emergency_stopped {
+            let _ = fleet.land_and_wait(|| false).await;
+        }
+    }
+    watcher.abort();
+    fleet.close();
+    report_sim(sim.as_ref());
+    let summary = summary?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
-    Ok(ExitCode::SUCCESS)
+    Ok(if summary.outcome == "failed" {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
 }

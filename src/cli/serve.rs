@@ -4,14 +4,14 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use clap::Args;
 
 use dacoop::arena::Arena;
 use dacoop::policy;
 use dacoop::sim::fleet::SimFleet;
 
-use super::shared::load_config;
+use super::shared::{load_config, report_landing, report_sim, Signals};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -44,7 +44,8 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     // The configured policy must load before anything flies.
     policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
-    let _fleet = if a.sim {
+    let mut signals = Signals::install()?;
+    let sim = if a.sim {
         let fleet = SimFleet::start(&cfg, &arena, true).await?;
         cfg = fleet.config.clone();
         Some(fleet)
@@ -71,27 +72,27 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     };
     println!("dacoop serve: dashboard and API at http://{addr}/");
     eprintln!(
-        "{} drones, mocap {}, recordings in {}; Ctrl-C lands the fleet and exits",
+        "{} drones, mocap {}, recordings in {}; Ctrl-C or SIGTERM lands the fleet and exits",
         cfg.drones.len(),
         cfg.mocap.uri,
         cfg.recordings_dir.display()
     );
-    tokio::signal::ctrl_c()
-        .await
-        .context("waiting for Ctrl-C")?;
-    eprintln!("interrupt: landing (again to emergency-stop)");
-    let app2 = app.clone();
-    tokio::select! {
-        _ = app.shutdown() => {}
-        r = tokio::signal::ctrl_c() => {
-            if r.is_ok() {
-                eprintln!("interrupt: emergency stop");
-                app2.emergency_stop();
-                tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-            }
+    let sig = signals.next().await;
+    eprintln!("{sig}: aborting the mission and landing the fleet (again to emergency-stop)");
+    let landing = tokio::select! {
+        l = fleet.shutdown() => l,
+        sig = signals.next() => {
+            eprintln!("{sig}: emergency stop");
+            fleet.emergency_stop();
+            // Keep sending it for a moment: radio links may drop packets.
+            tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            fleet.emergency_stop();
+            dacoop::gateway::Landing::EmergencyStopped
         }
-    }
+    };
+    report_landing(&landing);
     let _ = stop_tx.send(());
     fleet.close();
+    report_sim(sim.as_ref());
     Ok(ExitCode::SUCCESS)
 }

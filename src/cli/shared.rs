@@ -9,6 +9,57 @@ use dacoop::arena::Arena;
 use dacoop::gateway::config::GatewayConfig;
 use dacoop::sim::fleet::SimFleet;
 
+/// SIGINT and SIGTERM as one stream, for the commands that fly: the first lands the
+/// fleet, the second is the emergency stop. Installing it also keeps SIGXFSZ from killing
+/// the process: past a file-size limit (`ulimit -f`) a recording write fails instead, and
+/// the mission fails safe.
+pub struct Signals {
+    int: tokio::signal::unix::Signal,
+    term: tokio::signal::unix::Signal,
+    _xfsz: tokio::signal::unix::Signal,
+}
+
+impl Signals {
+    pub fn install() -> anyhow::Result<Signals> {
+        use tokio::signal::unix::{signal, SignalKind};
+        let on = |k: SignalKind| signal(k).context("installing the signal handlers");
+        Ok(Signals {
+            int: on(SignalKind::interrupt())?,
+            term: on(SignalKind::terminate())?,
+            _xfsz: on(SignalKind::from_raw(libc::SIGXFSZ))?,
+        })
+    }
+
+    /// Waits for the next SIGINT or SIGTERM and names it.
+    pub async fn next(&mut self) -> &'static str {
+        tokio::select! {
+            _ = self.int.recv() => "SIGINT",
+            _ = self.term.recv() => "SIGTERM",
+        }
+    }
+}
+
+/// Says how a shutdown's landing ended.
+pub fn report_landing(landing: &dacoop::gateway::Landing) {
+    use dacoop::gateway::Landing;
+    match landing {
+        Landing::Landed => eprintln!("every drone has landed"),
+        Landing::TimedOut(up) => eprintln!(
+            "not confirmed down within the land timeout: {} (check them)",
+            up.join(", ")
+        ),
+        Landing::EmergencyStopped => eprintln!("emergency-stopped: motors off"),
+    }
+}
+
+/// With `--sim`, what the simulated vehicles did, as the process exits (one JSON line).
+pub fn report_sim(sim: Option<&SimFleet>) {
+    if let Some(sim) = sim {
+        let report = serde_json::to_string(&sim.report()).unwrap_or_default();
+        eprintln!("simulated fleet at exit: {report}");
+    }
+}
+
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -22,6 +22,9 @@ use crate::mocap::{MocapClient, MocapStats};
 /// Below this height (m) mocap counts a drone as on the ground.
 pub const GROUND_Z_M: f64 = 0.05;
 
+/// How long a drone must stay down before a landing counts it as landed.
+const LAND_SETTLE: Duration = Duration::from_secs(1);
+
 /// A velocity setpoint older than this many control periods is replaced by a hover: if
 /// whatever streams setpoints stalls, the drones stop instead of flying on.
 const STALE_SETPOINT_PERIODS: u32 = 3;
@@ -477,20 +480,31 @@ impl Fleet {
         self.send_all(Command::Land);
         let deadline = Instant::now() + self.land_timeout;
         let mut resent = Instant::now();
+        // A drone counts as down once it has stayed down for LAND_SETTLE: a Crazyflie's
+        // descent ends slowly below the 5 cm mocap says "down" at.
+        let mut down_since: Vec<Option<Instant>> = vec![None; self.members.len()];
         loop {
             if self.emergency_stop_latched() || stop() {
                 return Landing::EmergencyStopped;
             }
-            let up: Vec<usize> = which.iter().copied().filter(|&i| !self.landed(i)).collect();
-            let names = || {
-                up.iter()
-                    .map(|&i| self.names[i].clone())
-                    .collect::<Vec<_>>()
-            };
+            let now = Instant::now();
+            let mut up = Vec::new();
+            for &i in &which {
+                if self.landed(i) {
+                    let since = *down_since[i].get_or_insert(now);
+                    if now.duration_since(since) < LAND_SETTLE {
+                        up.push(i);
+                    }
+                } else {
+                    down_since[i] = None;
+                    up.push(i);
+                }
+            }
             if up.is_empty() {
                 return Landing::Landed;
             }
-            if Instant::now() >= deadline {
+            let names = || up.iter().map(|&i| self.names[i].clone()).collect::<Vec<_>>();
+            if now >= deadline {
                 self.hold_landing(&names());
                 return Landing::TimedOut(names());
             }

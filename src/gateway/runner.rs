@@ -291,14 +291,14 @@ impl Flight {
                 .map(|p| p.position.plane_mm())
                 .unwrap_or_default()
         };
-        let mut pursuit = control::Pursuit::new(
+        let mut pursuit = Some(control::Pursuit::new(
             self.arena.clone(),
             self.env.clone(),
             runner,
             &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
             pos_mm(evader),
             self.cfg.seed,
-        );
+        ));
         let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
         let period = self.cfg.period();
         let pursuit_start = Instant::now();
@@ -351,10 +351,24 @@ impl Flight {
                 ));
                 return Ok(());
             }
-            let out = pursuit.tick(
-                &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
+            // Inference is CPU work: off the async workers, so that however long it takes
+            // the links, mocap and the setpoint watchdog go on.
+            let (ps, ev) = (
+                pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
                 pos_mm(evader),
-            )?;
+            );
+            let Some(mut p) = pursuit.take() else {
+                return Err(MissionError::Setup("the pursuit state is missing".into()));
+            };
+            let (p, out) = tokio::task::spawn_blocking(move || {
+                let out = p.tick(&ps, ev);
+                (p, out)
+            })
+            .await
+            .map_err(|e| MissionError::Panic(join_message(e)))?;
+            let out = out?;
+            let world = p.world().evader_distance.clone();
+            pursuit = Some(p);
             self.steps = out.t;
             // Setpoints, through the safety filter.
             let mut setpoints = vec![Arena3::default(); n];
@@ -399,7 +413,7 @@ impl Flight {
             ))));
             self.count(&positions);
             for (k, &i) in pursuers.iter().enumerate() {
-                let d = pursuit.world().evader_distance[k] / 1000.0;
+                let d = world[k] / 1000.0;
                 self.members[i].min_evader = self.members[i].min_evader.min(d);
             }
             let line = tick_line(
@@ -571,6 +585,18 @@ impl Flight {
             _ = tokio::time::sleep(d) => {}
             _ = self.handle.estop.notified() => {}
         }
+    }
+}
+
+/// What a task that did not finish said: its panic's message, or why it was cancelled.
+pub(crate) fn join_message(e: tokio::task::JoinError) -> String {
+    match e.try_into_panic() {
+        Ok(p) => p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic without a message".into()),
+        Err(e) => e.to_string(),
     }
 }
 

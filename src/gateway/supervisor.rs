@@ -62,10 +62,7 @@ pub async fn supervise(
     ));
     let result = match flight.await {
         Ok(r) => r,
-        Err(e) => Err(MissionError::Panic(match e.try_into_panic() {
-            Ok(p) => panic_message(p.as_ref()),
-            Err(e) => e.to_string(),
-        })),
+        Err(e) => Err(MissionError::Panic(runner::join_message(e))),
     };
     let summary = match result {
         Ok(s) => s,
@@ -73,13 +70,6 @@ pub async fn supervise(
     };
     drop(slot);
     summary
-}
-
-fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "a panic without a message".into())
 }
 
 /// The fail-safe: whatever the flight left, every airborne drone hovers, then lands.
@@ -157,6 +147,10 @@ async fn fail_safe(
 }
 
 fn append(path: &std::path::Path, summary: &MissionSummary) -> std::io::Result<()> {
+    // Only a regular file: opening anything else (a FIFO) may block.
+    if !path.is_file() {
+        return Err(std::io::Error::other("not a regular file"));
+    }
     let mut f = std::fs::OpenOptions::new().append(true).open(path)?;
     let event = json!({"kind": "event", "event": "failed", "detail": {"error": summary.error}});
     let last = json!({"kind": "summary", "summary": summary});
