@@ -345,7 +345,7 @@ mod tests {
             Some(Arena3::new(4.0, 2.0, 0.5)), // outside the arena
         ];
         let mut sp = [
-            Arena3::new(-0.3, 0.1, 0.0),
+            Arena3::new(-0.2, 0.1, 0.0),
             Arena3::new(0.3, 0.0, 0.0),
             Arena3::new(0.0, 0.3, 0.0),
             Arena3::new(0.3, 0.0, 0.0),
