@@ -267,7 +267,7 @@ fn geofence(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Vec<V2> {
 /// inside an obstacle, or on a sample.
 fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Option<Vec<V2>> {
     let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
-    if !(p.x >= lo.x && p.x <= hi.x && p.y >= lo.y && p.y <= hi.y) {
+    if !((lo.x..=hi.x).contains(&p.x) && (lo.y..=hi.y).contains(&p.y)) {
         return None;
     }
     let at = p.plane_mm();
@@ -281,7 +281,7 @@ fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Option<Vec<V2>> {
         if let Some(q) = arena.samples().get(k).filter(|_| d_mm < margin * 1000.0) {
             let t = [q.x / 1000.0 - p.x, q.y / 1000.0 - p.y];
             let d = norm(t);
-            if !(d >= SAME_SPOT_M) {
+            if d < SAME_SPOT_M {
                 return None;
             }
             n.push([t[0] / d, t[1] / d]);
@@ -325,9 +325,10 @@ fn constrain(v: V2, normals: &[V2], fence: &[V2]) -> Option<V2> {
     if s > speed {
         w = [w[0] * speed / s, w[1] * speed / s];
     }
-    let fenced = fence.iter().all(|n| n[0] * w[0] <= 0.0 && n[1] * w[1] <= 0.0);
-    (ok(w, 4.0 * tol) && fenced && norm(w) <= speed && w.iter().all(|x| x.is_finite()))
-        .then_some(w)
+    let fenced = fence
+        .iter()
+        .all(|n| n[0] * w[0] <= 0.0 && n[1] * w[1] <= 0.0);
+    (ok(w, 4.0 * tol) && fenced && norm(w) <= speed && w.iter().all(|x| x.is_finite())).then_some(w)
 }
 
 #[cfg(test)]
@@ -358,7 +359,11 @@ mod tests {
             "westward component removed, northward kept"
         );
         assert_eq!(hover, [false, true, true, true]);
-        assert_eq!(sp[1..], [Arena3::default(); 3], "hovering means a zero setpoint");
+        assert_eq!(
+            sp[1..],
+            [Arena3::default(); 3],
+            "hovering means a zero setpoint"
+        );
     }
 
     /// On the ground in the training arena's evader start region, clear of every wall and
@@ -399,8 +404,9 @@ mod tests {
     #[test]
     fn a_pursuer_may_close_to_capture_range_but_not_onto_the_evader_or_a_teammate() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin(); // p1, p2, p3 pursuers; the evader last
-                                            // Somewhere clear of obstacles, so that only the drones matter.
+        // p1, p2, p3 pursuers; the evader last.
+        let cfg = GatewayConfig::builtin();
+        // Somewhere clear of obstacles, so that only the drones matter.
         let (ox, oy) = (0..40)
             .flat_map(|i| (0..50).map(move |j| (0.1 * i as f64, 0.1 * j as f64)))
             .find(|&(x, y)| {
@@ -428,7 +434,10 @@ mod tests {
         let mut sp = [east, east, east, Arena3::new(-0.6, 0.0, 0.0)];
         safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
         assert!(sp[0].x.abs() < 1e-12, "{sp:?}");
-        assert!(sp[3].x.abs() < 1e-12, "the evader may not close in either: {sp:?}");
+        assert!(
+            sp[3].x.abs() < 1e-12,
+            "the evader may not close in either: {sp:?}"
+        );
         // Two pursuers 0.2 m apart may not close in, but may part.
         let positions = [at(1.6, 2.5), at(1.8, 2.5), aside(0), aside(1)];
         let mut sp = [east, east, east, Arena3::default()];
@@ -514,7 +523,11 @@ mod tests {
         ];
         let mut hover = [false; 4];
         safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
-        assert!(sp[0].x >= 0.0, "outward through the west margin: {:?}", sp[0]);
+        assert!(
+            sp[0].x >= 0.0,
+            "outward through the west margin: {:?}",
+            sp[0]
+        );
         let towards = sp[0].x * 0.6 + sp[0].y * 0.8;
         assert!(towards <= 1e-12, "towards the teammate: {:?}", sp[0]);
         assert!(!hover[0]);
@@ -546,13 +559,20 @@ mod tests {
         assert!(d < cfg.safety.obstacle_margin_m * 1000.0);
         let q = arena.samples()[k] / 1000.0;
         let t = [q.x - p.x, q.y - p.y];
-        assert!(t[0] > 0.0 && t[1] > 0.0, "the nearest sample is north-east: {t:?}");
+        assert!(
+            t[0] > 0.0 && t[1] > 0.0,
+            "the nearest sample is north-east: {t:?}"
+        );
         // Heading north-west. Geofence then standoff gave (0, 0.2) and then (-0.1, 0.12).
         let positions = [Some(p), aside(0), aside(1), aside(2)];
         let mut sp = [Arena3::default(); 4];
         sp[0] = Arena3::new(-0.3, 0.2, 0.0);
         safety_filter(&arena, &cfg, &positions, &mut sp, &mut [false; 4]);
-        assert!(sp[0].x >= 0.0, "outward through the west margin: {:?}", sp[0]);
+        assert!(
+            sp[0].x >= 0.0,
+            "outward through the west margin: {:?}",
+            sp[0]
+        );
         assert!(sp[0].x * t[0] + sp[0].y * t[1] <= 1e-12, "{:?}", sp[0]);
     }
 
@@ -633,7 +653,10 @@ mod tests {
                 cfg.evader_speed_mps
             };
             assert!((v.x.hypot(v.y) - max).abs() < 1e-12, "{i}: {v:?}");
-            assert!((v.x * 4.0 - v.y * 3.0).abs() < 1e-12, "same direction: {v:?}");
+            assert!(
+                (v.x * 4.0 - v.y * 3.0).abs() < 1e-12,
+                "same direction: {v:?}"
+            );
         }
     }
 }
@@ -750,7 +773,8 @@ mod properties {
             1 => Just(Place::Missing),
             1 => (0..3u8, 0..3u8).prop_map(|(c, k)| Place::NonFinite(c, k)),
         ];
-        let z = prop_oneof![3 => Just(0.5), 1 => Just(0.0), 1 => Just(AIRBORNE_Z_M), 2 => 0.0..1.5f64];
+        let z =
+            prop_oneof![3 => Just(0.5), 1 => Just(0.0), 1 => Just(AIRBORNE_Z_M), 2 => 0.0..1.5f64];
         let velocity = prop_oneof![
             40 => (0.0..TAU, 0.0..1.2f64).prop_map(|(a, s)| Velocity::Polar(a, s)),
             2 => Just(Velocity::Zero),
@@ -894,10 +918,7 @@ mod properties {
     impl Case {
         /// Every position, if all are known and finite.
         fn known(&self) -> Option<Vec<Arena3>> {
-            self.positions
-                .iter()
-                .map(|p| p.filter(finite))
-                .collect()
+            self.positions.iter().map(|p| p.filter(finite)).collect()
         }
         fn max_speed(&self, i: usize) -> f64 {
             match self.cfg.drones[i].role {
@@ -939,17 +960,25 @@ mod properties {
                 self.arena.boundary.min / 1000.0,
                 self.arena.boundary.max / 1000.0,
             );
-            [p.x < lo.x + m, p.x > hi.x - m, p.y < lo.y + m, p.y > hi.y - m]
+            [
+                p.x < lo.x + m,
+                p.x > hi.x - m,
+                p.y < lo.y + m,
+                p.y > hi.y - m,
+            ]
         }
         fn outside(&self, p: Arena3) -> bool {
             let (lo, hi) = (
                 self.arena.boundary.min / 1000.0,
                 self.arena.boundary.max / 1000.0,
             );
-            p.x < lo.x || p.x > hi.x || p.y < lo.y || p.y > hi.y
+            !((lo.x..=hi.x).contains(&p.x) && (lo.y..=hi.y).contains(&p.y))
         }
         fn in_obstacle(&self, p: Arena3) -> bool {
-            self.arena.obstacles.iter().any(|o| o.contains(p.plane_mm()))
+            self.arena
+                .obstacles
+                .iter()
+                .any(|o| o.contains(p.plane_mm()))
         }
         /// The direction (not unit) to the nearest sample, if inside the obstacle margin.
         fn near_sample(&self, p: Arena3) -> Option<V2> {
@@ -1213,7 +1242,11 @@ mod properties {
                         continue;
                     }
                     let [w, e, s, n] = c.bands(p);
-                    if w && v[0] < 0.0 || e && v[0] > 0.0 || s && v[1] < 0.0 || n && v[1] > 0.0 {
+                    if (w && v[0] < 0.0)
+                        || (e && v[0] > 0.0)
+                        || (s && v[1] < 0.0)
+                        || (n && v[1] > 0.0)
+                    {
                         seen[3] = true;
                         rules[i] += 1;
                     }
@@ -1250,7 +1283,10 @@ mod properties {
             eprintln!("{name}: {n} of {cases} cases");
         }
         for (name, n) in names.iter().zip(&counts) {
-            assert!(*n >= cases as usize / 50, "{name}: only {n} of {cases} cases");
+            assert!(
+                *n >= cases as usize / 50,
+                "{name}: only {n} of {cases} cases"
+            );
         }
     }
 }
