@@ -312,6 +312,29 @@ async fn twenty_percent_loss_and_latency_still_fly() {
     assert!(rig.link.telemetry().connected);
 }
 
+/// The layouts the sim parses, from cflib's struct formats: port, channel, type byte (none
+/// on the typeless external-position channel) and the exact data length, type included.
+const LAYOUTS: [(u8, u8, Option<u8>, usize); 14] = [
+    (7, 0, Some(8), 17),  // velocity world <Bffff>
+    (7, 0, Some(10), 17), // hover <Bffff>
+    (7, 0, Some(0), 1),   // stop <B>
+    (7, 1, Some(0), 5),   // notify setpoint stop <BI>
+    (8, 0, Some(7), 15),  // takeoff 2 <BBff?f>
+    (8, 0, Some(8), 15),  // land 2 <BBff?f>
+    (8, 0, Some(3), 2),   // stop <BB>
+    (8, 0, Some(12), 24), // go to 2 <BBBBfffff>
+    (6, 0, None, 12),     // external position <fff>
+    (6, 1, Some(3), 1),   // emergency stop <B>
+    (6, 1, Some(4), 1),   // emergency-stop watchdog <B>
+    (6, 1, Some(8), 29),  // external pose <Bfffffff>
+    (9, 1, Some(3), 1),   // supervisor emergency stop <B>
+    (9, 1, Some(4), 1),   // supervisor emergency-stop watchdog <B>
+];
+
+/// Datagrams a Crazyflie must drop. The random ones have a valid size (at most 31 bytes)
+/// and the header and type byte of a layout the sim parses, with any other length, or a
+/// packed-position payload that is not a whole number of 7-byte items: only the layout
+/// parser can refuse them.
 fn hostile(rng: &mut rand::rngs::StdRng) -> Vec<Vec<u8>> {
     let mut out = vec![vec![], vec![0u8; 200], vec![0x7C; 32]];
     let valid = packet::velocity_world(5.0, 5.0, 5.0, 0.0);
@@ -319,18 +342,51 @@ fn hostile(rng: &mut rand::rngs::StdRng) -> Vec<Vec<u8>> {
         out.push(valid[..n].to_vec()); // truncated setpoints
     }
     for _ in 0..300 {
-        let len = rng.random_range(2..64usize);
-        let mut b: Vec<u8> = (0..len).map(|_| rng.random()).collect();
-        // Keep random bytes off the e-stop and setpoint types that are valid by chance.
-        if (2..=31).contains(&b.len()) {
-            b[0] = packet::header(rng.random_range(6..=8), rng.random_range(0..2));
-            b[1] = 0xEE;
-            b.truncate(2 + rng.random_range(0..2));
-            b.push(0xEE);
+        let (port, channel, kind, len) = if rng.random_bool(0.1) {
+            (6, 2, None, 0) // packed external positions
+        } else {
+            LAYOUTS[rng.random_range(0..LAYOUTS.len())]
+        };
+        let n = loop {
+            let n = rng.random_range(usize::from(kind.is_some())..=packet::MAX_DATA);
+            let bad = if port == 6 && channel == 2 {
+                n == 0 || n % 7 != 0
+            } else {
+                n != len
+            };
+            if bad {
+                break n;
+            }
+        };
+        let mut b = vec![packet::header(port, channel)];
+        if rng.random_bool(0.3) {
+            b[0] &= 0xF3; // crazyflie-link leaves the link bits 0; the decoder ignores them
+        }
+        b.extend((0..n).map(|_| rng.random::<u8>()));
+        if let Some(k) = kind {
+            b[1] = k;
         }
         out.push(b);
     }
     out
+}
+
+#[test]
+fn hostile_datagrams_reach_the_layout_parser() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let junk = hostile(&mut rng);
+    let mut by_layout = 0;
+    for b in &junk {
+        match packet::decode(b) {
+            Err(packet::DecodeError::BadLength { .. } | packet::DecodeError::NoType { .. }) => {
+                by_layout += 1
+            }
+            Err(packet::DecodeError::Empty | packet::DecodeError::TooLong { .. }) => {}
+            Ok(p) => panic!("{b:02x?} decoded as {p:?}"),
+        }
+    }
+    // All but the empty and the two over-long datagrams pass the size check.
+    assert_eq!(by_layout, junk.len() - 3);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -343,8 +399,8 @@ async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
     let attacker = UdpSocket::bind(any_port()).await.unwrap();
     let before = rig.sim.status();
     let link_addr = SocketAddr::from(([127, 0, 0, 1], rig.link.local_addr().unwrap().port()));
-    let bad = |s: &dacoop::sim::crazyflie::SimCfStatus| s.packets_malformed + s.packets_ignored;
-    let base = bad(&before);
+    // Every one of them is malformed, and must be counted so (not ignored, not acted on).
+    let base = before.packets_malformed;
     let mut sent = 0u64;
     // In batches, waiting for each to be counted: a burst would overflow the sockets'
     // receive buffers and the kernel, not our code, would drop the rest.
@@ -355,7 +411,7 @@ async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
         }
         sent += batch.len() as u64;
         assert!(
-            wait_for(Duration::from_secs(3), || bad(&rig.sim.status())
+            wait_for(Duration::from_secs(3), || rig.sim.status().packets_malformed
                 >= base + sent)
             .await,
             "sent {sent}: {:?}",
@@ -372,7 +428,6 @@ async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
             rig.link.telemetry()
         );
     }
-    assert!(rig.sim.status().packets_malformed > before.packets_malformed + 20);
     // Still flying, under control, at altitude.
     // Let 0.3 s of physics run, so any setpoint slipped in would show.
     let t = rig.sim.status().sim_time;
