@@ -411,7 +411,10 @@ async fn hostile_datagrams_are_counted_and_dropped_and_it_keeps_flying() {
         }
         sent += batch.len() as u64;
         assert!(
-            wait_for(Duration::from_secs(3), || rig.sim.status().packets_malformed
+            wait_for(Duration::from_secs(3), || rig
+                .sim
+                .status()
+                .packets_malformed
                 >= base + sent)
             .await,
             "sent {sent}: {:?}",

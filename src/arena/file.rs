@@ -23,6 +23,17 @@ const BUILTIN: &[(&str, &str)] = &[
     ("circle", include_str!("../../configs/arenas/circle.toml")),
 ];
 
+/// Largest side of an arena's boundary (m). A large motion-capture hall is 50 m across;
+/// beyond this the sample index (0.1 m cells) would take more memory than a gateway should.
+pub const MAX_SIDE_M: f64 = 100.0;
+/// Largest coordinate, radius or clearance magnitude anywhere in an arena file (m), so that
+/// every value stays finite once converted to millimetres.
+pub const MAX_COORD_M: f64 = 1000.0;
+/// Most surface samples (boundary and obstacles together) an arena may have: 32 MB.
+pub const MAX_SAMPLES: usize = 2_000_000;
+/// Most circles `random_circles` may place.
+pub const MAX_RANDOM_CIRCLES: usize = 1000;
+
 /// Why an arena could not be loaded. Every variant names the file it came from.
 #[derive(Debug, thiserror::Error)]
 pub enum ArenaError {
@@ -198,10 +209,13 @@ impl ArenaFile {
             message,
         };
         let finite = |key: &str, vals: &[f64]| {
-            if vals.iter().all(|v| v.is_finite()) {
+            if vals.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD_M) {
                 Ok(())
             } else {
-                Err(bad(key, "must be a finite number".into()))
+                Err(bad(
+                    key,
+                    format!("must be a finite number within ±{MAX_COORD_M} m"),
+                ))
             }
         };
         let rect = |key: &str, min: [f64; 2], max: [f64; 2]| -> Result<Rect, ArenaError> {
@@ -221,14 +235,24 @@ impl ArenaFile {
             ("boundary_spacing", self.boundary_spacing),
             ("obstacle_spacing", self.obstacle_spacing),
         ] {
-            if !(s.is_finite() && s >= 0.001) {
+            if !(s.is_finite() && (0.001..=MAX_SIDE_M).contains(&s)) {
                 return Err(bad(
                     key,
-                    format!("{s} m: a sample spacing must be at least 0.001 m"),
+                    format!("{s} m: a sample spacing must be between 0.001 m and {MAX_SIDE_M} m"),
                 ));
             }
         }
         let boundary = rect("boundary", self.boundary.min, self.boundary.max)?;
+        let (w, h) = (
+            self.boundary.max[0] - self.boundary.min[0],
+            self.boundary.max[1] - self.boundary.min[1],
+        );
+        if w > MAX_SIDE_M || h > MAX_SIDE_M {
+            return Err(bad(
+                "boundary",
+                format!("{w} m × {h} m: an arena's sides are at most {MAX_SIDE_M} m"),
+            ));
+        }
         let mut obstacles = Vec::new();
         for (i, o) in self.obstacles.iter().enumerate() {
             let key = format!("obstacles[{i}]");
@@ -263,6 +287,18 @@ impl ArenaFile {
                 max: r.max,
             })
         };
+        let (bs, os) = (mm(self.boundary_spacing), mm(self.obstacle_spacing));
+        let samples = sample_count(&Shape::Rect(boundary), bs)
+            + obstacles.iter().map(|o| sample_count(o, os)).sum::<f64>();
+        if samples > MAX_SAMPLES as f64 {
+            return Err(bad(
+                "obstacle_spacing",
+                format!(
+                    "the boundary and obstacles at these spacings make {samples} surface \
+                     samples, more than {MAX_SAMPLES}: use wider spacings or fewer obstacles"
+                ),
+            ));
+        }
         let spawn = Spawn {
             pursuers: region("spawn.pursuers", self.spawn.pursuers)?,
             pursuer_spacing: mm(self.spawn.pursuer_spacing),
@@ -282,9 +318,9 @@ impl ArenaFile {
                 .clone()
                 .unwrap_or_else(|| default_name.to_string()),
             boundary,
-            mm(self.boundary_spacing),
+            bs,
             obstacles,
-            mm(self.obstacle_spacing),
+            os,
             spawn,
         ))
     }
@@ -300,6 +336,17 @@ fn shape_inside(shape: &Shape, boundary: &Rect) -> bool {
     }
 }
 
+/// How many samples [`Shape::samples`] makes at `spacing` (mm), without making them.
+fn sample_count(shape: &Shape, spacing: f64) -> f64 {
+    match shape {
+        Shape::Rect(r) => {
+            let n = |lo: f64, hi: f64| ((hi + 1.0 - lo) / spacing).ceil().max(0.0);
+            2.0 * (n(r.min.x, r.max.x) + n(r.min.y, r.max.y))
+        }
+        Shape::Circle(c) => (std::f64::consts::TAU * c.radius / spacing).ceil().max(3.0),
+    }
+}
+
 /// Rejection-samples circle centres; deterministic for a seed.
 fn place_circles(rc: &RandomCircles, boundary: &Rect) -> Result<Vec<Shape>, String> {
     let vals = [
@@ -310,8 +357,20 @@ fn place_circles(rc: &RandomCircles, boundary: &Rect) -> Result<Vec<Shape>, Stri
         rc.region_max[0],
         rc.region_max[1],
     ];
-    if !vals.iter().all(|v| v.is_finite()) || rc.radius <= 0.0 || rc.clearance < 0.0 {
-        return Err("radius must be positive and clearance non-negative, all finite".into());
+    if !vals.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD_M)
+        || rc.radius <= 0.0
+        || rc.clearance < 0.0
+    {
+        return Err(format!(
+            "radius must be positive and clearance non-negative, all finite and within \
+             ±{MAX_COORD_M} m"
+        ));
+    }
+    if rc.count > MAX_RANDOM_CIRCLES {
+        return Err(format!(
+            "count {}: at most {MAX_RANDOM_CIRCLES} circles",
+            rc.count
+        ));
     }
     let (lo, hi) = (mm2(rc.region_min), mm2(rc.region_max));
     if !(lo.x < hi.x && lo.y < hi.y) {
