@@ -89,7 +89,7 @@ fn vrpn_seeds() -> Vec<Vec<VrpnMsg>> {
         let pq = vrpn::PosQuat {
             sensor,
             pos: [1.0, -2.0, 0.5 + f64::from(sensor)],
-            quat: [0.0, 0.0, 0.7071, 0.7071],
+            quat: [0.0, 0.0, 0.6, 0.8],
         };
         vrpn::encode_message(&mut bytes, 3, 4, sensor, 0, &pq.encode());
     }
@@ -698,7 +698,6 @@ fn mav_seed_messages() -> Vec<MavMessage> {
         MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
             command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
             result: MavResult::MAV_RESULT_ACCEPTED,
-            ..Default::default()
         }),
         MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
             time_boot_ms: 1000,
@@ -746,7 +745,6 @@ fn mav_seed_messages() -> Vec<MavMessage> {
                 t[..11].copy_from_slice(b"Preflight X");
                 t.into()
             },
-            ..Default::default()
         }),
         MavMessage::ATTITUDE(ATTITUDE_DATA {
             time_boot_ms: 5,
