@@ -409,12 +409,15 @@ async fn natnet_hostile_packets_are_counted_and_frames_flow() {
         group: [0; 4],
     }
     .encode(&mut spoof);
-    let before = c.stats().dropped;
+    let before = c.stats();
     for d in hostile.iter().chain([&spoof]) {
         junk.send_to(d, ("127.0.0.1", port)).unwrap();
     }
+    // Malformed datagrams are dropped; the well-formed spoof is rejected (a stranger's).
     tokio::time::timeout(WAIT, async {
-        while c.stats().dropped < before + hostile.len() as u64 + 1 {
+        while c.stats().dropped < before.dropped + hostile.len() as u64
+            || c.stats().rejected < before.rejected + 1
+        {
             c.next_frame().await.unwrap();
         }
     })
@@ -423,4 +426,244 @@ async fn natnet_hostile_packets_are_counted_and_frames_flow() {
     let seen = collect(&mut c, &["cf1", "cf2"]).await;
     assert_matches(&seen, 1e-6);
     p.abort();
+}
+
+/// Reads frames until `done` holds, asserting on the way that every body seen is one of
+/// `bodies()` at exactly its published pose (within `tol`): nothing forged gets through.
+async fn only_real_poses_until(
+    c: &mut MocapClient,
+    tol: f64,
+    mut done: impl FnMut(&MocapClient) -> bool,
+) {
+    let real: HashMap<String, RigidBody> =
+        bodies().into_iter().map(|b| (b.name.clone(), b)).collect();
+    tokio::time::timeout(WAIT, async {
+        while !done(c) {
+            let f = c.next_frame().await.expect("frame");
+            for b in &f.bodies {
+                let want = real
+                    .get(&b.name)
+                    .unwrap_or_else(|| panic!("a body the server never sent: {b:?}"));
+                for i in 0..3 {
+                    assert!(
+                        (b.position[i] - want.position[i]).abs() <= tol,
+                        "forged pose {b:?}"
+                    );
+                }
+                for i in 0..4 {
+                    assert!(
+                        (b.orientation[i] - want.orientation[i]).abs() <= tol,
+                        "forged pose {b:?}"
+                    );
+                }
+            }
+        }
+    })
+    .await
+    .unwrap_or_else(|_| panic!("timed out; stats {:?}", c.stats()));
+}
+
+/// Regression (issue 11.5): a datagram from another local port describing sender 0 as
+/// another body and reporting it at a forged position used to re-map every body.
+#[tokio::test]
+async fn vrpn_spoofed_descriptions_and_reports_from_another_port_are_rejected() {
+    use dacoop::mocap::vrpn::codec;
+    let s = vrpn_server().await;
+    let p = publisher(Server::Vrpn(s.clone()));
+    let mut c = MocapClient::connect(&format!("vrpn://127.0.0.1:{}", s.addr.port()))
+        .await
+        .unwrap();
+    collect(&mut c, &["cf1", "cf2"]).await;
+    let MocapClient::Vrpn(v) = &c else {
+        unreachable!()
+    };
+    let udp = v.udp_addr().unwrap();
+    assert_eq!(
+        v.server_udp_port(),
+        Some(s.addr.port()),
+        "the client learnt the port the emulator sends from"
+    );
+    // The spoofer describes its own type 0 as Pos_Quat and sender 0 as "cf2" (the server
+    // numbers cf1 first), then reports sender 0 at a forged position.
+    let mut forged = Vec::new();
+    codec::encode_description(
+        &mut forged,
+        0,
+        0,
+        codec::TYPE_TYPE_DESCRIPTION,
+        0,
+        codec::POS_QUAT,
+    )
+    .unwrap();
+    codec::encode_description(&mut forged, 0, 0, codec::TYPE_SENDER_DESCRIPTION, 0, "cf2").unwrap();
+    codec::encode_description(
+        &mut forged,
+        0,
+        0,
+        codec::TYPE_SENDER_DESCRIPTION,
+        1,
+        "ghost",
+    )
+    .unwrap();
+    let pq = codec::PosQuat {
+        sensor: 0,
+        pos: [9.0, 9.0, 9.0],
+        quat: [0.0, 0.0, 0.0, 1.0],
+    };
+    let mut report = Vec::new();
+    codec::encode_message(&mut report, 0, 0, 0, 0, &pq.encode());
+    codec::encode_message(&mut report, 0, 0, 1, 0, &pq.encode());
+    let spoofer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let before = c.stats();
+    const ROUNDS: u64 = 20;
+    for _ in 0..ROUNDS {
+        spoofer.send_to(&forged, udp).unwrap();
+        spoofer.send_to(&report, udp).unwrap();
+        let mut both = forged.clone();
+        both.extend_from_slice(&report);
+        spoofer.send_to(&both, udp).unwrap();
+    }
+    // Each round: 3 descriptions, 2 reports, and both again in one datagram.
+    let want = before.rejected + ROUNDS * 10;
+    only_real_poses_until(&mut c, 0.0, |c| c.stats().rejected >= want).await;
+    // And the real bodies still arrive, under their own names.
+    let seen = collect(&mut c, &["cf1", "cf2"]).await;
+    assert_matches(&seen, 0.0);
+    assert!(!seen.contains_key("ghost"));
+    assert_eq!(
+        c.stats().dropped,
+        before.dropped,
+        "forgeries are rejected, not malformed"
+    );
+    p.abort();
+}
+
+/// Regression (issue 11.5): frames of data from another local port (a body at a wrong
+/// position, one at NaN) and forged model definitions are rejected, unicast.
+#[tokio::test]
+async fn natnet_spoofed_frames_and_model_definitions_are_rejected() {
+    use dacoop::mocap::natnet::codec;
+    let s = natnet_server((4, 1), None).await;
+    let p = publisher(Server::NatNet(s.clone()));
+    let mut c = MocapClient::connect(&format!("natnet://127.0.0.1:{}", s.addr.port()))
+        .await
+        .unwrap();
+    collect(&mut c, &["cf1", "cf2"]).await;
+    let MocapClient::NatNet(n) = &c else {
+        unreachable!()
+    };
+    let port = n.local_addr().unwrap().port();
+    // Ids 1 and 2 cover whatever ids the server gave cf1 and cf2 (it numbers from 1).
+    let fake = |id, pos| codec::FrameBody {
+        id,
+        pos,
+        rot: [0.0, 0.0, 0.0, 1.0],
+        mean_error: 0.0,
+        params: 1,
+    };
+    let info = codec::FrameInfo {
+        frame_number: 1_000_000,
+        timestamp: 0.0,
+        params: 0,
+    };
+    let mut frame = Vec::new();
+    assert!(codec::encode_frame(
+        codec::Version::V4_1,
+        &info,
+        &[fake(1, [9.0, 9.0, 9.0]), fake(2, [f32::NAN, 0.0, 0.0])],
+        0,
+        &mut frame,
+    ));
+    let mut defs = Vec::new();
+    assert!(codec::encode_model_defs(
+        codec::Version::V4_1,
+        &[codec::RigidBodyDesc {
+            name: "ghost".into(),
+            id: 1,
+            parent: -1,
+            offset: [0.0; 3],
+        }],
+        &mut defs,
+    ));
+    let spoofer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let before = c.stats();
+    const ROUNDS: u64 = 20;
+    for _ in 0..ROUNDS {
+        spoofer.send_to(&defs, ("127.0.0.1", port)).unwrap();
+        spoofer.send_to(&frame, ("127.0.0.1", port)).unwrap();
+    }
+    only_real_poses_until(&mut c, 1e-6, |c| {
+        c.stats().rejected >= before.rejected + 2 * ROUNDS
+    })
+    .await;
+    let seen = collect(&mut c, &["cf1", "cf2"]).await;
+    assert_matches(&seen, 1e-6);
+    assert_eq!(
+        c.stats().dropped,
+        before.dropped,
+        "forgeries are rejected, not malformed"
+    );
+    p.abort();
+}
+
+/// Bodies no client may pass on, whatever the server says: NaN, infinite, a kilometre
+/// away, and a zero quaternion. Published next to the real ones.
+fn insane_bodies() -> Vec<RigidBody> {
+    let q = [0.0, 0.0, 0.0, 1.0];
+    let body = |name: &str, position, orientation| RigidBody {
+        name: name.into(),
+        position,
+        orientation,
+    };
+    vec![
+        body("nan", [f64::NAN, 0.0, 0.5], q),
+        body("inf", [0.0, f64::INFINITY, 0.5], q),
+        body("far", [0.0, 0.0, 5000.0], q),
+        body("zeroq", [0.0, 0.0, 0.5], [0.0; 4]),
+        body("nanq", [0.0, 0.0, 0.5], [0.0, f64::NAN, 0.0, 1.0]),
+    ]
+}
+
+async fn insane_poses_never_reach_a_frame(s: Server, mut c: MocapClient, tol: f64) {
+    let p = tokio::spawn(async move {
+        let mut b = bodies();
+        b.extend(insane_bodies());
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        loop {
+            tick.tick().await;
+            s.publish(&b).await;
+        }
+    });
+    let n = insane_bodies().len() as u64;
+    // Enough frames that each refused body was sent (and refused) many times over.
+    let d0 = c.stats().dropped;
+    only_real_poses_until(&mut c, tol, |c| c.stats().dropped >= d0 + 20 * n).await;
+    let seen = collect(&mut c, &["cf1", "cf2"]).await;
+    assert_matches(&seen, tol);
+    assert_eq!(
+        c.stats().rejected,
+        0,
+        "the server's own packets are not rejected"
+    );
+    p.abort();
+}
+
+#[tokio::test]
+async fn vrpn_nan_inf_huge_and_non_unit_poses_never_reach_a_frame() {
+    for uri in ["vrpn", "vrpn+tcp"] {
+        let s = vrpn_server().await;
+        let c = MocapClient::connect(&format!("{uri}://127.0.0.1:{}", s.addr.port()))
+            .await
+            .unwrap();
+        insane_poses_never_reach_a_frame(Server::Vrpn(s), c, 0.0).await;
+    }
+}
+
+#[tokio::test]
+async fn natnet_nan_inf_huge_and_non_unit_poses_never_reach_a_frame() {
+    let s = natnet_server((3, 1), None).await;
+    let c = MocapClient::connect(&format!("natnet://127.0.0.1:{}", s.addr.port()))
+        .await
+        .unwrap();
+    insane_poses_never_reach_a_frame(Server::NatNet(s), c, 1e-6).await;
 }

@@ -1,8 +1,10 @@
 //! Motion-capture ingest: a VRPN tracker client and a NatNet client behind one type, and
 //! the servers the simulated fleet runs.
 //!
-//! Owns: the VRPN and NatNet wire formats (both directions), connection handling, and
-//! per-source counters of packets received and dropped. Must not touch: frames other than
+//! Owns: the VRPN and NatNet wire formats (both directions), connection handling, which
+//! packets a client believes (only its configured server's, see [`MocapStats::rejected`]),
+//! the sanity check every pose passes ([`check_pose`]), and per-source counters of packets
+//! received, dropped and rejected. Must not touch: frames other than
 //! the mocap system's own (conversion to the arena frame is the gateway's, with
 //! [`crate::frames::AxisConvention`]).
 
@@ -43,9 +45,58 @@ pub enum MocapError {
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct MocapStats {
     pub packets: u64,
-    /// Malformed, truncated or oversized packets, counted and dropped.
+    /// Malformed, truncated or oversized packets, and poses that fail [`check_pose`]
+    /// (non-finite, out of range, not a unit quaternion), counted and dropped.
     pub dropped: u64,
+    /// Well-formed packets from a source other than the configured server (another host,
+    /// or another port once the server's is known), and VRPN descriptions sent by UDP:
+    /// counted and ignored. A rising count means someone else is talking to the client.
+    pub rejected: u64,
     pub frames: u64,
+}
+
+/// Largest coordinate (m) a pose may have: no arena is a kilometre across, so anything
+/// beyond is a corrupt or forged value, not a position.
+pub const MAX_COORDINATE_M: f64 = 1000.0;
+/// How far a quaternion's norm may be from 1 (f32 on the wire rounds at ~1e-7).
+pub const QUAT_NORM_TOLERANCE: f64 = 1e-2;
+
+/// Why a pose was not believed.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum PoseError {
+    #[error("position component {axis} is not finite")]
+    NonFinitePosition { axis: usize },
+    #[error("position component {axis} is {value} m, beyond ±{MAX_COORDINATE_M} m")]
+    OutOfRange { axis: usize, value: f64 },
+    #[error("quaternion component {index} is not finite")]
+    NonFiniteQuaternion { index: usize },
+    #[error("quaternion norm {norm} is not 1")]
+    NotUnit { norm: f64 },
+}
+
+/// Checks a pose before anything uses it: finite, within [`MAX_COORDINATE_M`] on every
+/// axis, and a unit quaternion (within [`QUAT_NORM_TOLERANCE`]). A NaN would make every
+/// comparison downstream false (a geofence or separation test silently skipped), so no
+/// such pose may reach a frame.
+pub fn check_pose(position: [f64; 3], orientation: [f64; 4]) -> Result<(), PoseError> {
+    for (axis, &value) in position.iter().enumerate() {
+        if !value.is_finite() {
+            return Err(PoseError::NonFinitePosition { axis });
+        }
+        if value.abs() > MAX_COORDINATE_M {
+            return Err(PoseError::OutOfRange { axis, value });
+        }
+    }
+    for (index, q) in orientation.iter().enumerate() {
+        if !q.is_finite() {
+            return Err(PoseError::NonFiniteQuaternion { index });
+        }
+    }
+    let norm = orientation.iter().map(|q| q * q).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > QUAT_NORM_TOLERANCE {
+        return Err(PoseError::NotUnit { norm });
+    }
+    Ok(())
 }
 
 /// Why a pure codec could not decode a buffer. Shared by the VRPN and NatNet codecs.
@@ -92,6 +143,8 @@ impl SharedStats {
         MocapStats {
             packets: self.packets.load(Relaxed),
             dropped: self.dropped.load(Relaxed),
+            // Servers answer anyone who asks (that is the protocol): nothing to reject.
+            rejected: 0,
             frames: self.frames.load(Relaxed),
         }
     }
@@ -210,5 +263,93 @@ impl MocapClient {
             MocapClient::Vrpn(c) => c.stats(),
             MocapClient::NatNet(c) => c.stats(),
         }
+    }
+}
+
+/// Which UDP source a client believes: the configured server's IP always, and the port
+/// the server's first well-formed datagram came from. Neither VRPN (a server sends lossy
+/// reports from a socket it opens per connection on an ephemeral port) nor NatNet (Motive
+/// sends frames from its data socket, which the client is not told) fixes the source
+/// port, so it is learnt once and kept: later datagrams from any other port are another
+/// process, however well-formed, and are rejected. The lock is never moved; a server that
+/// restarts on a new port is a new connection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct SourceLock {
+    ip: std::net::IpAddr,
+    port: Option<u16>,
+}
+
+impl SourceLock {
+    /// Accepts datagrams from `ip`; the port is learnt by [`SourceLock::learn`].
+    pub fn new(ip: std::net::IpAddr) -> SourceLock {
+        SourceLock { ip, port: None }
+    }
+    /// Whether a datagram from `from` may be believed.
+    pub fn allows(&self, from: std::net::SocketAddr) -> bool {
+        same_ip(from.ip(), self.ip) && self.port.is_none_or(|p| p == from.port())
+    }
+    /// Fixes the port at the first well-formed datagram's (only if `from` is allowed).
+    pub fn learn(&mut self, from: std::net::SocketAddr) {
+        if self.port.is_none() && self.allows(from) {
+            self.port = Some(from.port());
+        }
+    }
+    /// The port learnt so far.
+    pub fn port(&self) -> Option<u16> {
+        self.port
+    }
+}
+
+/// IP equality that treats an IPv4-mapped IPv6 address as the IPv4 one (a dual-stack
+/// socket reports IPv4 senders that way).
+pub(crate) fn same_ip(a: std::net::IpAddr, b: std::net::IpAddr) -> bool {
+    a.to_canonical() == b.to_canonical()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_pose_refuses_nan_inf_huge_and_non_unit_quaternions() {
+        let q = [0.0, 0.0, 0.0, 1.0];
+        assert_eq!(check_pose([1.0, -2.0, 0.5], q), Ok(()));
+        assert_eq!(
+            check_pose([999.9, -999.9, 0.0], [0.0, 0.0, 0.70710677, 0.70710677]),
+            Ok(())
+        );
+        for (p, o) in [
+            ([f64::NAN, 0.0, 0.0], q),
+            ([0.0, f64::INFINITY, 0.0], q),
+            ([0.0, 0.0, f64::NEG_INFINITY], q),
+            ([1000.5, 0.0, 0.0], q),
+            ([0.0, -1e9, 0.0], q),
+            ([0.0, 0.0, 0.0], [f64::NAN, 0.0, 0.0, 1.0]),
+            ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, f64::INFINITY]),
+            ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+            ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0]),
+            ([0.0, 0.0, 0.0], [0.5, 0.5, 0.5, 0.6]),
+        ] {
+            assert!(check_pose(p, o).is_err(), "{p:?} {o:?} passed");
+        }
+    }
+
+    #[test]
+    fn a_source_lock_learns_the_first_port_and_refuses_others() {
+        let ip: std::net::IpAddr = "10.0.0.5".parse().unwrap();
+        let mut l = SourceLock::new(ip);
+        let other_host: std::net::SocketAddr = "10.0.0.6:4000".parse().unwrap();
+        assert!(!l.allows(other_host));
+        l.learn(other_host);
+        assert_eq!(l.port(), None, "a stranger cannot set the port");
+        let first: std::net::SocketAddr = "10.0.0.5:4000".parse().unwrap();
+        assert!(l.allows(first));
+        l.learn(first);
+        assert!(l.allows(first));
+        assert!(!l.allows("10.0.0.5:4001".parse().unwrap()));
+        l.learn("10.0.0.5:4001".parse().unwrap());
+        assert_eq!(l.port(), Some(4000), "the lock never moves");
+        let mapped: std::net::SocketAddr = "[::ffff:10.0.0.5]:4000".parse().unwrap();
+        assert!(l.allows(mapped));
     }
 }

@@ -2,7 +2,14 @@
 //! server (a Motive emulator) for the simulated fleet.
 //!
 //! The byte layouts live in [`codec`]; this file moves datagrams. Malformed, truncated and
-//! oversized datagrams are counted in [`MocapStats::dropped`] and skipped.
+//! oversized datagrams, and poses that fail [`super::check_pose`], are counted in
+//! [`MocapStats::dropped`] and skipped.
+//!
+//! The client believes only its server: replies (server info, model definitions, …) from
+//! the server's command address exactly, frames of data (unicast or multicast) from the
+//! server's IP and the one port its first frame came from ([`super::SourceLock`]).
+//! Well-formed packets from anywhere else are counted in [`MocapStats::rejected`] and
+//! change nothing.
 
 pub mod codec;
 
@@ -16,7 +23,9 @@ use tokio::net::UdpSocket;
 use tokio::sync::watch;
 
 use self::codec::{FrameBody, FrameInfo, RigidBodyDesc, ServerInfo, Version};
-use super::{MocapError, MocapFrame, MocapStats, RigidBody, SharedStats};
+use super::{
+    check_pose, same_ip, MocapError, MocapFrame, MocapStats, RigidBody, SharedStats, SourceLock,
+};
 use crate::sim::Faults;
 
 /// Motive's default command port.
@@ -94,6 +103,12 @@ pub struct NatNetClient {
     info: ServerInfo,
     names: HashMap<i32, String>,
     stats: MocapStats,
+    /// Where frames of data are believed from: the server's IP, and the port of its
+    /// first frame.
+    frame_source: SourceLock,
+    /// Whether a rejection was already logged at warn level (the first one is worth an
+    /// operator's attention: a wrong host in the URI looks exactly like this).
+    warned_rejected: bool,
     cbuf: Vec<u8>,
     dbuf: Vec<u8>,
     fbodies: Vec<FrameBody>,
@@ -143,6 +158,8 @@ impl NatNetClient {
             },
             names: HashMap::new(),
             stats: MocapStats::default(),
+            frame_source: SourceLock::new(server.ip()),
+            warned_rejected: false,
             cbuf: vec![0; codec::MAX_PACKET + 1],
             dbuf: vec![0; codec::MAX_PACKET + 1],
             fbodies: Vec::new(),
@@ -249,10 +266,11 @@ impl NatNetClient {
                 return None;
             }
         };
-        if matches!(id, codec::NAT_SERVERINFO | codec::NAT_MODELDEF) && from != self.server {
+        let from_command =
+            same_ip(from.ip(), self.server.ip()) && from.port() == self.server.port();
+        if is_reply(id) && !from_command {
             // Replies come from the server's command socket; anything else is spoofed.
-            self.stats.dropped += 1;
-            tracing::debug!(uri = %self.uri, %from, id, "NatNet reply from a stranger");
+            self.reject(from, id);
             return None;
         }
         match id {
@@ -282,7 +300,14 @@ impl NatNetClient {
                 let mut fb = std::mem::take(&mut self.fbodies);
                 let r = codec::decode_frame(self.version, p, &mut fb);
                 let out = match r {
+                    // The command address is the server's by construction; a frame from it
+                    // fixes the data port too, so nobody else can claim it later.
+                    Ok(_) if !(from_command || self.frame_source.allows(from)) => {
+                        self.reject(from, id);
+                        None
+                    }
                     Ok(info) => {
+                        self.frame_source.learn(from);
                         let mut unknown = info.params & 2 != 0;
                         let mut bodies = Vec::with_capacity(fb.len());
                         for b in fb.iter().filter(|b| b.tracking_valid()) {
@@ -291,10 +316,16 @@ impl NatNetClient {
                                 continue;
                             };
                             let f = |x: f32| f64::from(x);
+                            let (position, orientation) = (b.pos.map(f), b.rot.map(f));
+                            if let Err(e) = check_pose(position, orientation) {
+                                self.stats.dropped += 1;
+                                tracing::debug!(uri = %self.uri, body = %name, %e, "NatNet pose refused");
+                                continue;
+                            }
                             bodies.push(RigidBody {
                                 name: name.clone(),
-                                position: b.pos.map(f),
-                                orientation: b.rot.map(f),
+                                position,
+                                orientation,
                             });
                         }
                         if unknown {
@@ -319,13 +350,25 @@ impl NatNetClient {
             | codec::NAT_MESSAGESTRING
             | codec::NAT_ECHORESPONSE
             | codec::NAT_KEEPALIVE
-            | 100 => {}
+            | codec::NAT_UNRECOGNIZED => {}
             _ => {
                 self.stats.dropped += 1;
                 return None;
             }
         }
         Some((id, None))
+    }
+
+    /// Counts a well-formed packet from someone other than the server.
+    fn reject(&mut self, from: SocketAddr, id: u16) {
+        self.stats.rejected += 1;
+        if self.warned_rejected {
+            tracing::debug!(uri = %self.uri, %from, id, "NatNet packet from a stranger rejected");
+        } else {
+            self.warned_rejected = true;
+            tracing::warn!(uri = %self.uri, %from, server = %self.server, id,
+                "NatNet packet from a stranger rejected (further ones are logged at debug)");
+        }
     }
 
     /// Asks for model definitions again (at most once a second).
@@ -400,7 +443,8 @@ impl NatNetClient {
         }
     }
 
-    /// Counters: datagrams received, malformed ones dropped, frames returned.
+    /// Counters: datagrams received, malformed ones (and refused poses) dropped, packets
+    /// from strangers rejected, frames returned.
     pub fn stats(&self) -> MocapStats {
         self.stats
     }
@@ -419,6 +463,20 @@ impl NatNetClient {
     pub fn data_addr(&self) -> Option<SocketAddr> {
         self.data.as_ref().and_then(|d| d.local_addr().ok())
     }
+}
+
+/// Whether packets with this id are replies from the server's command socket.
+fn is_reply(id: u16) -> bool {
+    matches!(
+        id,
+        codec::NAT_SERVERINFO
+            | codec::NAT_RESPONSE
+            | codec::NAT_MODELDEF
+            | codec::NAT_MESSAGESTRING
+            | codec::NAT_ECHORESPONSE
+            | codec::NAT_KEEPALIVE
+            | codec::NAT_UNRECOGNIZED
+    )
 }
 
 /// Options of the simulated NatNet server.

@@ -5,6 +5,12 @@
 //! codec. Malformed input is counted in [`MocapStats::dropped`] and never stops a peer: a
 //! bad UDP datagram is discarded, a TCP stream that loses framing is closed (server side)
 //! or reported as an error (client side).
+//!
+//! The client believes only its server. The TCP connection is the server's (direct, or a
+//! call-back from the server's IP); sender and type descriptions are believed only from it
+//! (VRPN sends them reliably, never by UDP). UDP reports are believed from the server's IP
+//! and from the one port its first report came from ([`super::SourceLock`]). Everything
+//! else that is well-formed is counted in [`MocapStats::rejected`] and changes nothing.
 
 pub mod codec;
 
@@ -18,7 +24,10 @@ use tokio::net::{TcpListener, TcpStream, UdpSocket};
 use tokio::sync::{mpsc, watch};
 
 use self::codec::{Message, PosQuat};
-use super::{MocapError, MocapFrame, MocapStats, RigidBody, SharedStats, WireError};
+use super::{
+    check_pose, same_ip, MocapError, MocapFrame, MocapStats, RigidBody, SharedStats, SourceLock,
+    WireError,
+};
 use crate::sim::Faults;
 
 /// Default VRPN port (TCP and UDP).
@@ -147,6 +156,8 @@ pub struct VrpnClient {
     tcp: TcpStream,
     /// Where the server sends lossy (tracker) messages, in call-back mode.
     udp: Option<UdpSocket>,
+    /// The UDP source believed: the server's IP, and the port of its first report.
+    udp_source: SourceLock,
     rbuf: Vec<u8>,
     rstart: usize,
     rend: usize,
@@ -234,6 +245,14 @@ impl VrpnClient {
                     tokio::select! {
                         a = listener.accept() => {
                             let (mut tcp, peer) = a.map_err(&err)?;
+                            if !same_ip(peer.ip(), server.ip()) {
+                                // Only the server calls back; anyone else is refused
+                                // before a byte is read.
+                                stats.packets += 1;
+                                stats.rejected += 1;
+                                tracing::warn!(%peer, %server, "VRPN call-back from another host refused");
+                                continue;
+                            }
                             match exchange_cookies(&mut tcp).await {
                                 Ok(Ok(())) => got = Some(tcp),
                                 other => {
@@ -256,6 +275,7 @@ impl VrpnClient {
             filter: u.filter.clone(),
             tcp,
             udp,
+            udp_source: SourceLock::new(server.ip()),
             rbuf: vec![0; RBUF],
             rstart: 0,
             rend: 0,
@@ -349,6 +369,11 @@ impl VrpnClient {
                     }
                     match PosQuat::decode(m.payload) {
                         Ok(pq) if pq.sensor == 0 => {
+                            if let Err(e) = check_pose(pq.pos, pq.quat) {
+                                self.stats.dropped += 1;
+                                tracing::debug!(uri = %self.uri, body = name, %e, "VRPN pose refused");
+                                return;
+                            }
                             if let Some(b) = self.bodies.iter_mut().find(|b| b.name == name) {
                                 b.position = pq.pos;
                                 b.orientation = pq.quat;
@@ -468,31 +493,69 @@ impl VrpnClient {
         }
     }
 
-    fn udp_datagram(&mut self, mut d: &[u8], from: SocketAddr) {
+    /// Handles one UDP datagram: malformed parts are dropped (whoever sent them),
+    /// well-formed messages from anyone but the server, and descriptions by UDP, are
+    /// rejected; the server's reports are handled.
+    fn udp_datagram(&mut self, d: &[u8], from: SocketAddr) {
         if d.is_empty() || d.len() > codec::MAX_MESSAGE {
             self.stats.packets += 1;
             self.stats.dropped += 1;
             return;
         }
-        while !d.is_empty() {
-            match codec::decode_message(d) {
+        let mut msgs = Vec::new();
+        let mut rest = d;
+        let mut bad = None;
+        while !rest.is_empty() {
+            match codec::decode_message(rest) {
                 Ok((m, used)) => {
-                    self.handle(&m);
-                    d = d.get(used..).unwrap_or(&[]);
+                    msgs.push(m);
+                    rest = rest.get(used..).unwrap_or(&[]);
                 }
                 Err(e) => {
-                    self.stats.packets += 1;
-                    self.stats.dropped += 1;
-                    tracing::debug!(uri = %self.uri, %from, %e, "bad VRPN datagram");
-                    return;
+                    bad = Some(e);
+                    break;
                 }
             }
         }
+        let from_server = self.udp_source.allows(from);
+        if !from_server {
+            self.stats.packets += msgs.len() as u64;
+            self.stats.rejected += msgs.len() as u64;
+            if !msgs.is_empty() {
+                tracing::debug!(uri = %self.uri, %from, messages = msgs.len(), "VRPN datagram from a stranger rejected");
+            }
+        } else {
+            // Learn the server's port from its first clean datagram of reports only: a
+            // description by UDP is never the server's.
+            if bad.is_none() && msgs.iter().all(|m| m.header.type_id >= 0) {
+                self.udp_source.learn(from);
+            }
+            for m in &msgs {
+                if m.header.type_id < 0 {
+                    self.stats.packets += 1;
+                    self.stats.rejected += 1;
+                    tracing::debug!(uri = %self.uri, %from, type_id = m.header.type_id, "VRPN system message by UDP rejected");
+                } else {
+                    self.handle(m);
+                }
+            }
+        }
+        if let Some(e) = bad {
+            self.stats.packets += 1;
+            self.stats.dropped += 1;
+            tracing::debug!(uri = %self.uri, %from, %e, "bad VRPN datagram");
+        }
     }
 
-    /// Counters: messages received, malformed ones dropped, frames returned.
+    /// Counters: messages received, malformed ones (and refused poses) dropped, messages
+    /// from strangers rejected, frames returned.
     pub fn stats(&self) -> MocapStats {
         self.stats
+    }
+
+    /// The server's UDP source port, once its first report arrived (call-back mode).
+    pub fn server_udp_port(&self) -> Option<u16> {
+        self.udp_source.port()
     }
 
     /// The local UDP address the server sends tracker reports to (call-back mode only).

@@ -19,6 +19,8 @@ pub const NAT_DISCONNECT: u16 = 9;
 pub const NAT_KEEPALIVE: u16 = 10;
 pub const NAT_ECHOREQUEST: u16 = 12;
 pub const NAT_ECHORESPONSE: u16 = 13;
+/// The server's answer to a request it does not know.
+pub const NAT_UNRECOGNIZED: u16 = 100;
 
 /// Hard cap on one packet (the u16 length field allows a little less).
 pub const MAX_PACKET: usize = 64 * 1024;
