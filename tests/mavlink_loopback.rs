@@ -386,3 +386,205 @@ async fn hostile_datagrams_at_both_ends_are_counted_and_dropped_while_flying() {
     assert!(r.link.telemetry().connected);
     fly_and_check_direction(&r, Arena3::new(0.0, -0.5, 0.0)).await;
 }
+
+/// A vehicle heartbeat from system `sysid`, encoded as a vehicle would.
+fn vehicle_heartbeat(sysid: u8) -> Vec<u8> {
+    use dacoop::link::mavlink::codec::{self, common::*};
+    let header = mavlink::MavHeader {
+        system_id: sysid.into(),
+        component_id: 1,
+        sequence: 0,
+    };
+    codec::encode(
+        header,
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        }),
+    )
+}
+
+/// A loopback UDP socket twice: a std handle to look at its queue without the reactor
+/// (a non-blocking `recv_from` is the kernel's own answer), and a tokio one to send from.
+fn udp_pair() -> (std::net::UdpSocket, std::sync::Arc<tokio::net::UdpSocket>) {
+    let s = std::net::UdpSocket::bind(any_port()).expect("bind");
+    s.set_nonblocking(true).expect("non-blocking");
+    let t = tokio::net::UdpSocket::from_std(s.try_clone().expect("clone")).expect("tokio socket");
+    (s, std::sync::Arc::new(t))
+}
+
+/// Sends vehicle heartbeats from `sock` to `to` every 50 ms until aborted.
+fn spoof_heartbeats(
+    sock: std::sync::Arc<tokio::net::UdpSocket>,
+    to: SocketAddr,
+    sysid: u8,
+    sent: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let hb = vehicle_heartbeat(sysid);
+        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        loop {
+            tick.tick().await;
+            if sock.send_to(&hb, to).await.is_ok() {
+                sent.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+    })
+}
+
+/// Regression (issue 11.5): `udpout:` believed heartbeats from any port, so a spoofer kept
+/// a dead vehicle "connected".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udpout_spoofed_heartbeats_are_rejected_and_a_dead_vehicle_goes_lost() {
+    let opts = LinkOptions {
+        loss_timeout: Duration::from_millis(1500),
+        ..Default::default()
+    };
+    let r = rig(false, Arena3::default(), 0.0, opts).await;
+    let link_addr = r.link.local_addr().expect("link address");
+    let spoofer = std::sync::Arc::new(tokio::net::UdpSocket::bind(any_port()).await.expect("bind"));
+    let sent = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let rejected0 = r.link.telemetry().packets_rejected;
+    r.sim.faults.set_dead(true);
+    let spoof = spoof_heartbeats(spoofer.clone(), link_addr, 1, sent.clone());
+    assert!(
+        wait_until(Duration::from_secs(10), || !r.link.telemetry().connected).await,
+        "spoofed heartbeats kept a dead vehicle connected: {:?}",
+        r.link.telemetry()
+    );
+    let t = r.link.telemetry();
+    let n = sent.load(std::sync::atomic::Ordering::Relaxed);
+    assert!(n >= 10, "the spoofer sent {n}");
+    assert!(
+        wait_until(Duration::from_secs(3), || r
+            .link
+            .telemetry()
+            .packets_rejected
+            >= rejected0 + n)
+        .await,
+        "rejected {} of {n}",
+        r.link.telemetry().packets_rejected - rejected0
+    );
+    assert!(t.last_heard_s.is_some_and(|s| s >= 1.5), "{t:?}");
+    spoof.abort();
+    // The real vehicle comes back and is heard again.
+    r.sim.faults.set_dead(false);
+    assert!(wait_until(Duration::from_secs(5), || r.link.telemetry().connected).await);
+}
+
+/// Regression (issue 11.5): `udpin:` re-pointed its peer to whoever sent the last valid
+/// frame, so a spoofer took the link over and kept it alive after the vehicle went quiet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udpin_locks_onto_its_first_vehicle_and_spoofers_cannot_keep_it_alive() {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    let opts = LinkOptions {
+        loss_timeout: Duration::from_millis(1500),
+        ..Default::default()
+    };
+    let link = MavlinkLink::connect("udpin:127.0.0.1:0", &opts)
+        .await
+        .expect("link");
+    let link_addr = link.local_addr().expect("bound");
+    let (vehicle_std, vehicle) = udp_pair();
+    let (other_std, other_port) = udp_pair();
+    let (real_sent, spoof_sent) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let real = spoof_heartbeats(vehicle.clone(), link_addr, 1, real_sent.clone());
+    assert!(
+        wait_until(Duration::from_secs(5), || link.telemetry().connected).await,
+        "never heard the vehicle"
+    );
+    // The link answers the vehicle it locked onto.
+    let mut buf = [0u8; 512];
+    tokio::time::timeout(Duration::from_secs(5), vehicle.recv_from(&mut buf))
+        .await
+        .expect("the link sends to its vehicle")
+        .expect("recv");
+    // The vehicle goes quiet; heartbeats keep coming from another port (same system id)
+    // and from the vehicle's own address with another system id.
+    real.abort();
+    let rejected0 = link.telemetry().packets_rejected;
+    let spoofs = [
+        spoof_heartbeats(other_port.clone(), link_addr, 1, spoof_sent.clone()),
+        spoof_heartbeats(vehicle.clone(), link_addr, 7, spoof_sent.clone()),
+    ];
+    assert!(
+        wait_until(Duration::from_secs(10), || !link.telemetry().connected).await,
+        "spoofed heartbeats kept a lost link connected: {:?}",
+        link.telemetry()
+    );
+    let n = spoof_sent.load(Ordering::Relaxed);
+    assert!(n >= 20, "the spoofers sent {n}");
+    assert!(
+        wait_until(Duration::from_secs(3), || link.telemetry().packets_rejected
+            >= rejected0 + n)
+        .await,
+        "rejected {} of {n}",
+        link.telemetry().packets_rejected - rejected0
+    );
+    // Never re-pointed: the link's 1 Hz heartbeats still go to the vehicle (at least one
+    // went out during the 1.5 s it took to declare the link lost), none to the spoofer.
+    let mut got_one = false;
+    while let Ok((_, from)) = vehicle_std.recv_from(&mut buf) {
+        assert_eq!(from, link_addr);
+        got_one = true;
+    }
+    if !got_one {
+        tokio::time::timeout(Duration::from_secs(5), vehicle.recv_from(&mut buf))
+            .await
+            .expect("the link still sends to its vehicle")
+            .expect("recv");
+    }
+    assert!(
+        other_std.recv_from(&mut buf).is_err(),
+        "the link re-pointed its peer to the spoofer"
+    );
+    for s in spoofs {
+        s.abort();
+    }
+}
+
+/// `udpin:…?peer=` names the vehicle: a stranger heard first is rejected, not locked onto.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udpin_with_a_named_peer_rejects_a_stranger_heard_first() {
+    use std::sync::atomic::AtomicU64;
+    use std::sync::Arc;
+    let (_, vehicle) = udp_pair();
+    let (stranger_std, stranger) = udp_pair();
+    let uri = format!(
+        "udpin:127.0.0.1:0?peer={}&sysid=1",
+        vehicle.local_addr().expect("addr")
+    );
+    let link = MavlinkLink::connect(&uri, &LinkOptions::default())
+        .await
+        .expect("link");
+    let link_addr = link.local_addr().expect("bound");
+    let sent = Arc::new(AtomicU64::new(0));
+    let s = spoof_heartbeats(stranger.clone(), link_addr, 1, sent.clone());
+    assert!(
+        wait_until(Duration::from_secs(5), || link.telemetry().packets_rejected
+            >= 5)
+        .await,
+        "{:?}",
+        link.telemetry()
+    );
+    assert!(
+        !link.telemetry().connected,
+        "a stranger's heartbeats connected the link"
+    );
+    let v = spoof_heartbeats(vehicle.clone(), link_addr, 1, Arc::new(AtomicU64::new(0)));
+    assert!(wait_until(Duration::from_secs(5), || link.telemetry().connected).await);
+    // The named peer gets our heartbeats from the start; the stranger never does.
+    let mut buf = [0u8; 512];
+    tokio::time::timeout(Duration::from_secs(5), vehicle.recv_from(&mut buf))
+        .await
+        .expect("the link sends to the named peer")
+        .expect("recv");
+    assert!(stranger_std.recv_from(&mut buf).is_err());
+    s.abort();
+    v.abort();
+}

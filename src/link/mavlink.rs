@@ -2,11 +2,19 @@
 //!
 //! The link owns four tokio tasks: a reader (decode, count, update [`VehicleState`]), a
 //! writer (encode and send), a 1 Hz heartbeat and the controller (the latest [`Command`]
-//! turned into setpoints and commands at the control rate). Framing lives in [`codec`]
-//! and the command logic in [`control`], both pure; this file is only the I/O shell.
+//! turned into setpoints and commands at the control rate). Framing lives in [`codec`],
+//! the command logic in [`control`] and who is believed in [`peer`], all pure; this file
+//! is only the I/O shell.
+//!
+//! Only the vehicle is believed: `udpout:` accepts frames from the address it sends to,
+//! `udpin:` locks onto the first vehicle it hears (or the `peer=` its URI names), and both
+//! lock onto the vehicle's system id. Frames from anyone else are counted in
+//! [`Telemetry::packets_rejected`] and never touch the vehicle state, the liveness clock or
+//! the address the link sends to.
 
 pub mod codec;
 pub mod control;
+pub mod peer;
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -21,6 +29,7 @@ use tokio::task::JoinHandle;
 
 use self::codec::Frame;
 use self::control::{Controller, VehicleState};
+use self::peer::PeerFilter;
 use super::{Command, DroneLink, LinkError, LinkOptions, Telemetry};
 use crate::frames::Arena3;
 
@@ -30,22 +39,62 @@ pub const GCS_COMPONENT_ID: u8 = 190;
 /// Where the link's bytes go.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Endpoint {
-    /// Bind here and talk to whoever last sent us a valid frame.
-    UdpIn(String),
-    /// Send to a vehicle listening here.
+    /// Bind here and talk to the first vehicle heard, or to `peer` only when named.
+    UdpIn { bind: String, peer: Option<String> },
+    /// Send to a vehicle listening here, and hear it only from here.
     UdpOut(String),
     /// A serial device and baud rate.
     Serial { device: String, baud: u32 },
 }
 
-/// Parses `udpin:HOST:PORT`, `udpout:HOST:PORT` or `serial:DEVICE:BAUD`.
-pub fn parse_uri(uri: &str) -> Result<Endpoint, LinkError> {
+/// A parsed link URI: the endpoint and, optionally, the vehicle's system id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkUri {
+    pub endpoint: Endpoint,
+    /// `sysid=N`: believe only this system id (else the first vehicle heartbeat's).
+    pub sysid: Option<u8>,
+}
+
+/// Parses `udpin:HOST:PORT`, `udpout:HOST:PORT` or `serial:DEVICE:BAUD`, each optionally
+/// followed by `?sysid=N` (the vehicle's system id); `udpin:` also takes `peer=HOST:PORT`
+/// (the vehicle's address, instead of the first one heard), e.g.
+/// `udpin:0.0.0.0:14540?peer=10.0.0.7:14580&sysid=1`.
+pub fn parse_uri(uri: &str) -> Result<LinkUri, LinkError> {
     let bad = |why: &str| LinkError::BadUri {
         uri: uri.to_string(),
         why: why.to_string(),
     };
     let (scheme, rest) = uri.split_once(':').ok_or_else(|| bad("no scheme"))?;
-    match scheme {
+    let (rest, query) = rest.split_once('?').unwrap_or((rest, ""));
+    let mut sysid = None;
+    let mut peer = None;
+    for kv in query.split('&').filter(|s| !s.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| bad("query item without '='"))?;
+        match k {
+            "sysid" => {
+                sysid = Some(
+                    v.parse::<u8>()
+                        .ok()
+                        .filter(|s| *s > 0)
+                        .ok_or_else(|| bad("sysid must be a number 1..255"))?,
+                )
+            }
+            "peer" if scheme == "udpin" => {
+                let (h, p) = v
+                    .rsplit_once(':')
+                    .ok_or_else(|| bad("peer must be HOST:PORT"))?;
+                if h.is_empty() || p.parse::<u16>().ok().filter(|p| *p > 0).is_none() {
+                    return Err(bad("peer must be HOST:PORT with a port 1..65535"));
+                }
+                peer = Some(v.to_string());
+            }
+            "peer" => return Err(bad("only udpin: takes peer=")),
+            _ => return Err(bad("unknown parameter (expected sysid= or peer=)")),
+        }
+    }
+    let endpoint = match scheme {
         "udpin" | "udpout" => {
             let (host, port) = rest
                 .rsplit_once(':')
@@ -55,11 +104,14 @@ pub fn parse_uri(uri: &str) -> Result<Endpoint, LinkError> {
             }
             port.parse::<u16>()
                 .map_err(|_| bad("port must be a number 0..65535"))?;
-            Ok(if scheme == "udpin" {
-                Endpoint::UdpIn(rest.to_string())
+            if scheme == "udpin" {
+                Endpoint::UdpIn {
+                    bind: rest.to_string(),
+                    peer,
+                }
             } else {
                 Endpoint::UdpOut(rest.to_string())
-            })
+            }
         }
         "serial" => {
             let (device, baud) = rest
@@ -73,22 +125,28 @@ pub fn parse_uri(uri: &str) -> Result<Endpoint, LinkError> {
                 .ok()
                 .filter(|b| *b > 0)
                 .ok_or_else(|| bad("baud must be a positive number"))?;
-            Ok(Endpoint::Serial {
+            Endpoint::Serial {
                 device: device.to_string(),
                 baud,
-            })
+            }
         }
-        _ => Err(bad("expected udpin:, udpout: or serial:")),
-    }
+        _ => return Err(bad("expected udpin:, udpout: or serial:")),
+    };
+    Ok(LinkUri { endpoint, sysid })
 }
 
 /// Counters and vehicle state shared by the tasks and the handle.
 #[derive(Debug)]
 struct Shared {
     vehicle: Mutex<VehicleState>,
+    /// Who the vehicle is; also where UDP frames are sent.
+    filter: Mutex<PeerFilter>,
     packets_in: AtomicU64,
     packets_dropped: AtomicU64,
+    packets_rejected: AtomicU64,
     packets_out: AtomicU64,
+    /// Whether a rejection was logged at warn level yet (later ones go to debug).
+    warned_rejected: std::sync::atomic::AtomicBool,
 }
 
 impl Shared {
@@ -96,7 +154,27 @@ impl Shared {
         self.vehicle.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn on_frame(&self, f: &Frame) {
+    fn filter(&self) -> std::sync::MutexGuard<'_, PeerFilter> {
+        self.filter.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A decoded frame from `from` (None on serial): applied if it is the vehicle's,
+    /// counted as rejected otherwise.
+    fn on_frame(&self, from: Option<SocketAddr>, f: &Frame) {
+        if let Err(r) = self.filter().admit(from, f) {
+            self.packets_rejected.fetch_add(1, Ordering::Relaxed);
+            let msgid = ::mavlink::Message::message_id(&f.msg);
+            if self.warned_rejected.swap(true, Ordering::Relaxed) {
+                tracing::debug!(?r, msgid, "MAVLink frame from a stranger rejected");
+            } else {
+                tracing::warn!(
+                    ?r,
+                    msgid,
+                    "MAVLink frame from a stranger rejected (further ones are logged at debug)"
+                );
+            }
+            return;
+        }
         self.packets_in.fetch_add(1, Ordering::Relaxed);
         let sys = u8::try_from(f.header.system_id).unwrap_or(0);
         self.vehicle()
@@ -109,12 +187,9 @@ impl Shared {
     }
 }
 
-/// Sends encoded frames on the link's transport.
+/// Sends encoded frames on the link's transport (UDP: to the filter's peer).
 enum Sink {
-    Udp {
-        sock: Arc<UdpSocket>,
-        peer: Arc<Mutex<Option<SocketAddr>>>,
-    },
+    Udp(Arc<UdpSocket>),
     Serial(std::sync::mpsc::Sender<Vec<u8>>),
 }
 
@@ -134,7 +209,7 @@ pub struct MavlinkLink {
 impl MavlinkLink {
     /// Opens `udpin:HOST:PORT`, `udpout:HOST:PORT` or `serial:DEVICE:BAUD`.
     pub async fn connect(uri: &str, opts: &LinkOptions) -> Result<MavlinkLink, LinkError> {
-        let endpoint = parse_uri(uri)?;
+        let LinkUri { endpoint, sysid } = parse_uri(uri)?;
         if !(opts.rate_hz.is_finite() && opts.rate_hz > 0.0 && opts.rate_hz <= 1000.0) {
             return Err(LinkError::BadUri {
                 uri: uri.to_string(),
@@ -145,50 +220,65 @@ impl MavlinkLink {
             uri: uri.to_string(),
             source,
         };
+        let resolve = |addr: String| async move {
+            tokio::net::lookup_host(addr.as_str())
+                .await
+                .map_err(io)?
+                .next()
+                .ok_or_else(|| LinkError::BadUri {
+                    uri: uri.to_string(),
+                    why: format!("'{addr}' does not resolve"),
+                })
+        };
+        enum Transport {
+            Udp(UdpSocket),
+            Serial(String, u32),
+        }
+        let (transport, filter) = match endpoint {
+            Endpoint::UdpIn { bind, peer } => {
+                let sock = UdpSocket::bind(bind.as_str()).await.map_err(io)?;
+                let filter = match peer {
+                    Some(p) => PeerFilter::fixed(resolve(p).await?, sysid),
+                    None => PeerFilter::learn(sysid),
+                };
+                (Transport::Udp(sock), filter)
+            }
+            Endpoint::UdpOut(addr) => {
+                let target = resolve(addr).await?;
+                let any: SocketAddr = if target.is_ipv4() {
+                    ([0, 0, 0, 0], 0).into()
+                } else {
+                    (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+                };
+                let sock = UdpSocket::bind(any).await.map_err(io)?;
+                (Transport::Udp(sock), PeerFilter::fixed(target, sysid))
+            }
+            Endpoint::Serial { device, baud } => {
+                (Transport::Serial(device, baud), PeerFilter::serial(sysid))
+            }
+        };
         let shared = Arc::new(Shared {
             vehicle: Mutex::new(VehicleState::default()),
+            filter: Mutex::new(filter),
             packets_in: AtomicU64::new(0),
             packets_dropped: AtomicU64::new(0),
+            packets_rejected: AtomicU64::new(0),
             packets_out: AtomicU64::new(0),
+            warned_rejected: std::sync::atomic::AtomicBool::new(false),
         });
         let stop_serial = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut tasks = Vec::new();
-        let (sink, local_addr) = match &endpoint {
-            Endpoint::UdpIn(addr) | Endpoint::UdpOut(addr) => {
-                let udpin = matches!(endpoint, Endpoint::UdpIn(_));
-                let (sock, peer) = if udpin {
-                    (UdpSocket::bind(addr.as_str()).await.map_err(io)?, None)
-                } else {
-                    let target = tokio::net::lookup_host(addr.as_str())
-                        .await
-                        .map_err(io)?
-                        .next()
-                        .ok_or_else(|| LinkError::BadUri {
-                            uri: uri.to_string(),
-                            why: format!("'{addr}' does not resolve"),
-                        })?;
-                    let any: SocketAddr = if target.is_ipv4() {
-                        ([0, 0, 0, 0], 0).into()
-                    } else {
-                        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
-                    };
-                    (UdpSocket::bind(any).await.map_err(io)?, Some(target))
-                };
+        let (sink, local_addr) = match transport {
+            Transport::Udp(sock) => {
                 let local = sock.local_addr().map_err(io)?;
                 let sock = Arc::new(sock);
-                let peer = Arc::new(Mutex::new(peer));
-                tasks.push(tokio::spawn(udp_reader(
-                    sock.clone(),
-                    peer.clone(),
-                    udpin,
-                    shared.clone(),
-                )));
-                (Sink::Udp { sock, peer }, Some(local))
+                tasks.push(tokio::spawn(udp_reader(sock.clone(), shared.clone())));
+                (Sink::Udp(sock), Some(local))
             }
-            Endpoint::Serial { device, baud } => {
+            Transport::Serial(device, baud) => {
                 let (tx, rx) = std::sync::mpsc::channel::<Vec<u8>>();
                 let (in_tx, in_rx) = mpsc::channel::<Vec<u8>>(64);
-                open_serial(device, *baud, rx, in_tx, stop_serial.clone())
+                open_serial(&device, baud, rx, in_tx, stop_serial.clone())
                     .await
                     .map_err(io)?;
                 tasks.push(tokio::spawn(serial_reader(in_rx, shared.clone())));
@@ -280,6 +370,7 @@ impl DroneLink for MavlinkLink {
             battery_v: v.battery_v,
             packets_in: self.shared.packets_in.load(Ordering::Relaxed),
             packets_dropped: self.shared.packets_dropped.load(Ordering::Relaxed),
+            packets_rejected: self.shared.packets_rejected.load(Ordering::Relaxed),
             packets_out: self.shared.packets_out.load(Ordering::Relaxed),
         }
     }
@@ -303,12 +394,7 @@ impl Drop for MavlinkLink {
     }
 }
 
-async fn udp_reader(
-    sock: Arc<UdpSocket>,
-    peer: Arc<Mutex<Option<SocketAddr>>>,
-    udpin: bool,
-    shared: Arc<Shared>,
-) {
+async fn udp_reader(sock: Arc<UdpSocket>, shared: Arc<Shared>) {
     let mut buf = vec![0u8; 65536];
     loop {
         let (n, from) = match sock.recv_from(&mut buf).await {
@@ -324,11 +410,8 @@ async fn udp_reader(
         for e in &d.errors {
             shared.on_error(e);
         }
-        if udpin && !d.frames.is_empty() {
-            *peer.lock().unwrap_or_else(|p| p.into_inner()) = Some(from);
-        }
         for f in &d.frames {
-            shared.on_frame(f);
+            shared.on_frame(Some(from), f);
         }
     }
 }
@@ -339,7 +422,7 @@ async fn serial_reader(mut rx: mpsc::Receiver<Vec<u8>>, shared: Arc<Shared>) {
         dec.push(&bytes);
         while let Some(r) = dec.next_frame() {
             match r {
-                Ok(f) => shared.on_frame(&f),
+                Ok(f) => shared.on_frame(None, &f),
                 Err(e) => shared.on_error(&e),
             }
         }
@@ -412,8 +495,8 @@ async fn writer(
         let bytes = codec::encode(header, &msg);
         header.sequence = header.sequence.wrapping_add(1);
         let sent = match &sink {
-            Sink::Udp { sock, peer } => {
-                let to = *peer.lock().unwrap_or_else(|p| p.into_inner());
+            Sink::Udp(sock) => {
+                let to = shared.filter().peer();
                 match to {
                     Some(to) => sock.send_to(&bytes, to).await.is_ok(),
                     None => false,
@@ -486,20 +569,44 @@ mod tests {
 
     #[test]
     fn uris_parse_in_the_ecosystem_spelling() {
+        let ep = |uri: &str| parse_uri(uri).ok().map(|u| u.endpoint);
         assert_eq!(
-            parse_uri("udpin:0.0.0.0:14540").ok(),
-            Some(Endpoint::UdpIn("0.0.0.0:14540".into()))
+            ep("udpin:0.0.0.0:14540"),
+            Some(Endpoint::UdpIn {
+                bind: "0.0.0.0:14540".into(),
+                peer: None
+            })
         );
         assert_eq!(
-            parse_uri("udpout:127.0.0.1:14580").ok(),
+            ep("udpout:127.0.0.1:14580"),
             Some(Endpoint::UdpOut("127.0.0.1:14580".into()))
         );
         assert_eq!(
-            parse_uri("serial:/dev/ttyUSB0:57600").ok(),
+            ep("serial:/dev/ttyUSB0:57600"),
             Some(Endpoint::Serial {
                 device: "/dev/ttyUSB0".into(),
                 baud: 57600
             })
+        );
+        assert_eq!(
+            parse_uri("udpin:0.0.0.0:14540?peer=10.0.0.7:14580&sysid=3").ok(),
+            Some(LinkUri {
+                endpoint: Endpoint::UdpIn {
+                    bind: "0.0.0.0:14540".into(),
+                    peer: Some("10.0.0.7:14580".into())
+                },
+                sysid: Some(3)
+            })
+        );
+        assert_eq!(
+            parse_uri("udpout:127.0.0.1:14580?sysid=1")
+                .map(|u| u.sysid)
+                .ok(),
+            Some(Some(1))
+        );
+        assert_eq!(
+            parse_uri("udpout:127.0.0.1:14580").map(|u| u.sysid).ok(),
+            Some(None)
         );
         for bad in [
             "udpin:",
@@ -507,6 +614,13 @@ mod tests {
             "serial:/dev/x:fast",
             "tcp:1:2",
             "udpin:h:99999",
+            "udpin:h:1?peer=nohostport",
+            "udpin:h:1?peer=h:0",
+            "udpout:h:1?peer=h:2",
+            "udpin:h:1?sysid=0",
+            "udpin:h:1?sysid=300",
+            "udpin:h:1?color=red",
+            "udpin:h:1?sysid",
         ] {
             assert!(
                 matches!(parse_uri(bad), Err(LinkError::BadUri { .. })),

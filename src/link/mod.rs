@@ -52,6 +52,10 @@ pub struct Telemetry {
     /// Packets received, and received-but-malformed packets dropped.
     pub packets_in: u64,
     pub packets_dropped: u64,
+    /// Well-formed packets from someone other than the drone (another address, or
+    /// another MAVLink system id), counted and ignored: they never count as the drone
+    /// being heard.
+    pub packets_rejected: u64,
     pub packets_out: u64,
 }
 
@@ -68,6 +72,7 @@ impl Telemetry {
             battery_v: None,
             packets_in: 0,
             packets_dropped: 0,
+            packets_rejected: 0,
             packets_out: 0,
         }
     }
