@@ -188,6 +188,8 @@ pub struct DroneView {
     pub(super) packets_in: u64,
     pub(super) packets_out: u64,
     pub(super) packets_dropped: u64,
+    /// Well-formed packets from someone other than this drone, ignored.
+    pub(super) packets_rejected: u64,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -195,8 +197,10 @@ pub struct MocapView {
     pub(super) uri: String,
     pub(super) frames: u64,
     pub(super) rate_hz: f64,
-    /// Malformed packets counted and dropped.
+    /// Malformed packets and refused poses (NaN, out of range), counted and dropped.
     pub(super) dropped: u64,
+    /// Well-formed packets from a source other than the mocap server, ignored.
+    pub(super) rejected: u64,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -381,6 +385,7 @@ pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
         packets_in: tel.as_ref().map_or(0, |t| t.packets_in),
         packets_out: tel.as_ref().map_or(0, |t| t.packets_out),
         packets_dropped: tel.as_ref().map_or(0, |t| t.packets_dropped),
+        packets_rejected: tel.as_ref().map_or(0, |t| t.packets_rejected),
     }
 }
 
@@ -391,6 +396,7 @@ pub(super) fn mocap_view(app: &App) -> MocapView {
         frames,
         rate_hz: lock(&app.rates).get("").copied().unwrap_or(0.0),
         dropped: stats.dropped,
+        rejected: stats.rejected,
     }
 }
 

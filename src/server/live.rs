@@ -52,6 +52,8 @@ pub struct LiveDrone {
     connected: bool,
     link_quality: f64,
     armed: Option<bool>,
+    /// Link packets from someone other than this drone, ignored.
+    packets_rejected: u64,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -60,6 +62,9 @@ pub struct LiveMocap {
     rate_hz: f64,
     /// Bodies whose pose is older than the stale limit.
     stale: Vec<String>,
+    /// Mocap packets from a source other than the server, ignored (a rising count means
+    /// someone else is talking to the gateway).
+    rejected: u64,
 }
 
 /// Rounds to `d` decimals: the stream carries what a display needs, not f64 noise.
@@ -124,6 +129,7 @@ fn frame(app: &App) -> LiveFrame {
                 link_quality: r(v.link_quality, 3),
                 connected: v.connected,
                 armed: v.armed,
+                packets_rejected: v.packets_rejected,
             }
         })
         .collect();
@@ -144,6 +150,7 @@ fn frame(app: &App) -> LiveFrame {
             frames: m.frames,
             rate_hz: r(m.rate_hz, 1),
             stale,
+            rejected: m.rejected,
         },
     }
 }
