@@ -1366,22 +1366,16 @@ fn gateway_durations_convert(c: &GatewayConfig) -> bool {
     .all(|s| std::time::Duration::try_from_secs_f64(s).is_ok_and(|d| d.as_secs() < 1 << 40))
 }
 
-static GATEWAY_BAD_DURATIONS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-
 fn gateway_decode(b: &[u8]) -> Depth {
     let text = String::from_utf8_lossy(b);
     match GatewayConfig::parse(&text, Path::new("fuzz.toml")) {
         Ok(c) => {
             assert!(c.rate_hz.is_finite() && c.rate_hz > 0.0);
             let _ = c.axes();
-            // Known bug, outside this harness's files (src/gateway/config.rs): validation
-            // accepts durations the gateway cannot build. Counted and reported, not failed
-            // on; `regression_gateway_config_rate_hz_1e_300_period_panics` pins it.
-            if !gateway_durations_convert(&c) {
-                GATEWAY_BAD_DURATIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            } else {
-                let _ = c.period();
-            }
+            // Validation bounds every rate and duration: an accepted config builds them all
+            // (`regression_gateway_config_rate_hz_1e_300_period_panics`).
+            assert!(gateway_durations_convert(&c), "accepted: {text}");
+            let _ = c.period();
             Depth::Accepted
         }
         Err(e) => {
@@ -1410,10 +1404,6 @@ fn fuzz_gateway_toml() {
         harness::seed(),
         |rng| toml_generate(rng, &seeds, &keys),
         gateway_decode,
-    );
-    eprintln!(
-        "fuzz gateway-toml: {} accepted configs hold a duration the gateway cannot build",
-        GATEWAY_BAD_DURATIONS.load(std::sync::atomic::Ordering::Relaxed)
     );
     r.check(0.02, 0.08);
 }
@@ -1483,10 +1473,9 @@ fn arena_limits_refuse_overflowing_values_by_key() {
 /// Found by `fuzz_gateway_toml` (seed 1, input #16694): `rate_hz = 1e-300` passes
 /// validation (positive, at most 100) and `GatewayConfig::period` then panics converting
 /// 1e300 s to a `Duration`; `link_loss_s`, `setup_timeout_s` and `mocap.sim_rate_hz`
-/// have the same hole. The fix belongs in `src/gateway/config.rs` (bounds on each), which
-/// this branch does not touch: un-ignore once validation refuses these values.
+/// had the same hole. Validation now bounds each (rates 1–100 Hz, 1–1000 Hz simulated;
+/// durations 1 ms to a day).
 #[test]
-#[ignore = "bug in src/gateway/config.rs validation, reported; see docs/fuzzing.md"]
 fn regression_gateway_config_rate_hz_1e_300_period_panics() {
     for (key, value) in [
         ("rate_hz = 20.0", "rate_hz = 1e-300"),
@@ -1496,8 +1485,8 @@ fn regression_gateway_config_rate_hz_1e_300_period_panics() {
         let text = GATEWAY_FULL.replace(key, value);
         assert_ne!(text, GATEWAY_FULL);
         match GatewayConfig::parse(&text, Path::new("fuzz.toml")) {
-            Ok(c) => assert!(gateway_durations_convert(&c), "{value} accepted"),
-            Err(e) => assert!(e.to_string().contains("fuzz.toml")),
+            Ok(_) => panic!("{value} accepted"),
+            Err(e) => assert!(e.to_string().contains("fuzz.toml"), "{e}"),
         }
     }
 }

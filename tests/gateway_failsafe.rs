@@ -230,7 +230,11 @@ async fn a_recording_that_fails_mid_flight_lands_every_drone_and_the_mission_fai
     )
     .await;
     let s = s.expect("the mission started");
-    assert_eq!(reader.join().unwrap(), 10, "the reader saw the pursuit begin");
+    assert_eq!(
+        reader.join().unwrap(),
+        10,
+        "the reader saw the pursuit begin"
+    );
     assert_eq!(s.outcome, "failed", "{s:#?}");
     let err = s.error.clone().unwrap_or_default();
     assert!(

@@ -352,19 +352,40 @@ impl GatewayConfig {
                 Err(bad(key, format!("{v}: must be a positive number")))
             }
         };
-        positive("rate_hz", self.rate_hz)?;
-        if self.rate_hz > 100.0 {
-            return Err(bad("rate_hz", format!("{}: at most 100 Hz", self.rate_hz)));
+        // Rates and durations become `Duration`s: bounded, so that every one converts.
+        let within = |key: &str, v: f64, lo: f64, hi: f64, unit: &str| {
+            if v.is_finite() && v >= lo && v <= hi {
+                Ok(())
+            } else {
+                Err(bad(key, format!("{v}: between {lo} and {hi} {unit}")))
+            }
+        };
+        within("rate_hz", self.rate_hz, 1.0, 100.0, "Hz")?;
+        within(
+            "mocap.sim_rate_hz",
+            self.mocap.sim_rate_hz,
+            1.0,
+            1000.0,
+            "Hz",
+        )?;
+        for (key, v) in [
+            ("max_duration_s", self.max_duration_s),
+            ("safety.stale_land_s", self.safety.stale_land_s),
+            ("safety.link_loss_s", self.safety.link_loss_s),
+            ("safety.setup_timeout_s", self.safety.setup_timeout_s),
+            ("safety.land_timeout_s", self.safety.land_timeout_s),
+        ] {
+            within(key, v, 0.001, 86_400.0, "s")?;
+        }
+        if self.mocap.stale_ms > 60_000 {
+            return Err(bad(
+                "mocap.stale_ms",
+                format!("{}: at most 60000 ms", self.mocap.stale_ms),
+            ));
         }
         positive("altitude_m", self.altitude_m)?;
         positive("pursuer_speed_mps", self.pursuer_speed_mps)?;
         positive("evader_speed_mps", self.evader_speed_mps)?;
-        positive("max_duration_s", self.max_duration_s)?;
-        positive("mocap.sim_rate_hz", self.mocap.sim_rate_hz)?;
-        positive("safety.stale_land_s", self.safety.stale_land_s)?;
-        positive("safety.link_loss_s", self.safety.link_loss_s)?;
-        positive("safety.setup_timeout_s", self.safety.setup_timeout_s)?;
-        positive("safety.land_timeout_s", self.safety.land_timeout_s)?;
         positive("sim.accel_limit_mps2", self.sim.accel_limit_mps2)?;
         for (key, v) in [
             ("safety.geofence_margin_m", self.safety.geofence_margin_m),

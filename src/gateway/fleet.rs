@@ -503,7 +503,11 @@ impl Fleet {
             if up.is_empty() {
                 return Landing::Landed;
             }
-            let names = || up.iter().map(|&i| self.names[i].clone()).collect::<Vec<_>>();
+            let names = || {
+                up.iter()
+                    .map(|&i| self.names[i].clone())
+                    .collect::<Vec<_>>()
+            };
             if now >= deadline {
                 self.hold_landing(&names());
                 return Landing::TimedOut(names());
@@ -659,16 +663,11 @@ async fn mocap_loop(
     }
 }
 
-/// Largest coordinate (m) a pose may have: anything beyond is a broken frame.
-const SANE_RANGE_M: f64 = 1000.0;
-
-/// Whether a pose is finite and within range; others never reach the board.
+/// Whether a pose (after the axis conversion and offset) is finite and within range;
+/// others never reach the board.
 fn sane(s: &PoseSample) -> bool {
     let p = s.position;
-    [p.x, p.y, p.z]
-        .iter()
-        .all(|v| v.is_finite() && v.abs() <= SANE_RANGE_M)
-        && s.orientation.iter().all(|q| q.is_finite())
+    crate::mocap::check_pose([p.x, p.y, p.z], s.orientation).is_ok()
 }
 
 #[cfg(test)]
@@ -679,7 +678,7 @@ mod tests {
     fn poses_that_are_not_finite_or_out_of_range_are_not_sane() {
         let at = |x: f64, q: f64| PoseSample {
             position: Arena3::new(x, 1.0, 0.5),
-            orientation: [0.0, 0.0, q, 1.0],
+            orientation: [0.0, 0.0, q, (1.0 - q * q).sqrt()],
             received: Instant::now(),
             seq: 0,
         };
