@@ -749,11 +749,7 @@ async fn the_openapi_document_matches_the_routes() {
         "docs/api.md and the OpenAPI document list the same operations"
     );
     // Valid OpenAPI, by a third-party validator.
-    if common::require_python(
-        "openapi_spec_validator",
-        "openapi-spec-validator",
-        "openapi validation",
-    ) {
+    if common::require_python("openapi_spec_validator", "openapi-spec-validator") {
         let dir = tempfile::tempdir().unwrap();
         let f = dir.path().join("openapi.json");
         std::fs::write(&f, serde_json::to_vec(&doc).unwrap()).unwrap();

@@ -30,7 +30,7 @@ fn script() -> PathBuf {
 
 /// Whether cflib is importable; without it, skip (or fail under CI).
 fn have_cflib() -> bool {
-    common::require_python("cflib.crtp", "cflib", "crtp_interop")
+    common::require_python("cflib.crtp", "cflib")
 }
 
 fn cflib_decode(packets: &[Vec<u8>]) -> Vec<Value> {
@@ -45,7 +45,7 @@ fn cflib_decode(packets: &[Vec<u8>]) -> Vec<Value> {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("python3");
+        .unwrap_or_else(|e| panic!("start {}: {e}", python().display()));
     {
         use std::io::Write;
         let mut stdin = child.stdin.take().unwrap();
@@ -247,7 +247,7 @@ async fn cflibs_udp_driver_flies_the_sim() {
             .arg(script())
             .args(["drive", &port.to_string(), "2.5"])
             .output()
-            .expect("python3")
+            .unwrap_or_else(|e| panic!("start {}: {e}", python().display()))
     })
     .await
     .unwrap();

@@ -22,11 +22,9 @@ fn browser() -> Option<()> {
     if ok {
         return Some(());
     }
-    if std::env::var_os("CI").is_some() {
-        panic!("the browser test needs /usr/bin/chromium, node and `npm ci --prefix tests/browser` (.ci/run installs them)");
-    }
-    eprintln!(
-        "SKIPPED dashboard e2e: needs /usr/bin/chromium, node and `npm ci --prefix tests/browser`"
+    common::skip(
+        &common::test_name(),
+        "needs /usr/bin/chromium, node and `npm ci --prefix tests/browser` (.ci/run installs them)",
     );
     None
 }

@@ -23,7 +23,7 @@ fn f(v: &Value, k: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
-    if !require_python("pymavlink.mavutil", "pymavlink", "mavlink_interop") {
+    if !require_python("pymavlink.mavutil", "pymavlink") {
         return;
     }
     let vehicle = PythonPeer::spawn("mavlink_vehicle.py", &["60"]);

@@ -12,7 +12,7 @@ use dacoop::link::{Command, DroneLink, LinkOptions};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serial_link_over_a_pty_hears_heartbeats_drops_noise_and_sends_commands() {
-    if !require_python("pymavlink", "pymavlink", "mavlink_serial") {
+    if !require_python("pymavlink", "pymavlink") {
         return;
     }
     let vehicle = PythonPeer::spawn("mavlink_pty_vehicle.py", &["30"]);

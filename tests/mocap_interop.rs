@@ -43,8 +43,8 @@ fn bodies() -> Vec<RigidBody> {
 }
 
 /// Whether `module` imports; a missing one is a skip locally and a failure under CI.
-fn require(module: &str, test: &str) -> bool {
-    common::require_python(module, module, test)
+fn require(module: &str) -> bool {
+    common::require_python(module, module)
 }
 
 /// Runs the peer script (killed after 30 s) and parses its JSON.
@@ -56,7 +56,7 @@ fn run_peer(args: &[String]) -> serde_json::Value {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("start python");
+        .unwrap_or_else(|e| panic!("start {}: {e}", python().display()));
     let deadline = Instant::now() + Duration::from_secs(30);
     let status = loop {
         if let Some(s) = child.try_wait().expect("wait") {
@@ -150,7 +150,7 @@ fn args(mode: &str, port: u16) -> Vec<String> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn motioncapture_vrpn_reads_our_vrpn_server() {
-    if !require("motioncapture", "motioncapture_vrpn_reads_our_vrpn_server") {
+    if !require("motioncapture") {
         return;
     }
     let s = Arc::new(
@@ -185,10 +185,7 @@ async fn motioncapture_optitrack(version: (u8, u8)) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn motioncapture_optitrack_reads_our_natnet_server() {
-    if !require(
-        "motioncapture",
-        "motioncapture_optitrack_reads_our_natnet_server",
-    ) {
+    if !require("motioncapture") {
         return;
     }
     motioncapture_optitrack((3, 1)).await;
@@ -197,7 +194,7 @@ async fn motioncapture_optitrack_reads_our_natnet_server() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn natnet_py_reads_our_natnet_server() {
-    if !require("natnet", "natnet_py_reads_our_natnet_server") {
+    if !require("natnet") {
         return;
     }
     for version in [(3, 1), (4, 1)] {

@@ -2,6 +2,8 @@
 //! call-back and TCP direct), NatNet 3.1 and 4.1 unicast and multicast, blackouts, and
 //! hostile packets at every socket.
 
+mod common;
+
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -219,7 +221,10 @@ async fn natnet_multicast() {
                     | std::io::ErrorKind::NotFound
             ) || source.raw_os_error() == Some(19) =>
         {
-            println!("SKIP natnet_multicast: the sandbox refuses multicast: {source}");
+            common::skipped(
+                &common::test_name(),
+                &format!("this machine refuses multicast: {source}"),
+            );
             p.abort();
             return;
         }

@@ -94,17 +94,18 @@ fn an_opset_13_conversion_loads() {
         "/tests/support/convert_opset.py"
     );
     let src = fx.join("policies/dacoop_a_authors.onnx");
-    let out = std::process::Command::new("python3")
+    if !common::require_python("onnx", "onnx") {
+        return;
+    }
+    let out = std::process::Command::new(common::python())
         .args([script, src.to_str().unwrap(), p.to_str().unwrap(), "13"])
         .output()
-        .expect("python3");
+        .unwrap_or_else(|e| panic!("start {}: {e}", common::python().display()));
     if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        if std::env::var_os("CI").is_none() && err.contains("No module named 'onnx'") {
-            eprintln!("skipped: python3 lacks the onnx package (pip install onnx); CI installs it");
-            return;
-        }
-        panic!("conversion failed: {err}");
+        panic!(
+            "conversion failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
     let m = dacoop::policy::OnnxPolicy::load(p.to_str().unwrap()).unwrap();
     assert!(m.fixed_batch().is_none());

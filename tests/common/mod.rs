@@ -4,14 +4,50 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// `../shared/fixtures`, or None (with a message naming the missing path) outside this
-/// workplace.
+/// Whether `CI` is set (non-empty): there a missing fixture or peer fails the test.
+pub fn in_ci() -> bool {
+    std::env::var_os("CI").is_some_and(|v| !v.is_empty())
+}
+
+/// The running test's name (libtest names each test's thread after it).
+pub fn test_name() -> String {
+    std::thread::current()
+        .name()
+        .unwrap_or("unnamed test")
+        .to_string()
+}
+
+/// A test that cannot run here because `why` (what is missing, and how to get it). Under
+/// CI that is a failure; elsewhere it prints `SKIPPED <test>: <why>` to the process's
+/// stderr, past libtest's capture (which takes only the print macros' output), so a plain
+/// `cargo test` shows it. The caller returns right after.
+pub fn skip(test: &str, why: &str) {
+    if in_ci() {
+        panic!("{test} cannot run: {why}; CI must provide it (.ci/run does)");
+    }
+    skipped(test, why);
+}
+
+/// The `SKIPPED` line alone, for a test whose missing piece is the machine's, not a
+/// fixture or peer CI could install (so it does not fail under CI).
+pub fn skipped(test: &str, why: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "SKIPPED {test}: {why}");
+}
+
+/// `../shared/fixtures`, or None (after [`skip`]) where it is missing.
 pub fn fixtures() -> Option<PathBuf> {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures");
     if p.join("policies/dacoop_a_authors.onnx").exists() {
         Some(p)
     } else {
-        eprintln!("skipped: {} is missing (tests that need the authors' fixtures only run where ../shared exists)", p.display());
+        skip(
+            &test_name(),
+            &format!(
+                "{} is missing (the authors' fixtures: check out ../shared beside the crate)",
+                p.display()
+            ),
+        );
         None
     }
 }
@@ -135,9 +171,27 @@ pub fn write(dir: &Path, name: &str, text: &str) -> String {
     p.to_str().expect("utf-8 path").to_string()
 }
 
-/// The Python interpreter the peer tests use: `$PYTHON`, else `python3`.
-pub fn python() -> String {
-    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+/// The cargo target directory: `CARGO_TARGET_DIR` (relative to the crate) or `target/`.
+pub fn target_dir() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    match std::env::var_os("CARGO_TARGET_DIR").filter(|v| !v.is_empty()) {
+        Some(d) => root.join(d),
+        None => root.join("target"),
+    }
+}
+
+/// The Python interpreter that runs the peers: `DACOOP_PYTHON` when set, else the virtual
+/// environment `.ci/run` makes (`target/pyenv/bin/python3`) when it exists, else
+/// `python3` on the PATH.
+pub fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("DACOOP_PYTHON").filter(|v| !v.is_empty()) {
+        return PathBuf::from(p);
+    }
+    let venv = target_dir().join("pyenv/bin/python3");
+    if venv.exists() {
+        return venv;
+    }
+    PathBuf::from("python3")
 }
 
 /// Whether the Python interpreter can import `module`.
@@ -150,16 +204,20 @@ pub fn python_has(module: &str) -> bool {
         .is_ok_and(|s| s.success())
 }
 
-/// True when the Python peer `module` is importable. Otherwise: a failure in CI (which
-/// installs it), a printed skip elsewhere (returns false).
-pub fn require_python(module: &str, pip: &str, test: &str) -> bool {
+/// True when the Python peer `module` (PyPI package `pip`) is importable; otherwise
+/// [`skip`]s the running test and returns false.
+pub fn require_python(module: &str, pip: &str) -> bool {
     if python_has(module) {
         return true;
     }
-    if std::env::var_os("CI").is_some() {
-        panic!("{pip} is required in CI: pip install {pip}");
-    }
-    eprintln!("SKIPPED {test}: {pip} not installed (pip install {pip})");
+    skip(
+        &test_name(),
+        &format!(
+            "{} cannot import {module} (PyPI {pip}); `.ci/run` installs tests/requirements.txt \
+             into target/pyenv, or set DACOOP_PYTHON to a Python that has it",
+            python().display()
+        ),
+    );
     false
 }
 
@@ -183,7 +241,7 @@ impl PythonPeer {
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::inherit())
             .spawn()
-            .expect("start python3");
+            .unwrap_or_else(|e| panic!("start {}: {e}", python().display()));
         let stdout = child.stdout.take().expect("stdout");
         let lines: std::sync::Arc<std::sync::Mutex<Vec<serde_json::Value>>> = Default::default();
         let sink = lines.clone();
