@@ -12,6 +12,7 @@ import urllib.request
 
 
 def call(api, method, path, body=None, token=None):
+    # The server refuses POST and DELETE that do not say JSON, even without a body.
     headers = {"Content-Type": "application/json"}
     if token:
         headers["Authorization"] = f"Bearer {token}"
@@ -30,7 +31,8 @@ def main():
     p.add_argument("--url", default="http://127.0.0.1:8080")
     p.add_argument("--token", help="the server's token, when it is bound beyond loopback")
     p.add_argument("--max-duration", type=float, default=60.0)
-    p.add_argument("--policy", help="apf, or an ONNX model path on the server")
+    p.add_argument("--policy",
+                   help="default, apf, or the file name of a model in the server's policies directory")
     p.add_argument("--out", default=".", help="directory for the recording")
     a = p.parse_args()
     api = a.url.rstrip("/") + "/api/v1"

@@ -88,6 +88,10 @@ struct ServeArgs {
     /// token); required when --bind is not a loopback address.
     #[arg(long)]
     token: Option<String>,
+    /// Where a mission's `policy` model names are looked up (default: [server]
+    /// policies_dir, `policies`).
+    #[arg(long, value_name = "DIR")]
+    policies: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -544,6 +548,9 @@ async fn cmd_run(a: RunArgs) -> anyhow::Result<ExitCode> {
 
 async fn cmd_serve(a: ServeArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
+    if let Some(dir) = &a.policies {
+        cfg.server.policies_dir = dir.clone();
+    }
     let token = a
         .token
         .clone()

@@ -28,18 +28,32 @@ struct Server {
     _dir: tempfile::TempDir,
 }
 
+/// The address the in-process router answers to, as if it listened there; every request
+/// names it in `Host`, as a client of a real server would.
+const HOST: &str = "127.0.0.1:8080";
+
 /// The built-in fleet (three pursuers, an evader drone) on the simulated fleet, and the
 /// API over it.
 async fn server(token: Option<&str>) -> Server {
+    server_with(token, |_| {}).await
+}
+
+/// The same, with the config edited first (`edit` gets the server's temporary directory).
+async fn server_with(
+    token: Option<&str>,
+    edit: impl FnOnce(&mut GatewayConfig, &std::path::Path),
+) -> Server {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = GatewayConfig::builtin();
     cfg.recordings_dir = dir.path().join("rec");
     cfg.safety.setup_timeout_s = 20.0;
+    edit(&mut cfg, dir.path());
     let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
     let sim = SimFleet::start(&cfg, &arena, true).await.unwrap();
     let cfg = sim.config.clone();
     let fleet = Arc::new(Fleet::connect(&cfg).await.unwrap());
     let app = App::new(cfg, arena, fleet, token.map(String::from));
+    app.listening_on(HOST.parse().unwrap());
     let producer = tokio::spawn(dacoop::server::live_producer(app.clone()));
     Server {
         sim,
@@ -92,7 +106,10 @@ async fn call_with(
     body: Option<(&str, &str)>,
     token: Option<&str>,
 ) -> Reply {
-    let mut b = Request::builder().method(method).uri(path);
+    let mut b = Request::builder()
+        .method(method.clone())
+        .uri(path)
+        .header(header::HOST, HOST);
     if let Some(t) = token {
         b = b.header(header::AUTHORIZATION, format!("Bearer {t}"));
     }
@@ -100,9 +117,19 @@ async fn call_with(
         Some((ct, text)) => b
             .header(header::CONTENT_TYPE, ct)
             .body(Body::from(text.to_string())),
+        // As curl -H 'Content-Type: application/json' sends it: state-changing requests
+        // must say JSON, even without a body.
+        None if method != Method::GET => b
+            .header(header::CONTENT_TYPE, JSON)
+            .body(Body::empty()),
         None => b.body(Body::empty()),
     }
     .unwrap();
+    send(r, req).await
+}
+
+/// Any request, headers as given.
+async fn send(r: &Router, req: Request<Body>) -> Reply {
     let resp = r.clone().oneshot(req).await.unwrap();
     let status = resp.status();
     let content_type = resp
@@ -156,7 +183,9 @@ async fn wait_mission(
 
 /// The first `n` `frame` events of the live stream.
 async fn live_frames(r: &Router, query: &str, n: usize, token: Option<&str>) -> Vec<Value> {
-    let mut b = Request::builder().uri(format!("/api/v1/live{query}"));
+    let mut b = Request::builder()
+        .uri(format!("/api/v1/live{query}"))
+        .header(header::HOST, HOST);
     if let Some(t) = token {
         b = b.header(header::AUTHORIZATION, format!("Bearer {t}"));
     }
@@ -768,4 +797,302 @@ async fn the_openapi_document_matches_the_routes() {
             String::from_utf8_lossy(&o.stderr)
         );
     }
+}
+
+/// A request with exactly these headers (no defaults added).
+fn raw(method: Method, path: &str, headers: &[(&str, &str)], body: &str) -> Request<Body> {
+    let mut b = Request::builder().method(method).uri(path);
+    for (k, v) in headers {
+        b = b.header(*k, *v);
+    }
+    b.body(Body::from(body.to_string())).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cross_site_requests_get_403_and_nothing_takes_off() {
+    let s = server(None).await;
+    let r = &s.router;
+    use StatusCode as S;
+    let takeoff = "/api/v1/fleet/takeoff";
+    // The form post from another site: no preflight, an empty body.
+    let form = [
+        ("host", HOST),
+        ("origin", "http://evil.example"),
+        ("content-type", "application/x-www-form-urlencoded"),
+    ];
+    send(r, raw(Method::POST, takeoff, &form, ""))
+        .await
+        .assert_error(S::FORBIDDEN, "forbidden", "Origin 'http://evil.example'");
+    // A foreign Origin even with a JSON body; `null` (sandboxed frames, file://) too.
+    for origin in ["http://evil.example", "null", "http://127.0.0.1:8081"] {
+        let h = [("host", HOST), ("origin", origin), ("content-type", JSON)];
+        send(r, raw(Method::POST, takeoff, &h, "{}"))
+            .await
+            .assert_error(S::FORBIDDEN, "forbidden", origin);
+    }
+    // DNS rebinding: the browser thinks it talks to evil.example, so says so in Host;
+    // reads are refused too.
+    for (m, path) in [(Method::POST, takeoff), (Method::GET, "/api/v1/fleet")] {
+        let h = [("host", "evil.example:8080"), ("content-type", JSON)];
+        send(r, raw(m, path, &h, ""))
+            .await
+            .assert_error(S::FORBIDDEN, "forbidden", "Host 'evil.example:8080'");
+    }
+    send(r, raw(Method::GET, "/api/v1/fleet", &[], ""))
+        .await
+        .assert_error(S::FORBIDDEN, "forbidden", "no Host");
+    // A form without an Origin (or any other body type) is not JSON: 415, before the
+    // handler; the same for the emergency stop and DELETE.
+    for (m, path) in [
+        (Method::POST, takeoff),
+        (Method::POST, "/api/v1/emergency-stop"),
+        (Method::DELETE, "/api/v1/emergency-stop"),
+        (Method::POST, "/api/v1/missions"),
+    ] {
+        for ct in [None, Some("application/x-www-form-urlencoded"), Some("text/plain")] {
+            let mut h = vec![("host", HOST)];
+            if let Some(ct) = ct {
+                h.push(("content-type", ct));
+            }
+            send(r, raw(m.clone(), path, &h, ""))
+                .await
+                .assert_error(S::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", "JSON");
+        }
+    }
+    assert!(!s.app.estop_latched(), "the refused emergency stops did nothing");
+    assert_eq!(get(r, "/api/v1/missions").await["missions"], json!([]));
+
+    // What the dashboard sends (its own Origin, JSON) and what curl sends (no Origin)
+    // work, under any of the loopback names.
+    let z = |name: &str| s.sim.registry.get(name).map_or(0.0, |b| b.position.z);
+    assert!(
+        common::wait_until(Duration::from_secs(10), || dacoop_drone(&s.app, 0)
+            ["connected"]
+            == true)
+        .await
+    );
+    let dash = [
+        ("host", "localhost:8080"),
+        ("origin", "http://localhost:8080"),
+        ("content-type", "application/json; charset=utf-8"),
+    ];
+    let t = send(r, raw(Method::POST, "/api/v1/fleet/p1/takeoff", &dash, "")).await;
+    assert_eq!(t.status, S::ACCEPTED, "{}", String::from_utf8_lossy(&t.body));
+    let curl = [("host", "[::1]:8080"), ("content-type", JSON)];
+    let m = send(r, raw(Method::POST, "/api/v1/missions", &curl, "{}")).await;
+    assert_eq!(m.status, S::CREATED, "{}", String::from_utf8_lossy(&m.body));
+    // p1 climbs on the accepted takeoff; had any refused fleet takeoff (sent before it)
+    // gone through, the others would be climbing too.
+    assert!(
+        common::wait_until(Duration::from_secs(15), || z("p1") > 0.4).await,
+        "p1 at {}",
+        z("p1")
+    );
+    for (name, b) in s.sim.registry.snapshot() {
+        if name != "p1" {
+            assert!(!b.armed && b.position.z < 0.05, "{name} took off: {b:?}");
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_foreign_origin_is_refused_even_with_the_token() {
+    let s = server(Some("s3cret")).await;
+    let h = [
+        ("host", HOST),
+        ("origin", "https://evil.example"),
+        ("content-type", JSON),
+        ("authorization", "Bearer s3cret"),
+    ];
+    send(&s.router, raw(Method::POST, "/api/v1/fleet/takeoff", &h, ""))
+        .await
+        .assert_error(StatusCode::FORBIDDEN, "forbidden", "Origin");
+    let h = [("host", HOST), ("content-type", JSON), ("authorization", "Bearer s3cret")];
+    let ok = send(&s.router, raw(Method::POST, "/api/v1/missions", &h, "")).await;
+    assert_eq!(ok.status, StatusCode::CREATED);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn out_of_range_flight_parameters_get_400_naming_the_field_and_its_limit() {
+    let s = server(None).await;
+    let r = &s.router;
+    let l = get(r, "/api/v1/config").await["limits"].clone();
+    let lim = |k: &str| l[k].as_f64().unwrap_or_else(|| panic!("limits.{k} in {l}"));
+    let (ceiling, min_alt) = (lim("ceiling_m"), lim("min_altitude_m"));
+    let (vp, ve, tmax) = (
+        lim("max_pursuer_speed_mps"),
+        lim("max_evader_speed_mps"),
+        lim("max_mission_s"),
+    );
+    let missions = "/api/v1/missions";
+    for (body, field, limit) in [
+        // The request.
+        (
+            json!({"altitude_m": 50, "pursuer_speed_mps": 1000, "max_duration_s": 1e12}),
+            "altitude_m",
+            format!("ceiling_m = {ceiling}"),
+        ),
+        (json!({"altitude_m": ceiling + 0.01}), "altitude_m", format!("ceiling_m = {ceiling}")),
+        (json!({"altitude_m": min_alt / 2.0}), "altitude_m", format!("min_altitude_m = {min_alt}")),
+        (json!({"pursuer_speed_mps": vp * 2.0}), "pursuer_speed_mps", format!("max_pursuer_speed_mps = {vp}")),
+        (json!({"evader_speed_mps": ve + 1.0}), "evader_speed_mps", format!("max_evader_speed_mps = {ve}")),
+        (json!({"max_duration_s": 1e12}), "max_duration_s", format!("max_mission_s = {tmax}")),
+        (json!({"max_duration_s": tmax + 1.0}), "max_duration_s", format!("max_mission_s = {tmax}")),
+    ] {
+        let rep = call(r, Method::POST, missions, Some((JSON, &body.to_string()))).await;
+        rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", field);
+        rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", &limit);
+    }
+    assert_eq!(get(r, missions).await["missions"], json!([]), "none was made");
+    // At the limits themselves a mission is made.
+    let edge = json!({"altitude_m": ceiling, "pursuer_speed_mps": vp, "evader_speed_mps": ve, "max_duration_s": tmax});
+    let ok = call(r, Method::POST, missions, Some((JSON, &edge.to_string()))).await;
+    assert_eq!(ok.status, StatusCode::CREATED, "{}", String::from_utf8_lossy(&ok.body));
+    // One rule for takeoffs.
+    for path in ["/api/v1/fleet/takeoff", "/api/v1/fleet/p2/takeoff"] {
+        for (alt, limit) in [
+            (ceiling * 2.0, format!("ceiling_m = {ceiling}")),
+            (min_alt / 2.0, format!("min_altitude_m = {min_alt}")),
+        ] {
+            let body = json!({ "altitude_m": alt }).to_string();
+            let rep = call(r, Method::POST, path, Some((JSON, &body))).await;
+            rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", "altitude_m");
+            rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", &limit);
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mission_policies_are_model_names_under_the_policies_directory() {
+    let outside = tempfile::tempdir().unwrap();
+    let secret = outside.path().join("secret.onnx");
+    std::fs::write(&secret, b"not for missions").unwrap();
+    let secret2 = secret.clone();
+    let s = server_with(None, move |cfg, dir| {
+        let p = dir.join("policies");
+        std::fs::create_dir(&p).unwrap();
+        let model = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/default.onnx");
+        std::fs::copy(model, p.join("mine.onnx")).unwrap();
+        std::fs::create_dir(p.join("sub.onnx")).unwrap();
+        std::os::unix::fs::symlink(&secret2, p.join("link.onnx")).unwrap();
+        let fifo = std::process::Command::new("mkfifo")
+            .arg(p.join("fifo.onnx"))
+            .status()
+            .unwrap();
+        assert!(fifo.success());
+        cfg.server.policies_dir = p;
+    })
+    .await;
+    let r = &s.router;
+    let create = |policy: String| async move {
+        let body = json!({ "policy": policy }).to_string();
+        // A FIFO opened for reading would block until a writer comes: bound the wait so
+        // that a regression fails instead of hanging.
+        tokio::time::timeout(
+            Duration::from_secs(20),
+            call(r, Method::POST, "/api/v1/missions", Some((JSON, &body))),
+        )
+        .await
+        .expect("an answer, not a thread blocked on the file")
+    };
+    for ok in ["mine.onnx", "./mine.onnx", "default", "apf"] {
+        let m = create(ok.into()).await;
+        assert_eq!(m.status, StatusCode::CREATED, "{ok}: {}", String::from_utf8_lossy(&m.body));
+        assert_eq!(m.json()["params"]["policy"], ok);
+    }
+    for (bad, why) in [
+        (secret.display().to_string(), "absolute"),
+        ("/etc/passwd".into(), "absolute"),
+        ("../secret.onnx".into(), "'..'"),
+        ("sub.onnx/../mine.onnx".into(), "'..'"),
+        ("sub.onnx".into(), "not a regular file"),
+        ("fifo.onnx".into(), "not a regular file"),
+        ("link.onnx".into(), "outside the policies directory"),
+        ("missing.onnx".into(), "no such model"),
+    ] {
+        create(bad.clone())
+            .await
+            .assert_error(StatusCode::BAD_REQUEST, "bad_request", why);
+        // Refused names say nothing of files outside the directory.
+        let rep = create(bad.clone()).await;
+        assert!(!String::from_utf8_lossy(&rep.body).contains("not for missions"));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missions_beyond_the_cap_are_forgotten_oldest_first_but_never_the_flying_one() {
+    let s = server_with(None, |cfg, _| cfg.server.max_missions_kept = 3).await;
+    let r = &s.router;
+    let create = || async {
+        let body = "{\"policy\": \"apf\", \"max_duration_s\": 30}";
+        let m = call(r, Method::POST, "/api/v1/missions", Some((JSON, body))).await;
+        assert_eq!(m.status, StatusCode::CREATED);
+        m.json()["id"].as_str().unwrap().to_string()
+    };
+    let ids = |v: Value| -> Vec<String> {
+        v["missions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| m["id"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let mut made = Vec::new();
+    for _ in 0..5 {
+        made.push(create().await);
+    }
+    let newest_first: Vec<String> = made.iter().rev().take(3).cloned().collect();
+    assert_eq!(ids(get(r, "/api/v1/missions").await), newest_first);
+    call(r, Method::GET, &format!("/api/v1/missions/{}", made[0]), None)
+        .await
+        .assert_error(StatusCode::NOT_FOUND, "not_found", &made[0]);
+    // The oldest kept one flies; three more are made: it stays, with the two newest.
+    let flying = made[2].clone();
+    let st = call(r, Method::POST, &format!("/api/v1/missions/{flying}/start"), None).await;
+    assert_eq!(st.status, StatusCode::ACCEPTED);
+    let mut later = Vec::new();
+    for _ in 0..3 {
+        later.push(create().await);
+    }
+    let kept = ids(get(r, "/api/v1/missions").await);
+    assert_eq!(kept, [later[2].clone(), later[1].clone(), flying.clone()]);
+    call(r, Method::POST, &format!("/api/v1/missions/{flying}/abort"), None).await;
+    // Once it has ended it may be forgotten like any other.
+    wait_mission(r, &flying, Duration::from_secs(40), |m| {
+        m["outcome"].is_string() || m["error"].is_string()
+    })
+    .await;
+    create().await;
+    assert!(!ids(get(r, "/api/v1/missions").await).contains(&flying));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_latched_emergency_stop_answers_409_until_released() {
+    let s = server(None).await;
+    let r = &s.router;
+    let e = call(r, Method::POST, "/api/v1/emergency-stop", None).await;
+    assert_eq!(e.status, StatusCode::OK);
+    assert_eq!(get(r, "/api/v1/fleet").await["emergency_stop_latched"], true);
+    let id = call(r, Method::POST, "/api/v1/missions", Some((JSON, "{\"policy\": \"apf\"}")))
+        .await
+        .json()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let start = format!("/api/v1/missions/{id}/start");
+    for path in [start.as_str(), "/api/v1/fleet/takeoff", "/api/v1/fleet/p1/takeoff"] {
+        call(r, Method::POST, path, None).await.assert_error(
+            StatusCode::CONFLICT,
+            "emergency_stop_latched",
+            "DELETE /api/v1/emergency-stop",
+        );
+    }
+    assert!(s.sim.registry.snapshot().iter().all(|(_, b)| !b.armed));
+    let rel = call(r, Method::DELETE, "/api/v1/emergency-stop", None).await;
+    assert_eq!(rel.status, StatusCode::OK);
+    assert_eq!(rel.json()["emergency_stop_latched"], false);
+    assert_eq!(get(r, "/api/v1/fleet").await["emergency_stop_latched"], false);
+    let st = call(r, Method::POST, &start, None).await;
+    assert_eq!(st.status, StatusCode::ACCEPTED, "{}", String::from_utf8_lossy(&st.body));
+    call(r, Method::POST, &format!("/api/v1/missions/{id}/abort"), None).await;
 }

@@ -1,24 +1,77 @@
 //! `dacoop serve --sim` over real sockets: the README's scripting example
 //! (`examples/mission.py`, Python's standard library as the HTTP client) flies a mission
-//! and downloads its recording; the dashboard's files are served.
+//! and downloads its recording; the dashboard's files are served; callers from other
+//! sites are refused; the header timeout, the connection cap (with the emergency stop
+//! still answered) and the memory of many missions.
 
 mod common;
 
 use std::io::{Read, Write};
+use std::net::TcpStream;
 use std::path::Path;
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 use common::Serve;
 
 /// A plain HTTP/1.0 GET: (status line, headers and body as text).
 fn get(url: &str, path: &str) -> (String, String) {
     let addr = url.trim_start_matches("http://");
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    write!(s, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").unwrap();
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").unwrap();
     let mut text = String::new();
     s.read_to_string(&mut text).unwrap();
     let status = text.lines().next().unwrap_or("").to_string();
     (status, text)
+}
+
+/// One request on its own connection, `head` being extra header lines (each ending in
+/// CRLF): (status code, body).
+fn request(url: &str, method: &str, path: &str, head: &str, body: &str) -> (u16, String) {
+    let addr = url.trim_start_matches("http://");
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nConnection: close\r\n{head}Content-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    (code, body)
+}
+
+/// The `Host` line a client of `url` sends.
+fn host(url: &str) -> String {
+    format!("Host: {}\r\n", url.trim_start_matches("http://"))
+}
+
+/// `GET /api/v1/fleet` as JSON.
+fn fleet(url: &str) -> serde_json::Value {
+    let (code, body) = request(url, "GET", "/api/v1/fleet", &host(url), "");
+    assert_eq!(code, 200, "{body}");
+    serde_json::from_str(&body).unwrap()
+}
+
+/// A config file: the built-in one with each `(from, to)` line replaced, written into
+/// `dir`.
+fn config(dir: &Path, edits: &[(&str, &str)]) -> String {
+    let mut text = dacoop::gateway::config::DEFAULT_CONFIG.to_string();
+    for (from, to) in edits {
+        assert!(text.contains(from), "the built-in config has no '{from}'");
+        text = text.replace(from, to);
+    }
+    common::write(dir, "gateway.toml", &text)
 }
 
 #[test]
@@ -93,4 +146,167 @@ fn with_a_token_the_script_needs_it() {
     let (st, _) = get(&url, "/api/v1/fleet");
     assert!(st.contains("200"), "{st}");
     let _ = std::io::stdout().flush();
+}
+
+#[test]
+fn cross_site_form_posts_and_rebound_hosts_are_refused_and_nothing_takes_off() {
+    let work = tempfile::tempdir().unwrap();
+    let serve = Serve::start(work.path(), &[]);
+    let url = serve.url.clone();
+    let h = host(&url);
+    // The request, byte for byte what a cross-site form sends.
+    let (code, body) = request(
+        &url,
+        "POST",
+        "/api/v1/fleet/takeoff",
+        &format!(
+            "{h}Origin: http://evil.example\r\nContent-Type: application/x-www-form-urlencoded\r\n"
+        ),
+        "",
+    );
+    assert_eq!(code, 403, "{body}");
+    assert!(body.contains("\"forbidden\"") && body.contains("evil.example"), "{body}");
+    let (code, body) = request(
+        &url,
+        "POST",
+        "/api/v1/fleet/takeoff",
+        "Host: evil.example:8080\r\nContent-Type: application/json\r\n",
+        "",
+    );
+    assert_eq!(code, 403, "{body}");
+    let (code, _) = request(&url, "GET", "/api/v1/fleet", "Host: evil.example\r\n", "");
+    assert_eq!(code, 403, "DNS rebinding reads are refused too");
+    // curl-style JSON still flies: one drone takes off, the rest stayed down.
+    let json = format!("{h}Content-Type: application/json\r\n");
+    let end = Instant::now() + Duration::from_secs(20);
+    while fleet(&url)["drones"][0]["connected"] != true && Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (code, body) = request(&url, "POST", "/api/v1/fleet/p1/takeoff", &json, "");
+    assert_eq!(code, 202, "{body}");
+    let end = Instant::now() + Duration::from_secs(20);
+    let z = |f: &serde_json::Value, i: usize| f["drones"][i]["position"][2].as_f64().unwrap_or(0.0);
+    let f = loop {
+        let f = fleet(&url);
+        if z(&f, 0) > 0.4 || Instant::now() > end {
+            break f;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(z(&f, 0) > 0.4, "p1 did not climb: {f}");
+    for (i, d) in f["drones"].as_array().unwrap().iter().enumerate().skip(1) {
+        assert!(z(&f, i) < 0.05 && d["armed"] != true, "{} took off: {d}", d["name"]);
+    }
+}
+
+#[test]
+fn a_header_sent_halfway_is_closed_after_the_header_timeout() {
+    let work = tempfile::tempdir().unwrap();
+    let cfg = config(
+        work.path(),
+        &[("header_timeout_s = 10.0", "header_timeout_s = 1.0")],
+    );
+    let serve = Serve::start(work.path(), &["--config", &cfg]);
+    let addr = serve.url.trim_start_matches("http://").to_string();
+    let mut s = TcpStream::connect(&addr).unwrap();
+    write!(s, "GET /api/v1/health HTTP/1.1\r\nHost: {addr}\r\n").unwrap();
+    // Far beyond the 1 s timeout: a read that returns means the server closed it.
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut got = Vec::new();
+    let r = s.read_to_end(&mut got);
+    assert!(r.is_ok(), "the connection was not closed: {r:?}");
+    let text = String::from_utf8_lossy(&got);
+    assert!(text.is_empty() || text.starts_with("HTTP/1.1 408"), "{text}");
+    // A whole request is still answered.
+    let (code, _) = request(&serve.url, "GET", "/api/v1/health", &host(&serve.url), "");
+    assert_eq!(code, 200);
+}
+
+#[test]
+fn at_the_connection_cap_the_emergency_stop_still_answers() {
+    let work = tempfile::tempdir().unwrap();
+    let cfg = config(
+        work.path(),
+        &[
+            ("max_connections = 256", "max_connections = 4"),
+            ("header_timeout_s = 10.0", "header_timeout_s = 120.0"),
+        ],
+    );
+    let serve = Serve::start(work.path(), &["--config", &cfg]);
+    let url = serve.url.clone();
+    let addr = url.trim_start_matches("http://").to_string();
+    let h = host(&url);
+    // Four idle connections fill the cap.
+    let idle: Vec<TcpStream> = (0..4).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+    let end = Instant::now() + Duration::from_secs(20);
+    let (code, body) = loop {
+        let (code, body) = request(&url, "GET", "/api/v1/health", &h, "");
+        if code == 503 || Instant::now() > end {
+            break (code, body);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(code, 503, "the cap was never reached: {body}");
+    assert!(body.contains("\"unavailable\"") && body.contains("emergency-stop"), "{body}");
+    // A new connection can still emergency-stop, while others are refused.
+    let json = format!("{h}Content-Type: application/json\r\n");
+    let (code, body) = request(&url, "POST", "/api/v1/emergency-stop", &json, "");
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("\"stopped\""), "{body}");
+    let (code, _) = request(&url, "POST", "/api/v1/missions", &json, "");
+    assert_eq!(code, 503);
+    // The spare connection went through the same checks: a foreign Origin is refused.
+    let (code, _) = request(
+        &url,
+        "POST",
+        "/api/v1/emergency-stop",
+        &format!("{json}Origin: http://evil.example\r\n"),
+        "",
+    );
+    assert_eq!(code, 403);
+    drop(idle);
+    let end = Instant::now() + Duration::from_secs(20);
+    let f = loop {
+        let (code, body) = request(&url, "GET", "/api/v1/fleet", &h, "");
+        if code == 200 || Instant::now() > end {
+            break serde_json::from_str::<serde_json::Value>(&body).unwrap_or_default();
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(f["emergency_stop_latched"], true, "the stop took effect: {f}");
+}
+
+/// VmRSS of a process, in MB.
+fn rss_mb(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmRSS in /proc/PID/status");
+    kb / 1024.0
+}
+
+#[test]
+fn a_thousand_missions_keep_the_server_under_60_mb() {
+    let work = tempfile::tempdir().unwrap();
+    let serve = Serve::start(work.path(), &[]);
+    let url = serve.url.clone();
+    let json = format!("{}Content-Type: application/json\r\n", host(&url));
+    let before = rss_mb(serve.pid());
+    for i in 0..1000 {
+        let (code, body) = request(&url, "POST", "/api/v1/missions", &json, "{}");
+        assert_eq!(code, 201, "mission {i}: {body}");
+    }
+    let after = rss_mb(serve.pid());
+    println!("dacoop serve VmRSS: {before:.1} MB before, {after:.1} MB after 1000 missions");
+    let (code, body) = request(&url, "GET", "/api/v1/missions", &host(&url), "");
+    assert_eq!(code, 200);
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let kept = v["missions"].as_array().unwrap().len();
+    let cap = dacoop::gateway::config::GatewayConfig::builtin()
+        .server
+        .max_missions_kept;
+    assert_eq!(kept, cap, "the newest {cap} are kept");
+    assert!(after < 60.0, "{after:.1} MB after 1000 missions");
 }

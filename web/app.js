@@ -100,10 +100,10 @@
   async function api(method, path, body) {
     const headers = { Accept: 'application/json' };
     const opts = { method, headers, cache: 'no-store' };
-    if (body !== undefined) {
-      headers['Content-Type'] = 'application/json';
-      opts.body = JSON.stringify(body);
-    }
+    // The server refuses state-changing requests that do not say JSON, even with no body
+    // (what keeps other sites' forms from flying the fleet).
+    if (method !== 'GET') headers['Content-Type'] = 'application/json';
+    if (body !== undefined) opts.body = JSON.stringify(body);
     if (TOKEN && method !== 'GET') headers.Authorization = 'Bearer ' + TOKEN;
     let res;
     try {
@@ -513,6 +513,7 @@
       const data = await api('GET', '/api/v1/fleet');
       S.fleet = data.drones || [];
       S.fleetAt = performance.now();
+      showLatch(data.emergency_stop_latched === true);
       $('fleet-updated').textContent = `updated ${new Date().toLocaleTimeString()}`;
       renderFleetTable();
       if (!S.frame) scheduleRender();
@@ -713,6 +714,28 @@
     }
     refreshFleet();
     refreshMissions();
+  }
+
+  // While an emergency stop is latched nothing takes off; the operator releases it here,
+  // after checking every drone.
+  function showLatch(latched) {
+    $('estop-release').hidden = !latched;
+    $('estop-latched').hidden = !latched;
+  }
+
+  async function releaseEmergencyStop() {
+    const ok = window.confirm('Release the emergency stop?\n\nOnly after checking every drone: '
+      + 'a Crazyflie must be restarted after an emergency stop. Missions and takeoffs are allowed again.');
+    if (!ok) return;
+    try {
+      const r = await api('DELETE', '/api/v1/emergency-stop');
+      showLatch(!!(r && r.emergency_stop_latched));
+      actionResult('emergency stop released');
+    } catch (e) {
+      showError('DELETE /api/v1/emergency-stop', e);
+      actionResult(`release failed: ${e.message}`, false);
+    }
+    refreshFleet();
   }
 
   async function loadPolicyAndDefaults() {
@@ -1135,6 +1158,7 @@
   $('fleet-land').addEventListener('click', () => fleetCommand('land'));
   $('fleet-takeoff').addEventListener('click', () => fleetCommand('takeoff'));
   $('estop').addEventListener('click', emergencyStop);
+  $('estop-release').addEventListener('click', releaseEmergencyStop);
   $('recordings-refresh').addEventListener('click', () => refreshRecordings(true));
   $('replay-play').addEventListener('click', () => (S.replay && S.replay.playing ? pauseReplay() : playReplay()));
   $('replay-close').addEventListener('click', stopReplay);

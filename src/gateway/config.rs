@@ -245,18 +245,115 @@ pub struct GatewayConfig {
     /// The web server of `dacoop serve`.
     #[serde(default)]
     pub server: ServerConfig,
+    /// The flight envelope the config, takeoffs and missions must stay inside.
+    #[serde(default)]
+    pub limits: LimitsConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
 }
 
 /// `[server]`: access to the REST API and dashboard.
-#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServerConfig {
     /// Required for mutating requests and the live stream when bound to a non-loopback
     /// address (never shown by the API).
     #[serde(default, skip_serializing)]
     pub token: Option<String>,
+    /// Extra names the server answers to (`Host` and `Origin`), besides its bound address
+    /// (and `localhost` on loopback): e.g. `["gcs.lab.example"]`. Anything else gets 403,
+    /// against DNS rebinding.
+    #[serde(default)]
+    pub hosts: Vec<String>,
+    /// Where mission `policy` model names are looked up (relative to the working
+    /// directory); `serve --policies DIR` overrides it.
+    #[serde(default = "default_policies_dir")]
+    pub policies_dir: PathBuf,
+    /// Missions kept in memory; beyond it the oldest that is not flying is forgotten (its
+    /// recording stays).
+    #[serde(default = "default_missions_kept")]
+    pub max_missions_kept: usize,
+    /// Connections served at once; a few more are kept for the emergency stop alone.
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// A client must send a request's whole header within this long (s), or the
+    /// connection is closed; idle keep-alive connections close after it too.
+    #[serde(default = "default_header_timeout")]
+    pub header_timeout_s: f64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            token: None,
+            hosts: Vec::new(),
+            policies_dir: default_policies_dir(),
+            max_missions_kept: default_missions_kept(),
+            max_connections: default_max_connections(),
+            header_timeout_s: default_header_timeout(),
+        }
+    }
+}
+
+fn default_policies_dir() -> PathBuf {
+    PathBuf::from("policies")
+}
+fn default_missions_kept() -> usize {
+    100
+}
+fn default_max_connections() -> usize {
+    256
+}
+fn default_header_timeout() -> f64 {
+    10.0
+}
+
+/// `[limits]`: the most an operator may ask for, from the config, a takeoff or a mission
+/// (checked by [`crate::gateway::limits::check_flight`]).
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// The geofence ceiling: no flight altitude above it (m).
+    #[serde(default = "default_ceiling")]
+    pub ceiling_m: f64,
+    /// No flight altitude below it (m): ground effect, and mocap markers on the floor.
+    #[serde(default = "default_min_altitude")]
+    pub min_altitude_m: f64,
+    #[serde(default = "default_max_pursuer_speed")]
+    pub max_pursuer_speed_mps: f64,
+    #[serde(default = "default_max_evader_speed")]
+    pub max_evader_speed_mps: f64,
+    /// The longest pursuit a mission may ask for (s).
+    #[serde(default = "default_max_mission")]
+    pub max_mission_s: f64,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig {
+            ceiling_m: default_ceiling(),
+            min_altitude_m: default_min_altitude(),
+            max_pursuer_speed_mps: default_max_pursuer_speed(),
+            max_evader_speed_mps: default_max_evader_speed(),
+            max_mission_s: default_max_mission(),
+        }
+    }
+}
+
+fn default_ceiling() -> f64 {
+    2.0
+}
+fn default_min_altitude() -> f64 {
+    0.1
+}
+fn default_max_pursuer_speed() -> f64 {
+    1.0
+}
+fn default_max_evader_speed() -> f64 {
+    2.0
+}
+fn default_max_mission() -> f64 {
+    600.0
 }
 
 fn default_arena() -> String {
@@ -378,6 +475,7 @@ impl GatewayConfig {
                 ),
             ));
         }
+        self.validate_limits(path)?;
         if !(self.sim.tau_s.is_finite() && self.sim.tau_s >= 0.0) {
             return Err(bad("sim.tau_s", format!("{}: must be ≥ 0", self.sim.tau_s)));
         }
@@ -472,6 +570,63 @@ impl GatewayConfig {
             }
         }
         Ok(())
+    }
+
+    /// `[limits]` and `[server]` are sane, and the configured flight is inside the limits.
+    fn validate_limits(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |key: &str, message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            key: key.into(),
+            message,
+        };
+        let l = &self.limits;
+        for (key, v) in [
+            ("limits.ceiling_m", l.ceiling_m),
+            ("limits.min_altitude_m", l.min_altitude_m),
+            ("limits.max_pursuer_speed_mps", l.max_pursuer_speed_mps),
+            ("limits.max_evader_speed_mps", l.max_evader_speed_mps),
+            ("limits.max_mission_s", l.max_mission_s),
+            ("server.header_timeout_s", self.server.header_timeout_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(key, format!("{v}: must be a positive number")));
+            }
+        }
+        if l.min_altitude_m >= l.ceiling_m {
+            return Err(bad(
+                "limits.min_altitude_m",
+                format!(
+                    "{}: must be below limits.ceiling_m ({})",
+                    l.min_altitude_m, l.ceiling_m
+                ),
+            ));
+        }
+        for (key, v) in [
+            ("server.max_missions_kept", self.server.max_missions_kept),
+            ("server.max_connections", self.server.max_connections),
+        ] {
+            if !(1..=100_000).contains(&v) {
+                return Err(bad(key, format!("{v}: between 1 and 100000")));
+            }
+        }
+        for (i, h) in self.server.hosts.iter().enumerate() {
+            let ok = !h.is_empty()
+                && h.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '.' | ':' | '[' | ']'));
+            if !ok {
+                return Err(bad(
+                    &format!("server.hosts[{i}]"),
+                    format!("'{h}': a host name or address, optionally with :port (no scheme, no path)"),
+                ));
+            }
+        }
+        let flight = super::limits::Flight {
+            altitude_m: Some(self.altitude_m),
+            pursuer_speed_mps: Some(self.pursuer_speed_mps),
+            evader_speed_mps: Some(self.evader_speed_mps),
+            max_duration_s: Some(self.max_duration_s),
+        };
+        super::limits::check_flight(l, &flight).map_err(|e| bad(e.field, format!("{}: {}", e.value, e.rule)))
     }
 
     /// The mocap-to-arena conversion.

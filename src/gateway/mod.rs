@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod control;
+pub mod limits;
 pub mod mission;
 
 use std::collections::HashMap;

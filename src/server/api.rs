@@ -9,7 +9,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, FromRequestParts, Request, State};
 use axum::http::request::Parts;
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::de::DeserializeOwned;
@@ -21,6 +21,7 @@ use utoipa_axum::routes;
 use super::{lock, ApiError, App, ErrorBody, MissionEntry};
 use crate::arena::Shape;
 use crate::gateway::config::Role;
+use crate::gateway::limits::{check_flight, Flight};
 use crate::gateway::{fly_mission, MissionHandle, Phase};
 use crate::link::Command;
 
@@ -62,38 +63,27 @@ struct ApiDoc;
 // ---------------------------------------------------------------------------------------
 // Extractors whose rejections are JSON errors.
 
-/// A request body: empty, or JSON (checked by the handler's `parse`).
-pub(super) struct Body(HeaderMap, Bytes);
+/// A request body: empty, or JSON (the content type was checked before the handler, in
+/// `callers`).
+pub(super) struct Body(Bytes);
 
 impl<S: Send + Sync> FromRequest<S> for Body {
     type Rejection = ApiError;
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        let headers = req.headers().clone();
         let bytes = Bytes::from_request(req, state)
             .await
             .map_err(|r| ApiError::new(r.status(), r.body_text()))?;
-        Ok(Body(headers, bytes))
+        Ok(Body(bytes))
     }
 }
 
 impl Body {
     /// The body as `T`; an empty body is `T::default()`.
     fn parse<T: DeserializeOwned + Default>(&self) -> ApiResult<T> {
-        if self.1.iter().all(u8::is_ascii_whitespace) {
+        if self.0.iter().all(u8::is_ascii_whitespace) {
             return Ok(T::default());
         }
-        let json = self
-            .0
-            .get(header::CONTENT_TYPE)
-            .and_then(|v| v.to_str().ok())
-            .is_some_and(|v| v.starts_with("application/json"));
-        if !json {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "the body must be JSON (Content-Type: application/json)",
-            ));
-        }
-        let de = &mut serde_json::Deserializer::from_slice(&self.1);
+        let de = &mut serde_json::Deserializer::from_slice(&self.0);
         let v: T = serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
             let inner = e.into_inner();
@@ -229,7 +219,8 @@ pub struct Stopped {
 #[derive(Debug, Clone, Deserialize, Serialize, Default, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MissionParams {
-    /// `apf` or an ONNX model path on the server.
+    /// `default`, `apf`, the configured policy, or the file name of an ONNX model in the
+    /// server's policies directory (`[server] policies_dir`, `serve --policies`).
     pub policy: Option<String>,
     pub max_duration_s: Option<f64>,
     pub seed: Option<u64>,
@@ -421,22 +412,30 @@ async fn drone(State(app): AppState, Id(name): Id) -> ApiResult<Json<DroneView>>
     Ok(Json(drone_view(&app, i)))
 }
 
+/// A requested flight outside `[limits]`, as a 400 naming the field and the limit.
+fn within_limits(app: &App, f: &Flight) -> ApiResult<()> {
+    check_flight(&app.cfg.limits, f).map_err(|e| ApiError::bad_request(e.to_string()))
+}
+
 fn takeoff_altitude(app: &App, body: &Body) -> ApiResult<f64> {
     let b: TakeoffBody = body.parse()?;
     let alt = b.altitude_m.unwrap_or(app.cfg.altitude_m);
-    if !(alt.is_finite() && alt > 0.05 && alt <= 10.0) {
-        return Err(ApiError::bad_request(format!(
-            "altitude_m: {alt}: between 0.05 and 10 m"
-        )));
-    }
+    within_limits(
+        app,
+        &Flight {
+            altitude_m: Some(alt),
+            ..Flight::default()
+        },
+    )?;
     Ok(alt)
 }
 
-/// Nothing takes off while an emergency stop is latched.
+/// Nothing takes off while an emergency stop is latched: 409 `emergency_stop_latched`.
 fn not_latched(app: &App) -> ApiResult<()> {
     if app.estop_latched() {
-        return Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
+        return Err(ApiError::with_code(
+            StatusCode::CONFLICT,
+            "emergency_stop_latched",
             "an emergency stop is latched: check every drone (a Crazyflie must be restarted \
              after one), then release it with DELETE /api/v1/emergency-stop",
         ));
@@ -613,23 +612,28 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
     if let Some(s) = p.seed {
         cfg.seed = s;
     }
+    within_limits(
+        &app,
+        &Flight {
+            altitude_m: Some(cfg.altitude_m),
+            pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
+            evader_speed_mps: Some(cfg.evader_speed_mps),
+            max_duration_s: Some(cfg.max_duration_s),
+        },
+    )?;
     cfg.validate(FsPath::new("mission parameters"))
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
-    let (spec, lambda, eta) = (cfg.policy.clone(), cfg.apf_lambda, cfg.apf_eta);
     let k = cfg
         .drones
         .iter()
         .filter(|d| d.role == Role::Pursuer)
         .count()
-        - 1;
-    let policy = tokio::task::spawn_blocking(move || {
-        let policy = crate::policy::from_spec(&spec, lambda, eta, false)?;
-        policy.runner(k)?;
-        Ok::<_, crate::policy::PolicyError>(policy)
-    })
-    .await
-    .map_err(|e| ApiError::bad_request(format!("policy: {e}")))?
-    .map_err(|e| ApiError::bad_request(format!("policy: {e}")))?;
+        .saturating_sub(1);
+    let policy = app
+        .policies
+        .get(&app.cfg, p.policy.as_deref(), k)
+        .await
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
     let now = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .unwrap_or_default();
@@ -655,13 +659,31 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         error: None,
     };
     let view = mission_view(&entry);
-    lock(&app.missions).push(entry);
+    {
+        let mut m = lock(&app.missions);
+        m.push(entry);
+        forget_old_missions(&mut m, app.cfg.server.max_missions_kept);
+    }
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/api/v1/missions/{id}"))],
         Json(view),
     )
         .into_response())
+}
+
+/// Keeps at most `keep` missions: the oldest that is not flying goes first. A mission is
+/// flying from its start until its task has stored a summary or an error.
+fn forget_old_missions(m: &mut Vec<MissionEntry>, keep: usize) {
+    while m.len() > keep {
+        let flying = |e: &MissionEntry| e.started && e.summary.is_none() && e.error.is_none();
+        match m.iter().position(|e| !flying(e)) {
+            Some(i) => {
+                m.remove(i);
+            }
+            None => break,
+        }
+    }
 }
 
 fn find_mission<T>(

@@ -61,8 +61,8 @@ pub async fn run(
 /// One live-stream client: frames and bytes received until `until`.
 async fn stream_client(addr: SocketAddr, until: Instant) -> std::io::Result<(u64, u64)> {
     let mut s = TcpStream::connect(addr).await?;
-    s.write_all(b"GET /api/v1/live HTTP/1.1\r\nHost: bench\r\nAccept: text/event-stream\r\n\r\n")
-        .await?;
+    let req = format!("GET /api/v1/live HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n");
+    s.write_all(req.as_bytes()).await?;
     let (mut frames, mut bytes) = (0u64, 0u64);
     let mut buf = vec![0u8; 64 * 1024];
     let mut carry: Vec<u8> = Vec::new();
@@ -101,7 +101,7 @@ async fn rest_client(
 ) -> std::io::Result<(Vec<f64>, u64)> {
     let mut s = TcpStream::connect(addr).await?;
     s.set_nodelay(true)?;
-    let req = format!("GET {path} HTTP/1.1\r\nHost: bench\r\n\r\n");
+    let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n");
     let (mut lat, mut errors) = (Vec::new(), 0u64);
     let mut buf = Vec::with_capacity(64 * 1024);
     let mut chunk = vec![0u8; 64 * 1024];
@@ -149,13 +149,14 @@ pub async fn request(
     body: &str,
 ) -> std::io::Result<(u16, String)> {
     let mut s = TcpStream::connect(addr).await?;
-    let ct = if body.is_empty() {
-        String::new()
+    // The server refuses state-changing requests without it, even with an empty body.
+    let ct = if method == "GET" {
+        ""
     } else {
-        "Content-Type: application/json\r\n".to_string()
+        "Content-Type: application/json\r\n"
     };
     let req = format!(
-        "{method} {path} HTTP/1.1\r\nHost: bench\r\nConnection: close\r\n{ct}Content-Length: {}\r\n\r\n{body}",
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{ct}Content-Length: {}\r\n\r\n{body}",
         body.len()
     );
     s.write_all(req.as_bytes()).await?;

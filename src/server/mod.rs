@@ -6,13 +6,15 @@
 //! the mission logic itself (`gateway::fly_mission`), wire protocols. See docs/api.md.
 
 mod api;
+mod callers;
 mod live;
 pub mod load;
+mod policies;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::{header, Method, StatusCode};
@@ -28,10 +30,18 @@ use crate::gateway::{Fleet, MissionHandle, MissionSummary};
 use crate::policy::Policy;
 
 pub use api::{DroneView, MissionParams};
+pub use callers::Allowed;
 pub use live::LiveFrame;
 
 /// Largest request body accepted (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
+
+/// Connections beyond `[server] max_connections` that are still accepted, to answer
+/// `POST /api/v1/emergency-stop` only: a full server can still be stopped.
+pub const SPARE_CONNECTIONS: usize = 8;
+
+/// The header timeout on a spare connection (s): it is there for one quick request.
+const SPARE_HEADER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Why the server could not start.
 #[derive(Debug, thiserror::Error)]
@@ -64,8 +74,10 @@ pub struct ErrorBody {
 
 #[derive(Serialize, ToSchema)]
 pub struct ErrorDetail {
-    /// `bad_request`, `unauthorized`, `not_found`, `method_not_allowed`, `conflict`,
-    /// `payload_too_large`, `unsupported_media_type` or `unavailable`.
+    /// `bad_request`, `unauthorized`, `forbidden` (a foreign `Host` or `Origin`),
+    /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched` (409),
+    /// `payload_too_large`, `unsupported_media_type` or `unavailable` (503: the server is
+    /// at its connection limit).
     pub code: String,
     pub message: String,
 }
@@ -75,6 +87,7 @@ impl ApiError {
         let code = match status {
             StatusCode::BAD_REQUEST => "bad_request",
             StatusCode::UNAUTHORIZED => "unauthorized",
+            StatusCode::FORBIDDEN => "forbidden",
             StatusCode::NOT_FOUND => "not_found",
             StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
             StatusCode::CONFLICT => "conflict",
@@ -84,6 +97,15 @@ impl ApiError {
             s if s.is_client_error() => "bad_request",
             _ => "internal",
         };
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+    /// An error whose code is not the status's usual one (e.g. 409
+    /// `emergency_stop_latched`).
+    pub fn with_code(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
         ApiError {
             status,
             code,
@@ -139,6 +161,10 @@ pub struct App {
     pub(crate) live: tokio::sync::broadcast::Sender<Arc<str>>,
     /// Set by an emergency stop; until an operator releases it, nothing takes off.
     pub(crate) estop_latched: std::sync::atomic::AtomicBool,
+    /// The `Host`s and origins answered; set once the server listens.
+    pub(crate) allowed: OnceLock<Allowed>,
+    /// Policies loaded for missions, shared by every mission that names the same model.
+    pub(crate) policies: policies::Cache,
 }
 
 impl App {
@@ -161,7 +187,18 @@ impl App {
             rates: Mutex::new(HashMap::new()),
             live: tokio::sync::broadcast::channel(4).0,
             estop_latched: std::sync::atomic::AtomicBool::new(false),
+            allowed: OnceLock::new(),
+            policies: policies::Cache::default(),
         })
+    }
+
+    /// Answers requests addressed to `addr` (and the configured `[server] hosts`) from
+    /// now on; before this every request gets 403. [`serve`] calls it once bound; an
+    /// in-process router (tests) calls it with the address its requests name.
+    pub fn listening_on(&self, addr: SocketAddr) {
+        let _ = self
+            .allowed
+            .set(Allowed::for_bind(addr, &self.cfg.server.hosts));
     }
 
     /// The running mission's handle, if one is flying.
@@ -227,7 +264,26 @@ pub fn router(app: Arc<App>) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(app.clone(), access))
         .layer(DefaultBodyLimit::max(MAX_BODY))
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            callers::check,
+        ))
         .with_state(app)
+}
+
+/// On a spare connection (the server at its connection limit): the emergency stop only.
+async fn spare_only(State(max): State<usize>, req: Request, next: Next) -> Response {
+    if req.method() == Method::POST && req.uri().path() == "/api/v1/emergency-stop" {
+        return next.run(req).await;
+    }
+    ApiError::new(
+        StatusCode::SERVICE_UNAVAILABLE,
+        format!(
+            "the server is at its connection limit ([server] max_connections = {max}); this \
+             connection answers POST /api/v1/emergency-stop only"
+        ),
+    )
+    .into_response()
 }
 
 /// Builds the live frames and the rate counters (what [`serve`] runs beside the router).
@@ -357,6 +413,11 @@ async fn dashboard_css() -> impl IntoResponse {
 
 /// Binds `addr` (refusing a non-loopback address without a token) and serves until
 /// `shutdown` resolves. Returns the bound address through `bound` as soon as it listens.
+///
+/// At most `[server] max_connections` connections are served at once, each closed when a
+/// request's header takes longer than `[server] header_timeout_s`; beyond that,
+/// [`SPARE_CONNECTIONS`] more answer the emergency stop alone (anything else on them gets
+/// 503), and connections beyond those are closed at once.
 pub async fn serve(
     app: Arc<App>,
     addr: SocketAddr,
@@ -372,17 +433,68 @@ pub async fn serve(
     let local = listener
         .local_addr()
         .map_err(|source| ServerError::Bind { addr, source })?;
+    app.listening_on(local);
     let _ = bound.send(local);
     let producer = tokio::spawn(live::produce(app.clone()));
-    // Live streams never end on their own, so shutting down does not wait for clients.
-    let r = tokio::select! {
-        r = axum::serve(listener, router(app)) => {
-            r.map_err(|source| ServerError::Bind { addr: local, source })
-        }
-        _ = shutdown => Ok(()),
-    };
+    // Live streams never end on their own, so shutting down does not wait for clients:
+    // dropping the accept loop drops (aborts) every connection.
+    tokio::select! {
+        _ = accept_loop(app, listener) => {}
+        _ = shutdown => {}
+    }
     producer.abort();
-    r
+    Ok(())
+}
+
+async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use hyper_util::service::TowerToHyperService;
+    let max = app.cfg.server.max_connections;
+    let header_timeout = Duration::from_secs_f64(app.cfg.server.header_timeout_s);
+    let full = router(app.clone());
+    let spare = router(app).layer(axum::middleware::from_fn_with_state(max, spare_only));
+    let slots = Arc::new(tokio::sync::Semaphore::new(max));
+    let spares = Arc::new(tokio::sync::Semaphore::new(SPARE_CONNECTIONS));
+    let mut conns = tokio::task::JoinSet::new();
+    loop {
+        let stream = match listener.accept().await {
+            Ok((s, _)) => s,
+            Err(e) => {
+                // Out of file descriptors, or a connection reset before it was accepted:
+                // wait a little rather than spin.
+                tracing::warn!(error = %e, "accept failed");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        while conns.try_join_next().is_some() {}
+        let (permit, svc, timeout, keep_alive) = match slots.clone().try_acquire_owned() {
+            Ok(p) => (p, full.clone(), header_timeout, true),
+            Err(_) => match spares.clone().try_acquire_owned() {
+                Ok(p) => (
+                    p,
+                    spare.clone(),
+                    header_timeout.min(SPARE_HEADER_TIMEOUT),
+                    false,
+                ),
+                Err(_) => {
+                    tracing::warn!(max, "connection refused: at the connection limit");
+                    continue;
+                }
+            },
+        };
+        let mut b = hyper::server::conn::http1::Builder::new();
+        b.timer(TokioTimer::new())
+            .header_read_timeout(timeout)
+            .keep_alive(keep_alive);
+        let conn = b.serve_connection(TokioIo::new(stream), TowerToHyperService::new(svc));
+        conns.spawn(async move {
+            let _slot = permit;
+            if let Err(e) = conn.await {
+                tracing::debug!(error = %e, "connection ended");
+            }
+        });
+    }
 }
 
 #[cfg(test)]

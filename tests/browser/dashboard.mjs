@@ -4,8 +4,9 @@
 //
 // Prints "dashboard e2e: ok" and exits 0 when every check passes; otherwise prints what
 // failed and exits 1. Synchronises only by polling for conditions, never by fixed sleeps.
-// It ends with an emergency stop, which a (simulated) Crazyflie keeps latched until it is
-// restarted: run it against a freshly started `dacoop serve --sim`.
+// It emergency-stops, which a (simulated) Crazyflie keeps latched until it is restarted,
+// then releases the server's latch and starts another mission: run it against a freshly
+// started `dacoop serve --sim`.
 import fs from 'node:fs';
 import path from 'node:path';
 import { chromium } from 'playwright-core';
@@ -151,6 +152,7 @@ async function main() {
       return { ok: s === 'open', detail: await page.getByTestId('live-state').textContent() };
     }, 10000);
     if (!(await page.getByTestId('estop').isVisible())) fail('emergency-stop button is not visible');
+    if (await page.getByTestId('estop-release').isVisible()) fail("'Release emergency stop' is shown though nothing is latched");
     await shot('01-dashboard.png');
 
     // ---------------------------------------------------------------- 2. mission
@@ -325,6 +327,48 @@ async function main() {
     }
     log('distance and attention plots drawn');
     await shot('05-replay.png');
+
+    // ---------------------------------------------------------------- 5. release the latch
+    console.log('5. release the emergency stop');
+    await page.getByTestId('replay-close').click();
+    const latchedNow = await getJson('/api/v1/fleet');
+    if (latchedNow.emergency_stop_latched !== true) fail(`GET /api/v1/fleet: emergency_stop_latched ${latchedNow.emergency_stop_latched} after the emergency stop`);
+    await poll("'Release emergency stop' shown while latched", async () => ({
+      ok: await page.getByTestId('estop-release').isVisible() && await page.getByTestId('estop-latched').isVisible(),
+    }), 5000, 100);
+    // starting a mission now is refused with the latch's 409, shown to the user
+    const ids0 = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
+    await page.getByTestId('mission-start').click();
+    await poll('the 409 emergency_stop_latched of a start is shown', async () => {
+      const errs = await uiErrors();
+      return { ok: /409 emergency_stop_latched/.test(errs), detail: errs || 'no error shown' };
+    }, 5000, 100);
+    log(`latched start refused: ${(await uiErrors()).split(' | ').find((e) => /emergency_stop_latched/.test(e))}`);
+    // dismissing the confirmation keeps the latch
+    let asked = '';
+    page.once('dialog', (d) => { asked = d.message(); d.dismiss(); });
+    await page.getByTestId('estop-release').click();
+    await poll('the confirmation was asked', async () => ({ ok: asked !== '', detail: 'no dialog' }), 5000, 50);
+    if ((await getJson('/api/v1/fleet')).emergency_stop_latched !== true) fail('dismissing the confirmation released the latch');
+    log(`confirmation asked: ${JSON.stringify(asked.split('\n')[0])}; dismissed, still latched`);
+    page.once('dialog', (d) => d.accept());
+    await page.getByTestId('estop-release').click();
+    await poll('the latch released (GET /api/v1/fleet) and the control hidden', async () => {
+      const f = await getJson('/api/v1/fleet');
+      const shown = await page.getByTestId('estop-release').isVisible();
+      return { ok: f.emergency_stop_latched === false && !shown, detail: `latched ${f.emergency_stop_latched}, control shown ${shown}` };
+    }, 5000, 100);
+    log('released with the confirmation accepted');
+    const ids1 = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
+    await page.getByTestId('mission-start').click();
+    const again = await poll('a mission starts again', async () => {
+      const ms = (await getJson('/api/v1/missions')).missions || [];
+      const m = ms.find((x) => !ids1.has(x.id) && !ids0.has(x.id) && x.phase !== 'created');
+      return { ok: !!m, value: m, detail: ms.slice(0, 2).map((x) => `${x.id} ${x.phase}`).join(', ') };
+    }, 10000, 100);
+    log(`mission ${again.id} started: ${again.phase}`);
+    await shot('06-released.png');
+    await page.getByTestId('mission-abort').click();
 
     if (pageErrors.length) fail(`uncaught errors in the page: ${pageErrors.join(' | ')}`);
   } catch (e) {

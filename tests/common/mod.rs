@@ -260,6 +260,11 @@ impl Serve {
         Serve { child, url }
     }
 
+    /// The process id (to read its memory from /proc).
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
     /// Whether the process is still running.
     pub fn running(&mut self) -> bool {
         self.child.try_wait().is_ok_and(|s| s.is_none())
