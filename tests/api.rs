@@ -35,7 +35,7 @@ const HOST: &str = "127.0.0.1:8080";
 /// The built-in fleet (three pursuers, an evader drone) on the simulated fleet, and the
 /// API over it.
 async fn server(token: Option<&str>) -> Server {
-    server_with(token, |_| {}).await
+    server_with(token, |_, _| {}).await
 }
 
 /// The same, with the config edited first (`edit` gets the server's temporary directory).
@@ -119,9 +119,7 @@ async fn call_with(
             .body(Body::from(text.to_string())),
         // As curl -H 'Content-Type: application/json' sends it: state-changing requests
         // must say JSON, even without a body.
-        None if method != Method::GET => b
-            .header(header::CONTENT_TYPE, JSON)
-            .body(Body::empty()),
+        None if method != Method::GET => b.header(header::CONTENT_TYPE, JSON).body(Body::empty()),
         None => b.body(Body::empty()),
     }
     .unwrap();
@@ -834,9 +832,11 @@ async fn cross_site_requests_get_403_and_nothing_takes_off() {
     // reads are refused too.
     for (m, path) in [(Method::POST, takeoff), (Method::GET, "/api/v1/fleet")] {
         let h = [("host", "evil.example:8080"), ("content-type", JSON)];
-        send(r, raw(m, path, &h, ""))
-            .await
-            .assert_error(S::FORBIDDEN, "forbidden", "Host 'evil.example:8080'");
+        send(r, raw(m, path, &h, "")).await.assert_error(
+            S::FORBIDDEN,
+            "forbidden",
+            "Host 'evil.example:8080'",
+        );
     }
     send(r, raw(Method::GET, "/api/v1/fleet", &[], ""))
         .await
@@ -849,17 +849,26 @@ async fn cross_site_requests_get_403_and_nothing_takes_off() {
         (Method::DELETE, "/api/v1/emergency-stop"),
         (Method::POST, "/api/v1/missions"),
     ] {
-        for ct in [None, Some("application/x-www-form-urlencoded"), Some("text/plain")] {
+        for ct in [
+            None,
+            Some("application/x-www-form-urlencoded"),
+            Some("text/plain"),
+        ] {
             let mut h = vec![("host", HOST)];
             if let Some(ct) = ct {
                 h.push(("content-type", ct));
             }
-            send(r, raw(m.clone(), path, &h, ""))
-                .await
-                .assert_error(S::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", "JSON");
+            send(r, raw(m.clone(), path, &h, "")).await.assert_error(
+                S::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                "JSON",
+            );
         }
     }
-    assert!(!s.app.estop_latched(), "the refused emergency stops did nothing");
+    assert!(
+        !s.app.estop_latched(),
+        "the refused emergency stops did nothing"
+    );
     assert_eq!(get(r, "/api/v1/missions").await["missions"], json!([]));
 
     // What the dashboard sends (its own Origin, JSON) and what curl sends (no Origin)
@@ -877,7 +886,12 @@ async fn cross_site_requests_get_403_and_nothing_takes_off() {
         ("content-type", "application/json; charset=utf-8"),
     ];
     let t = send(r, raw(Method::POST, "/api/v1/fleet/p1/takeoff", &dash, "")).await;
-    assert_eq!(t.status, S::ACCEPTED, "{}", String::from_utf8_lossy(&t.body));
+    assert_eq!(
+        t.status,
+        S::ACCEPTED,
+        "{}",
+        String::from_utf8_lossy(&t.body)
+    );
     let curl = [("host", "[::1]:8080"), ("content-type", JSON)];
     let m = send(r, raw(Method::POST, "/api/v1/missions", &curl, "{}")).await;
     assert_eq!(m.status, S::CREATED, "{}", String::from_utf8_lossy(&m.body));
@@ -904,10 +918,17 @@ async fn a_foreign_origin_is_refused_even_with_the_token() {
         ("content-type", JSON),
         ("authorization", "Bearer s3cret"),
     ];
-    send(&s.router, raw(Method::POST, "/api/v1/fleet/takeoff", &h, ""))
-        .await
-        .assert_error(StatusCode::FORBIDDEN, "forbidden", "Origin");
-    let h = [("host", HOST), ("content-type", JSON), ("authorization", "Bearer s3cret")];
+    send(
+        &s.router,
+        raw(Method::POST, "/api/v1/fleet/takeoff", &h, ""),
+    )
+    .await
+    .assert_error(StatusCode::FORBIDDEN, "forbidden", "Origin");
+    let h = [
+        ("host", HOST),
+        ("content-type", JSON),
+        ("authorization", "Bearer s3cret"),
+    ];
     let ok = send(&s.router, raw(Method::POST, "/api/v1/missions", &h, "")).await;
     assert_eq!(ok.status, StatusCode::CREATED);
 }
@@ -932,22 +953,55 @@ async fn out_of_range_flight_parameters_get_400_naming_the_field_and_its_limit()
             "altitude_m",
             format!("ceiling_m = {ceiling}"),
         ),
-        (json!({"altitude_m": ceiling + 0.01}), "altitude_m", format!("ceiling_m = {ceiling}")),
-        (json!({"altitude_m": min_alt / 2.0}), "altitude_m", format!("min_altitude_m = {min_alt}")),
-        (json!({"pursuer_speed_mps": vp * 2.0}), "pursuer_speed_mps", format!("max_pursuer_speed_mps = {vp}")),
-        (json!({"evader_speed_mps": ve + 1.0}), "evader_speed_mps", format!("max_evader_speed_mps = {ve}")),
-        (json!({"max_duration_s": 1e12}), "max_duration_s", format!("max_mission_s = {tmax}")),
-        (json!({"max_duration_s": tmax + 1.0}), "max_duration_s", format!("max_mission_s = {tmax}")),
+        (
+            json!({"altitude_m": ceiling + 0.01}),
+            "altitude_m",
+            format!("ceiling_m = {ceiling}"),
+        ),
+        (
+            json!({"altitude_m": min_alt / 2.0}),
+            "altitude_m",
+            format!("min_altitude_m = {min_alt}"),
+        ),
+        (
+            json!({"pursuer_speed_mps": vp * 2.0}),
+            "pursuer_speed_mps",
+            format!("max_pursuer_speed_mps = {vp}"),
+        ),
+        (
+            json!({"evader_speed_mps": ve + 1.0}),
+            "evader_speed_mps",
+            format!("max_evader_speed_mps = {ve}"),
+        ),
+        (
+            json!({"max_duration_s": 1e12}),
+            "max_duration_s",
+            format!("max_mission_s = {tmax}"),
+        ),
+        (
+            json!({"max_duration_s": tmax + 1.0}),
+            "max_duration_s",
+            format!("max_mission_s = {tmax}"),
+        ),
     ] {
         let rep = call(r, Method::POST, missions, Some((JSON, &body.to_string()))).await;
         rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", field);
         rep.assert_error(StatusCode::BAD_REQUEST, "bad_request", &limit);
     }
-    assert_eq!(get(r, missions).await["missions"], json!([]), "none was made");
+    assert_eq!(
+        get(r, missions).await["missions"],
+        json!([]),
+        "none was made"
+    );
     // At the limits themselves a mission is made.
     let edge = json!({"altitude_m": ceiling, "pursuer_speed_mps": vp, "evader_speed_mps": ve, "max_duration_s": tmax});
     let ok = call(r, Method::POST, missions, Some((JSON, &edge.to_string()))).await;
-    assert_eq!(ok.status, StatusCode::CREATED, "{}", String::from_utf8_lossy(&ok.body));
+    assert_eq!(
+        ok.status,
+        StatusCode::CREATED,
+        "{}",
+        String::from_utf8_lossy(&ok.body)
+    );
     // One rule for takeoffs.
     for path in ["/api/v1/fleet/takeoff", "/api/v1/fleet/p2/takeoff"] {
         for (alt, limit) in [
@@ -971,7 +1025,10 @@ async fn mission_policies_are_model_names_under_the_policies_directory() {
     let s = server_with(None, move |cfg, dir| {
         let p = dir.join("policies");
         std::fs::create_dir(&p).unwrap();
-        let model = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/default.onnx");
+        let model = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/fixtures/policies/default.onnx"
+        );
         std::fs::copy(model, p.join("mine.onnx")).unwrap();
         std::fs::create_dir(p.join("sub.onnx")).unwrap();
         std::os::unix::fs::symlink(&secret2, p.join("link.onnx")).unwrap();
@@ -997,7 +1054,12 @@ async fn mission_policies_are_model_names_under_the_policies_directory() {
     };
     for ok in ["mine.onnx", "./mine.onnx", "default", "apf"] {
         let m = create(ok.into()).await;
-        assert_eq!(m.status, StatusCode::CREATED, "{ok}: {}", String::from_utf8_lossy(&m.body));
+        assert_eq!(
+            m.status,
+            StatusCode::CREATED,
+            "{ok}: {}",
+            String::from_utf8_lossy(&m.body)
+        );
         assert_eq!(m.json()["params"]["policy"], ok);
     }
     for (bad, why) in [
@@ -1023,7 +1085,7 @@ async fn mission_policies_are_model_names_under_the_policies_directory() {
 async fn missions_beyond_the_cap_are_forgotten_oldest_first_but_never_the_flying_one() {
     let s = server_with(None, |cfg, _| cfg.server.max_missions_kept = 3).await;
     let r = &s.router;
-    let create = || async {
+    let create = || async move {
         let body = "{\"policy\": \"apf\", \"max_duration_s\": 30}";
         let m = call(r, Method::POST, "/api/v1/missions", Some((JSON, body))).await;
         assert_eq!(m.status, StatusCode::CREATED);
@@ -1043,12 +1105,23 @@ async fn missions_beyond_the_cap_are_forgotten_oldest_first_but_never_the_flying
     }
     let newest_first: Vec<String> = made.iter().rev().take(3).cloned().collect();
     assert_eq!(ids(get(r, "/api/v1/missions").await), newest_first);
-    call(r, Method::GET, &format!("/api/v1/missions/{}", made[0]), None)
-        .await
-        .assert_error(StatusCode::NOT_FOUND, "not_found", &made[0]);
+    call(
+        r,
+        Method::GET,
+        &format!("/api/v1/missions/{}", made[0]),
+        None,
+    )
+    .await
+    .assert_error(StatusCode::NOT_FOUND, "not_found", &made[0]);
     // The oldest kept one flies; three more are made: it stays, with the two newest.
     let flying = made[2].clone();
-    let st = call(r, Method::POST, &format!("/api/v1/missions/{flying}/start"), None).await;
+    let st = call(
+        r,
+        Method::POST,
+        &format!("/api/v1/missions/{flying}/start"),
+        None,
+    )
+    .await;
     assert_eq!(st.status, StatusCode::ACCEPTED);
     let mut later = Vec::new();
     for _ in 0..3 {
@@ -1056,7 +1129,13 @@ async fn missions_beyond_the_cap_are_forgotten_oldest_first_but_never_the_flying
     }
     let kept = ids(get(r, "/api/v1/missions").await);
     assert_eq!(kept, [later[2].clone(), later[1].clone(), flying.clone()]);
-    call(r, Method::POST, &format!("/api/v1/missions/{flying}/abort"), None).await;
+    call(
+        r,
+        Method::POST,
+        &format!("/api/v1/missions/{flying}/abort"),
+        None,
+    )
+    .await;
     // Once it has ended it may be forgotten like any other.
     wait_mission(r, &flying, Duration::from_secs(40), |m| {
         m["outcome"].is_string() || m["error"].is_string()
@@ -1072,15 +1151,27 @@ async fn a_latched_emergency_stop_answers_409_until_released() {
     let r = &s.router;
     let e = call(r, Method::POST, "/api/v1/emergency-stop", None).await;
     assert_eq!(e.status, StatusCode::OK);
-    assert_eq!(get(r, "/api/v1/fleet").await["emergency_stop_latched"], true);
-    let id = call(r, Method::POST, "/api/v1/missions", Some((JSON, "{\"policy\": \"apf\"}")))
-        .await
-        .json()["id"]
+    assert_eq!(
+        get(r, "/api/v1/fleet").await["emergency_stop_latched"],
+        true
+    );
+    let id = call(
+        r,
+        Method::POST,
+        "/api/v1/missions",
+        Some((JSON, "{\"policy\": \"apf\"}")),
+    )
+    .await
+    .json()["id"]
         .as_str()
         .unwrap()
         .to_string();
     let start = format!("/api/v1/missions/{id}/start");
-    for path in [start.as_str(), "/api/v1/fleet/takeoff", "/api/v1/fleet/p1/takeoff"] {
+    for path in [
+        start.as_str(),
+        "/api/v1/fleet/takeoff",
+        "/api/v1/fleet/p1/takeoff",
+    ] {
         call(r, Method::POST, path, None).await.assert_error(
             StatusCode::CONFLICT,
             "emergency_stop_latched",
@@ -1091,8 +1182,22 @@ async fn a_latched_emergency_stop_answers_409_until_released() {
     let rel = call(r, Method::DELETE, "/api/v1/emergency-stop", None).await;
     assert_eq!(rel.status, StatusCode::OK);
     assert_eq!(rel.json()["emergency_stop_latched"], false);
-    assert_eq!(get(r, "/api/v1/fleet").await["emergency_stop_latched"], false);
+    assert_eq!(
+        get(r, "/api/v1/fleet").await["emergency_stop_latched"],
+        false
+    );
     let st = call(r, Method::POST, &start, None).await;
-    assert_eq!(st.status, StatusCode::ACCEPTED, "{}", String::from_utf8_lossy(&st.body));
-    call(r, Method::POST, &format!("/api/v1/missions/{id}/abort"), None).await;
+    assert_eq!(
+        st.status,
+        StatusCode::ACCEPTED,
+        "{}",
+        String::from_utf8_lossy(&st.body)
+    );
+    call(
+        r,
+        Method::POST,
+        &format!("/api/v1/missions/{id}/abort"),
+        None,
+    )
+    .await;
 }

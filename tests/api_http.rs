@@ -165,7 +165,10 @@ fn cross_site_form_posts_and_rebound_hosts_are_refused_and_nothing_takes_off() {
         "",
     );
     assert_eq!(code, 403, "{body}");
-    assert!(body.contains("\"forbidden\"") && body.contains("evil.example"), "{body}");
+    assert!(
+        body.contains("\"forbidden\"") && body.contains("evil.example"),
+        "{body}"
+    );
     let (code, body) = request(
         &url,
         "POST",
@@ -195,7 +198,11 @@ fn cross_site_form_posts_and_rebound_hosts_are_refused_and_nothing_takes_off() {
     };
     assert!(z(&f, 0) > 0.4, "p1 did not climb: {f}");
     for (i, d) in f["drones"].as_array().unwrap().iter().enumerate().skip(1) {
-        assert!(z(&f, i) < 0.05 && d["armed"] != true, "{} took off: {d}", d["name"]);
+        assert!(
+            z(&f, i) < 0.05 && d["armed"] != true,
+            "{} took off: {d}",
+            d["name"]
+        );
     }
 }
 
@@ -216,7 +223,10 @@ fn a_header_sent_halfway_is_closed_after_the_header_timeout() {
     let r = s.read_to_end(&mut got);
     assert!(r.is_ok(), "the connection was not closed: {r:?}");
     let text = String::from_utf8_lossy(&got);
-    assert!(text.is_empty() || text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(
+        text.is_empty() || text.starts_with("HTTP/1.1 408"),
+        "{text}"
+    );
     // A whole request is still answered.
     let (code, _) = request(&serve.url, "GET", "/api/v1/health", &host(&serve.url), "");
     assert_eq!(code, 200);
@@ -247,7 +257,10 @@ fn at_the_connection_cap_the_emergency_stop_still_answers() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert_eq!(code, 503, "the cap was never reached: {body}");
-    assert!(body.contains("\"unavailable\"") && body.contains("emergency-stop"), "{body}");
+    assert!(
+        body.contains("\"unavailable\"") && body.contains("emergency-stop"),
+        "{body}"
+    );
     // A new connection can still emergency-stop, while others are refused.
     let json = format!("{h}Content-Type: application/json\r\n");
     let (code, body) = request(&url, "POST", "/api/v1/emergency-stop", &json, "");
@@ -273,7 +286,10 @@ fn at_the_connection_cap_the_emergency_stop_still_answers() {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert_eq!(f["emergency_stop_latched"], true, "the stop took effect: {f}");
+    assert_eq!(
+        f["emergency_stop_latched"], true,
+        "the stop took effect: {f}"
+    );
 }
 
 /// VmRSS of a process, in MB.

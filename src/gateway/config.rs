@@ -616,7 +616,9 @@ impl GatewayConfig {
             if !ok {
                 return Err(bad(
                     &format!("server.hosts[{i}]"),
-                    format!("'{h}': a host name or address, optionally with :port (no scheme, no path)"),
+                    format!(
+                        "'{h}': a host name or address, optionally with :port (no scheme, no path)"
+                    ),
                 ));
             }
         }
@@ -626,7 +628,8 @@ impl GatewayConfig {
             evader_speed_mps: Some(self.evader_speed_mps),
             max_duration_s: Some(self.max_duration_s),
         };
-        super::limits::check_flight(l, &flight).map_err(|e| bad(e.field, format!("{}: {}", e.value, e.rule)))
+        super::limits::check_flight(l, &flight)
+            .map_err(|e| bad(e.field, format!("{}: {}", e.value, e.rule)))
     }
 
     /// The mocap-to-arena conversion.

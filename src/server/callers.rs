@@ -138,7 +138,7 @@ pub(super) async fn check(State(app): State<Arc<App>>, req: Request, next: Next)
         return forbidden("the server is not listening yet".into());
     };
     let h = req.headers();
-    let text = |name| h.get(name).map(|v| v.to_str().unwrap_or("\u{fffd}"));
+    let text = |name: header::HeaderName| h.get(name).map(|v| v.to_str().unwrap_or("\u{fffd}"));
     let host = text(header::HOST).or_else(|| req.uri().authority().map(|a| a.as_str()));
     match host {
         None => return forbidden("the request has no Host header".into()),
@@ -189,7 +189,12 @@ mod tests {
     #[test]
     fn loopback_answers_to_its_addresses_and_localhost_on_its_port_only() {
         let a = Allowed::for_bind("127.0.0.1:8080".parse().unwrap(), &[]);
-        for ok in ["127.0.0.1:8080", "localhost:8080", "LocalHost:8080", "[::1]:8080"] {
+        for ok in [
+            "127.0.0.1:8080",
+            "localhost:8080",
+            "LocalHost:8080",
+            "[::1]:8080",
+        ] {
             assert!(a.host(ok), "{ok}");
         }
         for bad in [
@@ -232,7 +237,9 @@ mod tests {
         assert!(!a.host("192.168.1.6:8080"));
         assert!(!a.host("proxy.example:8080"));
         let any = Allowed::for_bind("0.0.0.0:8080".parse().unwrap(), &[]);
-        assert!(any.host("10.1.2.3:8080") && any.host("[fe80::1]:8080") && any.host("localhost:8080"));
+        assert!(
+            any.host("10.1.2.3:8080") && any.host("[fe80::1]:8080") && any.host("localhost:8080")
+        );
         assert!(!any.host("evil.example:8080"));
     }
 }

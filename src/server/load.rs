@@ -61,7 +61,8 @@ pub async fn run(
 /// One live-stream client: frames and bytes received until `until`.
 async fn stream_client(addr: SocketAddr, until: Instant) -> std::io::Result<(u64, u64)> {
     let mut s = TcpStream::connect(addr).await?;
-    let req = format!("GET /api/v1/live HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n");
+    let req =
+        format!("GET /api/v1/live HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n");
     s.write_all(req.as_bytes()).await?;
     let (mut frames, mut bytes) = (0u64, 0u64);
     let mut buf = vec![0u8; 64 * 1024];

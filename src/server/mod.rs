@@ -105,7 +105,11 @@ impl ApiError {
     }
     /// An error whose code is not the status's usual one (e.g. 409
     /// `emergency_stop_latched`).
-    pub fn with_code(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
+    pub fn with_code(
+        status: StatusCode,
+        code: &'static str,
+        message: impl Into<String>,
+    ) -> ApiError {
         ApiError {
             status,
             code,

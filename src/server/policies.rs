@@ -77,8 +77,8 @@ fn resolve(dir: &Path, name: &str) -> Result<(PathBuf, std::fs::Metadata), Refus
             "'{name}' resolves outside the policies directory {shown}"
         )));
     }
-    let meta = std::fs::metadata(&full)
-        .map_err(|e| Refused(format!("'{name}': cannot read it: {e}")))?;
+    let meta =
+        std::fs::metadata(&full).map_err(|e| Refused(format!("'{name}': cannot read it: {e}")))?;
     if !meta.is_file() {
         return Err(Refused(format!(
             "'{name}' is not a regular file (a model must be an ONNX file)"
@@ -101,8 +101,8 @@ fn file_key(path: PathBuf, meta: &std::fs::Metadata) -> Key {
 /// Opens the file once, checks it is still a regular file, reads it into memory and parses
 /// it from there.
 fn load_file(name: &str, path: &Path) -> Result<Arc<dyn Policy>, Refused> {
-    let f = std::fs::File::open(path)
-        .map_err(|e| Refused(format!("'{name}': cannot open it: {e}")))?;
+    let f =
+        std::fs::File::open(path).map_err(|e| Refused(format!("'{name}': cannot open it: {e}")))?;
     let meta = f
         .metadata()
         .map_err(|e| Refused(format!("'{name}': cannot read it: {e}")))?;
@@ -157,14 +157,16 @@ impl Cache {
         .map_err(|e| Refused(e.to_string()))??;
         let slot = {
             let mut slots = super::lock(&self.slots);
-            if let Some(s) = slots.get(&key) {
-                s.clone()
-            } else {
-                // A changed file replaces its older versions.
-                if let Key::File { path, .. } = &key {
-                    slots.retain(|k, _| !matches!(k, Key::File { path: p, .. } if p == path));
+            let known = slots.get(&key).cloned();
+            match known {
+                Some(s) => s,
+                None => {
+                    // A changed file replaces its older versions.
+                    if let Key::File { path, .. } = &key {
+                        slots.retain(|k, _| !matches!(k, Key::File { path: p, .. } if p == path));
+                    }
+                    slots.entry(key).or_default().clone()
                 }
-                slots.entry(key).or_default().clone()
             }
         };
         let policy = slot
@@ -175,7 +177,8 @@ impl Cache {
                         None => crate::policy::from_spec(&spec, lambda, eta, false)
                             .map_err(|e| Refused(e.to_string()))?,
                     };
-                    p.runner(k).map_err(|e: PolicyError| Refused(e.to_string()))?;
+                    p.runner(k)
+                        .map_err(|e: PolicyError| Refused(e.to_string()))?;
                     Ok::<_, Refused>(p)
                 })
                 .await
@@ -218,7 +221,10 @@ mod tests {
     #[tokio::test]
     async fn each_model_is_loaded_once_and_shared() {
         let dir = tempfile::tempdir().unwrap();
-        let model = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/default.onnx");
+        let model = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/fixtures/policies/default.onnx"
+        );
         std::fs::copy(model, dir.path().join("m.onnx")).unwrap();
         let mut cfg = GatewayConfig::builtin();
         cfg.server.policies_dir = dir.path().to_path_buf();
