@@ -482,7 +482,10 @@ async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
                     false,
                 ),
                 Err(_) => {
-                    tracing::warn!(max, "connection refused: at the connection limit");
+                    tracing::debug!(
+                        max,
+                        "connection closed: the spare connections are in use too"
+                    );
                     continue;
                 }
             },
