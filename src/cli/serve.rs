@@ -28,10 +28,17 @@ pub struct ServeArgs {
     /// token); required when --bind is not a loopback address.
     #[arg(long)]
     token: Option<String>,
+    /// Where a mission's `policy` model names are looked up (default: [server]
+    /// policies_dir, `policies`).
+    #[arg(long, value_name = "DIR")]
+    policies: Option<PathBuf>,
 }
 
 pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
+    if let Some(dir) = &a.policies {
+        cfg.server.policies_dir = dir.clone();
+    }
     let token = a
         .token
         .clone()

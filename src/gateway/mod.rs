@@ -11,6 +11,7 @@
 pub mod config;
 pub mod control;
 pub mod fleet;
+pub mod limits;
 pub mod mission;
 mod runner;
 pub mod safety;
