@@ -281,7 +281,7 @@ impl SimFleet {
             mocap_faults,
             config,
             tasks,
-            vehicles: vehicles,
+            vehicles,
         })
     }
 
