@@ -5,6 +5,8 @@
 //! vehicles themselves that every drone came down under command: on the ground, motors
 //! off, none of the vehicles' own failsafes fired.
 
+mod common;
+
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -17,43 +19,7 @@ use dacoop::policy::{self, Decisions, Policy, PolicyError, Runner};
 use dacoop::sim::fleet::SimFleet;
 
 fn config(dir: &Path, extra_safety: &str) -> GatewayConfig {
-    let text = format!(
-        r#"
-arena = "training"
-policy = "apf"
-max_duration_s = 60.0
-seed = 3
-recordings_dir = "{rec}"
-[mocap]
-uri = "vrpn://127.0.0.1:3883"
-sim_rate_hz = 100.0
-[safety]
-setup_timeout_s = 20.0
-link_loss_s = 1.5
-{extra_safety}
-[[drone]]
-name = "p1"
-role = "pursuer"
-link = "udpout:127.0.0.1:1"
-start = [0.5, 0.5]
-[[drone]]
-name = "p2"
-role = "pursuer"
-link = "udpout:127.0.0.1:1"
-start = [1.5, 0.5]
-[[drone]]
-name = "p3"
-role = "pursuer"
-link = "udp://127.0.0.1:1"
-start = [2.5, 0.5]
-[[drone]]
-name = "evader"
-role = "evader"
-link = "udpout:127.0.0.1:1"
-start = [1.8, 4.5]
-"#,
-        rec = dir.join("rec").display()
-    );
+    let text = common::four_drone_config(dir, extra_safety);
     GatewayConfig::parse(&text, Path::new("test.toml")).expect("test config")
 }
 

@@ -4,6 +4,8 @@
 //! did is read from the report the process prints as it exits (height, motors, and which
 //! of the vehicles' own failsafes fired: none, when the gateway landed them).
 
+mod common;
+
 use std::io::{BufRead, Read, Write};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -13,43 +15,8 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 fn config(dir: &Path) -> String {
-    let text = format!(
-        r#"
-arena = "training"
-policy = "apf"
-max_duration_s = 60.0
-seed = 3
-recordings_dir = "{rec}"
-[mocap]
-uri = "vrpn://127.0.0.1:3883"
-sim_rate_hz = 100.0
-[safety]
-setup_timeout_s = 20.0
-[[drone]]
-name = "p1"
-role = "pursuer"
-link = "udpout:127.0.0.1:14601"
-start = [0.5, 0.5]
-[[drone]]
-name = "p2"
-role = "pursuer"
-link = "udpout:127.0.0.1:14602"
-start = [1.5, 0.5]
-[[drone]]
-name = "p3"
-role = "pursuer"
-link = "udp://127.0.0.1:19850"
-start = [2.5, 0.5]
-[[drone]]
-name = "evader"
-role = "evader"
-link = "udpout:127.0.0.1:14603"
-start = [1.8, 4.5]
-"#,
-        rec = dir.join("rec").display()
-    );
     let p = dir.join("gateway.toml");
-    std::fs::write(&p, text).unwrap();
+    std::fs::write(&p, common::four_drone_config(dir, "")).unwrap();
     p.to_string_lossy().into_owned()
 }
 

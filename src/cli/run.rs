@@ -9,9 +9,8 @@ use clap::Args;
 use dacoop::arena::Arena;
 use dacoop::gateway::{fly_mission, Fleet, MissionHandle};
 use dacoop::policy;
-use dacoop::sim::fleet::SimFleet;
 
-use super::shared::{load_config, report_sim, Signals};
+use super::shared::{load_config, report_sim, start_sim, Signals};
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -28,13 +27,7 @@ pub async fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
     let mut signals = Signals::install()?;
-    let sim = if a.sim {
-        let fleet = SimFleet::start(&cfg, &arena, true).await?;
-        cfg = fleet.config.clone();
-        Some(fleet)
-    } else {
-        None
-    };
+    let sim = start_sim(a.sim, &mut cfg, &arena).await?;
     let fleet = Fleet::connect(&cfg).await?;
     // A signal before the mission has claimed the fleet still reaches it: through its handle.
     let handle = MissionHandle::new();

@@ -9,9 +9,8 @@ use clap::Args;
 
 use dacoop::arena::Arena;
 use dacoop::policy;
-use dacoop::sim::fleet::SimFleet;
 
-use super::shared::{load_config, report_landing, report_sim, Signals};
+use super::shared::{load_config, report_landing, report_sim, start_sim, Signals};
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -52,13 +51,7 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     // The configured policy must load before anything flies.
     policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
     let mut signals = Signals::install()?;
-    let sim = if a.sim {
-        let fleet = SimFleet::start(&cfg, &arena, true).await?;
-        cfg = fleet.config.clone();
-        Some(fleet)
-    } else {
-        None
-    };
+    let sim = start_sim(a.sim, &mut cfg, &arena).await?;
     let fleet = dacoop::gateway::Fleet::connect(&cfg).await?;
     let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), token);
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();

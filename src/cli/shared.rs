@@ -52,6 +52,21 @@ pub fn report_landing(landing: &dacoop::gateway::Landing) {
     }
 }
 
+/// With `--sim`, the loopback simulated fleet, in this process, with every URI of `cfg`
+/// pointed at it.
+pub async fn start_sim(
+    sim: bool,
+    cfg: &mut GatewayConfig,
+    arena: &Arena,
+) -> anyhow::Result<Option<SimFleet>> {
+    if !sim {
+        return Ok(None);
+    }
+    let fleet = SimFleet::start(cfg, arena, true).await?;
+    *cfg = fleet.config.clone();
+    Ok(Some(fleet))
+}
+
 /// With `--sim`, what the simulated vehicles did, as the process exits (one JSON line).
 pub fn report_sim(sim: Option<&SimFleet>) {
     if let Some(sim) = sim {

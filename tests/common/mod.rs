@@ -335,3 +335,47 @@ impl Drop for Serve {
         let _ = self.child.wait();
     }
 }
+
+/// Four drones for the simulated fleet (two PX4s and a Crazyflie pursuing, a PX4 evader,
+/// spread over the training arena) flying the apf baseline for up to 60 s, recording under
+/// `dir/rec`; `safety` adds keys to `[safety]`. The link URIs are placeholders: `--sim`
+/// points them at the simulated fleet.
+pub fn four_drone_config(dir: &Path, safety: &str) -> String {
+    format!(
+        r#"
+arena = "training"
+policy = "apf"
+max_duration_s = 60.0
+seed = 3
+recordings_dir = "{rec}"
+[mocap]
+uri = "vrpn://127.0.0.1:3883"
+sim_rate_hz = 100.0
+[safety]
+setup_timeout_s = 20.0
+link_loss_s = 1.5
+{safety}
+[[drone]]
+name = "p1"
+role = "pursuer"
+link = "udpout:127.0.0.1:14601"
+start = [0.5, 0.5]
+[[drone]]
+name = "p2"
+role = "pursuer"
+link = "udpout:127.0.0.1:14602"
+start = [1.5, 0.5]
+[[drone]]
+name = "p3"
+role = "pursuer"
+link = "udp://127.0.0.1:19850"
+start = [2.5, 0.5]
+[[drone]]
+name = "evader"
+role = "evader"
+link = "udpout:127.0.0.1:14603"
+start = [1.8, 4.5]
+"#,
+        rec = dir.join("rec").display()
+    )
+}
