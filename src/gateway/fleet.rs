@@ -233,6 +233,10 @@ impl Fleet {
     pub(crate) fn commanded(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.members.len()).filter(|&i| self.members[i].link.is_some())
     }
+    /// Names of the drones with a link (those commands go to).
+    pub fn commanded_names(&self) -> Vec<String> {
+        self.commanded().map(|i| self.names[i].clone()).collect()
+    }
 
     fn control(&self) -> MutexGuard<'_, Control> {
         lock(&self.control)
@@ -394,7 +398,7 @@ impl Fleet {
         let mut c = self.control();
         if let Some((_, h)) = &c.mission {
             h.abort();
-            return Ok(self.commanded().map(|i| self.names[i].clone()).collect());
+            return Ok(self.commanded_names());
         }
         for &i in &which {
             self.send_locked(&mut c, i, Command::Land);
@@ -523,10 +527,8 @@ impl Fleet {
         }
     }
 
-    /// For a process that is going away (SIGINT, SIGTERM): the flying mission, if any, is
-    /// aborted and lands the fleet; then whatever is still up (a manual takeoff) lands too.
-    /// Returns once every drone has confirmed it is down, or at the land timeout.
-    pub async fn shutdown(&self) -> Landing {
+    /// Aborts the flying mission, if any, and waits until it has ended (it lands the fleet).
+    pub async fn abort_mission(&self) {
         if let Some((_, h)) = self.running() {
             h.abort();
             let mut rx = h.subscribe();
@@ -535,6 +537,13 @@ impl Fleet {
                 let _ = tokio::time::timeout(Duration::from_millis(100), rx.changed()).await;
             }
         }
+    }
+
+    /// For a process that is going away (SIGINT, SIGTERM): the flying mission, if any, is
+    /// aborted and lands the fleet; then whatever is still up (a manual takeoff) lands too.
+    /// Returns once every drone has confirmed it is down, or at the land timeout.
+    pub async fn shutdown(&self) -> Landing {
+        self.abort_mission().await;
         self.land_and_wait(|| false).await
     }
 

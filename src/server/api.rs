@@ -476,15 +476,6 @@ async fn land_all(State(app): AppState, body: Body) -> ApiResult<Response> {
     Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
 
-fn with_links(app: &App) -> Vec<String> {
-    let f = &app.fleet;
-    f.names()
-        .iter()
-        .filter(|n| f.link(n).is_some())
-        .cloned()
-        .collect()
-}
-
 #[utoipa::path(post, path = "/api/v1/fleet/{name}/takeoff",
     params(("name" = String, Path, description = "drone name")),
     request_body(content = Option<TakeoffBody>),
@@ -513,7 +504,7 @@ async fn emergency_stop(State(app): AppState) -> Json<Stopped> {
     app.emergency_stop();
     tracing::warn!("emergency stop requested over the API");
     Json(Stopped {
-        stopped: with_links(&app),
+        stopped: app.fleet.commanded_names(),
     })
 }
 

@@ -216,15 +216,7 @@ impl App {
 
     /// Aborts the flying mission, if any, and waits until it has ended (landed).
     pub async fn shutdown(&self) {
-        if let Some((_, h)) = self.running() {
-            h.abort();
-            let mut rx = h.subscribe();
-            while self.fleet.running().is_some() {
-                if rx.changed().await.is_err() {
-                    break;
-                }
-            }
-        }
+        self.fleet.abort_mission().await;
     }
 }
 
