@@ -28,7 +28,8 @@ fn authors_policy_reproduces_the_reference_success_rate() {
     let s = v["success_rate"].as_f64().unwrap();
     let c = v["collision_rate"].as_f64().unwrap();
     let t = v["mean_capture_time_s"].as_f64().unwrap();
-    // Reference: 0.905 success, 0.068 collisions, 35.8 s mean capture.
+    // Reference: 0.905 success, 0.068 collisions, 35.8 s mean capture on its seed; 0.894
+    // and 0.075 pooled over four seeds (REFERENCE.md).
     assert!((0.87..=0.94).contains(&s), "success rate {s}");
     assert!((0.03..=0.11).contains(&c), "collision rate {c}");
     assert!((32.0..=40.0).contains(&t), "mean capture time {t}");
@@ -37,6 +38,51 @@ fn authors_policy_reproduces_the_reference_success_rate() {
         + v["collisions"].as_u64().unwrap()
         + v["timeouts"].as_u64().unwrap();
     assert_eq!(sum, 1000);
+}
+
+#[test]
+fn several_seeds_pool_into_one_sample() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let run = |seed: &str, seeds: &str| {
+        json(&dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--episodes",
+            "40",
+            "--seed",
+            seed,
+            "--seeds",
+            seeds,
+            "--json",
+        ]))
+    };
+    let pooled = run("5", "3");
+    let singles: Vec<_> = ["5", "6", "7"].iter().map(|s| run(s, "1")).collect();
+    let per_seed = pooled["per_seed"].as_array().unwrap();
+    assert_eq!(per_seed.len(), 3);
+    let p = &pooled["pooled"];
+    assert_eq!(p["episodes"], 120);
+    assert_eq!(p["seeds"], serde_json::json!([5, 6, 7]));
+    for key in ["successes", "collisions", "timeouts", "steps"] {
+        let sum: u64 = singles.iter().map(|v| v[key].as_u64().unwrap()).sum();
+        assert_eq!(p[key].as_u64().unwrap(), sum, "{key}");
+        for (one, single) in per_seed.iter().zip(&singles) {
+            assert_eq!(one[key], single[key], "{key} of seed {}", single["seed"]);
+        }
+    }
+    let k = p["successes"].as_f64().unwrap();
+    let rate = p["success_rate"].as_f64().unwrap();
+    assert!((rate - k / 120.0).abs() < 1e-12);
+    let ci = p["success_ci95"].as_array().unwrap();
+    assert!(ci[0].as_f64().unwrap() < rate && rate < ci[1].as_f64().unwrap());
+    // The pooled interval is narrower than any one seed's.
+    let width = |v: &serde_json::Value| {
+        let c = v["success_ci95"].as_array().unwrap();
+        c[1].as_f64().unwrap() - c[0].as_f64().unwrap()
+    };
+    assert!(singles.iter().all(|s| width(s) > width(p)));
 }
 
 #[test]

@@ -39,6 +39,10 @@ pub struct ValidateArgs {
     /// Random seed; results for a seed do not depend on the thread count.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Run the episodes under this many seeds (seed, seed + 1, …) and pool them, as the
+    /// reference's figures were made (REFERENCE.md: four runs of 1000).
+    #[arg(long, default_value_t = 1)]
+    seeds: u64,
     /// A built-in arena (training, boundary-only, circle) or an arena file.
     #[arg(long, default_value = "training")]
     arena: String,
@@ -60,6 +64,16 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if a.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let Some(last_seed) = a.seed.checked_add(a.seeds - 1) else {
+        bail!(
+            "--seed {} with --seeds {} runs past the largest seed",
+            a.seed,
+            a.seeds
+        );
+    };
     if let Some(t) = a.threads {
         if t == 0 {
             bail!("--threads must be at least 1");
@@ -90,29 +104,64 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         env: EnvConfig::default(),
         record: a.record.clone(),
     };
-    let bar = indicatif::ProgressBar::new(a.episodes as u64);
+    let seeds: Vec<u64> = (a.seed..=last_seed).collect();
+    let bar = indicatif::ProgressBar::new(a.episodes as u64 * a.seeds);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
             "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let summary = validate::run(policy.as_ref(), &opts, &|n| bar.inc(n))?;
+    if seeds.len() == 1 {
+        let summary = validate::run(policy.as_ref(), &opts, &|n| bar.inc(n))?;
+        bar.finish_and_clear();
+        if a.json {
+            println!("{}", serde_json::to_string(&summary)?);
+        } else {
+            print_summary(&summary);
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let (per_seed, pooled) = validate::run_seeds(policy.as_ref(), &opts, &seeds, &|n| bar.inc(n))?;
     bar.finish_and_clear();
     if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
+        let out = serde_json::json!({ "per_seed": per_seed, "pooled": pooled });
+        println!("{out}");
     } else {
-        print_summary(&summary);
+        for s in &per_seed {
+            print_seed(s);
+        }
+        println!();
+        print_summary(&pooled);
     }
     Ok(ExitCode::SUCCESS)
 }
 
+/// One line for one seed of a pooled run.
+fn print_seed(s: &Summary) {
+    let capture = s
+        .mean_capture_time_s
+        .map_or("-".to_string(), |m| format!("{m:.1} s"));
+    println!(
+        "seed {:<6} success {:.3} ({})  collision {:.3} ({})  timeout {:.3} ({})  capture {capture}",
+        s.seed,
+        s.success_rate,
+        s.successes,
+        s.collision_rate,
+        s.collisions,
+        s.timeout_rate,
+        s.timeouts
+    );
+}
+
 fn print_summary(s: &Summary) {
     println!("policy     {}", s.policy);
-    println!(
-        "arena      {}, {} pursuers, seed {}",
-        s.arena, s.pursuers, s.seed
-    );
+    let seeds = match s.seeds.as_slice() {
+        [one] => format!("seed {one}"),
+        [first, .., last] => format!("seeds {first}..={last}, pooled"),
+        [] => format!("seed {}", s.seed),
+    };
+    println!("arena      {}, {} pursuers, {seeds}", s.arena, s.pursuers);
     println!(
         "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",
         s.episodes, s.wall_s, s.steps_per_s, s.threads

@@ -1,9 +1,8 @@
 //! One pursuit: reset, the step order, captures, collisions, timeouts and rewards
 //! (REFERENCE.md, "Robots", "Step order", "Episode outcome", "Training").
 
-use rand::Rng;
-
 use super::apf::{apf_heading, turn_limit, ApfInput, ApfOutput, ApfParams};
+use super::draws::Draws;
 use super::evader::{evader_decision, EvaderDecision, EvaderMemory};
 use super::observation::{obs_width, observe_into};
 use super::EnvConfig;
@@ -81,7 +80,7 @@ impl World {
     /// A fresh episode with `n` pursuers: pursuers in a row `spawn.pursuer_spacing` apart
     /// from a uniform base point, heading (0, 1); the evader uniform in its region, heading
     /// (0, 1). Rows wrap when the formation is wider than the pursuer region.
-    pub fn reset<R: Rng + ?Sized>(arena: &Arena, n: usize, rng: &mut R) -> World {
+    pub fn reset<D: Draws + ?Sized>(arena: &Arena, n: usize, rng: &mut D) -> World {
         let sp = &arena.spawn;
         let ev = &sp.evader;
         let evader = Vec2::new(
@@ -196,13 +195,13 @@ impl World {
     /// scores per pursuer, row after row), and the evader's escape decision (which updates
     /// its zigzag and slip memory). The live gateway flies these; [`World::step`] moves by
     /// them.
-    pub fn plan<R: Rng + ?Sized>(
+    pub fn plan<D: Draws + ?Sized>(
         &mut self,
         arena: &Arena,
         cfg: &EnvConfig,
         params: &[ApfParams],
         attention: &[f64],
-        rng: &mut R,
+        rng: &mut D,
     ) -> (Vec<ApfOutput>, EvaderDecision) {
         let k = self.n().saturating_sub(1);
         let apf = (0..self.n())
@@ -243,14 +242,14 @@ impl World {
     /// Advances one step: [`World::plan`], then pursuers move along their new headings and
     /// the evader by its velocity, then captures, collisions and rewards
     /// ([`World::assess`]).
-    pub fn step<R: Rng + ?Sized>(
+    pub fn step<D: Draws + ?Sized>(
         &mut self,
         arena: &Arena,
         cfg: &EnvConfig,
         mode: Mode,
         params: &[ApfParams],
         attention: &[f64],
-        rng: &mut R,
+        rng: &mut D,
     ) -> StepReport {
         self.t += 1;
         let last_distance = self.evader_distance.clone();
@@ -261,13 +260,13 @@ impl World {
     /// Advances one step with each pursuer turning towards a heading of its own (within
     /// the turn limit) instead of its APF-A heading: the action space of the paper's ME
     /// and D3QN-att comparisons. The reported `apf` outputs carry the headings flown.
-    pub fn step_headings<R: Rng + ?Sized>(
+    pub fn step_headings<D: Draws + ?Sized>(
         &mut self,
         arena: &Arena,
         cfg: &EnvConfig,
         mode: Mode,
         desired: &[Vec2],
-        rng: &mut R,
+        rng: &mut D,
     ) -> StepReport {
         self.t += 1;
         let last_distance = self.evader_distance.clone();
@@ -409,8 +408,8 @@ impl World {
     }
 }
 
-fn uniform<R: Rng + ?Sized>(rng: &mut R, lo: f64, hi: f64) -> f64 {
-    lo + rng.random::<f64>() * (hi - lo)
+fn uniform<D: Draws + ?Sized>(rng: &mut D, lo: f64, hi: f64) -> f64 {
+    lo + rng.uniform() * (hi - lo)
 }
 
 #[cfg(test)]

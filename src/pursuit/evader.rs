@@ -1,7 +1,6 @@
 //! The evader's escape policy, after Janosov et al. (REFERENCE.md, "Evader escape policy").
 
-use rand::Rng;
-
+use super::draws::Draws;
 use crate::arena::Arena;
 use crate::geom::{dot, norm, normalize, Vec2};
 
@@ -17,6 +16,8 @@ const ETA: f64 = 1e7;
 const SLIP_RANGE: f64 = 500.0;
 /// The pursuers' capture radius used in the slip rule (mm).
 const SLIP_CAPTURE: f64 = 200.0;
+/// A zigzag leg lasts until the count exceeds an integer drawn from this range (inclusive).
+const ZIGZAG_LEG: (u32, u32) = (10, 14);
 /// Repulsion averages over this many nearest obstacle samples.
 const REPULSE_SAMPLES: usize = 10;
 
@@ -61,18 +62,53 @@ pub struct EvaderDecision {
     pub nearest_obstacle: f64,
     /// Distance to the nearest pursuer (mm).
     pub nearest_pursuer: f64,
+    /// How the direction came about, for diagnostics.
+    pub forces: EvaderForces,
+}
+
+/// The terms the escape policy combined, and which rule had the last word.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvaderForces {
+    /// F_esc: the zigzag direction when zigzagging, else the flee direction.
+    pub escape: Vec2,
+    /// The flee direction (normalised mean of (e − p)/|e − p|² over pursuers within
+    /// range), whichever branch was taken.
+    pub flee: Vec2,
+    /// F_r, the averaged repulsion of the 10 nearest obstacle samples.
+    pub repulse: Vec2,
+    /// The two wall-following normals n1, n2 (n2 = −n1).
+    pub normals: [Vec2; 2],
+    /// Which normal wall following took (0 for n1, 1 for n2), when it did.
+    pub wall_side: Option<usize>,
+    /// The slip direction u through the gap of the two nearest pursuers, when more than
+    /// one was within slip range.
+    pub gap_direction: Option<Vec2>,
+    /// Whether the slip rule set the direction (to u or −u).
+    pub slipped: bool,
+}
+
+impl EvaderForces {
+    /// The rule that set the direction, in the reference's words.
+    pub fn branch(&self, zigzag: bool) -> String {
+        let escape = if zigzag { "zigzag" } else { "flee" };
+        match (self.slipped, self.wall_side) {
+            (true, _) => format!("slip through the gap ({escape} otherwise)"),
+            (false, Some(side)) => format!("{escape}, wall following along n{}", side + 1),
+            (false, None) => format!("{escape} (F_esc + F_r)"),
+        }
+    }
 }
 
 /// One decision of the escape policy; updates `mem` (zigzag and slip state). The caller
 /// decides whether the evader then moves and updates `mem.heading`.
-pub fn evader_decision<R: Rng + ?Sized>(
+pub fn evader_decision<D: Draws + ?Sized>(
     arena: &Arena,
     pursuers: &[Vec2],
     evader: Vec2,
     speed: f64,
     pursuer_speed: f64,
     mem: &mut EvaderMemory,
-    rng: &mut R,
+    rng: &mut D,
 ) -> EvaderDecision {
     let dists: Vec<f64> = pursuers.iter().map(|&p| norm(evader - p)).collect();
     let d_min = dists.iter().copied().fold(f64::INFINITY, f64::min);
@@ -85,25 +121,7 @@ pub fn evader_decision<R: Rng + ?Sized>(
         1.0 / (std::f64::consts::E - 1.0) * ((-d_min / SENSITIVITY + 1.0).exp() - 1.0)
     };
 
-    let zigzag = panic < PANIC_ZIGZAG && o_min > ZIGZAG_CLEARANCE;
-    let escape = if zigzag {
-        if mem.zigzag_count > rng.random_range(10..15) {
-            mem.zigzag_count = 0;
-        }
-        if mem.zigzag_count == 0 {
-            loop {
-                let a = rng.random::<f64>() * 2.0 * std::f64::consts::PI - std::f64::consts::PI;
-                let dir = Vec2::new(a.cos(), a.sin());
-                if dot(dir, mem.heading) > 0.0 {
-                    mem.zigzag_direction = dir;
-                    break;
-                }
-            }
-        }
-        mem.zigzag_count += 1;
-        mem.zigzag_direction
-    } else {
-        mem.zigzag_count = 0;
+    let flee = {
         let mut sum = Vec2::zeros();
         let mut n = 0usize;
         for (&p, &d) in pursuers.iter().zip(&dists) {
@@ -119,6 +137,27 @@ pub fn evader_decision<R: Rng + ?Sized>(
             mean / norm(mean)
         }
     };
+    let zigzag = panic < PANIC_ZIGZAG && o_min > ZIGZAG_CLEARANCE;
+    let escape = if zigzag {
+        if mem.zigzag_count > rng.integer(ZIGZAG_LEG.0, ZIGZAG_LEG.1) {
+            mem.zigzag_count = 0;
+        }
+        if mem.zigzag_count == 0 {
+            loop {
+                let a = rng.uniform() * 2.0 * std::f64::consts::PI - std::f64::consts::PI;
+                let dir = Vec2::new(a.cos(), a.sin());
+                if dot(dir, mem.heading) > 0.0 {
+                    mem.zigzag_direction = dir;
+                    break;
+                }
+            }
+        }
+        mem.zigzag_count += 1;
+        mem.zigzag_direction
+    } else {
+        mem.zigzag_count = 0;
+        flee
+    };
 
     let mut repulse = Vec2::zeros();
     for &(idx, d) in &nearest {
@@ -133,20 +172,23 @@ pub fn evader_decision<R: Rng + ?Sized>(
     let repulse = repulse / REPULSE_SAMPLES as f64;
 
     let wall_following = dot(escape + repulse, escape) < 0.0;
+    let n1 = Vec2::new(-repulse.y, repulse.x);
+    let n2 = -n1;
+    let mut wall_side = None;
     let mut dir = if wall_following {
-        let n1 = Vec2::new(-repulse.y, repulse.x);
-        let n2 = -n1;
-        let mut f = if dot(mem.heading, n1) > 0.0 {
+        let side = if dot(mem.heading, n1) > 0.0 {
             if d_min < 400.0 && dot(escape, n2) * 1.5 > dot(escape, -repulse) {
-                n2
+                1
             } else {
-                n1
+                0
             }
         } else if d_min < 400.0 && dot(escape, n1) * 1.5 > dot(escape, -repulse) {
-            n1
+            0
         } else {
-            n2
+            1
         };
+        wall_side = Some(side);
+        let mut f = [n1, n2][side];
         if o_min < 150.0 {
             f += repulse;
         }
@@ -156,10 +198,13 @@ pub fn evader_decision<R: Rng + ?Sized>(
     };
 
     // Slip through the gap between the two nearest pursuers.
+    let mut gap_direction = None;
+    let mut slipped = false;
     if dists.iter().filter(|&&d| d < SLIP_RANGE).count() > 1 {
         let (c1, c2) = two_nearest(&dists);
         let (c1, c2) = (pursuers[c1], pursuers[c2]);
         let u = normalize((c1 - evader) + (c2 - evader));
+        gap_direction = Some(u);
         let gap = [c1, c2].iter().all(|&c| {
             let r = u * dot(u, c - evader);
             let tau_e = norm(r) / speed;
@@ -169,12 +214,14 @@ pub fn evader_decision<R: Rng + ?Sized>(
         if !mem.slip {
             if gap && o_min < 300.0 && dot(repulse, u) >= 0.0 {
                 dir = u;
+                slipped = true;
                 mem.last_slip_direction = u;
                 mem.slip = true;
             } else {
                 mem.slip = false;
             }
         } else if gap && o_min > 100.0 {
+            slipped = true;
             dir = if dot(u, mem.last_slip_direction) >= 0.0 {
                 u
             } else {
@@ -191,6 +238,15 @@ pub fn evader_decision<R: Rng + ?Sized>(
         wall_following,
         nearest_obstacle: o_min,
         nearest_pursuer: d_min,
+        forces: EvaderForces {
+            escape,
+            flee,
+            repulse,
+            normals: [n1, n2],
+            wall_side,
+            gap_direction,
+            slipped,
+        },
     }
 }
 

@@ -8,13 +8,15 @@
 //! Units: millimetres, seconds, radians, as in the reference.
 
 pub mod apf;
+pub mod draws;
 pub mod episode;
 pub mod evader;
 pub mod observation;
 
 pub use apf::{apf_heading, decode_action, turn_limit, ApfInput, ApfOutput, ApfParams};
+pub use draws::{DrawKind, Draws, Tape, TapeFault};
 pub use episode::{Mode, Outcome, PursuerStatus, StepReport, World};
-pub use evader::{evader_decision, EvaderDecision, EvaderMemory};
+pub use evader::{evader_decision, EvaderDecision, EvaderForces, EvaderMemory};
 pub use observation::{obs_width, observe_into};
 
 /// Constants of the pursuit model. `Default` is the reference environment.

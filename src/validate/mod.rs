@@ -104,7 +104,10 @@ pub struct Summary {
     pub policy: String,
     pub arena: String,
     pub pursuers: usize,
+    /// The seed, or the first of `seeds`.
     pub seed: u64,
+    /// Every seed whose episodes are counted here (one, unless pooled).
+    pub seeds: Vec<u64>,
     pub episodes: usize,
     pub successes: usize,
     pub collisions: usize,
@@ -166,10 +169,61 @@ pub fn run(
     let mut results: Vec<EpisodeResult> = per_lane.into_iter().flatten().collect();
     results.sort_by_key(|r| r.index);
     let wall_s = start.elapsed().as_secs_f64();
-    Ok(summarise(policy.describe(), opts, results, wall_s))
+    Ok(summarise(
+        policy.describe(),
+        opts,
+        vec![opts.seed],
+        results,
+        wall_s,
+    ))
 }
 
-fn summarise(policy: String, opts: &Options, results: Vec<EpisodeResult>, wall_s: f64) -> Summary {
+/// Runs `opts.episodes` episodes under each of `seeds` (the reference's protocol: several
+/// runs of 1000 with other seeds, pooled). Returns each seed's summary and the pool.
+pub fn run_seeds(
+    policy: &dyn Policy,
+    opts: &Options,
+    seeds: &[u64],
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<(Vec<Summary>, Summary), ValidateError> {
+    if seeds.is_empty() {
+        return Err(ValidateError::Invalid("no seeds to run".into()));
+    }
+    let per_seed = seeds
+        .iter()
+        .map(|&seed| {
+            // Each seed's recordings in a folder of its own: episode numbers repeat.
+            let opts = Options {
+                seed,
+                record: opts.record.as_ref().map(|d| d.join(format!("seed-{seed}"))),
+                ..opts.clone()
+            };
+            run(policy, &opts, progress)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let pooled = pool(opts, &per_seed);
+    Ok((per_seed, pooled))
+}
+
+/// Several runs' episodes counted as one sample (rates, intervals, capture time).
+pub fn pool(opts: &Options, runs: &[Summary]) -> Summary {
+    let results = runs
+        .iter()
+        .flat_map(|s| s.results.iter().copied())
+        .collect();
+    let seeds = runs.iter().flat_map(|s| s.seeds.iter().copied()).collect();
+    let policy = runs.first().map(|s| s.policy.clone()).unwrap_or_default();
+    let wall_s = runs.iter().map(|s| s.wall_s).sum();
+    summarise(policy, opts, seeds, results, wall_s)
+}
+
+fn summarise(
+    policy: String,
+    opts: &Options,
+    seeds: Vec<u64>,
+    results: Vec<EpisodeResult>,
+    wall_s: f64,
+) -> Summary {
     let n = results.len();
     let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count();
     let (s, c, t) = (
@@ -196,7 +250,8 @@ fn summarise(policy: String, opts: &Options, results: Vec<EpisodeResult>, wall_s
         policy,
         arena: opts.arena.name.clone(),
         pursuers: opts.pursuers,
-        seed: opts.seed,
+        seed: seeds.first().copied().unwrap_or(opts.seed),
+        seeds,
         episodes: n,
         successes: s,
         collisions: c,
