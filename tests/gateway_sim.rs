@@ -5,7 +5,7 @@
 //! The live pursuit is chaotic (vehicle lag, mocap noise, scheduling): from most starts the
 //! authors' policy captures in 80–90% of live runs (README, "Live pursuit and vehicle
 //! lag"). These missions start from the end-game of a pursuit, the evader in the
-//! south-west corner with the pursuers round it, where `examples/lag_study.rs` captures in
+//! south-west corner with the pursuers round it, where the former lag study (now `examples/lag_study.rs`, a start search) captured in
 //! 494 of 500 runs over vehicle time constants 0.05–0.15 s with timing jitter.
 
 mod common;
@@ -21,7 +21,7 @@ use dacoop::policy::{self, Policy};
 use dacoop::sim::fleet::SimFleet;
 
 /// The evader starts in the south-west corner with the pursuers on an arc round it
-/// (`lag_study search` with LAG_NEAR=arc, start 69): capture within ~7 s.
+/// (`LAG_NEAR=arc LAG_FROM=69 lag_study 1`): capture within ~7 s.
 fn config(dir: &Path, mocap: &str, policy: &str, extra: &str) -> GatewayConfig {
     let text = format!(
         r#"

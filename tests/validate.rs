@@ -378,3 +378,152 @@ fn the_shipped_default_policy_captures_in_at_least_85_percent_of_1000_episodes()
         "default policy success {s} over 1000 episodes: {v}"
     );
 }
+
+/// The built-in gateway config with every safety distance at zero and speed limits above
+/// the policy's, so the safety filter never changes a setpoint.
+fn inactive_filter_config(dir: &std::path::Path) -> String {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml"),
+    )
+    .unwrap();
+    let text: String = text
+        .lines()
+        .map(|l| {
+            for key in [
+                "min_separation_m",
+                "obstacle_margin_m",
+                "evader_separation_m",
+                "geofence_margin_m",
+            ] {
+                if l.starts_with(&format!("{key} =")) {
+                    return format!("{key} = 0.0");
+                }
+            }
+            if l.starts_with("pursuer_speed_mps =") {
+                return "pursuer_speed_mps = 0.31".into();
+            }
+            if l.starts_with("evader_speed_mps =") {
+                return "evader_speed_mps = 0.62".into();
+            }
+            l.to_string()
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    common::write(dir, "inactive.toml", &text)
+}
+
+#[test]
+fn flown_with_ideal_vehicles_and_an_idle_filter_the_gateway_tick_is_the_reference() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = inactive_filter_config(tmp.path());
+    let base = [
+        "validate",
+        "--policy",
+        &m,
+        "--episodes",
+        "60",
+        "--seed",
+        "3",
+        "--json",
+    ];
+    let reference = json(&dacoop(&base));
+    let mut args = base.to_vec();
+    args.extend(["--vehicle", "ideal", "--config", &cfg]);
+    let flown = json(&dacoop(&args));
+    assert_eq!(reference["vehicle"], "reference");
+    assert_eq!(flown["vehicle"], "ideal");
+    // The same starts, the same draws, the same decisions: the same outcomes.
+    for key in ["successes", "collisions", "timeouts"] {
+        assert_eq!(flown[key], reference[key], "{key}");
+    }
+    // The tick judges the poses it receives, which show a step's capture or collision one
+    // tick later; a timeout is judged at the same tick count.
+    let ended =
+        reference["successes"].as_u64().unwrap() + reference["collisions"].as_u64().unwrap();
+    assert_eq!(
+        flown["steps"].as_u64().unwrap(),
+        reference["steps"].as_u64().unwrap() + ended
+    );
+}
+
+#[test]
+fn lagged_vehicles_are_flown_and_their_results_do_not_depend_on_the_thread_count() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let run = |threads: &str, vehicle: &str| {
+        let mut v = json(&dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--episodes",
+            "24",
+            "--seed",
+            "2",
+            "--vehicle",
+            vehicle,
+            "--threads",
+            threads,
+            "--json",
+        ]));
+        for k in ["wall_s", "steps_per_s", "threads"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        v
+    };
+    let a = run("1", "lagged");
+    assert_eq!(a["vehicle"], "lagged");
+    assert_eq!(a, run("2", "lagged"));
+    // A much slower vehicle flies other trajectories.
+    let tmp = tempfile::tempdir().unwrap();
+    let slow = common::write(
+        tmp.path(),
+        "slow.toml",
+        "name = \"slow\"\ntau_s = 0.8\naccel_limit_mps2 = 0.5\n",
+    );
+    let b = run("2", &slow);
+    assert_eq!(b["vehicle"], "slow");
+    assert_ne!(a["steps"], b["steps"]);
+}
+
+#[test]
+fn a_bad_vehicle_is_refused_with_what_and_where() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = common::write(tmp.path(), "bad.toml", "tau_s = 0.1\nlagg = 3\n");
+    let out = dacoop(&[
+        "validate",
+        "--policy",
+        "apf",
+        "--episodes",
+        "2",
+        "--vehicle",
+        &bad,
+    ]);
+    common::assert_one_line_error(&out, &["bad.toml", "lagg"]);
+    let neg = common::write(tmp.path(), "neg.toml", "mocap_latency_ms = -5\n");
+    let out = dacoop(&[
+        "validate",
+        "--policy",
+        "apf",
+        "--episodes",
+        "2",
+        "--vehicle",
+        &neg,
+    ]);
+    common::assert_one_line_error(&out, &["mocap_latency_ms = -5", "0..500 ms"]);
+    let rec = tmp.path().join("rec");
+    let out = dacoop(&[
+        "validate",
+        "--policy",
+        "apf",
+        "--episodes",
+        "2",
+        "--vehicle",
+        "lagged",
+        "--record",
+        rec.to_str().unwrap(),
+    ]);
+    common::assert_one_line_error(&out, &["--record", "--vehicle"]);
+    assert!(!rec.exists(), "nothing half-done");
+}

@@ -49,6 +49,15 @@ pub struct ValidateArgs {
     /// Number of pursuers.
     #[arg(long, default_value_t = 3)]
     pursuers: usize,
+    /// `reference` (the reference's kinematics, the paper's validation), or fly the
+    /// episodes through the gateway's tick and safety filter with `ideal` vehicles, the
+    /// simulated fleet's `lagged` ones, or a vehicle FILE (README, "Vehicle models").
+    #[arg(long, default_value = "reference")]
+    vehicle: String,
+    /// Gateway config whose `[safety]`, `[sim]` and `[mocap]` settings a `--vehicle` run
+    /// uses (default: the built-in one).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -96,6 +105,22 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         a.eta.unwrap_or(DEFAULT_APF_ETA),
         a.plain_apf,
     )?;
+    let vehicle = match a.vehicle.as_str() {
+        "reference" => {
+            if a.config.is_some() {
+                bail!("--config sets the gateway a --vehicle run flies; the reference kinematics use none");
+            }
+            None
+        }
+        spec => {
+            let gateway = match &a.config {
+                Some(p) => dacoop::gateway::config::GatewayConfig::load(p)?,
+                None => dacoop::gateway::config::GatewayConfig::builtin(),
+            };
+            let model = validate::VehicleModel::from_spec(spec, &gateway)?;
+            Some(validate::Flown { model, gateway })
+        }
+    };
     let opts = validate::Options {
         episodes: a.episodes,
         seed: a.seed,
@@ -103,6 +128,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         arena,
         env: EnvConfig::default(),
         record: a.record.clone(),
+        vehicle,
     };
     let seeds: Vec<u64> = (a.seed..=last_seed).collect();
     let bar = indicatif::ProgressBar::new(a.episodes as u64 * a.seeds);
@@ -162,6 +188,7 @@ fn print_summary(s: &Summary) {
         [] => format!("seed {}", s.seed),
     };
     println!("arena      {}, {} pursuers, {seeds}", s.arena, s.pursuers);
+    println!("vehicles   {}", s.vehicle);
     println!(
         "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",
         s.episodes, s.wall_s, s.steps_per_s, s.threads

@@ -77,6 +77,13 @@ impl Pursuit {
         }
     }
 
+    /// Draws the evader's zigzag from `rng` instead: a validation episode's own stream,
+    /// continued after its reset.
+    pub fn with_rng(mut self, rng: ChaCha8Rng) -> Pursuit {
+        self.rng = rng;
+        self
+    }
+
     /// The world as the last tick saw it.
     pub fn world(&self) -> &World {
         &self.world

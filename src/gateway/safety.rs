@@ -2,7 +2,7 @@
 //!
 //! Owns: the rules a setpoint must obey near the walls, the obstacles and the other drones.
 //! Must not touch: links, mocap, clocks. It is a pure function of poses, setpoints and the
-//! config, so the mission runner, `examples/lag_study.rs` and the property tests below run
+//! config, so the mission runner, `dacoop validate --vehicle` and the property tests below run
 //! the same code.
 //!
 //! What it guarantees, in the order it decides. "Hovers" means `hover[i] = true` and a zero

@@ -205,6 +205,7 @@ mod tests {
                 arena: arena.clone(),
                 env: env.clone(),
                 record: None,
+                vehicle: None,
             },
             &|_| {},
         )

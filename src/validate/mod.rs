@@ -11,7 +11,9 @@
 //! lanes are the same whatever the thread count, so the results for a seed never depend
 //! on it.
 
+mod flown;
 mod record;
+pub mod vehicle;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -26,7 +28,9 @@ use crate::arena::Arena;
 use crate::policy::{Decisions, Policy, PolicyError};
 use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome, World};
 
+pub use flown::{fly, timing_rng, Flown};
 pub use record::Recorder;
+pub use vehicle::VehicleModel;
 
 /// Lanes episodes are dealt to (rayon spreads lanes over the threads).
 pub const LANES: usize = 8;
@@ -43,6 +47,9 @@ pub struct Options {
     pub env: EnvConfig,
     /// Write each episode's trajectory here.
     pub record: Option<PathBuf>,
+    /// Fly the episodes through the gateway's tick and a vehicle model instead of the
+    /// reference's kinematics.
+    pub vehicle: Option<Flown>,
 }
 
 /// Why a validation run stopped.
@@ -104,6 +111,8 @@ pub struct Summary {
     pub policy: String,
     pub arena: String,
     pub pursuers: usize,
+    /// `reference` (the reference's kinematics) or the vehicle model flown.
+    pub vehicle: String,
     /// The seed, or the first of `seeds`.
     pub seed: u64,
     /// Every seed whose episodes are counted here (one, unless pooled).
@@ -147,6 +156,24 @@ pub fn run(
     let k = opts.pursuers - 1;
     // Fail early, on the calling thread, if the policy cannot run this swarm.
     drop(policy.runner(k)?);
+    if let Some(flown) = &opts.vehicle {
+        if opts.record.is_some() {
+            return Err(ValidateError::Invalid(
+                "--record writes the reference's kinematics; it does not combine with --vehicle"
+                    .into(),
+            ));
+        }
+        let start = Instant::now();
+        let results = flown::run(policy, opts, flown, progress)?;
+        let wall_s = start.elapsed().as_secs_f64();
+        return Ok(summarise(
+            policy.describe(),
+            opts,
+            vec![opts.seed],
+            results,
+            wall_s,
+        ));
+    }
     if let Some(dir) = &opts.record {
         std::fs::create_dir_all(dir).map_err(|source| ValidateError::Record {
             path: dir.clone(),
@@ -250,6 +277,10 @@ fn summarise(
         policy,
         arena: opts.arena.name.clone(),
         pursuers: opts.pursuers,
+        vehicle: opts
+            .vehicle
+            .as_ref()
+            .map_or("reference".into(), |f| f.model.name.clone()),
         seed: seeds.first().copied().unwrap_or(opts.seed),
         seeds,
         episodes: n,

@@ -1,0 +1,230 @@
+//! Validation episodes flown the way the gateway flies them: its control tick
+//! ([`Pursuit::tick`]) decides from measured poses, its safety filter shapes every
+//! setpoint, and the simulated fleet's vehicle dynamics ([`Vehicle::step`], the code the
+//! loopback vehicles run) answer them, with mocap rate, latency and noise and late
+//! setpoints as the vehicle model says. No sockets and no clocks: an episode is a pure
+//! function of its seed, so results for a seed still do not depend on the thread count.
+
+use std::sync::Arc;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::vehicle::VehicleModel;
+use super::{episode_rng, EpisodeResult, Options, ValidateError};
+use crate::arena::Arena;
+use crate::frames::Arena3;
+use crate::gateway::config::{DroneConfig, GatewayConfig, Role};
+use crate::gateway::control::Pursuit;
+use crate::gateway::safety_filter;
+use crate::geom::Vec2;
+use crate::policy::{Policy, PolicyError};
+use crate::pursuit::{Draws, EnvConfig, Outcome, World};
+use crate::sim::dynamics::{DynamicsParams, Vehicle};
+
+/// The vehicles' physics step (s): the simulated fleet's.
+const PHYSICS_DT: f64 = 0.01;
+
+/// What a flown validation needs besides the usual options.
+#[derive(Debug, Clone)]
+pub struct Flown {
+    pub model: VehicleModel,
+    /// The gateway configuration whose safety filter and altitude apply; its drones are
+    /// replaced by the episode's pursuers and an evader drone.
+    pub gateway: GatewayConfig,
+}
+
+impl Flown {
+    /// The gateway config for `n` pursuers and an evader drone, in that order (the order
+    /// the tick's setpoints and the safety filter's arrays follow).
+    pub fn gateway_for(&self, n: usize) -> GatewayConfig {
+        let drone = |name: String, role| DroneConfig {
+            name,
+            role,
+            link: None,
+            body: None,
+            start: None,
+        };
+        let mut cfg = self.gateway.clone();
+        cfg.drones = (1..=n)
+            .map(|i| drone(format!("p{i}"), Role::Pursuer))
+            .chain(std::iter::once(drone("evader".into(), Role::Evader)))
+            .collect();
+        cfg
+    }
+}
+
+/// The random stream of an episode's mocap noise and setpoint timing: apart from the
+/// reset and zigzag draws, so the starts are `validate --seed S`'s episode for episode.
+pub fn timing_rng(seed: u64, index: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7469_6d69_6e67);
+    rng.set_stream(index as u64);
+    rng
+}
+
+/// Runs every episode of `opts` flown; results in episode order.
+pub(super) fn run(
+    policy: &dyn Policy,
+    opts: &Options,
+    flown: &Flown,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<EpisodeResult>, ValidateError> {
+    let cfg = Arc::new(flown.gateway_for(opts.pursuers));
+    (0..opts.episodes)
+        .into_par_iter()
+        .map(|index| {
+            let r = episode(policy, opts, &flown.model, &cfg, index);
+            progress(1);
+            r
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(ValidateError::from)
+}
+
+/// A standard normal draw (Box–Muller).
+fn gauss<D: Draws>(rng: &mut D) -> f64 {
+    let u1 = 1.0 - rng.uniform();
+    let u2 = rng.uniform();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// One episode from `validate --seed S` episode `index`'s start.
+fn episode(
+    policy: &dyn Policy,
+    opts: &Options,
+    model: &VehicleModel,
+    cfg: &GatewayConfig,
+    index: usize,
+) -> Result<EpisodeResult, PolicyError> {
+    let mut rng = episode_rng(opts.seed, index);
+    let world = World::reset(&opts.arena, opts.pursuers, &mut rng);
+    let (outcome, steps) = fly(
+        policy,
+        &opts.arena,
+        &opts.env,
+        model,
+        cfg,
+        &world,
+        rng,
+        timing_rng(opts.seed, index),
+    )?;
+    Ok(EpisodeResult {
+        index,
+        outcome,
+        steps,
+    })
+}
+
+/// Flies one pursuit from `world`'s positions: `cfg` must list its pursuers and then an
+/// evader drone ([`Flown::gateway_for`]); `zigzag` feeds the evader's draws, `timing` the
+/// mocap noise and setpoint delays. Returns the outcome and the tick count.
+#[allow(clippy::too_many_arguments)]
+pub fn fly(
+    policy: &dyn Policy,
+    arena: &Arc<Arena>,
+    env: &EnvConfig,
+    model: &VehicleModel,
+    cfg: &GatewayConfig,
+    world: &World,
+    zigzag: ChaCha8Rng,
+    mut timing: ChaCha8Rng,
+) -> Result<(Outcome, u32), PolicyError> {
+    let n = world.n();
+    let mut pursuit = Pursuit::new(
+        arena.clone(),
+        env.clone(),
+        policy.runner(n.saturating_sub(1))?,
+        &world.positions,
+        world.evader,
+        0,
+    )
+    .with_rng(zigzag);
+    let z = cfg.altitude_m;
+    let mut vehicles: Vec<Vehicle> = world
+        .positions
+        .iter()
+        .chain(std::iter::once(&world.evader))
+        .map(|p| Vehicle::at(Arena3::new(p.x / 1000.0, p.y / 1000.0, z)))
+        .collect();
+    let lagged = model.dynamics();
+    let exact = DynamicsParams {
+        tau: 0.0,
+        accel_limit: f64::INFINITY,
+        max_speed: model.max_speed_mps,
+    };
+    let dynamics: Vec<DynamicsParams> = (0..=n)
+        .map(|i| {
+            if i < n || model.evader_lags {
+                lagged
+            } else {
+                exact
+            }
+        })
+        .collect();
+    let per_tick = (env.dt / PHYSICS_DT).round().max(1.0) as usize;
+    let jitter_steps = (model.setpoint_jitter_ms / 1000.0 / PHYSICS_DT).round() as u32;
+    // Positions at every physics step so far, for the mocap frames' latency.
+    let mut history: Vec<Vec<Vec2>> =
+        vec![vehicles.iter().map(|v| v.position.plane_mm()).collect()];
+    let mut targets = vec![Arena3::default(); n + 1];
+    let mut step = 0usize;
+    loop {
+        // The latest mocap frame the gateway has: published at the mocap rate, `latency`
+        // before now.
+        let now = step as f64 * PHYSICS_DT;
+        let seen = now - model.mocap_latency_ms / 1000.0;
+        let frame = if model.mocap_rate_hz > 0.0 {
+            (seen * model.mocap_rate_hz).floor() / model.mocap_rate_hz
+        } else {
+            seen
+        };
+        let at = ((frame / PHYSICS_DT + 1e-9).floor().max(0.0) as usize).min(step);
+        let noise = model.mocap_noise_m * 1000.0;
+        let poses: Vec<Vec2> = history[at]
+            .iter()
+            .map(|&p| {
+                if noise > 0.0 {
+                    p + Vec2::new(gauss(&mut timing), gauss(&mut timing)) * noise
+                } else {
+                    p
+                }
+            })
+            .collect();
+        let out = pursuit.tick(&poses[..n], poses[n])?;
+        if let Some(outcome) = out.outcome {
+            return Ok((outcome, out.t));
+        }
+        let mut setpoints = out.pursuer_velocity.clone();
+        setpoints.push(out.evader_velocity);
+        let measured: Vec<Option<Arena3>> = poses
+            .iter()
+            .map(|p| Some(Arena3::new(p.x / 1000.0, p.y / 1000.0, z)))
+            .collect();
+        let mut hover = vec![false; n + 1];
+        safety_filter(arena, cfg, &measured, &mut setpoints, &mut hover);
+        let late = if jitter_steps > 0 {
+            timing.integer(0, jitter_steps) as usize
+        } else {
+            0
+        };
+        for k in 0..per_tick {
+            if k == late {
+                targets.clone_from(&setpoints);
+            }
+            for ((v, t), d) in vehicles.iter_mut().zip(&targets).zip(&dynamics) {
+                v.step(*t, PHYSICS_DT, d);
+            }
+            step += 1;
+            history.push(vehicles.iter().map(|v| v.position.plane_mm()).collect());
+        }
+        if late >= per_tick {
+            targets.clone_from(&setpoints);
+        }
+        // A pursuit the tick has not ended by its step limit (it judges timeouts itself)
+        // cannot run on: a guard against a model that never ends.
+        if out.t > env.max_steps + 1 {
+            return Ok((Outcome::Timeout, out.t));
+        }
+    }
+}
