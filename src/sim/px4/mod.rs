@@ -1,12 +1,20 @@
 //! A simulated PX4-like MAVLink vehicle on loopback (or ArduPilot-like, by option).
 //!
 //! It listens on a UDP socket and talks to the last peer that sent it a valid frame, like
-//! PX4 SITL's offboard port. It implements what the gateway uses: heartbeats, COMMAND_ACK
-//! for every COMMAND_LONG, arming on the ground, OFFBOARD only after setpoints (PX4
-//! rejects it otherwise), velocity setpoints in LOCAL_NED, the offboard-loss failsafe
-//! (hold, then AUTO.LAND), NAV_LAND, NAV_TAKEOFF, force disarm, and telemetry
-//! (LOCAL_POSITION_NED, EXTENDED_SYS_STATE, SYS_STATUS). Its true state goes into the
-//! [`Registry`] every physics tick. What it saw is kept in [`SimObserved`] for tests.
+//! PX4 SITL's offboard port. It implements what the gateway and MAVSDK use: heartbeats,
+//! COMMAND_ACK for every COMMAND_LONG and COMMAND_INT, arming on the ground, OFFBOARD only
+//! after setpoints (PX4 rejects it otherwise), velocity setpoints in LOCAL_NED, the
+//! offboard-loss failsafe (hold, then AUTO.LAND), NAV_LAND, NAV_TAKEOFF (a mode change ends
+//! the climb, as in PX4), force disarm, the parameter protocol ([`params`]),
+//! MAV_CMD_REQUEST_MESSAGE and MAV_CMD_SET_MESSAGE_INTERVAL, and telemetry
+//! (LOCAL_POSITION_NED, EXTENDED_SYS_STATE, SYS_STATUS, HOME_POSITION, AUTOPILOT_VERSION on
+//! request). Its true state goes into the [`Registry`] every physics tick. What it saw is
+//! kept in [`SimObserved`] for tests. Where it still differs from PX4 and ArduPilot:
+//! `docs/simulator.md`.
+
+pub mod params;
+
+use std::collections::HashMap;
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -26,6 +34,7 @@ use crate::link::mavlink::control::{
     px4_custom_mode, COPTER_GUIDED, COPTER_LAND, FORCE_DISARM_MAGIC, PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_TAKEOFF,
 };
+use params::Params;
 
 /// Options of a simulated MAVLink vehicle.
 #[derive(Debug, Clone)]
@@ -104,8 +113,12 @@ pub struct SimObserved {
     pub offboard_accepted_at: Option<Instant>,
     pub offboard_rejected: u64,
     pub arm_requested_at: Option<Instant>,
-    /// Every COMMAND_LONG: command id, params 1..7, when.
+    /// Every COMMAND_LONG and COMMAND_INT: command id, params 1..7, when.
     pub commands: Vec<(u32, [f32; 7], Instant)>,
+    /// Message ids asked for with MAV_CMD_REQUEST_MESSAGE, in order.
+    pub requested_messages: Vec<u32>,
+    /// Parameter names read (by name) or set, in order.
+    pub params_touched: Vec<String>,
     pub kill_at: Option<Instant>,
     pub failsafe_at: Option<Instant>,
     /// When the vehicle started landing (any cause), and its altitude then.
@@ -127,6 +140,15 @@ enum Mode {
 
 struct State {
     ardupilot: bool,
+    system_id: u8,
+    params: Params,
+    /// SET_MESSAGE_INTERVAL overrides: message id → interval (None: disabled).
+    intervals: HashMap<u32, Option<Duration>>,
+    /// Home (arena frame): where it started, then where it last armed.
+    home: Arena3,
+    boot: Instant,
+    /// Messages to send after the COMMAND_ACK being prepared (REQUEST_MESSAGE answers).
+    outbox: Vec<MavMessage>,
     vehicle: Vehicle,
     armed: bool,
     mode: Mode,
@@ -154,6 +176,11 @@ impl State {
         }
     }
     fn set_mode(&mut self, m: u32) {
+        if m != self.custom_mode() {
+            // A mode change ends a NAV_TAKEOFF climb (PX4's AUTO.TAKEOFF, ArduPilot's
+            // GUIDED takeoff), as it does on the real autopilots.
+            self.takeoff_alt = None;
+        }
         self.mode = Mode::Custom(m);
         self.obs.mode = self.mode_name();
     }
@@ -176,6 +203,10 @@ impl State {
             crate::link::mavlink::control::Autopilot::Px4
         };
         crate::link::mavlink::control::mode_name(ap, self.custom_mode())
+    }
+    /// COM_OF_LOSS_T.
+    fn offboard_loss(&self, tuning: &SimMavTuning) -> Duration {
+        self.params.seconds("COM_OF_LOSS_T", tuning.offboard_loss)
     }
     fn on_ground(&self) -> bool {
         self.vehicle.position.z < 0.05
@@ -262,9 +293,21 @@ impl SimMav {
         } else {
             px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
         };
+        let params = if opts.ardupilot {
+            Params::ardupilot(&tuning, opts.system_id)
+        } else {
+            Params::px4(&tuning, opts.system_id)
+        };
+        let home = Arena3::new(opts.start.x, opts.start.y, 0.0);
         let mut st = State {
             ardupilot: opts.ardupilot,
-            vehicle: Vehicle::at(Arena3::new(opts.start.x, opts.start.y, 0.0)),
+            system_id: opts.system_id,
+            params,
+            intervals: HashMap::new(),
+            home,
+            boot: Instant::now(),
+            outbox: Vec::new(),
+            vehicle: Vehicle::at(home),
             armed: false,
             mode: Mode::Custom(initial_mode),
             setpoint: None,
@@ -442,8 +485,196 @@ fn handle(
             st.obs.commands.push((c.command as u32, p, now));
             let result = command(st, c.command, p, tuning, now);
             replies.push(ack(c.command, result));
+            replies.append(&mut st.outbox);
         }
-        _ => {}
+        MavMessage::COMMAND_INT(c) => {
+            if c.target_system != 0 && c.target_system != system_id {
+                return;
+            }
+            // x and y carry scaled integers (degE7 or local); param7 is z.
+            let p = [
+                c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+            ];
+            st.obs.commands.push((c.command as u32, p, now));
+            let result = command(st, c.command, p, tuning, now);
+            replies.push(ack(c.command, result));
+            replies.append(&mut st.outbox);
+        }
+        m => {
+            let name = match m {
+                MavMessage::PARAM_SET(s) => s.param_id.to_str().ok(),
+                MavMessage::PARAM_REQUEST_READ(r) if r.param_index < 0 => r.param_id.to_str().ok(),
+                _ => None,
+            };
+            if let Some(out) = st.params.handle(m, system_id) {
+                if let Some(n) = name {
+                    st.obs.params_touched.push(n.to_string());
+                }
+                replies.extend(out);
+            }
+        }
+    }
+}
+
+/// Message ids the vehicle streams and answers MAV_CMD_REQUEST_MESSAGE for.
+const HEARTBEAT_ID: u32 = 0;
+const SYS_STATUS_ID: u32 = 1;
+const LOCAL_POSITION_NED_ID: u32 = 32;
+const AUTOPILOT_VERSION_ID: u32 = 148;
+const HOME_POSITION_ID: u32 = 242;
+const EXTENDED_SYS_STATE_ID: u32 = 245;
+const STREAMED: [u32; 5] = [
+    HEARTBEAT_ID,
+    SYS_STATUS_ID,
+    LOCAL_POSITION_NED_ID,
+    HOME_POSITION_ID,
+    EXTENDED_SYS_STATE_ID,
+];
+
+/// The simulated global origin (PX4 SITL's default, Zürich) that home's latitude,
+/// longitude and altitude are reckoned from.
+pub const ORIGIN_LAT_DEG: f64 = 47.397742;
+pub const ORIGIN_LON_DEG: f64 = 8.545594;
+pub const ORIGIN_ALT_M: f64 = 488.0;
+
+/// PX4 v1.15.0 and ArduCopter 4.5.0, release builds (major.minor.patch.type).
+const PX4_VERSION: u32 = (1 << 24) | (15 << 16) | 255;
+const ARDUPILOT_VERSION: u32 = (4 << 24) | (5 << 16) | 255;
+
+impl State {
+    /// The default interval of a streamed message (None: not streamed).
+    fn default_interval(&self, id: u32, tuning: &SimMavTuning) -> Option<Duration> {
+        match id {
+            HEARTBEAT_ID | SYS_STATUS_ID => Some(Duration::from_secs(1)),
+            LOCAL_POSITION_NED_ID => Some(Duration::from_secs_f64(
+                1.0 / tuning.position_rate_hz.clamp(1.0, 100.0),
+            )),
+            EXTENDED_SYS_STATE_ID => Some(Duration::from_millis(250)),
+            // PX4 streams home at 0.5 Hz.
+            HOME_POSITION_ID => Some(Duration::from_secs(2)),
+            _ => None,
+        }
+    }
+
+    fn interval(&self, id: u32, tuning: &SimMavTuning) -> Option<Duration> {
+        match self.intervals.get(&id) {
+            Some(set) => *set,
+            None => self.default_interval(id, tuning),
+        }
+    }
+
+    fn base_mode(&self) -> MavModeFlag {
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if self.armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        let auto = if self.ardupilot {
+            self.custom_mode() == COPTER_GUIDED || self.custom_mode() == COPTER_LAND
+        } else {
+            self.is_px4(PX4_MAIN_AUTO, None) || self.is_px4(PX4_MAIN_OFFBOARD, None)
+        };
+        if auto {
+            // PX4's flags for its AUTO and OFFBOARD modes.
+            base |= MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED
+                | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED
+                | MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED;
+        }
+        base
+    }
+
+    /// Message `id` as the vehicle would send it now, if it has it.
+    fn message(&self, id: u32) -> Option<MavMessage> {
+        let ms = self.boot.elapsed().as_millis() as u32;
+        Some(match id {
+            HEARTBEAT_ID => MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: self.custom_mode(),
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: if self.ardupilot {
+                    MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA
+                } else {
+                    MavAutopilot::MAV_AUTOPILOT_PX4
+                },
+                base_mode: self.base_mode(),
+                system_status: if self.armed {
+                    MavState::MAV_STATE_ACTIVE
+                } else {
+                    MavState::MAV_STATE_STANDBY
+                },
+                mavlink_version: 3,
+            }),
+            SYS_STATUS_ID => MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+                voltage_battery: (self.battery_v * 1000.0).clamp(0.0, 65534.0) as u16,
+                current_battery: -1,
+                battery_remaining: -1,
+                ..Default::default()
+            }),
+            LOCAL_POSITION_NED_ID => {
+                let ned = self.vehicle.position.to_ned();
+                let vel = self.vehicle.velocity.to_ned();
+                MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                    time_boot_ms: ms,
+                    x: ned.n as f32,
+                    y: ned.e as f32,
+                    z: ned.d as f32,
+                    vx: vel.n as f32,
+                    vy: vel.e as f32,
+                    vz: vel.d as f32,
+                })
+            }
+            EXTENDED_SYS_STATE_ID => {
+                let landed_state = if !self.armed || self.on_ground() && !self.landing() {
+                    MavLandedState::MAV_LANDED_STATE_ON_GROUND
+                } else if self.landing() {
+                    MavLandedState::MAV_LANDED_STATE_LANDING
+                } else {
+                    MavLandedState::MAV_LANDED_STATE_IN_AIR
+                };
+                MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                    vtol_state: MavVtolState::MAV_VTOL_STATE_MC,
+                    landed_state,
+                })
+            }
+            HOME_POSITION_ID => {
+                let h = self.home.to_ned();
+                // Flat earth around the origin: fine for an arena.
+                let r = 6_371_000.0;
+                let lat = ORIGIN_LAT_DEG + (h.n / r).to_degrees();
+                let lon =
+                    ORIGIN_LON_DEG + (h.e / (r * ORIGIN_LAT_DEG.to_radians().cos())).to_degrees();
+                MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+                    latitude: (lat * 1e7).round() as i32,
+                    longitude: (lon * 1e7).round() as i32,
+                    altitude: ((ORIGIN_ALT_M - h.d) * 1000.0).round() as i32,
+                    x: h.n as f32,
+                    y: h.e as f32,
+                    z: h.d as f32,
+                    q: [1.0, 0.0, 0.0, 0.0],
+                    ..Default::default()
+                })
+            }
+            AUTOPILOT_VERSION_ID => {
+                use MavProtocolCapability as C;
+                let encoding = if self.ardupilot {
+                    C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                } else {
+                    C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                };
+                MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
+                    capabilities: C::MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                        | C::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                        | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                        | encoding,
+                    uid: 0x00da_c00b_0000_0000 | u64::from(self.system_id),
+                    flight_sw_version: if self.ardupilot {
+                        ARDUPILOT_VERSION
+                    } else {
+                        PX4_VERSION
+                    },
+                    ..Default::default()
+                })
+            }
+            _ => return None,
+        })
     }
 }
 
@@ -460,6 +691,10 @@ fn command(
             if p[0] == 1.0 {
                 st.obs.arm_requested_at.get_or_insert(now);
                 if st.armed || st.on_ground() {
+                    if !st.armed {
+                        // PX4 and ArduPilot set home where they arm.
+                        st.home = Arena3::new(st.vehicle.position.x, st.vehicle.position.y, 0.0);
+                    }
                     st.armed = true;
                     MAV_RESULT_ACCEPTED
                 } else {
@@ -495,9 +730,9 @@ fn command(
             let sub = p[2] as u32;
             if main == PX4_MAIN_OFFBOARD {
                 st.obs.offboard_requested_at.get_or_insert(now);
-                let fresh = st
-                    .setpoint
-                    .is_some_and(|(_, t)| now.saturating_duration_since(t) <= tuning.offboard_loss);
+                let fresh = st.setpoint.is_some_and(|(_, t)| {
+                    now.saturating_duration_since(t) <= st.offboard_loss(tuning)
+                });
                 if !fresh {
                     st.obs.offboard_rejected += 1;
                     return MAV_RESULT_TEMPORARILY_REJECTED;
@@ -518,10 +753,27 @@ fn command(
             MAV_RESULT_ACCEPTED
         }
         MavCmd::MAV_CMD_NAV_TAKEOFF => {
-            let alt = if p[6].is_finite() && p[6] > 0.0 {
-                f64::from(p[6])
+            let given = f64::from(p[6]);
+            let alt = if st.ardupilot {
+                // ArduPilot: param7 is the altitude above home; without one,
+                // PILOT_TKOFF_ALT (cm), else 2.5 m.
+                let pilot = st.params.number("PILOT_TKOFF_ALT", 0.0) / 100.0;
+                if given.is_finite() && given > 0.0 {
+                    given
+                } else if pilot > 0.0 {
+                    pilot
+                } else {
+                    2.5
+                }
             } else {
-                2.5
+                // PX4: param7 is AMSL (MAVSDK sends NaN); without one, MIS_TAKEOFF_ALT
+                // above home.
+                let above_home = given - ORIGIN_ALT_M;
+                if given.is_finite() && above_home > 0.1 {
+                    above_home
+                } else {
+                    st.params.number("MIS_TAKEOFF_ALT", 2.5)
+                }
             };
             if !st.armed {
                 return MAV_RESULT_DENIED;
@@ -536,6 +788,50 @@ fn command(
             st.takeoff_alt = Some(alt);
             MAV_RESULT_ACCEPTED
         }
+        // MAVSDK still sends the superseded REQUEST_AUTOPILOT_CAPABILITIES; PX4 answers it.
+        #[allow(deprecated)]
+        MavCmd::MAV_CMD_REQUEST_MESSAGE | MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+            let id = if matches!(cmd, MavCmd::MAV_CMD_REQUEST_MESSAGE) {
+                p[0]
+            } else {
+                AUTOPILOT_VERSION_ID as f32
+            };
+            if !(id.is_finite() && (0.0..16_777_216.0).contains(&id)) {
+                return MAV_RESULT_DENIED;
+            }
+            let id = id as u32;
+            st.obs.requested_messages.push(id);
+            match st.message(id) {
+                Some(m) => {
+                    // The ACK goes first, then the message (PX4's order).
+                    st.outbox.push(m);
+                    MAV_RESULT_ACCEPTED
+                }
+                None => MAV_RESULT_UNSUPPORTED,
+            }
+        }
+        MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+            let id = p[0];
+            let us = p[1];
+            if !(id.is_finite() && us.is_finite() && (0.0..16_777_216.0).contains(&id)) {
+                return MAV_RESULT_DENIED;
+            }
+            let id = id as u32;
+            if !STREAMED.contains(&id) {
+                return MAV_RESULT_UNSUPPORTED;
+            }
+            // -1 stops the stream, 0 restores the default, else the interval in µs (at
+            // most 100 Hz, the telemetry tick).
+            if us < -0.5 {
+                st.intervals.insert(id, None);
+            } else if us < 0.5 {
+                st.intervals.remove(&id);
+            } else {
+                let d = Duration::from_secs_f64((f64::from(us) / 1e6).clamp(0.01, 3600.0));
+                st.intervals.insert(id, Some(d));
+            }
+            MAV_RESULT_ACCEPTED
+        }
         _ => MAV_RESULT_UNSUPPORTED,
     }
 }
@@ -543,8 +839,27 @@ fn command(
 /// The velocity the vehicle flies this tick, with its mode transitions.
 fn flight_target(st: &mut State, tuning: &SimMavTuning, now: Instant) -> Arena3 {
     let setpoint_age = st.setpoint.map(|(_, t)| now.saturating_duration_since(t));
+    let offboard_loss = st.offboard_loss(tuning);
+    let (gcs_loss, gcs_failsafe) = (
+        st.params.seconds("FS_GCS_TIMEOUT", tuning.gcs_loss),
+        st.params.number("FS_GCS_ENABLE", 1.0) != 0.0,
+    );
+    let guided_timeout = st.params.seconds("GUID_TIMEOUT", tuning.guided_timeout);
+    let (land_speed, takeoff_speed) = if st.ardupilot {
+        (
+            st.params.number("LAND_SPEED", tuning.land_speed * 100.0) / 100.0,
+            st.params
+                .number("WPNAV_SPEED_UP", tuning.takeoff_speed * 100.0)
+                / 100.0,
+        )
+    } else {
+        (
+            st.params.number("MPC_LAND_SPEED", tuning.land_speed),
+            st.params.number("MPC_TKO_SPEED", tuning.takeoff_speed),
+        )
+    };
     // PX4 offboard loss: hold, then land.
-    if st.is_px4(PX4_MAIN_OFFBOARD, None) && setpoint_age.is_none_or(|a| a > tuning.offboard_loss) {
+    if st.is_px4(PX4_MAIN_OFFBOARD, None) && setpoint_age.is_none_or(|a| a > offboard_loss) {
         tracing::info!("sim vehicle: offboard lost, holding");
         st.obs.failsafe_at = Some(now);
         st.set_mode(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER));
@@ -559,38 +874,34 @@ fn flight_target(st: &mut State, tuning: &SimMavTuning, now: Instant) -> Arena3 
     }
     // ArduPilot GCS failsafe.
     if st.ardupilot
+        && gcs_failsafe
         && st.armed
         && !st.on_ground()
         && !st.landing()
         && st
             .last_gcs_heartbeat
-            .is_none_or(|t| now.saturating_duration_since(t) > tuning.gcs_loss)
+            .is_none_or(|t| now.saturating_duration_since(t) > gcs_loss)
     {
         st.obs.failsafe_at = Some(now);
         st.start_landing(now);
     }
     let z = st.vehicle.position.z;
     if st.landing() {
-        return Arena3::new(0.0, 0.0, -tuning.land_speed);
+        return Arena3::new(0.0, 0.0, -land_speed);
     }
     if let Some(alt) = st.takeoff_alt {
         let err = alt - z;
         if err.abs() < 0.03 {
             st.takeoff_alt = None;
-            if !st.ardupilot {
+            if st.is_px4(PX4_MAIN_AUTO, Some(PX4_SUB_AUTO_TAKEOFF)) {
                 st.set_mode(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER));
             }
         } else {
-            return Arena3::new(
-                0.0,
-                0.0,
-                (2.0 * err).clamp(-tuning.takeoff_speed, tuning.takeoff_speed),
-            );
+            return Arena3::new(0.0, 0.0, (2.0 * err).clamp(-takeoff_speed, takeoff_speed));
         }
     }
     let follow = if st.ardupilot {
-        st.custom_mode() == COPTER_GUIDED
-            && setpoint_age.is_some_and(|a| a <= tuning.guided_timeout)
+        st.custom_mode() == COPTER_GUIDED && setpoint_age.is_some_and(|a| a <= guided_timeout)
     } else {
         st.is_px4(PX4_MAIN_OFFBOARD, None)
     };
@@ -649,71 +960,34 @@ async fn physics(
 }
 
 async fn telemetry(tx: Arc<Tx>, state: Arc<Mutex<State>>, tuning: Arc<SimMavTuning>) {
-    let rate = tuning.position_rate_hz.clamp(1.0, 100.0);
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
-    let per_second = rate.round() as u64;
-    let epoch = Instant::now();
-    let mut n: u64 = 0;
+    // A 100 Hz tick; each streamed message goes out when its interval (default, or as set
+    // by MAV_CMD_SET_MESSAGE_INTERVAL) has passed since it last went out.
+    let mut tick = tokio::time::interval(Duration::from_millis(10));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last: HashMap<u32, Instant> = HashMap::new();
     loop {
         tick.tick().await;
-        let (msgs, _) = {
+        let now = Instant::now();
+        let msgs: Vec<MavMessage> = {
             let st = lock(&state);
-            let ms = epoch.elapsed().as_millis() as u32;
-            let ned = st.vehicle.position.to_ned();
-            let vel = st.vehicle.velocity.to_ned();
-            let mut msgs = vec![MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
-                time_boot_ms: ms,
-                x: ned.n as f32,
-                y: ned.e as f32,
-                z: ned.d as f32,
-                vx: vel.n as f32,
-                vy: vel.e as f32,
-                vz: vel.d as f32,
-            })];
-            if n % per_second == 0 {
-                let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
-                if st.armed {
-                    base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
-                }
-                msgs.push(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                    custom_mode: st.custom_mode(),
-                    mavtype: MavType::MAV_TYPE_QUADROTOR,
-                    autopilot: if st.ardupilot {
-                        MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA
-                    } else {
-                        MavAutopilot::MAV_AUTOPILOT_PX4
-                    },
-                    base_mode: base,
-                    system_status: if st.armed {
-                        MavState::MAV_STATE_ACTIVE
-                    } else {
-                        MavState::MAV_STATE_STANDBY
-                    },
-                    mavlink_version: 3,
-                }));
-                msgs.push(MavMessage::SYS_STATUS(SYS_STATUS_DATA {
-                    voltage_battery: (st.battery_v * 1000.0).clamp(0.0, 65534.0) as u16,
-                    current_battery: -1,
-                    battery_remaining: -1,
-                    ..Default::default()
-                }));
-            }
-            if n % (per_second / 4).max(1) == 0 {
-                let landed_state = if !st.armed || st.on_ground() && !st.landing() {
-                    MavLandedState::MAV_LANDED_STATE_ON_GROUND
-                } else if st.landing() {
-                    MavLandedState::MAV_LANDED_STATE_LANDING
-                } else {
-                    MavLandedState::MAV_LANDED_STATE_IN_AIR
-                };
-                msgs.push(MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
-                    vtol_state: MavVtolState::MAV_VTOL_STATE_MC,
-                    landed_state,
-                }));
-            }
-            (msgs, ())
+            STREAMED
+                .iter()
+                .filter(|id| {
+                    let Some(every) = st.interval(**id, &tuning) else {
+                        return false;
+                    };
+                    // 5 ms of slack so a 10 ms tick keeps a 20 Hz stream at 20 Hz.
+                    let due = last.get(*id).is_none_or(|t| {
+                        now.saturating_duration_since(*t) + Duration::from_millis(5) >= every
+                    });
+                    if due {
+                        last.insert(**id, now);
+                    }
+                    due
+                })
+                .filter_map(|id| st.message(*id))
+                .collect()
         };
-        n += 1;
         for m in msgs {
             tx.send(m);
         }
@@ -725,8 +999,19 @@ mod tests {
     use super::*;
 
     fn state(ardupilot: bool) -> State {
+        let t = SimMavTuning::default();
         State {
             ardupilot,
+            system_id: 1,
+            params: if ardupilot {
+                Params::ardupilot(&t, 1)
+            } else {
+                Params::px4(&t, 1)
+            },
+            intervals: HashMap::new(),
+            home: Arena3::default(),
+            boot: Instant::now(),
+            outbox: Vec::new(),
             vehicle: Vehicle::at(Arena3::new(0.0, 0.0, 0.0)),
             armed: false,
             mode: Mode::Custom(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)),
@@ -773,6 +1058,118 @@ mod tests {
         let later = lost + Duration::from_millis(1000);
         assert!(flight_target(&mut st, &t, later).z < 0.0);
         assert_eq!(st.mode_name(), "AUTO.LAND");
+    }
+
+    /// The offboard root cause: MAVSDK takes off, then starts OFFBOARD while still
+    /// climbing. PX4 ends AUTO.TAKEOFF on the mode change and follows the setpoints; the
+    /// simulator used to keep climbing and, at the takeoff altitude, switched itself to
+    /// AUTO.LOITER (MAVSDK's HOLD) over the accepted OFFBOARD.
+    #[test]
+    fn offboard_during_a_takeoff_climb_ends_the_climb_and_follows_setpoints() {
+        let t = SimMavTuning::default();
+        let t0 = Instant::now();
+        let mut st = state(false);
+        st.armed = true;
+        let nan_alt = [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN];
+        assert_eq!(
+            command(&mut st, MavCmd::MAV_CMD_NAV_TAKEOFF, nan_alt, &t, t0),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(st.mode_name(), "AUTO.TAKEOFF");
+        // Without an altitude PX4 climbs to MIS_TAKEOFF_ALT.
+        assert_eq!(st.takeoff_alt, Some(2.5));
+        st.vehicle.position.z = 0.5;
+        st.setpoint = Some((Arena3::new(0.3, 0.0, 0.0), t0));
+        let armed_offboard = [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        assert_eq!(
+            command(&mut st, MavCmd::MAV_CMD_DO_SET_MODE, armed_offboard, &t, t0),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(flight_target(&mut st, &t, t0), Arena3::new(0.3, 0.0, 0.0));
+        st.vehicle.position.z = 2.5;
+        let _ = flight_target(&mut st, &t, t0);
+        assert_eq!(st.mode_name(), "OFFBOARD");
+    }
+
+    #[test]
+    fn px4_takeoff_honours_mis_takeoff_alt_and_an_amsl_altitude() {
+        let t = SimMavTuning::default();
+        let now = Instant::now();
+        let mut st = state(false);
+        st.armed = true;
+        let set = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: 1.2,
+            target_system: 1,
+            target_component: 1,
+            param_id: "MIS_TAKEOFF_ALT".into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        });
+        let mut out = Vec::new();
+        handle(&mut st, &set, 1, &t, now, &mut out);
+        assert!(matches!(&out[..], [MavMessage::PARAM_VALUE(v)] if v.param_value == 1.2));
+        let nan_alt = [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN];
+        command(&mut st, MavCmd::MAV_CMD_NAV_TAKEOFF, nan_alt, &t, now);
+        assert_eq!(st.takeoff_alt.map(|a| (a * 1e6).round()), Some(1.2e6));
+        let amsl = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (ORIGIN_ALT_M + 3.0) as f32];
+        command(&mut st, MavCmd::MAV_CMD_NAV_TAKEOFF, amsl, &t, now);
+        assert!(st.takeoff_alt.is_some_and(|a| (a - 3.0).abs() < 1e-3));
+    }
+
+    #[test]
+    fn request_message_acks_then_sends_and_command_int_is_answered() {
+        let t = SimMavTuning::default();
+        let now = Instant::now();
+        let mut st = state(false);
+        let mut out = Vec::new();
+        let req = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: AUTOPILOT_VERSION_ID as f32,
+            command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        });
+        handle(&mut st, &req, 1, &t, now, &mut out);
+        assert!(
+            matches!(&out[..], [MavMessage::COMMAND_ACK(a), MavMessage::AUTOPILOT_VERSION(v)]
+                if a.result == MavResult::MAV_RESULT_ACCEPTED && v.flight_sw_version >> 24 == 1),
+            "{out:?}"
+        );
+        out.clear();
+        let unknown = MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+            param1: 9999.0,
+            command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        });
+        handle(&mut st, &unknown, 1, &t, now, &mut out);
+        assert!(
+            matches!(&out[..], [MavMessage::COMMAND_ACK(a)] if a.result == MavResult::MAV_RESULT_UNSUPPORTED),
+            "{out:?}"
+        );
+        // SET_MESSAGE_INTERVAL: 10 Hz position, then off, then default.
+        let every = |st: &mut State, us: f32| {
+            command(
+                st,
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                [LOCAL_POSITION_NED_ID as f32, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+                &t,
+                now,
+            )
+        };
+        assert_eq!(every(&mut st, 100_000.0), MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(
+            st.interval(LOCAL_POSITION_NED_ID, &t),
+            Some(Duration::from_millis(100))
+        );
+        every(&mut st, -1.0);
+        assert_eq!(st.interval(LOCAL_POSITION_NED_ID, &t), None);
+        every(&mut st, 0.0);
+        assert_eq!(
+            st.interval(LOCAL_POSITION_NED_ID, &t),
+            st.default_interval(LOCAL_POSITION_NED_ID, &t)
+        );
+        assert_eq!(every(&mut st, f32::NAN), MavResult::MAV_RESULT_DENIED);
     }
 
     #[test]
