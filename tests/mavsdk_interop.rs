@@ -175,6 +175,12 @@ async fn mavsdk_flies_the_simulated_px4_through_takeoff_offboard_and_land() {
     assert!(f(v, "mean_ve").abs() < 0.1 * SPEED, "{v}");
     assert!(f(v, "mean_vd").abs() < 0.1 * SPEED, "{v}");
     assert!(f(v, "moved_n") >= 1.3, "{v}");
+    eprintln!(
+        "MAVSDK: took off to {:.3} m (MIS_TAKEOFF_ALT {TAKEOFF_ALT}); offboard {vn:.4} m/s \
+         north for {SPEED} commanded ({} samples)",
+        -f(to, "d"),
+        v["samples"]
+    );
     // Stopping offboard holds (PX4 HOLD) at the altitude.
     let stop = get("offboard_stop");
     assert_eq!(stop["mode"], "HOLD");
