@@ -88,11 +88,49 @@ def ned(pv):
     }
 
 
-async def fly(port, flavour, alt, speed):
-    step = "connect"
-    drone = mavsdk.System(port=free_port())
-    await drone.connect(system_address=f"udpout://127.0.0.1:{port}")
+def die_with_parent():
+    """In the child: SIGTERM when this script dies, however it dies (Linux)."""
     try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux: the finally below still stops it
+        pass
+
+
+def start_server(port, grpc_port, log):
+    """mavsdk_server from the mavsdk-grpc package, on our own terms: its output to `log`
+    (not our JSON stdout), and stopped with this script even when the test kills it."""
+    import os
+    import subprocess
+
+    exe = os.path.join(os.path.dirname(mavsdk.bin.__file__), "mavsdk_server")
+    return subprocess.Popen(
+        [exe, "-p", str(grpc_port), f"udpout://127.0.0.1:{port}"],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        preexec_fn=die_with_parent,
+    )
+
+
+def tail(log):
+    log.flush()
+    log.seek(0)
+    return log.read().decode("utf-8", "replace")[-3000:]
+
+
+async def fly(port, flavour, alt, speed):
+    import tempfile
+
+    step = "connect"
+    grpc_port = free_port()
+    log = tempfile.TemporaryFile()
+    server = start_server(port, grpc_port, log)
+    drone = mavsdk.System(mavsdk_server_address="127.0.0.1", port=grpc_port)
+    try:
+        # mavsdk_server opens its gRPC port only once it has heard the vehicle.
+        await asyncio.wait_for(drone.connect(), 30)
         w = Watch()
 
         async def connected():
@@ -272,10 +310,11 @@ async def fly(port, flavour, alt, speed):
             task.cancel()
         emit("done")
     except Exception as e:  # noqa: BLE001 - reported to the Rust test
-        emit("error", step=step, error=f"{type(e).__name__}: {e}")
+        emit("error", step=step, error=f"{type(e).__name__}: {e}", mavsdk_server=tail(log))
         raise
     finally:
-        drone._stop_mavsdk_server()
+        server.kill()
+        server.wait()
 
 
 def main():
