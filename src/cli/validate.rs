@@ -51,7 +51,7 @@ pub struct ValidateArgs {
     pursuers: usize,
     /// `reference` (the reference's kinematics, the paper's validation), or fly the
     /// episodes through the gateway's tick and safety filter with `ideal` vehicles, the
-    /// simulated fleet's `lagged` ones, or a vehicle FILE (README, "Vehicle models").
+    /// simulated fleet's `lagged` ones, or a vehicle FILE (README, "Validate a policy").
     #[arg(long, default_value = "reference")]
     vehicle: String,
     /// Gateway config whose `[safety]`, `[sim]` and `[mocap]` settings a `--vehicle` run
