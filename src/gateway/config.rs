@@ -136,6 +136,10 @@ pub struct SafetyConfig {
     /// Connecting and taking off must finish within this long (s).
     #[serde(default = "default_setup_timeout")]
     pub setup_timeout_s: f64,
+    /// Positioning (flying every drone to its mission start) must finish within this long
+    /// (s); past it the mission fails safe (hover, land, `failed`).
+    #[serde(default = "default_positioning_timeout")]
+    pub positioning_timeout_s: f64,
     /// Every drone must confirm it is down within this long after the land command (s);
     /// past it the mission ends `landing_timeout` and nothing takes off until an operator
     /// releases the hold.
@@ -167,6 +171,9 @@ fn default_setup_timeout() -> f64 {
 fn default_land_timeout() -> f64 {
     30.0
 }
+fn default_positioning_timeout() -> f64 {
+    120.0
+}
 
 impl Default for SafetyConfig {
     fn default() -> Self {
@@ -178,6 +185,7 @@ impl Default for SafetyConfig {
             obstacle_margin_m: default_obstacle_margin(),
             link_loss_s: default_link_loss(),
             setup_timeout_s: default_setup_timeout(),
+            positioning_timeout_s: default_positioning_timeout(),
             land_timeout_s: default_land_timeout(),
         }
     }
@@ -257,8 +265,131 @@ pub struct GatewayConfig {
     /// The flight envelope the config, takeoffs and missions must stay inside.
     #[serde(default)]
     pub limits: LimitsConfig,
+    /// Where the pursuit starts.
+    #[serde(default)]
+    pub mission: MissionConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
+}
+
+/// `[mission]`: where the pursuit starts (see [`crate::gateway::positioning`]).
+#[derive(Debug, Clone, Deserialize, serde::Serialize, Default, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MissionConfig {
+    /// `current` (where the drones are after takeoff), `reset` (drawn from the arena's
+    /// reset rule with `seed` and `episode`), or a start per commanded drone.
+    #[serde(default)]
+    pub start: Start,
+    /// With `start = "reset"`: which episode of `seed` (the start of `dacoop validate
+    /// --seed S` episode `episode`).
+    #[serde(default)]
+    pub episode: u64,
+}
+
+/// Where a mission's pursuit starts.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum Start {
+    /// Wherever the drones are after takeoff (no positioning).
+    #[default]
+    Current,
+    /// Pursuers and evader from `World::reset` with the mission's seed and episode.
+    Reset,
+    /// Arena metres [x, y] per drone name: every commanded drone must have one.
+    Positions(std::collections::BTreeMap<String, [f64; 2]>),
+}
+
+impl std::fmt::Display for Start {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Start::Current => f.write_str("current"),
+            Start::Reset => f.write_str("reset"),
+            Start::Positions(m) => {
+                let parts: Vec<String> = m
+                    .iter()
+                    .map(|(n, p)| format!("{n}={},{}", p[0], p[1]))
+                    .collect();
+                f.write_str(&parts.join(";"))
+            }
+        }
+    }
+}
+
+impl std::str::FromStr for Start {
+    type Err = String;
+    /// `current`, `reset`, or `NAME=X,Y;NAME=X,Y;…` (arena metres), as `dacoop run --start`
+    /// takes it.
+    fn from_str(s: &str) -> Result<Start, String> {
+        match s.trim() {
+            "current" => return Ok(Start::Current),
+            "reset" => return Ok(Start::Reset),
+            _ => {}
+        }
+        let mut m = std::collections::BTreeMap::new();
+        for part in s.split(';').map(str::trim).filter(|p| !p.is_empty()) {
+            let bad = || {
+                format!(
+                    "'{part}': expected NAME=X,Y (arena metres); the start is `current`, \
+                     `reset` or NAME=X,Y;NAME=X,Y;…"
+                )
+            };
+            let (name, xy) = part.split_once('=').ok_or_else(bad)?;
+            let (x, y) = xy.split_once(',').ok_or_else(bad)?;
+            let num = |v: &str| v.trim().parse::<f64>().map_err(|_| bad());
+            let p = [num(x)?, num(y)?];
+            if m.insert(name.trim().to_string(), p).is_some() {
+                return Err(format!("'{}' is given two starts", name.trim()));
+            }
+        }
+        if m.is_empty() {
+            return Err(format!(
+                "'{s}': the start is `current`, `reset` or NAME=X,Y;NAME=X,Y;…"
+            ));
+        }
+        Ok(Start::Positions(m))
+    }
+}
+
+impl serde::Serialize for Start {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Start::Current => s.serialize_str("current"),
+            Start::Reset => s.serialize_str("reset"),
+            Start::Positions(m) => m.serialize(s),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Start {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Start, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Start;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str(
+                    "\"current\", \"reset\", or a table of drone name to [x, y] (arena metres)",
+                )
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Start, E> {
+                match v {
+                    "current" => Ok(Start::Current),
+                    "reset" => Ok(Start::Reset),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut a: A) -> Result<Start, A::Error> {
+                let mut m = std::collections::BTreeMap::new();
+                while let Some((k, v)) = a.next_entry::<String, [f64; 2]>()? {
+                    if m.insert(k.clone(), v).is_some() {
+                        return Err(serde::de::Error::custom(format!(
+                            "'{k}' is given two starts"
+                        )));
+                    }
+                }
+                Ok(Start::Positions(m))
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 /// `[server]`: access to the REST API and dashboard.
@@ -471,6 +602,10 @@ impl GatewayConfig {
             ("safety.link_loss_s", self.safety.link_loss_s),
             ("safety.setup_timeout_s", self.safety.setup_timeout_s),
             ("safety.land_timeout_s", self.safety.land_timeout_s),
+            (
+                "safety.positioning_timeout_s",
+                self.safety.positioning_timeout_s,
+            ),
         ] {
             within(key, v, 0.001, 86_400.0, "s")?;
         }
@@ -597,6 +732,43 @@ impl GatewayConfig {
             if let Some(s) = d.start {
                 if !s.iter().all(|v| v.is_finite()) {
                     return Err(bad(&format!("{key}.start"), "must be finite".into()));
+                }
+            }
+        }
+        if let Start::Positions(m) = &self.mission.start {
+            for (name, p) in m {
+                let key = format!("mission.start.{name}");
+                match self.drones.iter().find(|d| &d.name == name) {
+                    None => {
+                        let names: Vec<&str> =
+                            self.drones.iter().map(|d| d.name.as_str()).collect();
+                        return Err(bad(
+                            &key,
+                            format!("no drone '{name}' (drones: {})", names.join(", ")),
+                        ));
+                    }
+                    Some(d) if d.role == Role::EvaderTracked => {
+                        return Err(bad(
+                            &key,
+                            format!("'{name}' is tracked only: it cannot be flown to a start"),
+                        ))
+                    }
+                    Some(_) => {}
+                }
+                if !p.iter().all(|v| v.is_finite()) {
+                    return Err(bad(&key, format!("{p:?}: must be finite")));
+                }
+            }
+            for d in &self.drones {
+                if d.role != Role::EvaderTracked && !m.contains_key(&d.name) {
+                    return Err(bad(
+                        "mission.start",
+                        format!(
+                            "no start for '{}': give every commanded drone one, or use \
+                             \"current\" or \"reset\"",
+                            d.name
+                        ),
+                    ));
                 }
             }
         }

@@ -13,6 +13,7 @@ pub mod control;
 pub mod fleet;
 pub mod limits;
 pub mod mission;
+pub mod positioning;
 mod runner;
 pub mod safety;
 mod supervisor;
