@@ -7,7 +7,8 @@ use std::sync::Arc;
 use clap::Args;
 
 use dacoop::arena::Arena;
-use dacoop::gateway::{fly_mission, Fleet, MissionHandle};
+use dacoop::gateway::config::Start;
+use dacoop::gateway::{fly_mission, positioning, Fleet, MissionHandle};
 use dacoop::policy;
 
 use super::shared::{load_config, report_sim, start_sim, Signals};
@@ -20,11 +21,35 @@ pub struct RunArgs {
     /// Run the loopback simulated fleet in this process and point every URI at it.
     #[arg(long)]
     sim: bool,
+    /// Where the pursuit starts (overrides `[mission] start`): `current`, `reset` (the start
+    /// of `dacoop validate --seed SEED` episode `--episode`), or `NAME=X,Y;NAME=X,Y;…` in
+    /// arena metres for every commanded drone. Anything but `current` flies the drones
+    /// there after takeoff (the `positioning` phase).
+    #[arg(long)]
+    start: Option<Start>,
+    /// With `--start reset`: which episode of the seed (overrides `[mission] episode`).
+    #[arg(long)]
+    episode: Option<u64>,
+    /// The mission's seed (overrides `seed`).
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
 pub async fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
     let arena = Arc::new(Arena::load(&cfg.arena)?);
+    if let Some(s) = a.start {
+        cfg.mission.start = s;
+    }
+    if let Some(k) = a.episode {
+        cfg.mission.episode = k;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    cfg.validate(std::path::Path::new("--start"))?;
+    // A bad start is refused before anything connects or flies.
+    positioning::resolve_starts(&arena, &cfg)?;
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
     let mut signals = Signals::install()?;
     let sim = start_sim(a.sim, &mut cfg, &arena).await?;

@@ -1,4 +1,5 @@
-//! The mission state machine: idle → connecting → ready → taking off → pursuing →
+//! The mission state machine: idle → connecting → ready → taking off → [positioning, when
+//! the mission has a start other than `current`] → pursuing →
 //! captured | timeout | collision | aborted → landing → landed. A mission that fails (an
 //! error or a panic anywhere in it) goes from wherever it is to landing and ends `failed`;
 //! a landing the drones do not confirm in time ends `landing_timeout`; emergency stop from
@@ -18,6 +19,8 @@ pub enum Phase {
     Connecting,
     Ready,
     TakingOff,
+    /// Flying every drone to its mission start (`[mission] start`), before the pursuit.
+    Positioning,
     Pursuing,
     Captured,
     Timeout,
@@ -61,10 +64,11 @@ impl Phase {
             (Idle, Connecting)
                 | (Connecting, Ready | Aborted)
                 | (Ready, TakingOff | Aborted)
-                | (TakingOff, Pursuing | Aborted)
+                | (TakingOff, Positioning | Pursuing | Aborted)
+                | (Positioning, Pursuing | Aborted)
                 | (Pursuing, Captured | Timeout | Collision | Aborted)
                 // A failure lands the fleet from wherever the mission is.
-                | (Connecting | Ready | TakingOff | Pursuing, Landing)
+                | (Connecting | Ready | TakingOff | Positioning | Pursuing, Landing)
                 | (Captured | Timeout | Collision | Aborted, Landing)
                 | (Landing, Landed | Failed | LandingTimeout)
         )
@@ -130,6 +134,7 @@ mod tests {
             Connecting,
             Ready,
             TakingOff,
+            Positioning,
             Pursuing,
             Captured,
             Timeout,
@@ -146,7 +151,7 @@ mod tests {
             assert!(p.is_terminal());
             assert!(!p.allows(Landing), "{p:?} is terminal");
         }
-        for p in [Connecting, Ready, TakingOff, Pursuing] {
+        for p in [Connecting, Ready, TakingOff, Positioning, Pursuing] {
             assert!(p.allows(Landing), "a failure in {p:?} lands the fleet");
         }
         assert!(
@@ -154,6 +159,15 @@ mod tests {
             "nothing leaves an emergency stop"
         );
         assert!(!Idle.allows(Pursuing));
+        assert!(TakingOff.allows(Positioning) && Positioning.allows(Pursuing));
+        assert!(
+            Positioning.allows(Aborted),
+            "an abort while positioning lands the fleet"
+        );
+        assert!(
+            !Positioning.allows(Captured),
+            "no outcome before the pursuit"
+        );
         assert!(!Pursuing.allows(Landed), "landing comes first");
         let mut s = MissionState::default();
         s.enter(Phase::Pursuing, "skip");

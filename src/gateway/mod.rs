@@ -2,8 +2,8 @@
 //! landing.
 //!
 //! Owns: the fleet and the one path every command takes ([`fleet`]), the mission state
-//! machine ([`mission`]), the mission's phases (`runner`: connect, take off, pursue,
-//! land), the supervisor that lands the fleet whatever the mission does (`supervisor`),
+//! machine ([`mission`]), the mission's phases (`runner`: connect, take off, position,
+//! pursue, land), the positioning planner ([`positioning`]), the supervisor that lands the fleet whatever the mission does (`supervisor`),
 //! the control tick ([`control`]), the safety filter ([`safety`]) and the mission
 //! recording. Must not touch: wire formats (the `mocap` and `link` modules), the pursuit
 //! maths (`pursuit`), HTTP (`server`).
@@ -49,10 +49,14 @@ pub enum GatewayError {
 }
 
 /// What the last control tick decided, for live displays.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Default)]
 pub struct LiveTick {
-    /// Pursuit step.
+    /// Pursuit step (0 while positioning).
     pub step: u32,
+    /// While positioning: each member's start (config order; `None` for a tracked
+    /// evader), and the stage flying now and how many there are.
+    pub starts: Vec<Option<[f64; 2]>>,
+    pub stage: Option<[usize; 2]>,
     /// Per fleet member (config order): velocity setpoint (m/s) and the command sent.
     pub setpoints: Vec<Option<[f64; 2]>>,
     pub commands: Vec<Option<&'static str>>,

@@ -1,5 +1,5 @@
 //! One mission's flight as a sequence of phases: connect (every link and every body
-//! heard), take off, pursue, land. Every error is returned, never swallowed, so that the
+//! heard), take off, position (fly to the mission's start, when it has one), pursue, land. Every error is returned, never swallowed, so that the
 //! supervisor can land the fleet whatever went wrong; every command goes through the
 //! fleet, so that its latch and its watchdog apply.
 
@@ -10,6 +10,7 @@ use serde_json::json;
 
 use super::config::{GatewayConfig, Role};
 use super::fleet::{Fleet, Landing};
+use super::positioning;
 use super::{control, safety_filter, DroneStats, LivePursuer, LiveTick, MissionHandle};
 use super::{AttentionScore, MissionSummary, Phase};
 use crate::arena::Arena;
@@ -30,7 +31,12 @@ pub(crate) enum MissionError {
     Setup(String),
     #[error("the mission panicked: {0}")]
     Panic(String),
+    #[error("positioning failed: {0}")]
+    Positioning(String),
 }
+
+/// How long every drone must stay within the tolerance of its start before the pursuit.
+const SETTLE: Duration = Duration::from_secs(1);
 
 /// Whether the mission goes on to its next phase.
 #[derive(Debug, PartialEq)]
@@ -85,7 +91,10 @@ pub(crate) async fn fly(
     let mut f = Flight::new(fleet, cfg, arena, policy.as_ref(), handle, &id)?;
     // The runner is not `Sync`: it stays out of `Flight`, which phases borrow across awaits.
     let runner = policy.runner(f.pursuers().len().saturating_sub(1))?;
-    if f.connect().await? == Next::Go && f.take_off().await? == Next::Go {
+    if f.connect().await? == Next::Go
+        && f.take_off().await? == Next::Go
+        && f.position().await? == Next::Go
+    {
         f.pursue(runner).await?;
     }
     f.land().await?;
@@ -266,10 +275,245 @@ impl Flight {
         }
     }
 
+    /// Positioning: every commanded drone flies to its mission start (see
+    /// [`super::positioning`]): planned once from the measured poses, flown stage by stage
+    /// with every setpoint through the safety filter, until every pose is within
+    /// [`positioning::TOLERANCE_M`] of its start for [`SETTLE`]. Skipped for `start =
+    /// current`. Past `positioning_timeout_s`, or without a plan, the mission fails (the
+    /// supervisor hovers and lands the fleet); an abort, an emergency stop, a lost link or
+    /// stale mocap stop it as in the pursuit.
+    async fn position(&mut self) -> Result<Next, MissionError> {
+        let starts = match positioning::resolve_starts(&self.arena, &self.cfg) {
+            Ok(None) => return Ok(Next::Go),
+            Ok(Some(s)) => s,
+            Err(e) => return Err(MissionError::Positioning(e.to_string())),
+        };
+        self.handle
+            .set_phase(Phase::Positioning, &self.cfg.mission.start.to_string());
+        for m in self.members.iter_mut() {
+            m.status = "positioning".into();
+        }
+        let n = self.members.len();
+        let fleet = self.fleet.clone();
+        let plane = |i: usize| fleet.pose_at(i).map(|p| [p.position.x, p.position.y]);
+        // The drones positioned: commanded ones with a start.
+        let movers: Vec<usize> = self
+            .flying
+            .iter()
+            .copied()
+            .filter(|&i| starts.get(i).copied().flatten().is_some())
+            .collect();
+        let from: Vec<positioning::P2> = movers
+            .iter()
+            .map(|&i| plane(i).unwrap_or([f64::NAN; 2]))
+            .collect();
+        let to: Vec<positioning::P2> = movers
+            .iter()
+            .filter_map(|&i| starts.get(i).copied().flatten())
+            .collect();
+        let name = |k: usize| {
+            movers
+                .get(k)
+                .map_or("?".to_string(), |&i| self.members[i].name.clone())
+        };
+        let rules = positioning::Rules::from_config(&self.cfg);
+        let plan = positioning::plan(&self.arena, &rules, &from, &to).map_err(|e| {
+            MissionError::Positioning(match e {
+                positioning::PlanError::Stuck(v) => format!(
+                    "no conflict-free way to bring {} to their starts",
+                    v.iter().map(|&k| name(k)).collect::<Vec<_>>().join(", ")
+                ),
+                positioning::PlanError::BadInput(m) => m,
+            })
+        })?;
+        let stages: Vec<serde_json::Value> = plan
+            .stages
+            .iter()
+            .map(|s| {
+                json!(s
+                    .moves
+                    .iter()
+                    .map(|m| json!({"drone": name(m.drone), "parking": m.parking,
+                    "path": m.path}))
+                    .collect::<Vec<_>>())
+            })
+            .collect();
+        let named: Vec<_> = movers
+            .iter()
+            .zip(&to)
+            .map(|(&i, t)| json!({"name": self.members[i].name, "start": t}))
+            .collect();
+        self.event(
+            "positioning",
+            json!({"start": self.cfg.mission.start.to_string(), "episode": self.cfg.mission.episode,
+                   "seed": self.cfg.seed, "starts": named, "stages": stages}),
+        )?;
+        let speeds: Vec<f64> = movers
+            .iter()
+            .map(|&i| match self.members[i].role {
+                Role::Pursuer => self.cfg.pursuer_speed_mps,
+                _ => self.cfg.evader_speed_mps,
+            })
+            .collect();
+        let mut exec = positioning::Executor::new(plan, &from, &to, &speeds);
+        let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
+        let period = self.cfg.period();
+        let began = Instant::now();
+        let deadline = began + Duration::from_secs_f64(self.cfg.safety.positioning_timeout_s);
+        let mut settled: Option<Instant> = None;
+        let mut stale_since: Vec<Option<Instant>> = vec![None; n];
+        let mut next_tick = Instant::now();
+        loop {
+            self.wait_until_or_signal(next_tick).await;
+            if self.interrupted() {
+                return Ok(Next::Stop);
+            }
+            next_tick += period;
+            if next_tick < Instant::now() {
+                next_tick = Instant::now() + period;
+            }
+            let now = Instant::now();
+            if let Some(i) = self.link_lost() {
+                self.reason = Some(format!(
+                    "link to {} lost while positioning",
+                    self.members[i].name
+                ));
+                return Ok(Next::Stop);
+            }
+            let mut hover = vec![false; n];
+            for i in 0..n {
+                if self.fresh(i, stale) {
+                    stale_since[i] = None;
+                } else {
+                    let since = *stale_since[i].get_or_insert(now);
+                    hover[i] = true;
+                    if now.duration_since(since).as_secs_f64() >= self.cfg.safety.stale_land_s {
+                        self.reason = Some(format!(
+                            "mocap of {} stale for {} s while positioning",
+                            self.members[i].name, self.cfg.safety.stale_land_s
+                        ));
+                        return Ok(Next::Stop);
+                    }
+                }
+            }
+            let positions: Vec<Option<Arena3>> = (0..n)
+                .map(|i| fleet.pose_at(i).map(|p| p.position))
+                .collect();
+            let here: Vec<positioning::P2> = movers
+                .iter()
+                .map(|&i| positions[i].map_or([f64::NAN; 2], |p| [p.x, p.y]))
+                .collect();
+            let arrived = exec.finished() && exec.arrived(&here, positioning::TOLERANCE_M);
+            if arrived {
+                let since = *settled.get_or_insert(now);
+                if now.duration_since(since) >= SETTLE {
+                    let at: Vec<_> = movers
+                        .iter()
+                        .zip(&here)
+                        .map(|(&i, p)| json!({"name": self.members[i].name, "position": p}))
+                        .collect();
+                    self.event(
+                        "positioned",
+                        json!({"duration_s": began.elapsed().as_secs_f64(), "positions": at}),
+                    )?;
+                    return Ok(Next::Go);
+                }
+            } else {
+                settled = None;
+            }
+            if now > deadline {
+                let off: Vec<String> = movers
+                    .iter()
+                    .zip(here.iter().zip(&to))
+                    .filter(|(_, (p, t))| {
+                        !(positioning::dist(**p, **t) <= positioning::TOLERANCE_M)
+                    })
+                    .map(|(&i, (p, t))| {
+                        format!(
+                            "{} {:.2} m from its start",
+                            self.members[i].name,
+                            positioning::dist(*p, *t)
+                        )
+                    })
+                    .collect();
+                return Err(MissionError::Positioning(format!(
+                    "not at the starts after {} s (positioning_timeout_s): {}",
+                    self.cfg.safety.positioning_timeout_s,
+                    if off.is_empty() {
+                        "still settling".to_string()
+                    } else {
+                        off.join(", ")
+                    }
+                )));
+            }
+            let vel = exec.tick(&here);
+            let mut setpoints = vec![Arena3::default(); n];
+            for (k, &i) in movers.iter().enumerate() {
+                if let Some(v) = vel.get(k) {
+                    setpoints[i] = Arena3::new(v[0], v[1], 0.0);
+                }
+            }
+            safety_filter(
+                &self.arena,
+                &self.cfg,
+                &positions,
+                &mut setpoints,
+                &mut hover,
+            );
+            for &i in &self.flying {
+                let cmd = if hover[i] {
+                    Command::Hover
+                } else {
+                    Command::Velocity {
+                        velocity: setpoints[i],
+                        altitude: self.cfg.altitude_m,
+                    }
+                };
+                fleet.send(i, cmd);
+            }
+            let (stage, stages) = exec.stage();
+            self.handle.live.send_replace(Some(Arc::new(LiveTick {
+                step: 0,
+                starts: starts.clone(),
+                stage: Some([stage, stages]),
+                setpoints: (0..n)
+                    .map(|i| {
+                        self.flying
+                            .contains(&i)
+                            .then(|| [setpoints[i].x, setpoints[i].y])
+                    })
+                    .collect(),
+                commands: (0..n)
+                    .map(|i| {
+                        self.flying.contains(&i).then_some(if hover[i] {
+                            "hover"
+                        } else {
+                            "velocity"
+                        })
+                    })
+                    .collect(),
+                pursuers: Vec::new(),
+            })));
+            let drones: Vec<_> = (0..n)
+                .map(|i| {
+                    let p = positions[i].unwrap_or_default();
+                    json!({"name": self.members[i].name, "position": [p.x, p.y, p.z],
+                           "start": starts.get(i).copied().flatten(),
+                           "setpoint": [setpoints[i].x, setpoints[i].y],
+                           "command": if hover[i] { "hover" } else { "velocity" }})
+                })
+                .collect();
+            let line = json!({"kind": "positioning", "t_s": self.ts(), "stage": stage,
+                              "stages": stages, "drones": drones});
+            self.rec.write(&line)?;
+        }
+    }
+
     /// Pursuing: a tick per control period until an outcome, an abort, a lost link or
     /// stale mocap.
     async fn pursue(&mut self, runner: Box<dyn Runner>) -> Result<(), MissionError> {
         self.handle.set_phase(Phase::Pursuing, "all airborne");
+        self.handle.live.send_replace(None);
         for m in self.members.iter_mut() {
             m.status = if m.role == Role::Pursuer {
                 "active"
@@ -620,6 +864,8 @@ fn live_tick(
     let names: Vec<&str> = pursuers.iter().map(|&i| members[i].name.as_str()).collect();
     LiveTick {
         step: out.t,
+        starts: Vec::new(),
+        stage: None,
         setpoints: (0..members.len())
             .map(|i| {
                 flying

@@ -235,6 +235,14 @@ pub struct MissionParams {
     pub evader_speed_mps: Option<f64>,
     pub altitude_m: Option<f64>,
     pub rate_hz: Option<f64>,
+    /// Where the pursuit starts: `"current"` (where the drones are after takeoff),
+    /// `"reset"` (the start of `dacoop validate --seed SEED` episode `episode`), or
+    /// `{"p1": [x, y], …}` in arena metres for every commanded drone. Anything but
+    /// `current` adds a `positioning` phase after takeoff.
+    #[schema(value_type = Option<Value>, example = "reset")]
+    pub start: Option<crate::gateway::config::Start>,
+    /// With `start = "reset"`: which episode of the seed.
+    pub episode: Option<u64>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -243,7 +251,7 @@ pub struct MissionView {
     /// The parameters in effect (defaults filled in).
     params: MissionParams,
     /// `created`, then the mission's phases: `connecting`, `ready`, `taking_off`,
-    /// `pursuing`, `captured` | `timeout` | `collision` | `aborted`, `landing`, `landed`,
+    /// `positioning` (when `start` is not `current`), `pursuing`, `captured` | `timeout` | `collision` | `aborted`, `landing`, `landed`,
     /// or `emergency_stopped`.
     phase: String,
     /// Phases entered, with seconds since the start.
@@ -592,6 +600,12 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
     if let Some(s) = p.seed {
         cfg.seed = s;
     }
+    if let Some(s) = &p.start {
+        cfg.mission.start = s.clone();
+    }
+    if let Some(k) = p.episode {
+        cfg.mission.episode = k;
+    }
     within_limits(
         &app,
         &Flight {
@@ -602,6 +616,8 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         },
     )?;
     cfg.validate(FsPath::new("mission parameters"))
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    crate::gateway::positioning::resolve_starts(&app.arena, &cfg)
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
     let k = cfg
         .drones
@@ -627,6 +643,8 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         evader_speed_mps: Some(cfg.evader_speed_mps),
         altitude_m: Some(cfg.altitude_m),
         rate_hz: Some(cfg.rate_hz),
+        start: Some(cfg.mission.start.clone()),
+        episode: Some(cfg.mission.episode),
     };
     let entry = MissionEntry {
         id: id.clone(),

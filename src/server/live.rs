@@ -37,6 +37,8 @@ pub struct LiveMission {
     id: String,
     phase: String,
     step: u32,
+    /// While positioning: the stage flying now (0-based) and how many there are.
+    stage: Option<[usize; 2]>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -45,10 +47,12 @@ pub struct LiveDrone {
     role: String,
     position: Option<[f64; 3]>,
     pose_age_ms: Option<f64>,
-    /// Velocity setpoint (m/s) of the last tick, while pursuing.
+    /// Velocity setpoint (m/s) of the last tick, while positioning or pursuing.
     setpoint: Option<[f64; 2]>,
-    /// `velocity` or `hover`, while pursuing.
+    /// `velocity` or `hover`, while positioning or pursuing.
     command: Option<String>,
+    /// While positioning: where it is being flown to (arena metres).
+    start: Option<[f64; 2]>,
     connected: bool,
     link_quality: f64,
     armed: Option<bool>,
@@ -108,6 +112,7 @@ fn frame(app: &App) -> LiveFrame {
         .and_then(|(_, h)| h.live().borrow().clone());
     let phase = running.as_ref().map(|(_, h)| h.state().phase);
     let pursuing = phase == Some(Phase::Pursuing);
+    let positioning = phase == Some(Phase::Positioning);
     let stale_ms = app.cfg.mocap.stale_ms as f64;
     let mut stale = Vec::new();
     let drones = (0..app.cfg.drones.len())
@@ -116,8 +121,12 @@ fn frame(app: &App) -> LiveFrame {
             if v.pose_age_ms.is_none_or(|a| a > stale_ms) {
                 stale.push(v.name.clone());
             }
-            let t = tick.as_ref().filter(|_| pursuing);
+            let t = tick.as_ref().filter(|_| pursuing || positioning);
             LiveDrone {
+                start: t
+                    .filter(|_| positioning)
+                    .and_then(|t| t.starts.get(i).copied().flatten())
+                    .map(|v| r2(v, 4)),
                 setpoint: t
                     .and_then(|t| t.setpoints.get(i).copied().flatten())
                     .map(|v| r2(v, 4)),
@@ -140,6 +149,7 @@ fn frame(app: &App) -> LiveFrame {
             id: id.clone(),
             phase: phase.map(crate::gateway::serde_name).unwrap_or_default(),
             step: tick.as_ref().map_or(0, |t| t.step),
+            stage: tick.as_ref().filter(|_| positioning).and_then(|t| t.stage),
         }),
         drones,
         pursuers: tick
