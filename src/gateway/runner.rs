@@ -426,7 +426,10 @@ impl Flight {
                     .iter()
                     .zip(here.iter().zip(&to))
                     .filter(|(_, (p, t))| {
-                        !(positioning::dist(**p, **t) <= positioning::TOLERANCE_M)
+                        !matches!(
+                            positioning::dist(**p, **t).partial_cmp(&positioning::TOLERANCE_M),
+                            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+                        )
                     })
                     .map(|(&i, (p, t))| {
                         format!(
