@@ -1281,11 +1281,8 @@ mod tests {
         let r = resolve_starts(&arena, &cfg).unwrap().unwrap();
         // The validator's episode 3 of this seed (REFERENCE.md's reset rule, via World::reset).
         let w = World::reset(&arena, 3, &mut crate::validate::episode_rng(cfg.seed, 3));
-        for k in 0..3 {
-            assert_eq!(
-                r[k],
-                Some([w.positions[k].x / 1000.0, w.positions[k].y / 1000.0])
-            );
+        for (got, p) in r.iter().zip(&w.positions) {
+            assert_eq!(*got, Some([p.x / 1000.0, p.y / 1000.0]));
         }
         assert_eq!(r[3], Some([w.evader.x / 1000.0, w.evader.y / 1000.0]));
         cfg.mission.start = "p1=0.5,0.5;p2=1,0.5;p3=1.5,0.5;evader=1.8,4.5"
