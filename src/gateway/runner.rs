@@ -196,6 +196,28 @@ impl Flight {
         })
     }
 
+    /// Every setpoint through the safety filter, then to every flying drone: a velocity
+    /// at the mission altitude, or a hover where the filter (or the caller) says so.
+    fn send_filtered(
+        &self,
+        positions: &[Option<Arena3>],
+        setpoints: &mut [Arena3],
+        hover: &mut [bool],
+    ) {
+        safety_filter(&self.arena, &self.cfg, positions, setpoints, hover);
+        for &i in &self.flying {
+            let cmd = if hover[i] {
+                Command::Hover
+            } else {
+                Command::Velocity {
+                    velocity: setpoints[i],
+                    altitude: self.cfg.altitude_m,
+                }
+            };
+            self.fleet.send(i, cmd);
+        }
+    }
+
     fn fresh(&self, i: usize, stale: Duration) -> bool {
         self.fleet
             .pose_at(i)
@@ -456,24 +478,7 @@ impl Flight {
                     setpoints[i] = Arena3::new(v[0], v[1], 0.0);
                 }
             }
-            safety_filter(
-                &self.arena,
-                &self.cfg,
-                &positions,
-                &mut setpoints,
-                &mut hover,
-            );
-            for &i in &self.flying {
-                let cmd = if hover[i] {
-                    Command::Hover
-                } else {
-                    Command::Velocity {
-                        velocity: setpoints[i],
-                        altitude: self.cfg.altitude_m,
-                    }
-                };
-                fleet.send(i, cmd);
-            }
+            self.send_filtered(&positions, &mut setpoints, &mut hover);
             let (stage, stages) = exec.stage();
             self.handle.live.send_replace(Some(Arc::new(LiveTick {
                 step: 0,
@@ -628,24 +633,7 @@ impl Flight {
             let positions: Vec<Option<Arena3>> = (0..n)
                 .map(|i| fleet.pose_at(i).map(|p| p.position))
                 .collect();
-            safety_filter(
-                &self.arena,
-                &self.cfg,
-                &positions,
-                &mut setpoints,
-                &mut hover,
-            );
-            for &i in &self.flying {
-                let cmd = if hover[i] {
-                    Command::Hover
-                } else {
-                    Command::Velocity {
-                        velocity: setpoints[i],
-                        altitude: self.cfg.altitude_m,
-                    }
-                };
-                fleet.send(i, cmd);
-            }
+            self.send_filtered(&positions, &mut setpoints, &mut hover);
             if let Some(at) = frame_at {
                 self.latencies
                     .push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);
