@@ -280,7 +280,6 @@ fn replay(c: &Checks, i: usize, n: usize, case: &EpisodeCase) -> Result<(), Box<
         return Err(Box::new(f));
     }
     let last = case.steps.len() - 1;
-    let k = n - 1;
     for (t, rec) in case.steps.iter().enumerate().skip(1) {
         let t32 = t as u32;
         let before = w.clone();
@@ -311,7 +310,6 @@ fn replay(c: &Checks, i: usize, n: usize, case: &EpisodeCase) -> Result<(), Box<
             f.detail = Some(state_detail(&field, &w, rec, Some((&before, &report))));
             return Err(Box::new(f));
         }
-        debug_assert_eq!(attention.len(), n * k);
         match (report.outcome, t == last) {
             (Some(o), true) if outcome_name(o) != case.outcome => {
                 return Err(fail(

@@ -218,6 +218,30 @@ impl Flight {
         }
     }
 
+    /// Stale mocap: every drone whose pose is older than `stale` hovers (`hover[i]`), and
+    /// the first one stale for `stale_land_s` is returned, for the caller to land on.
+    fn stale_hover(
+        &self,
+        stale: Duration,
+        now: Instant,
+        stale_since: &mut [Option<Instant>],
+        hover: &mut [bool],
+    ) -> Option<usize> {
+        let mut first = None;
+        for (i, since) in stale_since.iter_mut().enumerate() {
+            if self.fresh(i, stale) {
+                *since = None;
+            } else {
+                let since = *since.get_or_insert(now);
+                hover[i] = true;
+                if now.duration_since(since).as_secs_f64() >= self.cfg.safety.stale_land_s {
+                    first.get_or_insert(i);
+                }
+            }
+        }
+        first
+    }
+
     fn fresh(&self, i: usize, stale: Duration) -> bool {
         self.fleet
             .pose_at(i)
@@ -403,20 +427,12 @@ impl Flight {
                 return Ok(Next::Stop);
             }
             let mut hover = vec![false; n];
-            for i in 0..n {
-                if self.fresh(i, stale) {
-                    stale_since[i] = None;
-                } else {
-                    let since = *stale_since[i].get_or_insert(now);
-                    hover[i] = true;
-                    if now.duration_since(since).as_secs_f64() >= self.cfg.safety.stale_land_s {
-                        self.reason = Some(format!(
-                            "mocap of {} stale for {} s while positioning",
-                            self.members[i].name, self.cfg.safety.stale_land_s
-                        ));
-                        return Ok(Next::Stop);
-                    }
-                }
+            if let Some(i) = self.stale_hover(stale, now, &mut stale_since, &mut hover) {
+                self.reason = Some(format!(
+                    "mocap of {} stale for {} s while positioning",
+                    self.members[i].name, self.cfg.safety.stale_land_s
+                ));
+                return Ok(Next::Stop);
             }
             let positions: Vec<Option<Arena3>> = (0..n)
                 .map(|i| fleet.pose_at(i).map(|p| p.position))
@@ -584,22 +600,10 @@ impl Flight {
             }
             // Stale mocap: hover; land (abort) after stale_land_s.
             let mut hover = vec![false; n];
-            let mut stale_abort = None;
-            for i in 0..n {
-                if self.fresh(i, stale) {
-                    stale_since[i] = None;
-                } else {
-                    let since = *stale_since[i].get_or_insert(now);
-                    hover[i] = true;
-                    if now.duration_since(since).as_secs_f64() >= self.cfg.safety.stale_land_s {
-                        stale_abort = Some(self.members[i].name.clone());
-                    }
-                }
-            }
-            if let Some(name) = stale_abort {
+            if let Some(i) = self.stale_hover(stale, now, &mut stale_since, &mut hover) {
                 self.reason = Some(format!(
-                    "mocap of {name} stale for {} s",
-                    self.cfg.safety.stale_land_s
+                    "mocap of {} stale for {} s",
+                    self.members[i].name, self.cfg.safety.stale_land_s
                 ));
                 return Ok(());
             }

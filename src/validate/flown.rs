@@ -5,6 +5,7 @@
 //! setpoints as the vehicle model says. No sockets and no clocks: an episode is a pure
 //! function of its seed, so results for a seed still do not depend on the thread count.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 
 use rand::SeedableRng;
@@ -164,9 +165,16 @@ pub fn fly(
         .collect();
     let per_tick = (env.dt / PHYSICS_DT).round().max(1.0) as usize;
     let jitter_steps = (model.setpoint_jitter_ms / 1000.0 / PHYSICS_DT).round() as u32;
-    // Positions at every physics step so far, for the mocap frames' latency.
-    let mut history: Vec<Vec<Vec2>> =
-        vec![vehicles.iter().map(|v| v.position.plane_mm()).collect()];
+    // Positions at the last physics steps, as far back as a mocap frame can be old
+    // (latency plus one frame period), for the frame the gateway sees.
+    let frame_s = if model.mocap_rate_hz > 0.0 {
+        1.0 / model.mocap_rate_hz
+    } else {
+        0.0
+    };
+    let keep = ((model.mocap_latency_ms / 1000.0 + frame_s) / PHYSICS_DT).ceil() as usize + 2;
+    let mut history: VecDeque<Vec<Vec2>> =
+        VecDeque::from([vehicles.iter().map(|v| v.position.plane_mm()).collect()]);
     let mut targets = vec![Arena3::default(); n + 1];
     let mut step = 0usize;
     loop {
@@ -181,7 +189,9 @@ pub fn fly(
         };
         let at = ((frame / PHYSICS_DT + 1e-9).floor().max(0.0) as usize).min(step);
         let noise = model.mocap_noise_m * 1000.0;
-        let poses: Vec<Vec2> = history[at]
+        // `history` holds steps `step + 1 − len ..= step`.
+        let oldest = step + 1 - history.len();
+        let poses: Vec<Vec2> = history[at.saturating_sub(oldest)]
             .iter()
             .map(|&p| {
                 if noise > 0.0 {
@@ -216,7 +226,10 @@ pub fn fly(
                 v.step(*t, PHYSICS_DT, d);
             }
             step += 1;
-            history.push(vehicles.iter().map(|v| v.position.plane_mm()).collect());
+            if history.len() == keep {
+                history.pop_front();
+            }
+            history.push_back(vehicles.iter().map(|v| v.position.plane_mm()).collect());
         }
         if late >= per_tick {
             targets.clone_from(&setpoints);
