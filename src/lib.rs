@@ -6,6 +6,7 @@
 //! checks against the reference environment ([`conformance`]).
 
 pub mod arena;
+pub mod campaign;
 pub mod conformance;
 pub mod frames;
 pub mod gateway;

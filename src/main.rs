@@ -9,9 +9,9 @@ mod cli;
 
 use cli::shared::runtime;
 use cli::{
-    bench_api::BenchApiArgs, bench_loop::BenchLoopArgs, conformance::ConformanceArgs,
-    export::ExportArgs, load::LoadArgs, mocap::MocapCommand, run::RunArgs, serve::ServeArgs,
-    sim::SimArgs, train::TrainArgs, validate::ValidateArgs,
+    bench_api::BenchApiArgs, bench_loop::BenchLoopArgs, campaign::CampaignArgs,
+    conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs, mocap::MocapCommand,
+    run::RunArgs, serve::ServeArgs, sim::SimArgs, train::TrainArgs, validate::ValidateArgs,
 };
 
 #[derive(Parser)]
@@ -35,6 +35,9 @@ enum Command {
     Train(TrainArgs),
     /// Fly one mission and print a JSON summary (default: the built-in fleet, simulated).
     Run(RunArgs),
+    /// Fly N trials back to back from reset starts and report their success, collision and
+    /// timeout rates beside the validator's predictions for the same starts.
+    Campaign(CampaignArgs),
     /// The gateway service: connect the fleet, serve the dashboard and the REST API, fly
     /// missions on request. Ctrl-C lands the fleet and exits.
     Serve(ServeArgs),
@@ -93,6 +96,7 @@ fn main() -> ExitCode {
         Command::Conformance(a) => cli::conformance::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Run(a) => runtime().and_then(|rt| rt.block_on(cli::run::run(a))),
+        Command::Campaign(a) => runtime().and_then(|rt| rt.block_on(cli::campaign::run(a))),
         Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cli::serve::run(a))),
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cli::sim::run(a))),
         Command::Export(a) => cli::export::run(a),

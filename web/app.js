@@ -39,6 +39,8 @@
     missions: [],
     missionsKey: '',
     recordingsKey: '',
+    campaign: null,         // the latest campaign's report (GET /api/v1/campaigns/{id})
+    campaignKey: '',
     currentMission: null,   // {id, phase} we know of most recently (frame or REST)
     liveState: 'connecting',
     mode: 'live',           // 'live' | 'replay'
@@ -136,6 +138,7 @@
   const gForces = $('g-forces');
   const gHead = $('g-headings');
   const gDrones = $('g-drones');
+  const gStarts = $('g-starts');
 
   function toSvg(x, y) {
     const b = S.arena.boundary;
@@ -292,6 +295,21 @@
     }
     for (const [name, m] of markers) {
       if (!seen.has(name)) { m.g.remove(); markers.delete(name); }
+    }
+
+    // starts, while positioning: a ring of the 5 cm tolerance and the way there
+    gStarts.replaceChildren();
+    for (const d of view.drones || []) {
+      const st = d.start;
+      if (!st || !isNum(st[0]) || !isNum(st[1])) continue;
+      const [x, y] = toSvg(st[0], st[1]);
+      const c = colourFor(d.name, d.role);
+      gStarts.append(sv('circle', { cx: x, cy: y, r: 0.05, class: 'start-ring', stroke: c, 'data-start': d.name }));
+      const p = pos.get(d.name);
+      if (p) {
+        const [px, py] = toSvg(p[0], p[1]);
+        gStarts.append(sv('line', { x1: px, y1: py, x2: x, y2: y, class: 'start-line', stroke: c }));
+      }
     }
 
     // trails
@@ -1152,9 +1170,131 @@
     }).observe($('plots'));
   }
 
+  // ------------------------------------------------------------------ campaigns
+  // The latest campaign: its trials beside their predictions, and the rates of each.
+  let campaignBusy = false;
+  async function refreshCampaign() {
+    if (campaignBusy) return;
+    campaignBusy = true;
+    try {
+      const list = await api('GET', '/api/v1/campaigns');
+      const latest = (list.campaigns || [])[0];
+      if (!latest) return;
+      const key = JSON.stringify(latest);
+      // A campaign over and already drawn needs no new fetch.
+      if (key === S.campaignKey && S.campaign && S.campaign.status !== 'flying' && S.campaign.status !== 'predicting' && S.campaign.status !== 'landing') return;
+      S.campaignKey = key;
+      S.campaign = await api('GET', `/api/v1/campaigns/${encodeURIComponent(latest.id)}`);
+      renderCampaign();
+    } catch (e) {
+      showError('GET /api/v1/campaigns', e);
+    } finally {
+      campaignBusy = false;
+    }
+  }
+
+  const pctText = (x) => (isNum(x) ? `${(100 * x).toFixed(1)} %` : '—');
+  const ciText = (c) => (c && isNum(c[0]) ? ` [${(100 * c[0]).toFixed(0)}–${(100 * c[1]).toFixed(0)}]` : '');
+
+  function renderCampaign() {
+    const c = S.campaign;
+    if (!c) return;
+    const flying = c.trials.find((t) => !t.outcome);
+    const status = c.status === 'flying' && flying
+      ? `trial ${flying.trial + 1} of ${c.trials_planned} flying`
+      : c.status.replace('_', ' ');
+    $('campaign-status').textContent = `${c.id} · ${status}`;
+    $('campaign-status').dataset.status = c.status;
+    const rates = $('campaign-rates-body');
+    rates.replaceChildren();
+    const row = (name, r, agreement) => {
+      const tr = el('tr', { 'data-row': name });
+      tr.append(
+        el('td', { class: 'name' }, name),
+        el('td', { 'data-col': 'trials', class: 'num' }, String(r.counted)),
+        el('td', { 'data-col': 'success', class: 'num' }, pctText(r.success_rate) + ciText(r.success_ci95)),
+        el('td', { 'data-col': 'collisions', class: 'num' }, pctText(r.collision_rate)),
+        el('td', { 'data-col': 'timeouts', class: 'num' }, pctText(r.timeout_rate)),
+        el('td', { 'data-col': 'capture', class: 'num' }, isNum(r.mean_capture_time_s) ? `${r.mean_capture_time_s.toFixed(1)} s` : '—'),
+        el('td', { 'data-col': 'agrees', class: 'num' }, agreement === undefined ? '' : pctText(agreement)),
+      );
+      rates.append(tr);
+    };
+    row('flown', c);
+    row('ideal', c.predictions.ideal, c.predictions.ideal.agreement);
+    row(c.vehicle.name, c.predictions.lagged, c.predictions.lagged.agreement);
+    const body = $('campaign-trials-body');
+    body.replaceChildren();
+    const predicted = (p) => (p ? p.outcome + (isNum(p.capture_time_s) ? ` ${p.capture_time_s.toFixed(1)} s` : '') : '—');
+    for (const t of c.trials) {
+      const tr = el('tr', { 'data-trial': String(t.trial) });
+      tr.append(
+        el('td', { class: 'num' }, String(t.trial)),
+        el('td', { 'data-col': 'flown', class: t.outcome ? 'outcome-' + t.outcome : 'muted', title: t.reason || '' },
+          t.outcome || (flying && flying.trial === t.trial && c.status === 'flying' ? 'flying…' : '—')),
+        el('td', { 'data-col': 'capture', class: 'num' }, isNum(t.capture_time_s) ? `${t.capture_time_s.toFixed(1)} s` : '—'),
+        el('td', { 'data-col': 'ideal', class: t.predicted ? 'outcome-' + t.predicted.ideal.outcome : 'muted' }, predicted(t.predicted && t.predicted.ideal)),
+        el('td', { 'data-col': 'lagged', class: t.predicted ? 'outcome-' + t.predicted.lagged.outcome : 'muted' }, predicted(t.predicted && t.predicted.lagged)),
+      );
+      body.append(tr);
+    }
+  }
+
+  async function startCampaign(ev) {
+    ev.preventDefault();
+    const form = $('campaign-form');
+    const params = {};
+    try {
+      for (const k of ['trials', 'seed']) {
+        const raw = form.elements[k].value.trim();
+        if (raw === '') continue;
+        const v = Number(raw);
+        if (!Number.isInteger(v) || v < 0) throw new Error(`${k}: '${raw}' is not a whole number`);
+        params[k] = v;
+      }
+      const policy = form.elements.policy.value.trim();
+      if (policy) params.policy = policy;
+    } catch (e) {
+      showError('campaign parameters', e);
+      return;
+    }
+    const btn = document.querySelector('[data-testid="campaign-start"]');
+    btn.disabled = true;
+    try {
+      const c = await api('POST', '/api/v1/campaigns', params);
+      S.campaign = c;
+      renderCampaign();
+      actionResult(`campaign ${c.id} started: ${c.trials_planned} trials`);
+    } catch (e) {
+      showError('start campaign', e);
+      actionResult(`campaign start failed: ${e.message}`, false);
+    } finally {
+      btn.disabled = false;
+      refreshCampaign();
+    }
+  }
+
+  async function abortCampaign() {
+    const id = S.campaign && S.campaign.id;
+    if (!id) {
+      showError('abort campaign', new Error('no campaign to abort'));
+      return;
+    }
+    try {
+      await api('POST', `/api/v1/campaigns/${encodeURIComponent(id)}/abort`);
+      actionResult(`campaign ${id}: abort requested, the fleet lands`);
+    } catch (e) {
+      showError(`abort ${id}`, e);
+      actionResult(`campaign abort failed: ${e.message}`, false);
+    }
+    refreshCampaign();
+  }
+
   // ------------------------------------------------------------------ wiring
   $('mission-form').addEventListener('submit', startMission);
   $('mission-abort').addEventListener('click', abortMission);
+  $('campaign-form').addEventListener('submit', startCampaign);
+  $('campaign-abort').addEventListener('click', abortCampaign);
   $('fleet-land').addEventListener('click', () => fleetCommand('land'));
   $('fleet-takeoff').addEventListener('click', () => fleetCommand('takeoff'));
   $('estop').addEventListener('click', emergencyStop);
@@ -1178,8 +1318,10 @@
   refreshFleet();
   refreshMissions();
   refreshRecordings();
+  refreshCampaign();
   connectLive();
   setInterval(refreshFleet, 1000);
   setInterval(refreshMissions, 2000);
   setInterval(refreshRecordings, 5000);
+  setInterval(refreshCampaign, 2000);
 })();

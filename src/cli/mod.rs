@@ -2,6 +2,7 @@
 
 pub mod bench_api;
 pub mod bench_loop;
+pub mod campaign;
 pub mod conformance;
 pub mod export;
 pub mod load;

@@ -848,4 +848,16 @@ impl GatewayConfig {
     pub fn period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.rate_hz)
     }
+
+    /// The pursuit's environment for this config: its speeds (mm/s), control step and
+    /// step limit, the reference's rules otherwise.
+    pub fn env(&self) -> crate::pursuit::EnvConfig {
+        crate::pursuit::EnvConfig {
+            pursuer_speed: self.pursuer_speed_mps * 1000.0,
+            evader_speed: self.evader_speed_mps * 1000.0,
+            dt: 1.0 / self.rate_hz,
+            max_steps: (self.max_duration_s * self.rate_hz).round() as u32,
+            ..crate::pursuit::EnvConfig::default()
+        }
+    }
 }

@@ -578,6 +578,24 @@ pub struct MissionSlot {
     pub(crate) handle: MissionHandle,
 }
 
+impl MissionSlot {
+    /// Hands the claim on to the next mission of a series (a campaign's next trial)
+    /// without letting go of the fleet: nothing else can start in between. Refused while
+    /// an emergency stop is latched.
+    pub fn hand_over(&mut self, id: &str, handle: &MissionHandle) -> Result<(), Refusal> {
+        let mut c = self.fleet.control();
+        if c.estop_latched {
+            return Err(Refusal::EmergencyStopLatched);
+        }
+        c.mission = Some((id.to_string(), handle.clone()));
+        drop(c);
+        self.handle.touch();
+        self.id = id.to_string();
+        self.handle = handle.clone();
+        Ok(())
+    }
+}
+
 impl Drop for MissionSlot {
     fn drop(&mut self) {
         self.fleet.end_mission(&self.id);

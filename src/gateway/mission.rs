@@ -3,8 +3,10 @@
 //! captured | timeout | collision | aborted → landing → landed. A mission that fails (an
 //! error or a panic anywhere in it) goes from wherever it is to landing and ends `failed`;
 //! a landing the drones do not confirm in time ends `landing_timeout`; emergency stop from
-//! every state. The terminal phases are `landed`, `failed`, `landing_timeout` and
-//! `emergency_stopped`.
+//! every state. A campaign's trials start in the air (ready → positioning, no takeoff) and
+//! end with the fleet hovering (captured | timeout | collision → hovering) for the next
+//! trial; an aborted or failed trial lands as a mission does. The terminal phases are
+//! `landed`, `hovering`, `failed`, `landing_timeout` and `emergency_stopped`.
 
 use serde::Serialize;
 
@@ -28,6 +30,8 @@ pub enum Phase {
     Aborted,
     Landing,
     Landed,
+    /// A campaign trial is over and the fleet hovers, ready for the next trial.
+    Hovering,
     /// The mission failed (its error is in the summary) and the fleet has landed.
     Failed,
     /// The fleet was told to land and did not confirm it in time: the operator must check.
@@ -49,7 +53,11 @@ impl Phase {
     pub fn is_terminal(self) -> bool {
         matches!(
             self,
-            Phase::Landed | Phase::Failed | Phase::LandingTimeout | Phase::EmergencyStopped
+            Phase::Landed
+                | Phase::Hovering
+                | Phase::Failed
+                | Phase::LandingTimeout
+                | Phase::EmergencyStopped
         )
     }
 
@@ -64,12 +72,15 @@ impl Phase {
             (Idle, Connecting)
                 | (Connecting, Ready | Aborted)
                 | (Ready, TakingOff | Aborted)
+                // A campaign trial after the first: the fleet is already in the air.
+                | (Ready, Positioning)
                 | (TakingOff, Positioning | Pursuing | Aborted)
                 | (Positioning, Pursuing | Aborted)
                 | (Pursuing, Captured | Timeout | Collision | Aborted)
                 // A failure lands the fleet from wherever the mission is.
                 | (Connecting | Ready | TakingOff | Positioning | Pursuing, Landing)
                 | (Captured | Timeout | Collision | Aborted, Landing)
+                | (Captured | Timeout | Collision, Hovering)
                 | (Landing, Landed | Failed | LandingTimeout)
         )
     }
@@ -142,12 +153,13 @@ mod tests {
             Aborted,
             Landing,
             Landed,
+            Hovering,
             Failed,
             LandingTimeout,
         ] {
             assert!(p.allows(EmergencyStopped), "{p:?}");
         }
-        for p in [Landed, Failed, LandingTimeout, EmergencyStopped] {
+        for p in [Landed, Hovering, Failed, LandingTimeout, EmergencyStopped] {
             assert!(p.is_terminal());
             assert!(!p.allows(Landing), "{p:?} is terminal");
         }
@@ -169,6 +181,15 @@ mod tests {
             "no outcome before the pursuit"
         );
         assert!(!Pursuing.allows(Landed), "landing comes first");
+        // A campaign trial: from the air to the air.
+        assert!(Ready.allows(Positioning) && !Ready.allows(Pursuing));
+        for p in [Captured, Timeout, Collision] {
+            assert!(p.allows(Hovering), "{p:?}");
+        }
+        assert!(
+            !Aborted.allows(Hovering) && !Pursuing.allows(Hovering),
+            "only an outcome hovers for the next trial; an abort lands"
+        );
         let mut s = MissionState::default();
         s.enter(Phase::Pursuing, "skip");
         assert_eq!(

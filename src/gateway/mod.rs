@@ -31,8 +31,9 @@ use crate::policy::Policy;
 use config::{GatewayConfig, Role};
 pub use fleet::{Fleet, Landing, MissionSlot, PoseBoard, PoseSample, Refusal};
 pub use mission::{serde_name, MissionState, Phase};
+pub use runner::Legs;
 pub use safety::safety_filter;
-pub use supervisor::{fly_mission, supervise};
+pub use supervisor::{fly_mission, supervise, supervise_legs};
 
 /// Why the fleet could not be connected, or a mission could not start at all (as opposed
 /// to a mission that flew and ended `aborted` or `failed`).
@@ -128,6 +129,25 @@ impl MissionHandle {
             id: Some(id.to_string()),
             ..MissionHandle::default()
         }
+    }
+    /// The handle of another mission of the same series (a campaign's trial): its own id,
+    /// state and live ticks, but the same abort and emergency stop, so that an abort or an
+    /// emergency stop that reaches any trial stops every trial after it too.
+    pub fn in_series(&self, id: &str) -> MissionHandle {
+        MissionHandle {
+            id: Some(id.to_string()),
+            live: Arc::new(watch::channel(None).0),
+            state: watch::channel(MissionState::default()).0,
+            ..self.clone()
+        }
+    }
+    /// Whether an abort has been asked for.
+    pub fn is_abort_requested(&self) -> bool {
+        self.is_aborted()
+    }
+    /// Whether an emergency stop has been asked for.
+    pub fn is_estop_requested(&self) -> bool {
+        self.is_estopped()
     }
     /// The last tick's decisions, while pursuing (None before the first tick).
     pub fn live(&self) -> watch::Receiver<Option<Arc<LiveTick>>> {

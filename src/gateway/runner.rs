@@ -35,6 +35,24 @@ pub(crate) enum MissionError {
     Positioning(String),
 }
 
+/// How a flight begins and ends. A mission takes off and lands; a campaign's trials fly
+/// back to back: every trial after the first starts in the air, and a trial that ends
+/// with an outcome (captured, timeout, collision) leaves the fleet hovering for the next.
+/// Whatever else ends a flight (an abort, a lost link, stale mocap, a failure) lands it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Legs {
+    pub take_off: bool,
+    pub land: bool,
+}
+
+impl Legs {
+    /// A mission: take off, land.
+    pub const MISSION: Legs = Legs {
+        take_off: true,
+        land: true,
+    };
+}
+
 /// How long every drone must stay within the tolerance of its start before the pursuit.
 const SETTLE: Duration = Duration::from_secs(1);
 
@@ -77,6 +95,7 @@ struct Flight {
     latencies: Vec<f64>,
     capture_time: Option<f64>,
     steps: u32,
+    legs: Legs,
 }
 
 /// Flies one mission on a fleet it has claimed: connect, take off, pursue, land.
@@ -87,8 +106,10 @@ pub(crate) async fn fly(
     policy: Arc<dyn Policy>,
     handle: MissionHandle,
     id: String,
+    legs: Legs,
 ) -> Result<MissionSummary, MissionError> {
     let mut f = Flight::new(fleet, cfg, arena, policy.as_ref(), handle, &id)?;
+    f.legs = legs;
     // The runner is not `Sync`: it stays out of `Flight`, which phases borrow across awaits.
     let runner = policy.runner(f.pursuers().len().saturating_sub(1))?;
     if f.connect().await? == Next::Go
@@ -125,13 +146,7 @@ impl Flight {
                 "the mission's drones differ from the connected fleet's".into(),
             ));
         }
-        let env = EnvConfig {
-            pursuer_speed: cfg.pursuer_speed_mps * 1000.0,
-            evader_speed: cfg.evader_speed_mps * 1000.0,
-            dt: 1.0 / cfg.rate_hz,
-            max_steps: (cfg.max_duration_s * cfg.rate_hz).round() as u32,
-            ..EnvConfig::default()
-        };
+        let env = cfg.env();
         let members = cfg
             .drones
             .iter()
@@ -164,6 +179,7 @@ impl Flight {
             latencies: Vec::new(),
             capture_time: None,
             steps: 0,
+            legs: Legs::MISSION,
         })
     }
 
@@ -284,11 +300,38 @@ impl Flight {
         }
     }
 
-    /// Taking off: every drone with a link climbs to the flight altitude.
+    /// Taking off: every drone with a link climbs to the flight altitude. A flight that
+    /// starts in the air (a campaign's next trial) checks instead that every drone is up.
     async fn take_off(&mut self) -> Result<Next, MissionError> {
         self.handle.set_phase(Phase::Ready, "links and mocap up");
-        self.handle.set_phase(Phase::TakingOff, "takeoff");
         let altitude = self.cfg.altitude_m;
+        if !self.legs.take_off {
+            let down: Vec<String> = self
+                .flying
+                .iter()
+                .filter(|&&i| {
+                    self.fleet.landed(i)
+                        || !self
+                            .fleet
+                            .pose_at(i)
+                            .is_some_and(|p| p.position.z > altitude - 0.1)
+                })
+                .map(|&i| self.members[i].name.clone())
+                .collect();
+            if !down.is_empty() {
+                return Err(MissionError::Setup(format!(
+                    "the trial starts in the air but {} not at the flight altitude",
+                    if down.len() == 1 {
+                        format!("{} is", down[0])
+                    } else {
+                        format!("{} are", down.join(", "))
+                    }
+                )));
+            }
+            self.event("airborne", json!({"altitude_m": altitude}))?;
+            return Ok(Next::Go);
+        }
+        self.handle.set_phase(Phase::TakingOff, "takeoff");
         self.event("takeoff", json!({"altitude_m": altitude}))?;
         for &i in &self.flying {
             self.fleet.send(i, Command::Takeoff { altitude });
@@ -559,14 +602,23 @@ impl Flight {
                 .map(|p| p.position.plane_mm())
                 .unwrap_or_default()
         };
-        let mut pursuit = Some(control::Pursuit::new(
+        let mut pursuit = control::Pursuit::new(
             self.arena.clone(),
             self.env.clone(),
             runner,
             &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
             pos_mm(evader),
             self.cfg.seed,
-        ));
+        );
+        // From a `reset` start, the evader draws what `validate --seed S` episode k draws
+        // after its reset: the trial is that episode, as far as the vehicles let it be.
+        if self.cfg.mission.start == super::config::Start::Reset {
+            let mut rng =
+                crate::validate::episode_rng(self.cfg.seed, self.cfg.mission.episode as usize);
+            crate::pursuit::World::reset(&self.arena, pursuers.len(), &mut rng);
+            pursuit = pursuit.with_rng(rng);
+        }
+        let mut pursuit = Some(pursuit);
         let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
         let period = self.cfg.period();
         let pursuit_start = Instant::now();
@@ -712,10 +764,17 @@ impl Flight {
     }
 
     /// Landing: after an emergency stop, motors stay off; otherwise hover for a second,
-    /// land, and wait until every drone confirms it is down.
+    /// land, and wait until every drone confirms it is down. A campaign trial that ended
+    /// with an outcome hovers instead, for the next trial.
     async fn land(&mut self) -> Result<(), MissionError> {
         if self.handle.is_estopped() {
             return self.emergency_stopped().await;
+        }
+        if !self.legs.land && self.outcome.is_some() && !self.handle.is_aborted() {
+            self.fleet.hover_airborne();
+            self.handle.set_phase(Phase::Hovering, "next trial");
+            self.event("hovering", json!({}))?;
+            return Ok(());
         }
         if self.outcome.is_none() {
             self.outcome = Some("aborted".into());

@@ -12,7 +12,7 @@ use serde_json::json;
 
 use super::config::GatewayConfig;
 use super::fleet::{Fleet, Landing, MissionSlot};
-use super::runner::{self, MissionError};
+use super::runner::{self, Legs, MissionError};
 use super::{DroneStats, GatewayError, MissionHandle, MissionSummary, Phase};
 use crate::arena::Arena;
 use crate::policy::Policy;
@@ -40,15 +40,29 @@ pub async fn fly_mission(
     Ok(supervise(slot, cfg.clone(), arena, policy).await)
 }
 
-/// Flies the claimed mission and lands the fleet whatever happens in it: an error or a
-/// panic in the flight makes every airborne drone hover, then land, and the mission ends
-/// `failed` (or `landing_timeout` if the landing is not confirmed), with the error in its
-/// summary, its recording and the log.
+/// [`supervise`]s the mission, then releases the claim.
 pub async fn supervise(
     slot: MissionSlot,
     cfg: GatewayConfig,
     arena: Arc<Arena>,
     policy: Arc<dyn Policy>,
+) -> MissionSummary {
+    let summary = supervise_legs(&slot, cfg, arena, policy, Legs::MISSION).await;
+    drop(slot);
+    summary
+}
+
+/// Flies the claimed mission (its `legs`: whether it takes off, whether it lands after an
+/// outcome) and lands the fleet whatever goes wrong in it: an error or a panic in the
+/// flight makes every airborne drone hover, then land, and the mission ends `failed` (or
+/// `landing_timeout` if the landing is not confirmed), with the error in its summary, its
+/// recording and the log. The claim stays held.
+pub async fn supervise_legs(
+    slot: &MissionSlot,
+    cfg: GatewayConfig,
+    arena: Arc<Arena>,
+    policy: Arc<dyn Policy>,
+    legs: Legs,
 ) -> MissionSummary {
     let started = Instant::now();
     let (fleet, handle, id) = (slot.fleet.clone(), slot.handle.clone(), slot.id.clone());
@@ -59,17 +73,16 @@ pub async fn supervise(
         policy,
         handle.clone(),
         id.clone(),
+        legs,
     ));
     let result = match flight.await {
         Ok(r) => r,
         Err(e) => Err(MissionError::Panic(runner::join_message(e))),
     };
-    let summary = match result {
+    match result {
         Ok(s) => s,
         Err(e) => fail_safe(&fleet, &cfg, &handle, &id, e, started).await,
-    };
-    drop(slot);
-    summary
+    }
 }
 
 /// The fail-safe: whatever the flight left, every airborne drone hovers, then lands.

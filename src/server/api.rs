@@ -28,7 +28,7 @@ type AppState = State<Arc<App>>;
 type ApiResult<T> = Result<T, ApiError>;
 
 pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
-    OpenApiRouter::with_openapi(<ApiDoc as utoipa::OpenApi>::openapi())
+    let r = OpenApiRouter::with_openapi(<ApiDoc as utoipa::OpenApi>::openapi())
         .routes(routes!(health))
         .routes(routes!(config))
         .routes(routes!(arena))
@@ -47,7 +47,8 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(abort_mission))
         .routes(routes!(recordings))
         .routes(routes!(recording, delete_recording))
-        .routes(routes!(super::live::live))
+        .routes(routes!(super::live::live));
+    super::campaigns::routes(r)
 }
 
 #[derive(utoipa::OpenApi)]
@@ -79,7 +80,7 @@ impl<S: Send + Sync> FromRequest<S> for Body {
 
 impl Body {
     /// The body as `T`; an empty body is `T::default()`.
-    fn parse<T: DeserializeOwned + Default>(&self) -> ApiResult<T> {
+    pub(super) fn parse<T: DeserializeOwned + Default>(&self) -> ApiResult<T> {
         if self.0.iter().all(u8::is_ascii_whitespace) {
             return Ok(T::default());
         }
@@ -97,13 +98,13 @@ impl Body {
     }
 
     /// A body the handler does not use: empty, or JSON.
-    fn check(&self) -> ApiResult<()> {
+    pub(super) fn check(&self) -> ApiResult<()> {
         self.parse::<Option<serde_json::Value>>().map(|_| ())
     }
 }
 
 /// The last path segment's parameter (a drone name, mission or recording id).
-pub(super) struct Id(String);
+pub(super) struct Id(pub(super) String);
 
 impl<S: Send + Sync> FromRequestParts<S> for Id {
     type Rejection = ApiError;
@@ -749,6 +750,22 @@ async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResul
     responses((status = 202, body = MissionView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn abort_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
     body.check()?;
+    // A campaign's trial is a mission that flies without an entry here: aborting it ends
+    // its campaign.
+    if let Some((rid, h)) = app.running() {
+        if rid == id && find_mission(&app, &id, |_| Ok(())).is_err() {
+            h.abort();
+            let st = h.state();
+            return Ok((
+                StatusCode::ACCEPTED,
+                Json(
+                    serde_json::json!({"id": id, "phase": crate::gateway::serde_name(st.phase),
+                    "history": st.history}),
+                ),
+            )
+                .into_response());
+        }
+    }
     let v = find_mission(&app, &id, |e| Ok(mission_view(e)))?;
     match app.running() {
         Some((rid, h)) if rid == id => {

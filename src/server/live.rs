@@ -25,6 +25,8 @@ pub struct LiveFrame {
     /// Seconds since the server started.
     t_s: f64,
     mission: Option<LiveMission>,
+    /// The campaign flying now, if any (its missions are its trials).
+    campaign: Option<super::campaigns::CampaignBrief>,
     drones: Vec<LiveDrone>,
     /// The last control tick's decisions; empty outside a pursuit.
     #[schema(value_type = Vec<Object>)]
@@ -151,6 +153,7 @@ fn frame(app: &App) -> LiveFrame {
             step: tick.as_ref().map_or(0, |t| t.step),
             stage: tick.as_ref().filter(|_| positioning).and_then(|t| t.stage),
         }),
+        campaign: super::campaigns::flying(app),
         drones,
         pursuers: tick
             .filter(|_| pursuing)

@@ -7,6 +7,7 @@
 
 mod api;
 mod callers;
+mod campaigns;
 mod live;
 pub mod load;
 mod policies;
@@ -165,6 +166,8 @@ pub struct App {
     pub(crate) allowed: OnceLock<Allowed>,
     /// Policies loaded for missions, shared by every mission that names the same model.
     pub(crate) policies: policies::Cache,
+    /// Campaigns started over the API, oldest first.
+    pub(crate) campaigns: Mutex<Vec<crate::campaign::CampaignHandle>>,
 }
 
 impl App {
@@ -187,6 +190,7 @@ impl App {
             live: tokio::sync::broadcast::channel(4).0,
             allowed: OnceLock::new(),
             policies: policies::Cache::default(),
+            campaigns: Mutex::new(Vec::new()),
         })
     }
 

@@ -1,0 +1,382 @@
+//! Campaigns: a series of trials flown back to back on one fleet. Trial k flies from the
+//! start of `dacoop validate --seed S` episode k: position, pursue, hover, next; the fleet
+//! lands after the last. Before anyone flies, the validator flies the same starts with
+//! ideal vehicles and with the vehicle model, so the report sets every trial beside its
+//! two predictions: the sim-to-real gap, trial by trial.
+//!
+//! Owns: the series (one claim of the fleet for all trials, one mission and one recording
+//! per trial, the landing at the end), the report and its file. Must not touch: a trial's
+//! phases (`gateway::runner`), HTTP.
+
+pub mod predict;
+pub mod report;
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use tokio::sync::watch;
+
+use crate::arena::Arena;
+use crate::gateway::config::{GatewayConfig, Start};
+use crate::gateway::{
+    positioning, supervise_legs, Fleet, Landing, Legs, MissionHandle, MissionSlot, Refusal,
+};
+use crate::policy::{Policy, PolicyError};
+use crate::validate::VehicleModel;
+
+pub use predict::{predict, Prediction};
+pub use report::{EndedBy, Predicted, Rates, Report, Status, Trial};
+
+/// The most trials one campaign flies.
+pub const MAX_TRIALS: u32 = 1000;
+
+/// What a campaign flies.
+#[derive(Debug, Clone)]
+pub struct Spec {
+    pub trials: u32,
+    /// Trial k flies from the start of `validate --seed seed` episode k.
+    pub seed: u64,
+    /// The vehicle model of the `lagged` prediction.
+    pub vehicle: VehicleModel,
+}
+
+/// Why a campaign could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum CampaignError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error(transparent)]
+    Refused(#[from] Refusal),
+    #[error("prediction failed: {0}")]
+    Predict(#[from] PolicyError),
+}
+
+/// Checks a campaign before anything flies: the trial count, and that every trial's
+/// start is a start this arena and fleet can fly (`cfg` with `start = reset`).
+pub fn check(arena: &Arena, cfg: &GatewayConfig, spec: &Spec) -> Result<(), CampaignError> {
+    if spec.trials == 0 || spec.trials > MAX_TRIALS {
+        return Err(CampaignError::Invalid(format!(
+            "trials = {} is outside 1..={MAX_TRIALS}",
+            spec.trials
+        )));
+    }
+    if predict::pursuers(cfg) == 0 {
+        return Err(CampaignError::Invalid(
+            "a campaign needs at least one pursuer".into(),
+        ));
+    }
+    for k in 0..spec.trials {
+        positioning::resolve_starts(arena, &trial_config(cfg, spec, k))
+            .map_err(|e| CampaignError::Invalid(format!("trial {k} (seed {}): {e}", spec.seed)))?;
+    }
+    Ok(())
+}
+
+/// Trial k's mission config: the campaign's, from the reset start of episode k.
+pub fn trial_config(cfg: &GatewayConfig, spec: &Spec, k: u32) -> GatewayConfig {
+    let mut c = cfg.clone();
+    c.seed = spec.seed;
+    c.mission.start = Start::Reset;
+    c.mission.episode = k as u64;
+    c
+}
+
+/// Commands to a campaign and its report as it goes.
+#[derive(Clone)]
+pub struct CampaignHandle {
+    id: String,
+    /// Trial 0's handle; every trial's shares its abort and emergency stop.
+    root: MissionHandle,
+    report: Arc<watch::Sender<Report>>,
+    current: Arc<Mutex<MissionHandle>>,
+}
+
+impl CampaignHandle {
+    /// A handle for campaign `id`, its report not yet predicted.
+    pub fn new(id: &str, policy: &str, spec: &Spec) -> CampaignHandle {
+        let root = MissionHandle::with_id(&report::trial_id(id, 0));
+        CampaignHandle {
+            id: id.to_string(),
+            current: Arc::new(Mutex::new(root.clone())),
+            root,
+            report: Arc::new(
+                watch::channel(Report::new(
+                    id,
+                    policy,
+                    spec.seed,
+                    spec.vehicle.clone(),
+                    spec.trials,
+                ))
+                .0,
+            ),
+        }
+    }
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+    /// The first trial's mission handle: claim the fleet with it
+    /// ([`Fleet::begin_mission`]) before [`run`].
+    pub fn first_trial(&self) -> &MissionHandle {
+        &self.root
+    }
+    /// The trial flying now (or the last one flown).
+    pub fn current_trial(&self) -> MissionHandle {
+        self.current
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+    /// Ends the campaign: the trial flying now is aborted (the fleet lands) and no other
+    /// starts.
+    pub fn abort(&self) {
+        self.root.abort();
+    }
+    pub fn report(&self) -> Report {
+        self.report.borrow().clone()
+    }
+    pub fn subscribe(&self) -> watch::Receiver<Report> {
+        self.report.subscribe()
+    }
+    fn update(&self, f: impl FnOnce(&mut Report)) {
+        self.report.send_modify(|r| {
+            f(r);
+            r.recount();
+        });
+    }
+}
+
+/// Flies a campaign on the fleet `slot` claims (with `handle.first_trial()`), after
+/// [`check`]. Returns the final report; it never leaves a drone flying: an aborted,
+/// failed or emergency-stopped trial ends the campaign, and the fleet lands after the
+/// last trial. `on_trial` sees the report after the predictions and after every trial.
+pub async fn run(
+    mut slot: MissionSlot,
+    cfg: GatewayConfig,
+    arena: Arc<Arena>,
+    policy: Arc<dyn Policy>,
+    spec: Spec,
+    handle: CampaignHandle,
+    on_trial: impl Fn(&Report),
+) -> Report {
+    let started = Instant::now();
+    let fleet: Arc<Fleet> = slot.fleet.clone();
+    let path = cfg.recordings_dir.join(format!("{}.json", handle.id));
+    handle.update(|r| r.report_path = Some(path.clone()));
+    let save = |r: &Report| {
+        if let Err(e) = write_report(&path, r) {
+            tracing::warn!(path = %path.display(), error = %e, "cannot write the campaign report");
+        }
+    };
+    // The predictions: CPU work, off the async workers.
+    let predicted = {
+        let (policy, arena, cfg, spec) = (policy.clone(), arena.clone(), cfg.clone(), spec.clone());
+        tokio::task::spawn_blocking(move || {
+            let ideal = predict(
+                policy.as_ref(),
+                &arena,
+                &cfg,
+                spec.seed,
+                spec.trials,
+                &VehicleModel::ideal(),
+            )?;
+            let lagged = predict(
+                policy.as_ref(),
+                &arena,
+                &cfg,
+                spec.seed,
+                spec.trials,
+                &spec.vehicle,
+            )?;
+            Ok::<_, PolicyError>((ideal, lagged))
+        })
+        .await
+    };
+    match predicted {
+        Ok(Ok((ideal, lagged))) => handle.update(|r| {
+            for ((t, i), l) in r.trials.iter_mut().zip(ideal).zip(lagged) {
+                t.predicted = Some(Predicted {
+                    ideal: i,
+                    lagged: l,
+                });
+            }
+            r.status = Status::Flying;
+        }),
+        // Nothing has flown: the campaign ends here, and says why.
+        Ok(Err(e)) => return finish(&handle, started, Status::Failed, format!("{e}"), &save),
+        Err(e) => return finish(&handle, started, Status::Failed, e.to_string(), &save),
+    }
+    let report = handle.report();
+    save(&report);
+    on_trial(&report);
+    let mut airborne = false;
+    let mut flew = false;
+    let mut ended: Option<(Status, EndedBy)> = None;
+    for k in 0..spec.trials {
+        let trial = if k == 0 {
+            handle.root.clone()
+        } else {
+            handle.root.in_series(&report::trial_id(&handle.id, k))
+        };
+        if handle.root.is_estop_requested() || handle.root.is_abort_requested() {
+            let status = if handle.root.is_estop_requested() {
+                Status::EmergencyStopped
+            } else {
+                Status::Aborted
+            };
+            ended = Some((
+                status,
+                EndedBy {
+                    trial: k,
+                    outcome: "aborted".into(),
+                    reason: Some("stopped before the trial".into()),
+                },
+            ));
+            break;
+        }
+        if k > 0 {
+            if let Err(e) = slot.hand_over(&report::trial_id(&handle.id, k), &trial) {
+                ended = Some((
+                    Status::EmergencyStopped,
+                    EndedBy {
+                        trial: k,
+                        outcome: "aborted".into(),
+                        reason: Some(e.to_string()),
+                    },
+                ));
+                break;
+            }
+        }
+        *handle.current.lock().unwrap_or_else(|e| e.into_inner()) = trial.clone();
+        flew = true;
+        let legs = Legs {
+            take_off: !airborne,
+            land: false,
+        };
+        let summary = supervise_legs(
+            &slot,
+            trial_config(&cfg, &spec, k),
+            arena.clone(),
+            policy.clone(),
+            legs,
+        )
+        .await;
+        let state = trial.state();
+        airborne = state.phase == crate::gateway::Phase::Hovering;
+        let positioning_s = phase_time(&summary.phases, "positioning", "pursuing");
+        handle.update(|r| {
+            if let Some(t) = r.trials.get_mut(k as usize) {
+                t.outcome = Some(summary.outcome.clone());
+                t.reason = summary.reason.clone().or(summary.error.clone());
+                t.capture_time_s = summary.capture_time_s;
+                t.pursuit_steps = Some(summary.pursuit_steps);
+                t.positioning_s = positioning_s;
+                t.recording = summary.recording.clone();
+            }
+        });
+        let report = handle.report();
+        save(&report);
+        on_trial(&report);
+        if !airborne {
+            let status = if summary.emergency_stopped {
+                Status::EmergencyStopped
+            } else if summary.outcome == "failed" {
+                Status::Failed
+            } else {
+                Status::Aborted
+            };
+            ended = Some((
+                status,
+                EndedBy {
+                    trial: k,
+                    outcome: summary.outcome.clone(),
+                    reason: summary.reason.clone().or(summary.error.clone()),
+                },
+            ));
+            break;
+        }
+    }
+    // Whatever is still up lands; after an emergency stop nothing is commanded again.
+    let estopped = || handle.root.is_estop_requested() || fleet.emergency_stop_latched();
+    let landing = if estopped() {
+        fleet.emergency_stop();
+        Some("emergency_stopped")
+    } else if airborne {
+        handle.update(|r| r.status = Status::Landing);
+        fleet.hover_airborne();
+        Some(match fleet.land_and_wait(estopped).await {
+            Landing::Landed => "landed",
+            Landing::TimedOut(_) => "landing_timeout",
+            Landing::EmergencyStopped => {
+                fleet.emergency_stop();
+                "emergency_stopped"
+            }
+        })
+    } else if flew {
+        // The ending trial landed the fleet itself.
+        Some(match handle.current_trial().state().phase {
+            crate::gateway::Phase::LandingTimeout => "landing_timeout",
+            crate::gateway::Phase::EmergencyStopped => "emergency_stopped",
+            _ => "landed",
+        })
+    } else {
+        None
+    };
+    drop(slot);
+    let status = match (&ended, landing) {
+        (_, Some("emergency_stopped")) => Status::EmergencyStopped,
+        (Some((s, _)), _) => *s,
+        (None, Some("landing_timeout")) => Status::Failed,
+        (None, _) => Status::Completed,
+    };
+    handle.update(|r| {
+        r.status = status;
+        r.ended_by = ended.map(|(_, e)| e);
+        r.landing = landing.map(String::from);
+        r.duration_s = started.elapsed().as_secs_f64();
+    });
+    let report = handle.report();
+    save(&report);
+    on_trial(&report);
+    report
+}
+
+/// Ends a campaign that never flew.
+fn finish(
+    handle: &CampaignHandle,
+    started: Instant,
+    status: Status,
+    why: String,
+    save: &impl Fn(&Report),
+) -> Report {
+    tracing::error!(campaign = handle.id, error = %why, "campaign failed before its first trial");
+    handle.update(|r| {
+        r.status = status;
+        r.ended_by = Some(EndedBy {
+            trial: 0,
+            outcome: "failed".into(),
+            reason: Some(why),
+        });
+        r.duration_s = started.elapsed().as_secs_f64();
+    });
+    let r = handle.report();
+    save(&r);
+    r
+}
+
+/// Seconds from entering phase `from` to entering `to`, if both were entered.
+fn phase_time(phases: &[(String, f64)], from: &str, to: &str) -> Option<f64> {
+    let at = |name: &str| phases.iter().find(|(p, _)| p == name).map(|(_, t)| *t);
+    Some(at(to)? - at(from)?)
+}
+
+/// Writes the report whole or not at all (a temporary file renamed over the old one).
+fn write_report(path: &Path, report: &Report) -> std::io::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp: PathBuf = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(report).map_err(std::io::Error::other)?;
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
