@@ -1,6 +1,7 @@
 //! The dashboard in headless Chromium (Playwright, `tests/browser/dashboard.mjs`) against
 //! `dacoop serve --sim`: open it, start a mission, see the pursuers move and the attention
-//! arrows, emergency-stop and see every drone stopped, replay the recording. Screenshots
+//! arrows, emergency-stop and see every drone stopped, replay the recording, run a
+//! campaign (start markers while positioning) and abort it. Screenshots
 //! are kept in `target/test-artifacts/dashboard/`.
 
 mod common;
@@ -58,6 +59,7 @@ fn the_dashboard_flies_a_mission_in_a_real_browser() {
         "02-pursuit.png",
         "04-estopped.png",
         "05-replay.png",
+        "07-campaign.png",
     ] {
         let p = shots.join(s);
         assert!(

@@ -66,7 +66,7 @@ pub fn predict(
             Ok(Prediction {
                 outcome,
                 steps,
-                capture_time_s: (outcome == Outcome::Captured).then(|| steps as f64 * env.dt),
+                capture_time_s: (outcome == Outcome::Captured).then_some(steps as f64 * env.dt),
             })
         })
         .collect()

@@ -155,8 +155,49 @@ async function main() {
     if (await page.getByTestId('estop-release').isVisible()) fail("'Release emergency stop' is shown though nothing is latched");
     await shot('01-dashboard.png');
 
-    // ---------------------------------------------------------------- 2. mission
-    console.log('2. mission');
+    // ---------------------------------------------------------------- 2. a campaign
+    // (before the emergency stop: a Crazyflie flies again only once restarted after one)
+    console.log('2. campaign');
+    const cform = page.getByTestId('campaign-form');
+    await cform.getByTestId('campaign-trials').fill('2');
+    await cform.getByTestId('campaign-seed').fill('20');
+    await page.getByTestId('campaign-start').click();
+    const camp = await poll('the campaign shows as flying, both trials predicted', async () => {
+      const status = await page.getByTestId('campaign-status').getAttribute('data-status');
+      const rows = await page.locator('[data-testid="campaign-trials-table"] tbody tr').count();
+      const ideal = await page.locator('[data-testid="campaign-trials-table"] tbody tr td[data-col="ideal"]').allTextContents();
+      const list = (await getJson('/api/v1/campaigns')).campaigns || [];
+      return { ok: status === 'flying' && rows === 2 && ideal.every((t) => /^(captured|timeout|collision)/.test(t)) && list.length === 1,
+        value: list[0], detail: `status ${status}, ${rows} rows, ideal ${ideal.join('/')}` };
+    }, 20000, 200);
+    log(`campaign ${camp.id} flying`);
+    // The predictions shown are the report's.
+    const rep = await getJson(`/api/v1/campaigns/${encodeURIComponent(camp.id)}`);
+    const shownLagged = await page.locator('[data-testid="campaign-trials-table"] tbody tr td[data-col="lagged"]').allTextContents();
+    rep.trials.forEach((t, k) => {
+      if (!shownLagged[k].startsWith(t.predicted.lagged.outcome)) fail(`trial ${k}: lagged shown '${shownLagged[k]}', report ${t.predicted.lagged.outcome}`);
+    });
+    // While positioning, the arena marks every drone's start.
+    const starts = await poll('start markers drawn while positioning', async () => {
+      const n = await page.locator('#g-starts [data-start]').count();
+      const f = await getJson('/api/v1/fleet');
+      return { ok: n === f.drones.length, value: n, detail: `${n} markers` };
+    }, 90000, 100);
+    log(`${starts} start markers shown while positioning`);
+    await shot('07-campaign.png');
+    await page.getByTestId('campaign-abort').click();
+    await poll('the campaign ends aborted on the ground, shown as such', async () => {
+      const r = await getJson(`/api/v1/campaigns/${encodeURIComponent(camp.id)}`);
+      const status = await page.getByTestId('campaign-status').getAttribute('data-status');
+      const flown = await page.locator('[data-testid="campaign-trials-table"] tbody tr[data-trial="0"] td[data-col="flown"]').textContent();
+      return { ok: r.status === 'aborted' && r.landing === 'landed' && status === 'aborted' && flown === 'aborted',
+        detail: `report ${r.status}/${r.landing} (${JSON.stringify(r.ended_by)}), shown ${status}, trial 0 ${flown}` };
+    }, 90000, 200);
+    if ((await page.locator('#g-starts [data-start]').count()) !== 0) fail('start markers still drawn after positioning');
+    log('campaign aborted: the fleet landed, the panel says so');
+
+    // ---------------------------------------------------------------- 3. mission
+    console.log('3. mission');
     const before = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
     await page.getByTestId('mission-max-duration').fill('60');
     // The server's default policy (the project's own) has attention; DACOOP_TEST_POLICY
@@ -233,8 +274,8 @@ async function main() {
     await shot('03-tablet.png');
     await page.setViewportSize(LAPTOP);
 
-    // ---------------------------------------------------------------- 3. emergency stop
-    console.log('3. emergency stop');
+    // ---------------------------------------------------------------- 4. emergency stop
+    console.log('4. emergency stop');
     const tStop = Date.now();
     await page.getByTestId('estop').click();
     await poll('emergency-stop result shown', async () => {
@@ -273,8 +314,8 @@ async function main() {
     if (after.phase !== 'emergency_stopped') fail(`GET /api/v1/missions/${mission.id}: phase '${after.phase}', expected 'emergency_stopped'`);
     await shot('04-estopped.png');
 
-    // ---------------------------------------------------------------- 4. replay
-    console.log('4. replay');
+    // ---------------------------------------------------------------- 5. replay
+    console.log('5. replay');
     const recs = await poll('a recording in GET /api/v1/recordings', async () => {
       const r = ((await getJson('/api/v1/recordings')).recordings || []).slice();
       return { ok: r.length > 0, value: r };
@@ -328,8 +369,8 @@ async function main() {
     log('distance and attention plots drawn');
     await shot('05-replay.png');
 
-    // ---------------------------------------------------------------- 5. release the latch
-    console.log('5. release the emergency stop');
+    // ---------------------------------------------------------------- 6. release the latch
+    console.log('6. release the emergency stop');
     await page.getByTestId('replay-close').click();
     const latchedNow = await getJson('/api/v1/fleet');
     if (latchedNow.emergency_stop_latched !== true) fail(`GET /api/v1/fleet: emergency_stop_latched ${latchedNow.emergency_stop_latched} after the emergency stop`);
@@ -369,6 +410,7 @@ async function main() {
     log(`mission ${again.id} started: ${again.phase}`);
     await shot('06-released.png');
     await page.getByTestId('mission-abort').click();
+
 
     if (pageErrors.length) fail(`uncaught errors in the page: ${pageErrors.join(' | ')}`);
   } catch (e) {
