@@ -1,4 +1,5 @@
-//! Shutdown lands: SIGTERM and SIGINT to `dacoop serve --sim` and `dacoop run --sim`,
+//! Shutdown lands: SIGTERM and SIGINT to `dacoop serve --sim`, `dacoop run --sim` and
+//! `dacoop campaign --sim`,
 //! after a manual takeoff and during a mission, make the gateway land every drone under
 //! command and exit 0; a second signal is the emergency stop. What the simulated vehicles
 //! did is read from the report the process prints as it exits (height, motors, and which
@@ -250,6 +251,43 @@ fn sigterm_during_dacoop_run_lands_every_drone_and_exits_0() {
     assert!(status.success(), "{status:?}");
     let summary: Value = serde_json::from_str(&run.stdout()).expect("the summary");
     assert_eq!(summary["outcome"], "aborted", "{summary}");
+    landed_under_command(&run.sim_report());
+}
+
+#[test]
+fn sigterm_during_a_campaign_ends_it_on_the_ground_and_names_the_trial() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut run = Proc::spawn(
+        dir.path(),
+        &[
+            "campaign", "--sim", "--config", &cfg, "--trials", "3", "--json",
+        ],
+    );
+    // Trial 0 pursuing: its recording has the event.
+    let trial0 = || {
+        std::fs::read_dir(dir.path().join("rec"))
+            .ok()?
+            .filter_map(|e| e.ok())
+            .find(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .ends_with("-trial-000.jsonl")
+            })
+            .and_then(|e| std::fs::read_to_string(e.path()).ok())
+    };
+    wait(Duration::from_secs(120), "trial 0's pursuit", || {
+        trial0().is_some_and(|t| t.contains("\"pursuing\""))
+    });
+    run.signal("TERM");
+    let status = run.wait_exit(Duration::from_secs(45));
+    assert!(status.success(), "{status:?}");
+    let report: Value = serde_json::from_str(&run.stdout()).expect("the report");
+    assert_eq!(report["status"], "aborted", "{report}");
+    assert_eq!(report["ended_by"]["trial"], 0);
+    assert_eq!(report["landing"], "landed");
+    assert_eq!(report["trials"][0]["outcome"], "aborted");
+    assert_eq!(report["trials"][1]["outcome"], Value::Null);
     landed_under_command(&run.sim_report());
 }
 

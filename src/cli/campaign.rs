@@ -111,10 +111,11 @@ pub async fn run(a: CampaignArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_report(&report);
     }
-    Ok(if report.status == Status::Completed {
-        ExitCode::SUCCESS
-    } else {
+    // As `dacoop run`: an abort (a signal, the operator) is a safe ending, a failure is not.
+    Ok(if report.status == Status::Failed {
         ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
     })
 }
 
