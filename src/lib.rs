@@ -8,6 +8,7 @@
 pub mod arena;
 pub mod campaign;
 pub mod conformance;
+pub mod counterfactual;
 pub mod frames;
 pub mod gateway;
 pub mod geom;

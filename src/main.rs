@@ -11,7 +11,8 @@ use cli::shared::runtime;
 use cli::{
     bench_api::BenchApiArgs, bench_loop::BenchLoopArgs, campaign::CampaignArgs,
     conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs, mocap::MocapCommand,
-    run::RunArgs, serve::ServeArgs, sim::SimArgs, train::TrainArgs, validate::ValidateArgs,
+    replay::ReplayArgs, run::RunArgs, serve::ServeArgs, sim::SimArgs, train::TrainArgs,
+    validate::ValidateArgs,
 };
 
 #[derive(Parser)]
@@ -43,6 +44,9 @@ enum Command {
     Serve(ServeArgs),
     /// Run the simulated fleet alone, on the addresses the config names.
     Sim(SimArgs),
+    /// What another policy would have chosen at every tick of a recording (action, λ, η,
+    /// attention, APF-A heading), beside what was flown.
+    Replay(ReplayArgs),
     /// Export a mission recording to CSV.
     Export(ExportArgs),
     /// Control-loop latency and memory with N simulated drones at 100 Hz mocap.
@@ -100,6 +104,7 @@ fn main() -> ExitCode {
         Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cli::serve::run(a))),
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cli::sim::run(a))),
         Command::Export(a) => cli::export::run(a),
+        Command::Replay(a) => cli::replay::run(a),
         Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cli::bench_loop::run(a))),
         Command::BenchApi(a) => runtime().and_then(|rt| rt.block_on(cli::bench_api::run(a))),
         Command::Load(a) => runtime().and_then(|rt| rt.block_on(cli::load::run(a))),

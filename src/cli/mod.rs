@@ -7,6 +7,7 @@ pub mod conformance;
 pub mod export;
 pub mod load;
 pub mod mocap;
+pub mod replay;
 pub mod run;
 pub mod serve;
 pub mod shared;

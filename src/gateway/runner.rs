@@ -676,6 +676,8 @@ impl Flight {
             .map_err(|e| MissionError::Panic(join_message(e)))?;
             let out = out?;
             let world = p.world().evader_distance.clone();
+            // The poses the tick decided on (mm), for a replay to decide on them again.
+            let decided = (p.world().positions.clone(), p.world().evader);
             pursuit = Some(p);
             self.steps = out.t;
             // Setpoints, through the safety filter.
@@ -715,6 +717,7 @@ impl Flight {
                 &setpoints,
                 &hover,
                 &fleet,
+                &decided,
             );
             self.rec.write(&line)?;
             if let Some(o) = out.outcome {
@@ -962,6 +965,7 @@ fn live_tick(
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn tick_line(
     t: f64,
     out: &control::TickOutput,
@@ -970,6 +974,7 @@ fn tick_line(
     setpoints: &[Arena3],
     hover: &[bool],
     fleet: &Fleet,
+    decided: &(Vec<crate::geom::Vec2>, crate::geom::Vec2),
 ) -> serde_json::Value {
     let now = Instant::now();
     let drones: Vec<_> = members
@@ -992,7 +997,10 @@ fn tick_line(
                    "wall_following": a.wall_following})
         })
         .collect();
-    json!({"kind": "tick", "t_s": t, "step": out.t, "drones": drones, "pursuers": ps})
+    let m = |v: &crate::geom::Vec2| [v.x / 1000.0, v.y / 1000.0];
+    json!({"kind": "tick", "t_s": t, "step": out.t, "drones": drones, "pursuers": ps,
+           "decided_on": {"pursuers": decided.0.iter().map(m).collect::<Vec<_>>(),
+                          "evader": m(&decided.1)}})
 }
 
 #[cfg(test)]
