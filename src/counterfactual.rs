@@ -83,15 +83,15 @@ pub struct Report {
 }
 
 /// One tick's inputs, whatever the recording's kind.
-struct Tick {
-    step: u64,
-    t_s: Option<f64>,
-    names: Vec<String>,
+pub struct Tick {
+    pub step: u64,
+    pub t_s: Option<f64>,
+    pub names: Vec<String>,
     /// Every pursuer's observation (`5 + 2k` numbers each).
-    obs: Vec<f64>,
+    pub obs: Vec<f64>,
     /// The state the decision was made in (mm), headings before the tick.
-    world: World,
-    flown: Vec<Choice>,
+    pub world: World,
+    pub flown: Vec<Choice>,
 }
 
 fn bad(path: &Path, message: impl Into<String>) -> ReplayError {
@@ -320,15 +320,12 @@ fn angle_deg(a: [f64; 2], b: [f64; 2]) -> f64 {
     cross.atan2(dot).abs().to_degrees()
 }
 
-/// Replays `path` with `policy`: every decision, and the report (its `worst` the `top`
-/// decisions that differ most). `arena` overrides the recording's own (episodes name none:
-/// `training` then).
-pub fn replay(
-    path: &Path,
-    policy: &dyn Policy,
-    arena: Option<&str>,
-    top: usize,
-) -> Result<(Report, Vec<Decision>), ReplayError> {
+/// A loaded recording: the arena it was flown in, its ticks, its kind and the policy it
+/// names.
+type Loaded = (Arena, Vec<Tick>, &'static str, Option<String>);
+
+/// A recording's ticks, the arena they were flown in, its kind and the policy it names.
+fn load(path: &Path, arena: Option<&str>) -> Result<Loaded, ReplayError> {
     let lines = crate::record::read(path)?;
     let header = lines
         .first()
@@ -361,6 +358,33 @@ pub fn replay(
     } else {
         episode_ticks(path, &arena, &env, &lines)?
     };
+    let kind = if mission { "mission" } else { "episode" };
+    Ok((
+        arena,
+        ticks,
+        kind,
+        header["policy"].as_str().map(String::from),
+    ))
+}
+
+/// A recording's ticks (what each decided on) and its arena.
+pub fn ticks(path: &Path, arena: Option<&str>) -> Result<(Arena, Vec<Tick>), ReplayError> {
+    let (arena, ticks, _, _) = load(path, arena)?;
+    Ok((arena, ticks))
+}
+
+/// Replays `path` with `policy`: every decision, and the report (its `worst` the `top`
+/// decisions that differ most). `arena` overrides the recording's own (episodes name none:
+/// `training` then).
+pub fn replay(
+    path: &Path,
+    policy: &dyn Policy,
+    arena: Option<&str>,
+    top: usize,
+) -> Result<(Report, Vec<Decision>), ReplayError> {
+    let (arena, ticks, kind, flown_policy) = load(path, arena)?;
+    let env = EnvConfig::default();
+    let mission = kind == "mission";
     let n = ticks.first().map_or(0, |t| t.world.n());
     let mut runner = policy.runner(n.saturating_sub(1))?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -425,7 +449,7 @@ pub fn replay(
     let report = Report {
         recording: path.to_path_buf(),
         kind: if mission { "mission" } else { "episode" }.into(),
-        flown_policy: header["policy"].as_str().map(String::from),
+        flown_policy,
         policy: policy.describe(),
         ticks,
         decisions: decisions.len(),

@@ -5,6 +5,7 @@
 //! policy runtime ([`policy`]), headless validation ([`validate`]) and conformance
 //! checks against the reference environment ([`conformance`]).
 
+pub mod analysis;
 pub mod arena;
 pub mod campaign;
 pub mod conformance;

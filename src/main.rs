@@ -9,10 +9,10 @@ mod cli;
 
 use cli::shared::runtime;
 use cli::{
-    bench_api::BenchApiArgs, bench_loop::BenchLoopArgs, campaign::CampaignArgs,
-    conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs, mocap::MocapCommand,
-    replay::ReplayArgs, run::RunArgs, serve::ServeArgs, sim::SimArgs, train::TrainArgs,
-    validate::ValidateArgs,
+    analyse::AnalyseArgs, bench_api::BenchApiArgs, bench_loop::BenchLoopArgs,
+    campaign::CampaignArgs, conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs,
+    mocap::MocapCommand, replay::ReplayArgs, run::RunArgs, serve::ServeArgs, sim::SimArgs,
+    train::TrainArgs, validate::ValidateArgs,
 };
 
 #[derive(Parser)]
@@ -47,6 +47,9 @@ enum Command {
     /// What another policy would have chosen at every tick of a recording (action, λ, η,
     /// attention, APF-A heading), beside what was flown.
     Replay(ReplayArgs),
+    /// The paper's analyses of a policy: who is attended to (E1/E2) and the effects of
+    /// APF-A (formation scores), on simulated episodes or a recording.
+    Analyse(AnalyseArgs),
     /// Export a mission recording to CSV.
     Export(ExportArgs),
     /// Control-loop latency and memory with N simulated drones at 100 Hz mocap.
@@ -105,6 +108,7 @@ fn main() -> ExitCode {
         Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cli::sim::run(a))),
         Command::Export(a) => cli::export::run(a),
         Command::Replay(a) => cli::replay::run(a),
+        Command::Analyse(a) => cli::analyse::run(a),
         Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cli::bench_loop::run(a))),
         Command::BenchApi(a) => runtime().and_then(|rt| rt.block_on(cli::bench_api::run(a))),
         Command::Load(a) => runtime().and_then(|rt| rt.block_on(cli::load::run(a))),

@@ -1,5 +1,6 @@
 //! The commands of the `dacoop` binary, one a file: each owns its arguments and its `run`.
 
+pub mod analyse;
 pub mod bench_api;
 pub mod bench_loop;
 pub mod campaign;

@@ -10,7 +10,7 @@
 
 mod baseline;
 pub mod export;
-mod onnx;
+pub(crate) mod onnx;
 
 pub use baseline::{FixedApf, PlainApf};
 pub use onnx::OnnxPolicy;

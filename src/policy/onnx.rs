@@ -445,9 +445,36 @@ impl OnnxPolicy {
         Ok((q, att))
     }
 
+    /// A reusable runner that hands back the raw outputs, for analyses that need the
+    /// Q-values themselves (the state value is their mean).
+    pub fn raw_runner(&self, k: usize) -> Result<RawRunner, PolicyError> {
+        Ok(RawRunner(self.onnx_runner(k)?))
+    }
+
     /// How the plan for `k` neighbours was optimised.
     pub fn optimisation(&self, k: usize) -> Result<&'static str, PolicyError> {
         Ok(self.plan(k)?.1)
+    }
+}
+
+/// Runs a model and returns its raw outputs (see [`OnnxPolicy::raw_runner`]).
+pub struct RawRunner(OnnxRunner);
+
+impl RawRunner {
+    /// Q-values (24 per row) and attention (`k` per row) of every row of `obs`, into
+    /// `q` and `att` (cleared first).
+    pub fn infer(
+        &mut self,
+        obs: &[f32],
+        q: &mut Vec<f32>,
+        att: &mut Vec<f32>,
+    ) -> Result<(), PolicyError> {
+        q.clear();
+        att.clear();
+        self.0.forward_all(obs, |qr, ar| {
+            q.extend_from_slice(qr);
+            att.extend_from_slice(ar);
+        })
     }
 }
 

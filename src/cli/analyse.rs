@@ -1,0 +1,87 @@
+//! `dacoop analyse`: the paper's attention and formation analyses of a policy, on
+//! simulated episodes or on a flight's recording.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::bail;
+use clap::Args;
+
+use dacoop::analysis::{self, Report};
+use dacoop::arena::Arena;
+use dacoop::policy::{self, OnnxPolicy};
+
+#[derive(Args)]
+pub struct AnalyseArgs {
+    /// A mission or campaign-trial recording to analyse; without one, simulated episodes.
+    recording: Option<PathBuf>,
+    /// The policy whose value stream judges the states (and, simulated, flies the
+    /// episodes): `default` or an ONNX model.
+    #[arg(long, default_value = "default")]
+    policy: String,
+    /// Simulated episodes (the paper used 3000).
+    #[arg(long, default_value_t = 3000)]
+    episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A built-in arena or an arena file (default: training; a recording's own).
+    #[arg(long)]
+    arena: Option<String>,
+    #[arg(long)]
+    json: bool,
+}
+
+fn onnx(spec: &str) -> anyhow::Result<OnnxPolicy> {
+    Ok(match spec {
+        policy::DEFAULT_SPEC => policy::default_policy()?,
+        "apf" => bail!("policy apf has no value stream: analyse needs a DACOOP-A model (default or an ONNX file)"),
+        path => OnnxPolicy::load(path)?,
+    })
+}
+
+pub fn run(a: AnalyseArgs) -> anyhow::Result<ExitCode> {
+    let policy = onnx(&a.policy)?;
+    let label = a.policy.clone();
+    let report = match &a.recording {
+        Some(rec) => analysis::recording(&policy, &label, rec, a.arena.as_deref())?,
+        None => {
+            let arena = Arena::load(a.arena.as_deref().unwrap_or("training"))?;
+            analysis::simulated(&policy, &label, &arena, a.episodes, a.seed)?
+        }
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print(&report);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn pct(x: Option<f64>) -> String {
+    x.map_or("-".into(), |x| format!("{:.1} %", 100.0 * x))
+}
+
+fn print(r: &Report) {
+    let c = &r.counts;
+    println!("policy     {}", r.policy);
+    println!("source     {}", r.source);
+    println!("states     {} pursuer states", c.states);
+    println!();
+    println!("Who is attended to (E1: the neighbour with more influence on V gets more attention)");
+    println!(
+        "  E1 {}  E2 {}   ({} and {} states; {} skipped: captured or a neighbour unseen)",
+        pct(r.e1_rate),
+        pct(r.e1_rate.map(|x| 1.0 - x)),
+        c.events.e1,
+        c.events.e2,
+        c.events.skipped
+    );
+    println!();
+    println!("Effects of APF-A (states where the farther neighbour is attended, near the evader)");
+    println!("  {:>4}  {:>8}  {:>16}", "α0", "states", "S^APF-A > S^APF");
+    for (f, (_, rate)) in c.formation.iter().zip(&r.formation_rates) {
+        println!("  {:>4.1}  {:>8}  {:>16}", f.alpha0, f.selected, pct(*rate));
+    }
+    println!();
+    println!("wall       {:.1} s", r.wall_s);
+}
