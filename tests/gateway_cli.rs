@@ -59,6 +59,21 @@ fn bad_configs_name_the_key_and_the_file() {
             GOOD.replace("obstacle_margin_m = 0.15", "obstacle_margin_m = -1"),
             vec!["negmargin.toml", "safety.obstacle_margin_m"],
         ),
+        (
+            "lead.toml",
+            GOOD.replace("lead_s = 0.12", "lead_s = -0.1"),
+            vec!["lead.toml", "control.lead_s"],
+        ),
+        (
+            "ring.toml",
+            GOOD.replace("endgame_ring_m = 0.2", "endgame_ring_m = 0.4"),
+            vec!["ring.toml", "control.endgame_ring_m", "capture radius"],
+        ),
+        (
+            "accel.toml",
+            GOOD.replace("max_accel_mps2 = 0.0", "max_accel_mps2 = nan"),
+            vec!["accel.toml", "control.max_accel_mps2"],
+        ),
     ];
     for (name, text, needles) in cases {
         let p = write(tmp.path(), name, &text);

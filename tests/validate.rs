@@ -380,7 +380,8 @@ fn the_shipped_default_policy_captures_in_at_least_85_percent_of_1000_episodes()
 }
 
 /// The built-in gateway config with every safety distance at zero and speed limits above
-/// the policy's, so the safety filter never changes a setpoint.
+/// the policy's, so the safety filter never changes a setpoint, and `[control]` off (no
+/// prediction, no end-game rule, no shaping).
 fn inactive_filter_config(dir: &std::path::Path) -> String {
     let text = std::fs::read_to_string(
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml"),
@@ -398,6 +399,12 @@ fn inactive_filter_config(dir: &std::path::Path) -> String {
                 if l.starts_with(&format!("{key} =")) {
                     return format!("{key} = 0.0");
                 }
+            }
+            if l.starts_with("lead_s =") {
+                return "lead_s = 0.0".into();
+            }
+            if l.starts_with("endgame =") {
+                return "endgame = false".into();
             }
             if l.starts_with("pursuer_speed_mps =") {
                 return "pursuer_speed_mps = 0.31".into();
@@ -485,6 +492,62 @@ fn lagged_vehicles_are_flown_and_their_results_do_not_depend_on_the_thread_count
     let b = run("2", &slow);
     assert_eq!(b["vehicle"], "slow");
     assert_ne!(a["steps"], b["steps"]);
+}
+
+/// The built-in config with `[control]` off: the gateway before lag compensation and
+/// the end-game rule.
+fn control_off_config(dir: &std::path::Path) -> String {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/default.toml"),
+    )
+    .unwrap()
+    .replace("lead_s = 0.12", "lead_s = 0.0")
+    .replace("endgame = true", "endgame = false");
+    assert!(text.contains("lead_s = 0.0") && text.contains("endgame = false"));
+    common::write(dir, "control-off.toml", &text)
+}
+
+/// Issue 13: with lagged vehicles the filter let drones coast into each other (≤ 0.2 m) and
+/// the last pursuer was held off the evader after the first capture. With `[control]` at
+/// its defaults the same episodes collide less and capture more.
+#[test]
+fn regression_lagged_vehicles_collide_less_and_capture_more_with_the_control_defaults() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors.onnx");
+    let tmp = tempfile::tempdir().unwrap();
+    let off = control_off_config(tmp.path());
+    let run = |config: Option<&str>| {
+        let mut args = vec![
+            "validate",
+            "--policy",
+            &m,
+            "--episodes",
+            "150",
+            "--seed",
+            "0",
+            "--vehicle",
+            "lagged",
+            "--json",
+        ];
+        if let Some(c) = config {
+            args.extend(["--config", c]);
+        }
+        json(&dacoop(&args))
+    };
+    let (before, after) = (run(Some(&off)), run(None));
+    let count = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap();
+    assert!(
+        count(&before, "collisions") > 0 && count(&before, "timeouts") > 0,
+        "the premise: {before}"
+    );
+    assert!(
+        count(&after, "collisions") < count(&before, "collisions"),
+        "{before}\n{after}"
+    );
+    assert!(
+        count(&after, "successes") > count(&before, "successes"),
+        "{before}\n{after}"
+    );
 }
 
 #[test]

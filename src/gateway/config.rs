@@ -191,6 +191,60 @@ impl Default for SafetyConfig {
     }
 }
 
+/// `[control]`: how the pursuit's setpoints are made to survive real vehicles, which lag
+/// their setpoints (see [`crate::gateway::lag`]). The defaults are what
+/// `dacoop validate --vehicle lagged` was tuned with (README, "Live pursuits and vehicle lag").
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// The safety filter also judges every pose predicted this far ahead (s) at its
+    /// velocity over the last control period: roughly the vehicles' velocity time constant
+    /// plus mocap latency plus tick jitter. 0 turns the prediction off.
+    #[serde(default = "default_lead")]
+    pub lead_s: f64,
+    /// Once any pursuer has captured (the evader stops), every pursuer within
+    /// `endgame_reach_m` of the evader flies to a slot of its own on a ring round it, so
+    /// that the captured ones make room for the rest.
+    #[serde(default = "default_endgame")]
+    pub endgame: bool,
+    /// Radius of the end-game ring (m): inside the 0.3 m capture radius after the first
+    /// capture, and wide enough that the slots keep `min_separation_m` apart.
+    #[serde(default = "default_ring")]
+    pub endgame_ring_m: f64,
+    /// Pursuers farther than this from the evader (m) keep chasing by the policy.
+    #[serde(default = "default_reach")]
+    pub endgame_reach_m: f64,
+    /// Largest change of a pursuer's velocity setpoint per control period divided by the
+    /// period (m/s²); 0 leaves setpoints unshaped.
+    #[serde(default)]
+    pub max_accel_mps2: f64,
+}
+
+fn default_lead() -> f64 {
+    0.12
+}
+fn default_endgame() -> bool {
+    true
+}
+fn default_ring() -> f64 {
+    0.2
+}
+fn default_reach() -> f64 {
+    0.8
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            lead_s: default_lead(),
+            endgame: default_endgame(),
+            endgame_ring_m: default_ring(),
+            endgame_reach_m: default_reach(),
+            max_accel_mps2: 0.0,
+        }
+    }
+}
+
 /// Dynamics of the simulated vehicles (`--sim` and `dacoop sim` only).
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
@@ -256,6 +310,9 @@ pub struct GatewayConfig {
     pub mocap: MocapConfig,
     #[serde(default)]
     pub safety: SafetyConfig,
+    /// Lag compensation, the end-game rule and setpoint shaping.
+    #[serde(default)]
+    pub control: ControlConfig,
     /// The simulated vehicles' dynamics.
     #[serde(default)]
     pub sim: SimConfig,
@@ -641,6 +698,28 @@ impl GatewayConfig {
                 ),
             ));
         }
+        within("control.lead_s", self.control.lead_s, 0.0, 1.0, "s")?;
+        within(
+            "control.endgame_ring_m",
+            self.control.endgame_ring_m,
+            0.05,
+            0.29,
+            "m (inside the 0.3 m capture radius after the first capture)",
+        )?;
+        within(
+            "control.endgame_reach_m",
+            self.control.endgame_reach_m,
+            0.0,
+            100.0,
+            "m",
+        )?;
+        within(
+            "control.max_accel_mps2",
+            self.control.max_accel_mps2,
+            0.0,
+            100.0,
+            "m/s² (0: off)",
+        )?;
         self.validate_limits(path)?;
         if !(self.sim.tau_s.is_finite() && self.sim.tau_s >= 0.0) {
             return Err(bad("sim.tau_s", format!("{}: must be ≥ 0", self.sim.tau_s)));

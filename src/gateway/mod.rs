@@ -11,6 +11,7 @@
 pub mod config;
 pub mod control;
 pub mod fleet;
+pub mod lag;
 pub mod limits;
 pub mod mission;
 pub mod positioning;

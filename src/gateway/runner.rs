@@ -11,7 +11,7 @@ use serde_json::json;
 use super::config::{GatewayConfig, Role};
 use super::fleet::{Fleet, Landing};
 use super::positioning;
-use super::{control, safety_filter, DroneStats, LivePursuer, LiveTick, MissionHandle};
+use super::{control, lag, DroneStats, LivePursuer, LiveTick, MissionHandle};
 use super::{AttentionScore, MissionSummary, Phase};
 use crate::arena::Arena;
 use crate::frames::Arena3;
@@ -196,15 +196,17 @@ impl Flight {
         })
     }
 
-    /// Every setpoint through the safety filter, then to every flying drone: a velocity
-    /// at the mission altitude, or a hover where the filter (or the caller) says so.
+    /// Every setpoint through the safety filter (with `lag`'s prediction and shaping, see
+    /// [`lag::Lag::filter`]), then to every flying drone: a velocity at the mission
+    /// altitude, or a hover where the filter (or the caller) says so.
     fn send_filtered(
         &self,
+        lag: &mut lag::Lag,
         positions: &[Option<Arena3>],
         setpoints: &mut [Arena3],
         hover: &mut [bool],
     ) {
-        safety_filter(&self.arena, &self.cfg, positions, setpoints, hover);
+        lag.filter(&self.arena, &self.cfg, positions, setpoints, hover);
         for &i in &self.flying {
             let cmd = if hover[i] {
                 Command::Hover
@@ -402,6 +404,8 @@ impl Flight {
             })
             .collect();
         let mut exec = positioning::Executor::new(plan, &from, &to, &speeds);
+        // Positioning flies its own planned paths: the plain filter.
+        let mut lag = lag::Lag::plain(&self.cfg);
         let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
         let period = self.cfg.period();
         let began = Instant::now();
@@ -494,7 +498,7 @@ impl Flight {
                     setpoints[i] = Arena3::new(v[0], v[1], 0.0);
                 }
             }
-            self.send_filtered(&positions, &mut setpoints, &mut hover);
+            self.send_filtered(&mut lag, &positions, &mut setpoints, &mut hover);
             let (stage, stages) = exec.stage();
             self.handle.live.send_replace(Some(Arc::new(LiveTick {
                 step: 0,
@@ -573,6 +577,7 @@ impl Flight {
         let mut next_tick = Instant::now();
         let mut stale_since: Vec<Option<Instant>> = vec![None; n];
         let mut frames = fleet.board.frame_events();
+        let mut lag = lag::Lag::new(&self.cfg);
         loop {
             // Tick on the first mocap frame after the deadline, or at the deadline plus a
             // period if mocap is silent (so that safety still runs).
@@ -624,12 +629,14 @@ impl Flight {
             .map_err(|e| MissionError::Panic(join_message(e)))?;
             let out = out?;
             let world = p.world().evader_distance.clone();
+            let mut pursuer_velocity = out.pursuer_velocity.clone();
+            lag::endgame(&self.arena, &self.cfg, p.world(), &mut pursuer_velocity);
             pursuit = Some(p);
             self.steps = out.t;
             // Setpoints, through the safety filter.
             let mut setpoints = vec![Arena3::default(); n];
             for (k, &i) in pursuers.iter().enumerate() {
-                setpoints[i] = out.pursuer_velocity[k];
+                setpoints[i] = pursuer_velocity[k];
             }
             if self.members[evader].role == Role::Evader {
                 setpoints[evader] = out.evader_velocity;
@@ -637,7 +644,7 @@ impl Flight {
             let positions: Vec<Option<Arena3>> = (0..n)
                 .map(|i| fleet.pose_at(i).map(|p| p.position))
                 .collect();
-            self.send_filtered(&positions, &mut setpoints, &mut hover);
+            self.send_filtered(&mut lag, &positions, &mut setpoints, &mut hover);
             if let Some(at) = frame_at {
                 self.latencies
                     .push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);

@@ -1,8 +1,9 @@
 //! Validation episodes flown the way the gateway flies them: its control tick
-//! ([`Pursuit::tick`]) decides from measured poses, its safety filter shapes every
-//! setpoint, and the simulated fleet's vehicle dynamics ([`Vehicle::step`], the code the
-//! loopback vehicles run) answer them, with mocap rate, latency and noise and late
-//! setpoints as the vehicle model says. No sockets and no clocks: an episode is a pure
+//! ([`Pursuit::tick`]) decides from measured poses, its `[control]` handling (the
+//! end-game rule, and the safety filter on predicted poses too: [`crate::gateway::lag`])
+//! and its safety filter shape every setpoint, and the simulated fleet's vehicle
+//! dynamics ([`Vehicle::step`], the code the loopback vehicles run) answer them, with
+//! mocap rate, latency and noise and late setpoints as the vehicle model says. No sockets and no clocks: an episode is a pure
 //! function of its seed, so results for a seed still do not depend on the thread count.
 
 use std::collections::VecDeque;
@@ -18,7 +19,7 @@ use crate::arena::Arena;
 use crate::frames::Arena3;
 use crate::gateway::config::{DroneConfig, GatewayConfig, Role};
 use crate::gateway::control::Pursuit;
-use crate::gateway::safety_filter;
+use crate::gateway::lag::{endgame, Lag};
 use crate::geom::Vec2;
 use crate::policy::{Policy, PolicyError};
 use crate::pursuit::{Draws, EnvConfig, Outcome, World};
@@ -176,6 +177,7 @@ pub fn fly(
     let mut history: VecDeque<Vec<Vec2>> =
         VecDeque::from([vehicles.iter().map(|v| v.position.plane_mm()).collect()]);
     let mut targets = vec![Arena3::default(); n + 1];
+    let mut lag = Lag::new(cfg);
     let mut step = 0usize;
     loop {
         // The latest mocap frame the gateway has: published at the mocap rate, `latency`
@@ -206,13 +208,14 @@ pub fn fly(
             return Ok((outcome, out.t));
         }
         let mut setpoints = out.pursuer_velocity.clone();
+        endgame(arena, cfg, pursuit.world(), &mut setpoints);
         setpoints.push(out.evader_velocity);
         let measured: Vec<Option<Arena3>> = poses
             .iter()
             .map(|p| Some(Arena3::new(p.x / 1000.0, p.y / 1000.0, z)))
             .collect();
         let mut hover = vec![false; n + 1];
-        safety_filter(arena, cfg, &measured, &mut setpoints, &mut hover);
+        lag.filter(arena, cfg, &measured, &mut setpoints, &mut hover);
         let late = if jitter_steps > 0 {
             timing.integer(0, jitter_steps) as usize
         } else {
