@@ -211,9 +211,14 @@ pub struct ControlConfig {
     /// capture, and wide enough that the slots keep `min_separation_m` apart.
     #[serde(default = "default_ring")]
     pub endgame_ring_m: f64,
-    /// Pursuers farther than this from the evader (m) keep chasing by the policy.
+    /// Pursuers farther than this from the evader (m), or without a straight line to their
+    /// slot, keep chasing by the policy...
     #[serde(default = "default_reach")]
     pub endgame_reach_m: f64,
+    /// ...unless this is set: then they follow a path planned round the obstacles to their
+    /// slot (the positioning planner's).
+    #[serde(default = "default_endgame")]
+    pub endgame_route: bool,
     /// Largest change of a pursuer's velocity setpoint per control period divided by the
     /// period (m/s²); 0 leaves setpoints unshaped.
     #[serde(default)]
@@ -240,6 +245,7 @@ impl Default for ControlConfig {
             endgame: default_endgame(),
             endgame_ring_m: default_ring(),
             endgame_reach_m: default_reach(),
+            endgame_route: default_endgame(),
             max_accel_mps2: 0.0,
         }
     }

@@ -15,6 +15,7 @@
 //! the capture radius.
 
 use super::config::{ControlConfig, GatewayConfig};
+use super::positioning::{self, Rules, P2};
 use super::safety_filter;
 use crate::arena::Arena;
 use crate::frames::Arena3;
@@ -29,6 +30,8 @@ const SLOT_ANGLES: usize = 72;
 /// Gain (1/s) of the flight to a slot: the setpoint is this times the distance left,
 /// capped at the pursuer speed, so a drone slows down over its last 0.15 m.
 const SLOT_GAIN: f64 = 2.0;
+/// A route is planned afresh when its slot has moved this far (m).
+const REPLAN_M: f64 = 0.05;
 /// Up to this many pursuers, slots are assigned by trying every permutation.
 const EXACT_ASSIGNMENT: usize = 6;
 
@@ -92,6 +95,8 @@ pub struct Lag {
     /// The setpoints sent last period, for the acceleration limit.
     sent: Vec<Arena3>,
     period_s: f64,
+    /// Per pursuer, its route to its end-game slot.
+    routes: Vec<Option<Route>>,
 }
 
 impl Lag {
@@ -103,6 +108,46 @@ impl Lag {
             predictor: Predictor::new(cfg.control.lead_s, period_s),
             sent: Vec::new(),
             period_s,
+            routes: Vec::new(),
+        }
+    }
+
+    /// [`endgame`], and with `endgame_route` every pursuer it left alone (too far from
+    /// the evader, or no straight line to its slot) follows a planned path round the
+    /// obstacles to its slot instead of the policy's heading, which can stall behind an
+    /// obstacle with the evader just beyond it.
+    pub fn endgame(
+        &mut self,
+        arena: &Arena,
+        cfg: &GatewayConfig,
+        world: &World,
+        velocity: &mut [Arena3],
+    ) {
+        let Some((slots, set)) = endgame(arena, cfg, world, velocity) else {
+            self.routes.clear();
+            return;
+        };
+        if !cfg.control.endgame_route {
+            return;
+        }
+        self.routes.resize(slots.len(), None);
+        for (i, slot) in slots.iter().enumerate() {
+            if set[i] {
+                self.routes[i] = None;
+                continue;
+            }
+            let p = world.positions[i] / 1000.0;
+            if self.routes[i]
+                .as_ref()
+                .is_none_or(|r| (r.slot - slot).norm() > REPLAN_M)
+            {
+                self.routes[i] = route(arena, cfg, p, *slot);
+            }
+            if let Some(r) = self.routes[i].as_mut() {
+                let (v, s) = positioning::follow(&r.path, r.s, [p.x, p.y], cfg.pursuer_speed_mps);
+                r.s = s;
+                velocity[i] = Arena3::new(v[0], v[1], velocity[i].z);
+            }
         }
     }
 
@@ -153,27 +198,39 @@ impl Lag {
 /// spread out and clear of the walls and obstacles. `velocity` holds the pursuers'
 /// setpoints (m/s), in the world's pursuer order; the others keep the tick's. The safety
 /// filter still has the last word.
-pub fn endgame(arena: &Arena, cfg: &GatewayConfig, world: &World, velocity: &mut [Arena3]) {
+///
+/// Returns each pursuer's slot (m) and whether its setpoint was set, when the rule is at
+/// work.
+pub fn endgame(
+    arena: &Arena,
+    cfg: &GatewayConfig,
+    world: &World,
+    velocity: &mut [Arena3],
+) -> Option<(Vec<Vec2>, Vec<bool>)> {
     let c = &cfg.control;
     let n = world.n();
     if !c.endgame || !world.any_captured() || velocity.len() != n || n == 0 {
-        return;
+        return None;
     }
     let evader = world.evader / 1000.0;
     let positions: Vec<Vec2> = world.positions.iter().map(|p| p / 1000.0).collect();
-    if !evader.iter().all(|v| v.is_finite()) || positions.iter().any(|p| !p.x.is_finite()) {
-        return;
+    if !evader.iter().all(|v| v.is_finite())
+        || positions
+            .iter()
+            .any(|p| !(p.x.is_finite() && p.y.is_finite()))
+    {
+        return None;
     }
-    let Some(slots) = ring_slots(arena, cfg, evader, n, &positions) else {
-        return;
-    };
+    let slots = ring_slots(arena, cfg, evader, n, &positions)?;
     let speed = cfg.pursuer_speed_mps;
+    let mut set = vec![false; n];
     for (i, (p, slot)) in positions.iter().zip(&slots).enumerate() {
         let captured = world.status[i] == crate::pursuit::PursuerStatus::Captured;
         let near = (p - evader).norm() <= c.endgame_reach_m;
         if !(captured || (near && clear_line(arena, cfg, *p, *slot))) {
             continue;
         }
+        set[i] = true;
         let mut v = (slot - p) * SLOT_GAIN;
         let s = v.norm();
         if s > speed {
@@ -181,6 +238,28 @@ pub fn endgame(arena: &Arena, cfg: &GatewayConfig, world: &World, velocity: &mut
         }
         velocity[i] = Arena3::new(v.x, v.y, velocity[i].z);
     }
+    Some((slots, set))
+}
+
+/// A path to an end-game slot, and how far along it the pursuer is.
+#[derive(Debug, Clone)]
+struct Route {
+    slot: Vec2,
+    path: Vec<P2>,
+    s: f64,
+}
+
+/// The positioning planner's path from `from` to `to` (m), keeping the wall and obstacle
+/// margins; `None` when it finds none.
+fn route(arena: &Arena, cfg: &GatewayConfig, from: Vec2, to: Vec2) -> Option<Route> {
+    let rules = Rules::from_config(cfg);
+    let plan = positioning::plan(arena, &rules, &[[from.x, from.y]], &[[to.x, to.y]]).ok()?;
+    let m = plan.stages.first()?.moves.first()?;
+    (!m.parking).then(|| Route {
+        slot: to,
+        path: m.path.clone(),
+        s: 0.0,
+    })
 }
 
 /// Whether a point (m) is clear of the safety filter's margins, with room to spare.
@@ -515,6 +594,70 @@ mod tests {
             );
             assert!(vi.norm() <= cfg.pursuer_speed_mps + 1e-12);
         }
+    }
+
+    /// The evader just north of the middle bar, two pursuers round it having captured,
+    /// the third south of the bar: the straight line is blocked and the policy's heading
+    /// would press it against the bar. With `endgame_route` it goes round and captures,
+    /// never inside the core's 0.1 m obstacle collision distance; without, the end-game
+    /// leaves its setpoint alone.
+    #[test]
+    fn a_pursuer_behind_an_obstacle_is_routed_round_it_to_its_slot() {
+        let arena = Arena::training();
+        let cfg = config(3);
+        let e = Vec2::new(1800.0, 2800.0);
+        let mut ps = vec![
+            Vec2::new(1550.0, 2850.0),
+            Vec2::new(2050.0, 2850.0),
+            Vec2::new(1800.0, 2250.0),
+        ];
+        let status =
+            |ps: &[Vec2]| -> Vec<bool> { ps.iter().map(|p| (p - e).norm() < 300.0).collect() };
+        assert_eq!(status(&ps), [true, true, false], "the premise");
+        let toward_bar = Arena3::new(0.0, 0.3, 0.0);
+        let mut off = cfg.clone();
+        off.control.endgame_route = false;
+        let mut v = vec![toward_bar; 3];
+        Lag::new(&off).endgame(&arena, &off, &world(&arena, &ps, e, &status(&ps)), &mut v);
+        assert_eq!(v[2], toward_bar, "no route: the policy's setpoint");
+
+        let mut lag = Lag::new(&cfg);
+        let dt = 1.0 / cfg.rate_hz;
+        let mut captured_at = None;
+        for t in 0..400 {
+            let caught = status(&ps);
+            if caught.iter().all(|&c| c) {
+                captured_at = Some(t);
+                break;
+            }
+            let w = world(&arena, &ps, e, &caught);
+            let mut v = vec![toward_bar; 3];
+            lag.endgame(&arena, &cfg, &w, &mut v);
+            v.push(Arena3::default());
+            let pos: Vec<Option<Arena3>> = ps
+                .iter()
+                .chain(std::iter::once(&e))
+                .map(|p| Some(Arena3::new(p.x / 1000.0, p.y / 1000.0, 0.5)))
+                .collect();
+            let mut hover = vec![false; 4];
+            lag.filter(&arena, &cfg, &pos, &mut v, &mut hover);
+            for (p, v) in ps.iter_mut().zip(&v) {
+                *p += Vec2::new(v.x, v.y) * 1000.0 * dt;
+            }
+            let (_, d) = arena.nearest_sample(ps[2]);
+            assert!(
+                d >= 100.0,
+                "tick {t}: {d} mm from an obstacle at {:?}",
+                ps[2]
+            );
+            for i in 0..3 {
+                for j in i + 1..3 {
+                    let d = (ps[i] - ps[j]).norm();
+                    assert!(d > 200.0, "tick {t}: pursuers {i} and {j} {d} mm apart");
+                }
+            }
+        }
+        assert!(captured_at.is_some(), "never captured: {ps:?}");
     }
 
     proptest! {

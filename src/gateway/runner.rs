@@ -630,7 +630,7 @@ impl Flight {
             let out = out?;
             let world = p.world().evader_distance.clone();
             let mut pursuer_velocity = out.pursuer_velocity.clone();
-            lag::endgame(&self.arena, &self.cfg, p.world(), &mut pursuer_velocity);
+            lag.endgame(&self.arena, &self.cfg, p.world(), &mut pursuer_velocity);
             pursuit = Some(p);
             self.steps = out.t;
             // Setpoints, through the safety filter.

@@ -19,7 +19,7 @@ use crate::arena::Arena;
 use crate::frames::Arena3;
 use crate::gateway::config::{DroneConfig, GatewayConfig, Role};
 use crate::gateway::control::Pursuit;
-use crate::gateway::lag::{endgame, Lag};
+use crate::gateway::lag::Lag;
 use crate::geom::Vec2;
 use crate::policy::{Policy, PolicyError};
 use crate::pursuit::{Draws, EnvConfig, Outcome, World};
@@ -208,7 +208,7 @@ pub fn fly(
             return Ok((outcome, out.t));
         }
         let mut setpoints = out.pursuer_velocity.clone();
-        endgame(arena, cfg, pursuit.world(), &mut setpoints);
+        lag.endgame(arena, cfg, pursuit.world(), &mut setpoints);
         setpoints.push(out.evader_velocity);
         let measured: Vec<Option<Arena3>> = poses
             .iter()
