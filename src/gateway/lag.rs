@@ -2,7 +2,8 @@
 //!
 //! Owns: the pose predictor the safety filter also judges, the end-game rule (once the
 //! evader is caught by one pursuer, everyone near it flies to a slot of its own on a ring
-//! round it), and setpoint shaping (an acceleration limit on the commands). Must not
+//! round it, the others along a planned path round the obstacles), and setpoint shaping
+//! (an acceleration limit on the commands). Must not
 //! touch: the pursuit core (the tick's decisions come in as setpoints), links, clocks.
 //! Pure and synchronous, so the mission runner and `dacoop validate --vehicle` run the
 //! same code.
