@@ -577,7 +577,9 @@ impl Flight {
         let mut next_tick = Instant::now();
         let mut stale_since: Vec<Option<Instant>> = vec![None; n];
         let mut frames = fleet.board.frame_events();
-        let mut lag = lag::Lag::new(&self.cfg);
+        let mut lag = Some(lag::Lag::new(&self.cfg));
+        // The end-game's path planning is CPU work too: it runs with the tick.
+        let cfg = Arc::new(self.cfg.clone());
         loop {
             // Tick on the first mocap frame after the deadline, or at the deadline plus a
             // period if mocap is silent (so that safety still runs).
@@ -621,16 +623,22 @@ impl Flight {
             let Some(mut p) = pursuit.take() else {
                 return Err(MissionError::Setup("the pursuit state is missing".into()));
             };
-            let (p, out) = tokio::task::spawn_blocking(move || {
-                let out = p.tick(&ps, ev);
-                (p, out)
+            let Some(mut l) = lag.take() else {
+                return Err(MissionError::Setup("the lag state is missing".into()));
+            };
+            let (arena, tick_cfg) = (self.arena.clone(), cfg.clone());
+            let (p, mut l, out) = tokio::task::spawn_blocking(move || {
+                let out = p.tick(&ps, ev).map(|out| {
+                    let mut v = out.pursuer_velocity.clone();
+                    l.endgame(&arena, &tick_cfg, p.world(), &mut v);
+                    (out, v)
+                });
+                (p, l, out)
             })
             .await
             .map_err(|e| MissionError::Panic(join_message(e)))?;
-            let out = out?;
+            let (out, pursuer_velocity) = out?;
             let world = p.world().evader_distance.clone();
-            let mut pursuer_velocity = out.pursuer_velocity.clone();
-            lag.endgame(&self.arena, &self.cfg, p.world(), &mut pursuer_velocity);
             pursuit = Some(p);
             self.steps = out.t;
             // Setpoints, through the safety filter.
@@ -644,7 +652,8 @@ impl Flight {
             let positions: Vec<Option<Arena3>> = (0..n)
                 .map(|i| fleet.pose_at(i).map(|p| p.position))
                 .collect();
-            self.send_filtered(&mut lag, &positions, &mut setpoints, &mut hover);
+            self.send_filtered(&mut l, &positions, &mut setpoints, &mut hover);
+            lag = Some(l);
             if let Some(at) = frame_at {
                 self.latencies
                     .push(Instant::now().duration_since(at).as_secs_f64() * 1000.0);
