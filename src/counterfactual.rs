@@ -152,6 +152,18 @@ fn choice(
 
 /// A mission recording's ticks.
 fn mission_ticks(path: &Path, arena: &Arena, lines: &[Value]) -> Result<Vec<Tick>, ReplayError> {
+    // Which drones (in the ticks' order) are the pursuers and the evader, by the header's
+    // roles; pursuers first, then the evader, where it names none.
+    let roles: Vec<String> = lines[0]["drones"]
+        .as_array()
+        .map(|d| {
+            d.iter()
+                .map(|d| d["role"].as_str().unwrap_or("").to_string())
+                .collect()
+        })
+        .unwrap_or_default();
+    let pursuer_at: Vec<usize> = (0..roles.len()).filter(|&i| roles[i] == "pursuer").collect();
+    let evader_at = (0..roles.len()).find(|&i| roles[i].starts_with("evader"));
     let mut ticks = Vec::new();
     let mut headings: Option<Vec<Vec2>> = None;
     for l in lines.iter().filter(|l| l["kind"] == "tick") {
@@ -161,11 +173,16 @@ fn mission_ticks(path: &Path, arena: &Arena, lines: &[Value]) -> Result<Vec<Tick
             .as_array()
             .ok_or_else(|| bad(path, at("no pursuers")))?;
         let n = ps.len();
+        let (p_at, e_at): (Vec<usize>, usize) = if pursuer_at.len() == n {
+            (pursuer_at.clone(), evader_at.unwrap_or(n))
+        } else {
+            ((0..n).collect(), n)
+        };
         let names: Vec<String> = l["drones"]
             .as_array()
             .map(|d| {
-                d.iter()
-                    .take(n)
+                p_at.iter()
+                    .filter_map(|&i| d.get(i))
                     .map(|d| d["name"].as_str().unwrap_or("?").to_string())
                     .collect()
             })
@@ -214,12 +231,13 @@ fn mission_ticks(path: &Path, arena: &Arena, lines: &[Value]) -> Result<Vec<Tick
         } else {
             let ds = l["drones"]
                 .as_array()
-                .filter(|d| d.len() > n)
+                .filter(|d| d.len() > e_at && p_at.iter().all(|&i| i < d.len()))
                 .ok_or_else(|| bad(path, at("no poses")))?;
-            let pos = (0..n)
-                .map(|i| xy(&ds[i]["position"], path, &at("position")).map(mm))
+            let pos = p_at
+                .iter()
+                .map(|&i| xy(&ds[i]["position"], path, &at("position")).map(mm))
                 .collect::<Result<Vec<_>, _>>()?;
-            (pos, mm(xy(&ds[n]["position"], path, &at("position"))?))
+            (pos, mm(xy(&ds[e_at]["position"], path, &at("position"))?))
         };
         let before = headings
             .take()

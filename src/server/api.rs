@@ -47,6 +47,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(abort_mission))
         .routes(routes!(recordings))
         .routes(routes!(recording, delete_recording))
+        .routes(routes!(counterfactual))
         .routes(routes!(super::live::live));
     super::campaigns::routes(r)
 }
@@ -798,6 +799,87 @@ fn recording_path(app: &App, id: &str) -> ApiResult<PathBuf> {
         return Err(ApiError::not_found(format!("no recording '{id}'")));
     }
     Ok(p)
+}
+
+/// One pursuer's decision at one tick, as another policy would have made it.
+#[derive(Serialize, ToSchema)]
+pub struct CounterfactualDecision {
+    step: u64,
+    pursuer: String,
+    action: Option<u8>,
+    /// The APF-A heading that choice gives in the recorded state.
+    heading: [f64; 2],
+    /// Whether the flown action is the same (when both picked one).
+    same_action: Option<bool>,
+    heading_diff_deg: f64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct CounterfactualView {
+    policy: String,
+    flown_policy: Option<String>,
+    action_agreement: Option<f64>,
+    heading_diff_mean_deg: Option<f64>,
+    heading_diff_max_deg: Option<f64>,
+    decisions: Vec<CounterfactualDecision>,
+}
+
+/// What another policy would have chosen at every tick of a recording (see `dacoop
+/// replay`): its action and APF-A heading beside the flown ones.
+#[utoipa::path(get, path = "/api/v1/recordings/{id}/counterfactual",
+    params(("id" = String, Path, description = "recording id"),
+           ("policy" = String, Query, description = "a mission's `policy`: default, apf, or a model in the policies directory")),
+    responses((status = 200, body = CounterfactualView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+async fn counterfactual(
+    State(app): AppState,
+    Id(id): Id,
+    req: axum::extract::Request,
+) -> ApiResult<Json<CounterfactualView>> {
+    let path = recording_path(&app, &id)?;
+    let spec = req
+        .uri()
+        .query()
+        .unwrap_or("")
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("policy="))
+        .map(super::percent_decode)
+        .ok_or_else(|| ApiError::bad_request("query: policy: missing (?policy=NAME)"))?;
+    // Every policy the recording could need: its neighbour count is only known once read.
+    let lines = crate::record::read(&path).map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let n = lines
+        .iter()
+        .find(|l| l["kind"] == "tick")
+        .and_then(|l| l["pursuers"].as_array().map(Vec::len))
+        .unwrap_or(0);
+    let policy = app
+        .policies
+        .get(&app.cfg, Some(&spec), n.saturating_sub(1))
+        .await
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let (report, decisions) = tokio::task::spawn_blocking(move || {
+        crate::counterfactual::replay(&path, policy.as_ref(), None, 0)
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    Ok(Json(CounterfactualView {
+        policy: report.policy,
+        flown_policy: report.flown_policy,
+        action_agreement: report.action_agreement,
+        heading_diff_mean_deg: report.heading_diff_mean_deg,
+        heading_diff_max_deg: report.heading_diff_max_deg,
+        decisions: decisions
+            .into_iter()
+            .map(|d| CounterfactualDecision {
+                step: d.step,
+                pursuer: d.pursuer,
+                action: d.counterfactual.action,
+                heading: d.counterfactual.heading,
+                same_action: d.same_action,
+                heading_diff_deg: d.heading_diff_deg,
+            })
+            .collect(),
+    }))
 }
 
 #[utoipa::path(get, path = "/api/v1/recordings", responses((status = 200, body = RecordingList)))]
