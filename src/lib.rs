@@ -15,6 +15,7 @@ pub mod gateway;
 pub mod geom;
 pub mod link;
 pub mod mocap;
+pub mod plot;
 pub mod policy;
 pub mod pursuit;
 pub mod record;

@@ -44,6 +44,10 @@ pub struct CampaignArgs {
     /// vehicles) and print the predictions; nothing connects or flies.
     #[arg(long)]
     dry_run: bool,
+    /// Draw the rates (flown, ideal and lagged predictions; with --dry-run the
+    /// predictions) with their 95 % intervals as a PNG here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 pub async fn run(a: CampaignArgs) -> anyhow::Result<ExitCode> {
@@ -111,6 +115,21 @@ pub async fn run(a: CampaignArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_report(&report);
     }
+    if let Some(p) = &a.plot {
+        let groups = [
+            ("flown", &report.rates),
+            ("ideal", &report.predictions.ideal.rates),
+            (
+                report.vehicle.name.as_str(),
+                &report.predictions.lagged.rates,
+            ),
+        ];
+        plot(
+            p,
+            &format!("campaign {}: {}", report.id, report.policy),
+            &groups,
+        )?;
+    }
     // As `dacoop run`: an abort (a signal, the operator) is a safe ending, a failure is not.
     Ok(if report.status == Status::Failed {
         ExitCode::FAILURE
@@ -155,6 +174,16 @@ fn dry_run(
         "lagged": rates(&lagged),
         "wall_s": started.elapsed().as_secs_f64(),
     });
+    if let Some(p) = &a.plot {
+        let (i, l) = (rates(&ideal), rates(&lagged));
+        let groups = [("ideal", &i), (spec.vehicle.name.as_str(), &l)];
+        let title = format!(
+            "campaign dry run: {}, seed {}",
+            policy.describe(),
+            spec.seed
+        );
+        plot(p, &title, &groups)?;
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(ExitCode::SUCCESS);
@@ -186,6 +215,27 @@ fn dry_run(
     }
     println!("wall       {:.1} s", started.elapsed().as_secs_f64());
     Ok(ExitCode::SUCCESS)
+}
+
+/// The outcome bars of each named set of rates.
+fn plot(
+    path: &std::path::Path,
+    title: &str,
+    groups: &[(&str, &campaign::Rates)],
+) -> anyhow::Result<()> {
+    use dacoop::plot::{OutcomeGroup, RateCi};
+    let bars: Vec<OutcomeGroup> = groups
+        .iter()
+        .map(|(name, r)| OutcomeGroup {
+            label: format!("{name} (n = {})", r.counted),
+            success: RateCi::new(r.success_rate, r.success_ci95),
+            collision: RateCi::new(r.collision_rate, r.collision_ci95),
+            timeout: RateCi::new(r.timeout_rate, r.timeout_ci95),
+        })
+        .collect();
+    dacoop::plot::outcomes(path, title, &bars, 900, 500)?;
+    eprintln!("plot       {}", path.display());
+    Ok(())
 }
 
 fn print_rates(name: &str, x: &campaign::Rates, agreement: Option<f64>) {

@@ -1,4 +1,4 @@
-//! `dacoop export`: a mission recording to CSV.
+//! `dacoop export`: a mission recording to CSV, and its figures.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -9,14 +9,30 @@ use clap::Args;
 pub struct ExportArgs {
     /// A mission recording (.jsonl).
     recording: PathBuf,
-    /// Directory for the CSV files.
-    #[arg(long, default_value = ".")]
-    out: PathBuf,
+    /// Directory for the CSV files (default: the current one, unless only --plot is given).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Directory for distance.png (each pursuer's distance to the evader over time) and
+    /// attention.png (each pursuer's attention scores over time).
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
-    for f in dacoop::record::export_csv(&a.recording, &a.out)? {
-        println!("{}", f.display());
+    let out = match (&a.out, &a.plot) {
+        (Some(o), _) => Some(o.clone()),
+        (None, None) => Some(PathBuf::from(".")),
+        (None, Some(_)) => None,
+    };
+    if let Some(out) = out {
+        for f in dacoop::record::export_csv(&a.recording, &out)? {
+            println!("{}", f.display());
+        }
+    }
+    if let Some(dir) = &a.plot {
+        for f in dacoop::record::plot(&a.recording, dir)? {
+            println!("{}", f.display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

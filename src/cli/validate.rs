@@ -64,6 +64,10 @@ pub struct ValidateArgs {
     /// Write each episode's trajectory as JSON lines into this directory.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Draw the outcome rates with their 95 % intervals as a PNG here (with --seeds, one
+    /// group of bars per seed and the pool).
+    #[arg(long)]
+    plot: Option<PathBuf>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -146,6 +150,9 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         } else {
             print_summary(&summary);
         }
+        if let Some(p) = &a.plot {
+            plot(p, &summary, &[summary.clone()])?;
+        }
         return Ok(ExitCode::SUCCESS);
     }
     let (per_seed, pooled) = validate::run_seeds(policy.as_ref(), &opts, &seeds, &|n| bar.inc(n))?;
@@ -160,7 +167,39 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         println!();
         print_summary(&pooled);
     }
+    if let Some(p) = &a.plot {
+        let mut groups = per_seed.clone();
+        groups.push(pooled.clone());
+        plot(p, &pooled, &groups)?;
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The outcome bars of `groups` (each seed, and the pool when there are several).
+fn plot(path: &std::path::Path, all: &Summary, groups: &[Summary]) -> anyhow::Result<()> {
+    use dacoop::plot::{OutcomeGroup, RateCi};
+    let pooled = groups.len() > 1;
+    let bars: Vec<OutcomeGroup> = groups
+        .iter()
+        .enumerate()
+        .map(|(i, s)| OutcomeGroup {
+            label: if pooled && i + 1 == groups.len() {
+                format!("pooled (n = {})", s.episodes)
+            } else {
+                format!("seed {} (n = {})", s.seed, s.episodes)
+            },
+            success: RateCi::new(s.success_rate, s.success_ci95),
+            collision: RateCi::new(s.collision_rate, s.collision_ci95),
+            timeout: RateCi::new(s.timeout_rate, s.timeout_ci95),
+        })
+        .collect();
+    let title = format!(
+        "{}: {}, {} pursuers, {} vehicles",
+        all.policy, all.arena, all.pursuers, all.vehicle
+    );
+    dacoop::plot::outcomes(path, &title, &bars, 900, 500)?;
+    eprintln!("plot       {}", path.display());
+    Ok(())
 }
 
 /// One line for one seed of a pooled run.

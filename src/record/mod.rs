@@ -28,6 +28,8 @@ pub enum RecordError {
         line: usize,
         message: String,
     },
+    #[error("recording {path}: {message}")]
+    Format { path: PathBuf, message: String },
 }
 
 /// Appends JSON lines to a mission file.
@@ -125,103 +127,279 @@ pub fn read(path: &Path) -> Result<Vec<Value>, RecordError> {
     Ok(out)
 }
 
+/// A row of `poses.csv`.
+#[derive(serde::Serialize)]
+struct PoseRow<'a> {
+    t_s: Option<f64>,
+    step: Option<u64>,
+    drone: &'a str,
+    x_m: Option<f64>,
+    y_m: Option<f64>,
+    z_m: Option<f64>,
+    age_ms: Option<f64>,
+}
+
+/// A row of `setpoints.csv`.
+#[derive(serde::Serialize)]
+struct SetpointRow<'a> {
+    t_s: Option<f64>,
+    step: Option<u64>,
+    drone: &'a str,
+    vx_mps: Option<f64>,
+    vy_mps: Option<f64>,
+    command: &'a str,
+}
+
+/// A row of `attention.csv`; `attention` is the scores joined by `;`.
+#[derive(serde::Serialize)]
+struct AttentionRow {
+    t_s: Option<f64>,
+    step: Option<u64>,
+    pursuer: usize,
+    action: Option<u64>,
+    lambda: Option<f64>,
+    eta: Option<f64>,
+    attention: String,
+}
+
+/// A row of `events.csv`; `detail` is the event's detail as JSON text.
+#[derive(serde::Serialize)]
+struct EventRow<'a> {
+    t_s: Option<f64>,
+    event: &'a str,
+    detail: String,
+}
+
+/// One CSV file being written, for errors that name it.
+struct CsvFile {
+    path: PathBuf,
+    out: csv::Writer<File>,
+}
+
+impl CsvFile {
+    fn create(dir: &Path, name: &str) -> Result<CsvFile, RecordError> {
+        let path = dir.join(name);
+        let out = csv::Writer::from_path(&path).map_err(|e| csv_err(&path, e))?;
+        Ok(CsvFile { path, out })
+    }
+
+    fn row(&mut self, row: impl serde::Serialize) -> Result<(), RecordError> {
+        self.out.serialize(row).map_err(|e| csv_err(&self.path, e))
+    }
+
+    /// Writes a header line alone (serde writes one with the first row; a file without
+    /// rows still gets its columns).
+    fn header_if_empty(&mut self, header: &[&str], rows: usize) -> Result<(), RecordError> {
+        if rows == 0 {
+            self.out
+                .write_record(header)
+                .map_err(|e| csv_err(&self.path, e))?;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<PathBuf, RecordError> {
+        self.out.flush().map_err(|source| RecordError::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(self.path)
+    }
+}
+
+fn csv_err(path: &Path, e: csv::Error) -> RecordError {
+    RecordError::Io {
+        path: path.into(),
+        source: std::io::Error::other(e),
+    }
+}
+
+const POSES: [&str; 7] = ["t_s", "step", "drone", "x_m", "y_m", "z_m", "age_ms"];
+const SETPOINTS: [&str; 6] = ["t_s", "step", "drone", "vx_mps", "vy_mps", "command"];
+const ATTENTION: [&str; 7] = [
+    "t_s",
+    "step",
+    "pursuer",
+    "action",
+    "lambda",
+    "eta",
+    "attention",
+];
+const EVENTS: [&str; 3] = ["t_s", "event", "detail"];
+
 /// Writes `poses.csv`, `setpoints.csv`, `attention.csv` and `events.csv` from a
-/// recording into `dir`. Returns the files written.
+/// recording into `dir` (RFC 4180 CSV: a name with a comma or a quote is quoted, an
+/// event's detail is its JSON text in one field; a value the recording lacks is empty).
+/// Returns the files written.
 pub fn export_csv(recording: &Path, dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
     let lines = read(recording)?;
     std::fs::create_dir_all(dir).map_err(|source| RecordError::Io {
         path: dir.into(),
         source,
     })?;
-    let open = |name: &str, header: &str| -> Result<(PathBuf, BufWriter<File>), RecordError> {
-        let p = dir.join(name);
-        let mut w = BufWriter::new(File::create(&p).map_err(|source| RecordError::Io {
-            path: p.clone(),
-            source,
-        })?);
-        writeln!(w, "{header}").map_err(|source| RecordError::Io {
-            path: p.clone(),
-            source,
-        })?;
-        Ok((p, w))
-    };
-    let (pp, mut poses) = open("poses.csv", "t_s,step,drone,x_m,y_m,z_m,age_ms")?;
-    let (sp, mut setpoints) = open("setpoints.csv", "t_s,step,drone,vx_mps,vy_mps,command")?;
-    let (ap, mut att) = open(
-        "attention.csv",
-        "t_s,step,pursuer,action,lambda,eta,attention",
-    )?;
-    let (ep, mut events) = open("events.csv", "t_s,event,detail")?;
-    let num = |v: &Value| v.as_f64().map(|x| x.to_string()).unwrap_or_default();
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |source| RecordError::Io {
-            path: p.clone(),
-            source,
-        }
-    };
+    let mut poses = CsvFile::create(dir, "poses.csv")?;
+    let mut setpoints = CsvFile::create(dir, "setpoints.csv")?;
+    let mut att = CsvFile::create(dir, "attention.csv")?;
+    let mut events = CsvFile::create(dir, "events.csv")?;
+    let (mut n_drones, mut n_pursuers, mut n_events) = (0, 0, 0);
     for l in &lines {
-        let t = num(&l["t_s"]);
+        let t_s = l["t_s"].as_f64();
         match l["kind"].as_str() {
             Some("tick") => {
-                let step = num(&l["step"]);
+                let step = l["step"].as_u64();
                 for d in l["drones"].as_array().into_iter().flatten() {
-                    let name = d["name"].as_str().unwrap_or("");
+                    let drone = d["name"].as_str().unwrap_or("");
                     let p = &d["position"];
-                    writeln!(
-                        poses,
-                        "{t},{step},{name},{},{},{},{}",
-                        num(&p[0]),
-                        num(&p[1]),
-                        num(&p[2]),
-                        num(&d["pose_age_ms"])
-                    )
-                    .map_err(io(&pp))?;
+                    poses.row(PoseRow {
+                        t_s,
+                        step,
+                        drone,
+                        x_m: p[0].as_f64(),
+                        y_m: p[1].as_f64(),
+                        z_m: p[2].as_f64(),
+                        age_ms: d["pose_age_ms"].as_f64(),
+                    })?;
                     let v = &d["setpoint"];
-                    writeln!(
-                        setpoints,
-                        "{t},{step},{name},{},{},{}",
-                        num(&v[0]),
-                        num(&v[1]),
-                        d["command"].as_str().unwrap_or("")
-                    )
-                    .map_err(io(&sp))?;
+                    setpoints.row(SetpointRow {
+                        t_s,
+                        step,
+                        drone,
+                        vx_mps: v[0].as_f64(),
+                        vy_mps: v[1].as_f64(),
+                        command: d["command"].as_str().unwrap_or(""),
+                    })?;
+                    n_drones += 1;
                 }
                 for (i, p) in l["pursuers"].as_array().into_iter().flatten().enumerate() {
-                    let a: Vec<String> = p["attention"]
+                    let scores: Vec<String> = p["attention"]
                         .as_array()
                         .into_iter()
                         .flatten()
-                        .map(num)
+                        .map(|v| v.as_f64().map(|x| x.to_string()).unwrap_or_default())
                         .collect();
-                    writeln!(
-                        att,
-                        "{t},{step},{i},{},{},{},{}",
-                        num(&p["action"]),
-                        num(&p["lambda"]),
-                        num(&p["eta"]),
-                        a.join(";")
-                    )
-                    .map_err(io(&ap))?;
+                    att.row(AttentionRow {
+                        t_s,
+                        step,
+                        pursuer: i,
+                        action: p["action"].as_u64(),
+                        lambda: p["lambda"].as_f64(),
+                        eta: p["eta"].as_f64(),
+                        attention: scores.join(";"),
+                    })?;
+                    n_pursuers += 1;
                 }
             }
             Some("event") => {
-                let detail = l["detail"].to_string().replace(',', ";");
-                writeln!(events, "{t},{},{detail}", l["event"].as_str().unwrap_or(""))
-                    .map_err(io(&ep))?;
+                events.row(EventRow {
+                    t_s,
+                    event: l["event"].as_str().unwrap_or(""),
+                    detail: l["detail"].to_string(),
+                })?;
+                n_events += 1;
             }
             _ => {}
         }
     }
-    for (p, w) in [
-        (&pp, &mut poses),
-        (&sp, &mut setpoints),
-        (&ap, &mut att),
-        (&ep, &mut events),
-    ] {
-        w.flush().map_err(io(p))?;
+    poses.header_if_empty(&POSES, n_drones)?;
+    setpoints.header_if_empty(&SETPOINTS, n_drones)?;
+    att.header_if_empty(&ATTENTION, n_pursuers)?;
+    events.header_if_empty(&EVENTS, n_events)?;
+    Ok(vec![
+        poses.finish()?,
+        setpoints.finish()?,
+        att.finish()?,
+        events.finish()?,
+    ])
+}
+
+/// A mission recording's pursuit over time, for [`crate::plot::distance`] and
+/// [`crate::plot::attention`]: pursuers and the evader by their roles in the header (as
+/// the dashboard's replay reads them), the distance in the arena's plane, and pursuer i's
+/// k-th attention score on the k-th of its teammates in the header's order.
+pub fn trace(recording: &Path, lines: &[Value]) -> Result<crate::plot::PursuitTrace, RecordError> {
+    use crate::plot::{PursuerTrace, PursuitTrace};
+    let parse = |message: String| RecordError::Format {
+        path: recording.into(),
+        message,
+    };
+    let header = lines
+        .iter()
+        .find(|l| l["kind"] == "header")
+        .ok_or_else(|| parse("no header line: the drones' roles are unknown".into()))?;
+    let drones = header["drones"]
+        .as_array()
+        .ok_or_else(|| parse("the header has no `drones` list".into()))?;
+    let role_names = |want: &dyn Fn(&str) -> bool| -> Vec<String> {
+        drones
+            .iter()
+            .filter(|d| d["role"].as_str().is_some_and(want))
+            .filter_map(|d| d["name"].as_str().map(str::to_string))
+            .collect()
+    };
+    let pursuers = role_names(&|r| r == "pursuer");
+    let evader = role_names(&|r| r.starts_with("evader")).into_iter().next();
+    let mut out = PursuitTrace {
+        evader: evader.clone().unwrap_or_else(|| "(none)".into()),
+        pursuers: pursuers
+            .iter()
+            .map(|name| PursuerTrace {
+                name: name.clone(),
+                distance_m: Vec::new(),
+                attention: pursuers
+                    .iter()
+                    .filter(|o| *o != name)
+                    .map(|o| (o.clone(), Vec::new()))
+                    .collect(),
+            })
+            .collect(),
+    };
+    for l in lines.iter().filter(|l| l["kind"] == "tick") {
+        let t = l["t_s"].as_f64().unwrap_or(f64::NAN);
+        let xy = |name: &str| -> Option<(f64, f64)> {
+            let d = l["drones"]
+                .as_array()?
+                .iter()
+                .find(|d| d["name"].as_str() == Some(name))?;
+            Some((d["position"][0].as_f64()?, d["position"][1].as_f64()?))
+        };
+        let e = evader.as_deref().and_then(xy);
+        for (i, p) in out.pursuers.iter_mut().enumerate() {
+            let d = match (xy(&p.name), e) {
+                (Some(a), Some(b)) => (a.0 - b.0).hypot(a.1 - b.1),
+                _ => f64::NAN,
+            };
+            p.distance_m.push((t, d));
+            let scores = &l["pursuers"][i]["attention"];
+            for (k, (_, s)) in p.attention.iter_mut().enumerate() {
+                s.push((t, scores[k].as_f64().unwrap_or(f64::NAN)));
+            }
+        }
     }
-    Ok(vec![pp, sp, ap, ep])
+    Ok(out)
+}
+
+/// Writes `distance.png` and `attention.png` of a recording into `dir`; returns them.
+pub fn plot(recording: &Path, dir: &Path) -> Result<Vec<PathBuf>, PlotFilesError> {
+    let lines = read(recording)?;
+    let tr = trace(recording, &lines)?;
+    std::fs::create_dir_all(dir).map_err(|source| RecordError::Io {
+        path: dir.into(),
+        source,
+    })?;
+    let (d, a) = (dir.join("distance.png"), dir.join("attention.png"));
+    crate::plot::distance(&d, &tr, 900, 400)?;
+    let h = (260 * tr.pursuers.len().max(1) as u32).min(crate::plot::MAX_SIDE);
+    crate::plot::attention(&a, &tr, 900, h)?;
+    Ok(vec![d, a])
+}
+
+/// Why a recording's figures were not written.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotFilesError {
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
 }
 
 #[cfg(test)]

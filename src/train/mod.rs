@@ -17,7 +17,6 @@
 pub mod checkpoint;
 pub mod config;
 pub mod net;
-mod plot;
 pub mod replay;
 pub mod rollout;
 
@@ -57,6 +56,8 @@ pub enum TrainError {
     Net(#[from] candle_core::Error),
     #[error("{0}")]
     Checkpoint(String),
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
 }
 
 /// One row of the learning curve: a validation checkpoint and the training since the
@@ -86,26 +87,136 @@ fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> 
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
-const CSV_HEADER: &str = "episode,env_steps,learning_steps,epsilon,wall_s,train_success,train_collisions_per_episode,train_return,loss,val_success,val_collision,val_timeout";
+/// The columns of `curve.csv`, the fields of [`CurveRow`] in order.
+pub const CSV_HEADER: [&str; 12] = [
+    "episode",
+    "env_steps",
+    "learning_steps",
+    "epsilon",
+    "wall_s",
+    "train_success",
+    "train_collisions_per_episode",
+    "train_return",
+    "loss",
+    "val_success",
+    "val_collision",
+    "val_timeout",
+];
 
 impl CurveRow {
-    fn csv(&self) -> String {
-        format!(
-            "{},{},{},{:.4},{:.1},{:.4},{:.4},{:.3},{:.6},{:.4},{:.4},{:.4}",
-            self.episode,
-            self.env_steps,
-            self.learning_steps,
-            self.epsilon,
-            self.wall_s,
-            self.train_success,
-            self.train_collisions_per_episode,
-            self.train_return,
-            self.loss,
-            self.val_success,
-            self.val_collision,
-            self.val_timeout
-        )
+    /// The row as `curve.csv` holds it: each value to the precision that matters.
+    fn csv_record(&self) -> [String; 12] {
+        [
+            self.episode.to_string(),
+            self.env_steps.to_string(),
+            self.learning_steps.to_string(),
+            format!("{:.4}", self.epsilon),
+            format!("{:.1}", self.wall_s),
+            format!("{:.4}", self.train_success),
+            format!("{:.4}", self.train_collisions_per_episode),
+            format!("{:.3}", self.train_return),
+            format!("{:.6}", self.loss),
+            format!("{:.4}", self.val_success),
+            format!("{:.4}", self.val_collision),
+            format!("{:.4}", self.val_timeout),
+        ]
     }
+}
+
+/// Writes a learning curve as `curve.csv` holds it.
+pub fn write_curve_csv(path: &Path, rows: &[CurveRow]) -> Result<(), TrainError> {
+    let err = |e: csv::Error| TrainError::Write {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e),
+    };
+    let mut w = csv::Writer::from_path(path).map_err(err)?;
+    w.write_record(CSV_HEADER).map_err(err)?;
+    for r in rows {
+        w.write_record(r.csv_record()).map_err(err)?;
+    }
+    w.flush().map_err(write_err(path))
+}
+
+/// Reads a `curve.csv` back (as [`write_curve_csv`] writes it; `NaN` loss before learning).
+pub fn read_curve_csv(path: &Path) -> Result<Vec<CurveRow>, TrainError> {
+    let err = |e: csv::Error| TrainError::Config(format!("{}: {e}", path.display()));
+    let mut r = csv::Reader::from_path(path).map_err(err)?;
+    let header: Vec<String> = r.headers().map_err(err)?.iter().map(String::from).collect();
+    if header != CSV_HEADER {
+        return Err(TrainError::Config(format!(
+            "{}: the columns are {header:?}, not {CSV_HEADER:?}",
+            path.display()
+        )));
+    }
+    r.deserialize::<CurveRecord>()
+        .map(|row| row.map(CurveRow::from).map_err(err))
+        .collect()
+}
+
+/// A CSV row of the curve (loss as a plain float: `NaN` reads as NaN).
+#[derive(Deserialize)]
+struct CurveRecord {
+    episode: usize,
+    env_steps: u64,
+    learning_steps: u64,
+    epsilon: f64,
+    wall_s: f64,
+    train_success: f64,
+    train_collisions_per_episode: f64,
+    train_return: f64,
+    loss: f64,
+    val_success: f64,
+    val_collision: f64,
+    val_timeout: f64,
+}
+
+impl From<CurveRecord> for CurveRow {
+    fn from(r: CurveRecord) -> CurveRow {
+        CurveRow {
+            episode: r.episode,
+            env_steps: r.env_steps,
+            learning_steps: r.learning_steps,
+            epsilon: r.epsilon,
+            wall_s: r.wall_s,
+            train_success: r.train_success,
+            train_collisions_per_episode: r.train_collisions_per_episode,
+            train_return: r.train_return,
+            loss: r.loss,
+            val_success: r.val_success,
+            val_collision: r.val_collision,
+            val_timeout: r.val_timeout,
+        }
+    }
+}
+
+/// Draws a learning curve: validation outcomes and training success over episodes, and
+/// the mean training return per pursuer.
+pub fn plot_curve(path: &Path, rows: &[CurveRow]) -> Result<(), crate::plot::PlotError> {
+    use crate::plot::{Panel, Series};
+    let pick = |label: &str, f: fn(&CurveRow) -> f64| Series {
+        label: label.into(),
+        points: rows.iter().map(|r| (r.episode as f64, f(r))).collect(),
+    };
+    let panels = [
+        Panel {
+            title: "validation outcomes and training success".into(),
+            y_label: "rate".into(),
+            y_range: Some((0.0, 1.0)),
+            series: vec![
+                pick("val success", |r| r.val_success),
+                pick("val collision", |r| r.val_collision),
+                pick("val timeout", |r| r.val_timeout),
+                pick("train success", |r| r.train_success),
+            ],
+        },
+        Panel {
+            title: "training return per pursuer".into(),
+            y_label: "return".into(),
+            y_range: None,
+            series: vec![pick("return", |r| r.train_return)],
+        },
+    ];
+    crate::plot::lines(path, "episode", &panels, 900, 600)
 }
 
 /// Training since the last curve row.
@@ -581,16 +692,8 @@ impl Trainer<'_> {
     /// Rewrites the CSV and the PNG from the rows so far (a resumed run's files are the
     /// checkpoint's, never half a row more).
     fn write_curve(&self) -> Result<(), TrainError> {
-        let csv = self.files.csv();
-        let mut text = String::from(CSV_HEADER);
-        text.push('\n');
-        for r in &self.run.rows {
-            text.push_str(&r.csv());
-            text.push('\n');
-        }
-        std::fs::write(&csv, text).map_err(write_err(&csv))?;
-        let png = self.files.png();
-        plot::curve(&png, &self.run.rows).map_err(write_err(&png))
+        write_curve_csv(&self.files.csv(), &self.run.rows)?;
+        Ok(plot_curve(&self.files.png(), &self.run.rows)?)
     }
 
     fn summary(&self, resumed_from: Option<usize>) -> Result<TrainSummary, TrainError> {
