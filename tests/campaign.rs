@@ -55,6 +55,17 @@ fn events(rec: &[Value]) -> Vec<String> {
         .collect()
 }
 
+/// Width and height of a PNG that decodes.
+fn png_size(path: &Path) -> (u32, u32) {
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut r = png::Decoder::new(std::io::BufReader::new(f))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    (info.width, info.height)
+}
+
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -73,10 +84,13 @@ fn a_three_trial_campaign_flies_every_trial_from_its_reset_start_and_counts_them
         "--seed",
         SEED,
         "--json",
+        "--plot",
+        dir.path().join("campaign.png").to_str().unwrap(),
     ]);
     assert!(out.status.success(), "campaign failed: {}", stderr(&out));
     let r = json(&out);
     assert_eq!(r["status"], "completed", "{r:#}");
+    assert_eq!(png_size(&dir.path().join("campaign.png")), (900, 500));
     assert_eq!(r["landing"], "landed");
     assert_eq!(r["ended_by"], Value::Null);
     let trials = r["trials"].as_array().unwrap();
@@ -166,6 +180,14 @@ fn a_three_trial_campaign_flies_every_trial_from_its_reset_start_and_counts_them
         assert_eq!(summary["capture_time_s"], t["capture_time_s"]);
         assert_eq!(summary["pursuit_steps"], t["pursuit_steps"]);
     }
+
+    // A trial's recording (a flight) draws its distance and attention figures.
+    let figs = dir.path().join("figs");
+    let rec0 = trials[0]["recording"].as_str().unwrap();
+    let o = dacoop(&["export", rec0, "--plot", figs.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(png_size(&figs.join("distance.png")), (900, 400));
+    assert_eq!(png_size(&figs.join("attention.png")), (900, 3 * 260));
 
     // Every rate is a count of these trials.
     fn flown(t: &Value) -> &Value {

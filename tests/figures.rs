@@ -16,7 +16,8 @@ const AWKWARD: &str = "a,\"b\"";
 const TICKS: usize = 30;
 
 /// A mission recording as the gateway writes one (header, ticks, events, summary): three
-/// pursuers, the first named [`AWKWARD`], and an evader.
+/// pursuers, the first named [`AWKWARD`], and an evader; returns its path and its lines
+/// as read back.
 fn recording(dir: &Path) -> (std::path::PathBuf, Vec<Value>) {
     let names = [AWKWARD, "p2", "p3", "e"];
     let mut lines = vec![
@@ -56,7 +57,11 @@ fn recording(dir: &Path) -> (std::path::PathBuf, Vec<Value>) {
     let path = dir.join("mission-1.jsonl");
     let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
     std::fs::write(&path, text).unwrap();
-    (path, lines)
+    // The values as the recording holds them: serde_json's default float parsing may
+    // differ from the written value in the last bit, and the CSV carries what it read.
+    let read = dacoop::record::read(&path).unwrap();
+    assert_eq!(read.len(), lines.len());
+    (path, read)
 }
 
 fn ticks(lines: &[Value]) -> Vec<&Value> {
@@ -107,10 +112,9 @@ fn a_drone_named_with_a_comma_and_quotes_round_trips_through_export_and_a_csv_re
         .flat_map(|t| t["drones"].as_array().unwrap())
         .collect();
     assert_eq!(rows.len(), want.len(), "one row per drone per tick");
-    let per_tick = ticks.iter().flat_map(|t| {
-        let t = t.clone();
-        t["drones"].as_array().unwrap().iter().map(move |_| t)
-    });
+    let per_tick = ticks
+        .iter()
+        .flat_map(|&t| t["drones"].as_array().unwrap().iter().map(move |_| t));
     for ((row, d), t) in rows.iter().zip(&want).zip(per_tick) {
         assert_eq!(row.len(), 7, "{row:?}");
         assert_eq!(&row[2], d["name"].as_str().unwrap());

@@ -79,6 +79,13 @@ fn a_short_run_writes_its_curve_plot_and_a_policy_the_runtime_flies() {
         + col(lines[2], "val_timeout");
     assert!((v - 1.0).abs() < 1e-9, "validation outcomes add up: {v}");
 
+    // The csv crate reads the curve back as the run's rows.
+    let rows = dacoop::train::read_curve_csv(&run.join("curve.csv")).unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!((rows[0].episode, rows[1].episode), (2, 4));
+    assert_eq!(rows[1].learning_steps, 60);
+    assert!((rows[1].val_success - col(lines[2], "val_success")).abs() < 1e-12);
+
     // The plot is a real PNG of the promised size.
     let decoder = png::Decoder::new(std::io::BufReader::new(
         std::fs::File::open(run.join("curve.png")).unwrap(),

@@ -168,7 +168,10 @@ pub fn lines(
                 .configure_mesh()
                 .x_desc(x_label)
                 .y_desc(&panel.y_label)
-                .light_line_style(RGBColor(235, 235, 235))
+                .x_label_formatter(&tick_label)
+                .y_label_formatter(&tick_label)
+                .max_light_lines(2)
+                .light_line_style(RGBColor(238, 238, 238))
                 .label_style(("sans-serif", 13))
                 .draw()
                 .map_err(|e| e.to_string())?;
@@ -244,8 +247,10 @@ pub fn outcomes(
             .disable_x_mesh()
             .x_labels(7)
             .x_label_formatter(&name)
+            .y_label_formatter(&tick_label)
+            .max_light_lines(2)
             .y_desc("rate (95 % interval)")
-            .light_line_style(RGBColor(235, 235, 235))
+            .light_line_style(RGBColor(238, 238, 238))
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(|e| e.to_string())?;
@@ -346,6 +351,21 @@ pub fn attention(
         })
         .collect();
     lines(path, "time (s)", &panels, width, height)
+}
+
+/// A tick value without trailing zeros: `200`, `0.25`, `1.5e6`.
+fn tick_label(v: &f64) -> String {
+    let v = *v;
+    if v != 0.0 && !(1e-3..1e5).contains(&v.abs()) {
+        return format!("{v:.1e}");
+    }
+    let s = format!("{v:.3}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" {
+        "0".into()
+    } else {
+        s.into()
+    }
 }
 
 fn unit(v: f64) -> f64 {
@@ -660,6 +680,15 @@ mod tests {
         }
         let e = lines(&tmp.path().join("no/such/dir.png"), "x", &[], 10, 10).unwrap_err();
         assert!(e.to_string().contains("no/such/dir.png"), "{e}");
+    }
+
+    #[test]
+    fn tick_labels_drop_trailing_zeros() {
+        let l = |v: f64| tick_label(&v);
+        assert_eq!(
+            [l(200.0), l(0.25), l(-0.0), l(0.0), l(-1.5), l(2.5e6)],
+            ["200", "0.25", "0", "0", "-1.5", "2.5e6"]
+        );
     }
 
     #[test]
