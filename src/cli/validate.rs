@@ -151,7 +151,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             print_summary(&summary);
         }
         if let Some(p) = &a.plot {
-            plot(p, &summary, &[summary.clone()])?;
+            plot(p, &summary, std::slice::from_ref(&summary))?;
         }
         return Ok(ExitCode::SUCCESS);
     }

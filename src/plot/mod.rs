@@ -135,7 +135,8 @@ pub fn colour(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
 }
 
-/// Line charts stacked vertically over one x axis (`x_label`; its range is the data's),
+/// Line charts stacked vertically over one x axis (`x_label`; from the data's first x to
+/// its last),
 /// `width`×`height` pixels, written to `path`.
 pub fn lines(
     path: &Path,
@@ -306,7 +307,7 @@ pub fn distance(
     height: u32,
 ) -> Result<(), PlotError> {
     let panel = Panel {
-        title: format!("distance to the evader {}", trace.evader),
+        title: format!("each pursuer's distance to the evader ({})", trace.evader),
         y_label: "distance (m)".into(),
         y_range: None,
         series: trace
@@ -393,11 +394,11 @@ fn finite_runs(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
     runs
 }
 
-/// The finite x values' range, from 0 if none is negative.
+/// The finite x values' range.
 fn x_range<'a>(points: impl Iterator<Item = &'a (f64, f64)>) -> Range<f64> {
     let (lo, hi) = extent(points.map(|p| p.0));
     match (lo, hi) {
-        (Some(lo), Some(hi)) => padded(lo.min(0.0), hi, 0.0),
+        (Some(lo), Some(hi)) => padded(lo, hi, 0.0),
         _ => 0.0..1.0,
     }
 }
@@ -699,6 +700,11 @@ mod tests {
         let r = padded(f64::NAN, f64::NEG_INFINITY, 0.05);
         assert!(r.start.is_finite() && r.end > r.start);
         assert_eq!(data_range([f64::NAN].into_iter()), 0.0..1.0);
+        // A mission's clock starts before the pursuit: the x axis starts with the data.
+        assert_eq!(
+            x_range([(54.0, 1.0), (f64::NAN, 0.0), (78.0, 2.0)].iter()),
+            54.0..78.0
+        );
         assert_eq!(
             finite_runs(&[(0.0, 0.0), (1.0, f64::NAN), (2.0, 1.0), (3.0, 1.0)]).len(),
             2
