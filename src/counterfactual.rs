@@ -162,7 +162,9 @@ fn mission_ticks(path: &Path, arena: &Arena, lines: &[Value]) -> Result<Vec<Tick
                 .collect()
         })
         .unwrap_or_default();
-    let pursuer_at: Vec<usize> = (0..roles.len()).filter(|&i| roles[i] == "pursuer").collect();
+    let pursuer_at: Vec<usize> = (0..roles.len())
+        .filter(|&i| roles[i] == "pursuer")
+        .collect();
     let evader_at = (0..roles.len()).find(|&i| roles[i].starts_with("evader"));
     let mut ticks = Vec::new();
     let mut headings: Option<Vec<Vec2>> = None;

@@ -337,6 +337,14 @@
       arrow(gHead, p, [p[0] + u[0] * HEADING_LEN, p[1] + u[1] * HEADING_LEN], 'heading-arrow', 'head-heading', { 'data-drone': d.name });
     }
 
+    // another policy's headings (replay, after Compare): dashed
+    for (const c of view.counterfactual || []) {
+      const p = pos.get(c.pursuer);
+      const u = unit(c.heading);
+      if (!p || !u) continue;
+      arrow(gHead, p, [p[0] + u[0] * HEADING_LEN, p[1] + u[1] * HEADING_LEN], 'cf-arrow' + (c.same_action === false ? ' cf-differs' : ''), 'head-heading', { 'data-cf': c.pursuer });
+    }
+
     // attention arrows, one lane each way
     gAtt.replaceChildren();
     gForces.replaceChildren();
@@ -895,6 +903,30 @@
     return { id, header, summary, events, frames, drones, pursuers, evader };
   }
 
+  async function compareReplay() {
+    const r = S.replay;
+    const policy = $('replay-compare').value.trim();
+    if (!r || !policy) {
+      showError('compare', new Error(r ? 'name a policy to compare with' : 'no replay open'));
+      return;
+    }
+    const path = `/api/v1/recordings/${encodeURIComponent(r.id)}/counterfactual?policy=${encodeURIComponent(policy)}`;
+    try {
+      const c = await api('GET', path);
+      const byStep = new Map();
+      for (const d of c.decisions || []) {
+        if (!byStep.has(d.step)) byStep.set(d.step, []);
+        byStep.get(d.step).push(d);
+      }
+      r.cf = { policy, byStep };
+      const agree = isNum(c.action_agreement) ? `${(100 * c.action_agreement).toFixed(1)} % same actions` : 'no actions compared';
+      $('replay-cf').textContent = `${policy}: ${agree}, headings differ ${isNum(c.heading_diff_mean_deg) ? c.heading_diff_mean_deg.toFixed(1) : '—'}° on average`;
+      seekIndex(r.idx);
+    } catch (e) {
+      showError(`GET ${path}`, e);
+    }
+  }
+
   async function startReplay(id) {
     const path = '/api/v1/recordings/' + encodeURIComponent(id);
     let text;
@@ -916,7 +948,8 @@
       return;
     }
     pauseReplay();
-    S.replay = Object.assign(rec, { idx: 0, playing: false, t: rec.frames[0].t });
+    S.replay = Object.assign(rec, { idx: 0, playing: false, t: rec.frames[0].t, cf: null });
+    $('replay-cf').textContent = '';
     S.mode = 'replay';
     const slider = $('replay-slider');
     slider.max = String(rec.frames.length - 1);
@@ -947,7 +980,8 @@
     }
     for (const pts of trails.values()) pts.reverse();
     const status = new Map(f.pursuers.map((p) => [p.name, p.status]));
-    return { t: f.t, drones: f.drones.map((d) => Object.assign({}, d, { status: status.get(d.name) })), pursuers: f.pursuers, trails };
+    const cf = r.cf && r.cf.byStep.get(f.step);
+    return { t: f.t, drones: f.drones.map((d) => Object.assign({}, d, { status: status.get(d.name) })), pursuers: f.pursuers, trails, counterfactual: cf || [] };
   }
 
   function seekIndex(i) {
@@ -1302,6 +1336,7 @@
   $('recordings-refresh').addEventListener('click', () => refreshRecordings(true));
   $('replay-play').addEventListener('click', () => (S.replay && S.replay.playing ? pauseReplay() : playReplay()));
   $('replay-close').addEventListener('click', stopReplay);
+  $('replay-compare-go').addEventListener('click', compareReplay);
   $('replay-slider').addEventListener('input', (e) => { pauseReplay(); seekIndex(Number(e.target.value)); });
   window.addEventListener('unhandledrejection', (e) => showError('unexpected', e.reason));
 

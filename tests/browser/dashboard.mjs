@@ -367,6 +367,15 @@ async function main() {
       }, 5000, 100);
     }
     log('distance and attention plots drawn');
+    // Compare with the policy that flew it: its headings drawn dashed, every action the same.
+    await page.getByTestId('replay-compare').fill('default');
+    await page.getByTestId('replay-compare-go').click();
+    const cfText = await poll('the counterfactual headings drawn', async () => {
+      const n = await page.locator('#g-headings .cf-arrow').count();
+      const t = (await page.getByTestId('replay-cf').textContent()) || '';
+      return { ok: n === 3 && /100\.0 % same actions/.test(t), value: t, detail: `${n} dashed headings, '${t}'` };
+    }, 15000, 100);
+    log(`compared: ${cfText}`);
     await shot('05-replay.png');
 
     // ---------------------------------------------------------------- 6. release the latch
