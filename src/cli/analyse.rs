@@ -29,6 +29,10 @@ pub struct AnalyseArgs {
     arena: Option<String>,
     #[arg(long)]
     json: bool,
+    /// Also draw the formation-score comparison (the paper's Fig. "Effects of APF-A" (b)):
+    /// the frequency of S^APF-A > S^APF and of S^APF-A ≤ S^APF against α0.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 fn onnx(spec: &str) -> anyhow::Result<OnnxPolicy> {
@@ -49,6 +53,9 @@ pub fn run(a: AnalyseArgs) -> anyhow::Result<ExitCode> {
             analysis::simulated(&policy, &label, &arena, a.episodes, a.seed)?
         }
     };
+    if let Some(p) = &a.plot {
+        plot(p, &report)?;
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -84,4 +91,42 @@ fn print(r: &Report) {
     }
     println!();
     println!("wall       {:.1} s", r.wall_s);
+}
+
+/// The formation-score comparison against α0, with E1's rate in the title.
+fn plot(path: &std::path::Path, r: &Report) -> anyhow::Result<()> {
+    use dacoop::plot::{Panel, Series};
+    let points = |above: bool| -> Vec<(f64, f64)> {
+        r.formation_rates
+            .iter()
+            .filter_map(|(a, rate)| rate.map(|x| (*a, if above { x } else { 1.0 - x })))
+            .collect()
+    };
+    let title = format!(
+        "{}: S^APF-A vs S^APF over the 24 pairs (E1 {})",
+        r.policy,
+        pct(r.e1_rate)
+    );
+    dacoop::plot::lines(
+        path,
+        "α0",
+        &[Panel {
+            title,
+            y_label: "frequency".into(),
+            y_range: Some((0.0, 1.0)),
+            series: vec![
+                Series {
+                    label: "S^APF-A > S^APF".into(),
+                    points: points(true),
+                },
+                Series {
+                    label: "S^APF-A ≤ S^APF".into(),
+                    points: points(false),
+                },
+            ],
+        }],
+        900,
+        500,
+    )?;
+    Ok(())
 }
