@@ -135,6 +135,14 @@ impl CampaignHandle {
     pub fn report(&self) -> Report {
         self.report.borrow().clone()
     }
+    /// Where the campaign is, without copying its report.
+    pub fn status(&self) -> Status {
+        self.report.borrow().status
+    }
+    /// `f` of the report as it is now, without copying it.
+    pub fn with_report<T>(&self, f: impl FnOnce(&Report) -> T) -> T {
+        f(&self.report.borrow())
+    }
     pub fn subscribe(&self) -> watch::Receiver<Report> {
         self.report.subscribe()
     }

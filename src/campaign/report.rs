@@ -8,7 +8,8 @@ use serde::Serialize;
 
 use super::predict::Prediction;
 use crate::pursuit::Outcome;
-use crate::validate::{Rate, VehicleModel};
+pub use crate::validate::Rates;
+use crate::validate::VehicleModel;
 
 /// Where a campaign is, or how it ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -74,56 +75,6 @@ impl Trial {
             Some("timeout") => Some(Outcome::Timeout),
             Some("collision") => Some(Outcome::Collision),
             _ => None,
-        }
-    }
-}
-
-/// Outcome counts and rates over some trials, with 95 % Wilson intervals.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Rates {
-    pub counted: usize,
-    pub successes: usize,
-    pub collisions: usize,
-    pub timeouts: usize,
-    pub success_rate: f64,
-    pub collision_rate: f64,
-    pub timeout_rate: f64,
-    pub success_ci95: [f64; 2],
-    pub collision_ci95: [f64; 2],
-    pub timeout_ci95: [f64; 2],
-    /// Mean over the captures (s); None without one.
-    pub mean_capture_time_s: Option<f64>,
-}
-
-impl Rates {
-    /// The rates of these outcomes (and capture times).
-    pub fn of(outcomes: &[(Outcome, Option<f64>)]) -> Rates {
-        let n = outcomes.len();
-        let count = |o: Outcome| outcomes.iter().filter(|(x, _)| *x == o).count();
-        let (s, c, t) = (
-            count(Outcome::Captured),
-            count(Outcome::Collision),
-            count(Outcome::Timeout),
-        );
-        let times: Vec<f64> = outcomes
-            .iter()
-            .filter(|(o, _)| *o == Outcome::Captured)
-            .filter_map(|(_, t)| *t)
-            .collect();
-        let (rs, rc, rt) = (Rate::wilson(s, n), Rate::wilson(c, n), Rate::wilson(t, n));
-        Rates {
-            counted: n,
-            successes: s,
-            collisions: c,
-            timeouts: t,
-            success_rate: rs.rate,
-            collision_rate: rc.rate,
-            timeout_rate: rt.rate,
-            success_ci95: [rs.low, rs.high],
-            collision_ci95: [rc.low, rc.high],
-            timeout_ci95: [rt.low, rt.high],
-            mean_capture_time_s: (!times.is_empty())
-                .then(|| times.iter().sum::<f64>() / times.len() as f64),
         }
     }
 }

@@ -60,28 +60,26 @@ pub(super) fn flying(app: &App) -> Option<CampaignBrief> {
     lock(&app.campaigns)
         .iter()
         .rev()
-        .find(|h| !h.report().status.is_final())
+        .find(|h| !h.status().is_final())
         .map(brief)
 }
 
 fn brief(h: &CampaignHandle) -> CampaignBrief {
-    let r = h.report();
-    let current = (r.status == Status::Flying)
-        .then(|| {
-            r.trials
-                .iter()
-                .find(|t| t.outcome.is_none())
-                .map(|t| t.trial)
-        })
-        .flatten();
-    CampaignBrief {
+    h.with_report(|r| CampaignBrief {
         id: r.id.clone(),
         status: crate::gateway::serde_name(r.status),
         trials_planned: r.trials_planned,
         trials: r.rates.counted,
         successes: r.rates.successes,
-        current_trial: current,
-    }
+        current_trial: (r.status == Status::Flying)
+            .then(|| {
+                r.trials
+                    .iter()
+                    .find(|t| t.outcome.is_none())
+                    .map(|t| t.trial)
+            })
+            .flatten(),
+    })
 }
 
 pub(super) fn routes(
@@ -162,7 +160,7 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
         c.push(handle.clone());
         let keep = app.cfg.server.max_missions_kept;
         while c.len() > keep {
-            match c.iter().position(|h| h.report().status.is_final()) {
+            match c.iter().position(|h| h.status().is_final()) {
                 Some(i) => {
                     c.remove(i);
                 }
@@ -211,7 +209,7 @@ async fn campaign(State(app): AppState, Id(id): Id) -> ApiResult<Json<Report>> {
 async fn abort_campaign(State(app): AppState, Id(id): Id, body: Body) -> ApiResult<Response> {
     body.check()?;
     let h = find(&app, &id)?;
-    if h.report().status.is_final() {
+    if h.status().is_final() {
         return Err(ApiError::conflict(format!("campaign '{id}' is over")));
     }
     h.abort();

@@ -105,6 +105,57 @@ impl Rate {
     }
 }
 
+/// Outcome counts and rates over some episodes or trials, with 95 % Wilson intervals.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Rates {
+    /// How many outcomes are counted.
+    pub counted: usize,
+    pub successes: usize,
+    pub collisions: usize,
+    pub timeouts: usize,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    pub timeout_rate: f64,
+    pub success_ci95: [f64; 2],
+    pub collision_ci95: [f64; 2],
+    pub timeout_ci95: [f64; 2],
+    /// Mean over the captures (s); None without one.
+    pub mean_capture_time_s: Option<f64>,
+}
+
+impl Rates {
+    /// The rates of these outcomes (and capture times).
+    pub fn of(outcomes: &[(Outcome, Option<f64>)]) -> Rates {
+        let n = outcomes.len();
+        let count = |o: Outcome| outcomes.iter().filter(|(x, _)| *x == o).count();
+        let (s, c, t) = (
+            count(Outcome::Captured),
+            count(Outcome::Collision),
+            count(Outcome::Timeout),
+        );
+        let times: Vec<f64> = outcomes
+            .iter()
+            .filter(|(o, _)| *o == Outcome::Captured)
+            .filter_map(|(_, t)| *t)
+            .collect();
+        let (rs, rc, rt) = (Rate::wilson(s, n), Rate::wilson(c, n), Rate::wilson(t, n));
+        Rates {
+            counted: n,
+            successes: s,
+            collisions: c,
+            timeouts: t,
+            success_rate: rs.rate,
+            collision_rate: rc.rate,
+            timeout_rate: rt.rate,
+            success_ci95: [rs.low, rs.high],
+            collision_ci95: [rc.low, rc.high],
+            timeout_ci95: [rt.low, rt.high],
+            mean_capture_time_s: (!times.is_empty())
+                .then(|| times.iter().sum::<f64>() / times.len() as f64),
+        }
+    }
+}
+
 /// The results of a validation run.
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
@@ -251,19 +302,16 @@ fn summarise(
     results: Vec<EpisodeResult>,
     wall_s: f64,
 ) -> Summary {
-    let n = results.len();
-    let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count();
-    let (s, c, t) = (
-        count(Outcome::Captured),
-        count(Outcome::Collision),
-        count(Outcome::Timeout),
-    );
-    let times: Vec<f64> = results
+    let outcomes: Vec<(Outcome, Option<f64>)> = results
         .iter()
-        .filter(|r| r.outcome == Outcome::Captured)
-        .map(|r| r.steps as f64 * opts.env.dt)
+        .map(|r| {
+            let time = (r.outcome == Outcome::Captured).then_some(r.steps as f64 * opts.env.dt);
+            (r.outcome, time)
+        })
         .collect();
-    let mean = (!times.is_empty()).then(|| times.iter().sum::<f64>() / times.len() as f64);
+    let rates = Rates::of(&outcomes);
+    let times: Vec<f64> = outcomes.iter().filter_map(|(_, t)| *t).collect();
+    let mean = rates.mean_capture_time_s;
     let ci = mean.and_then(|m| {
         (times.len() > 1).then(|| {
             let var =
@@ -272,7 +320,6 @@ fn summarise(
         })
     });
     let steps: u64 = results.iter().map(|r| r.steps as u64).sum();
-    let (rs, rc, rt) = (Rate::wilson(s, n), Rate::wilson(c, n), Rate::wilson(t, n));
     Summary {
         policy,
         arena: opts.arena.name.clone(),
@@ -283,16 +330,16 @@ fn summarise(
             .map_or("reference".into(), |f| f.model.name.clone()),
         seed: seeds.first().copied().unwrap_or(opts.seed),
         seeds,
-        episodes: n,
-        successes: s,
-        collisions: c,
-        timeouts: t,
-        success_rate: rs.rate,
-        collision_rate: rc.rate,
-        timeout_rate: rt.rate,
-        success_ci95: [rs.low, rs.high],
-        collision_ci95: [rc.low, rc.high],
-        timeout_ci95: [rt.low, rt.high],
+        episodes: rates.counted,
+        successes: rates.successes,
+        collisions: rates.collisions,
+        timeouts: rates.timeouts,
+        success_rate: rates.success_rate,
+        collision_rate: rates.collision_rate,
+        timeout_rate: rates.timeout_rate,
+        success_ci95: rates.success_ci95,
+        collision_ci95: rates.collision_ci95,
+        timeout_ci95: rates.timeout_ci95,
         mean_capture_time_s: mean,
         capture_time_ci95_s: ci,
         steps,
