@@ -253,8 +253,23 @@ fn analyse_step(
     }
 }
 
+/// Episodes flown in lockstep by one worker: their rows go through the network as one
+/// batch per step, which costs far less per row than a batch per episode.
+const LOCKSTEP: usize = 32;
+
+/// One episode of [`simulated`], in flight.
+struct Flying {
+    world: World,
+    rng: rand_chacha::ChaCha8Rng,
+    obs: Vec<f32>,
+    /// Where its rows start in the step's batch, and how many there are.
+    rows: (usize, usize),
+    done: bool,
+}
+
 /// Both analyses over `episodes` validation episodes of `policy` (seed `seed`, three
-/// pursuers, the reference's rules), on all cores.
+/// pursuers, the reference's rules), on all cores. Each episode draws from its own
+/// stream, so the counts do not depend on how episodes are grouped or scheduled.
 pub fn simulated(
     policy: &OnnxPolicy,
     label: &str,
@@ -264,33 +279,13 @@ pub fn simulated(
 ) -> Result<Report, PolicyError> {
     let started = std::time::Instant::now();
     let env = EnvConfig::default();
-    let per: Vec<Counts> = (0..episodes)
+    let groups: Vec<std::ops::Range<usize>> = (0..episodes)
+        .step_by(LOCKSTEP)
+        .map(|s| s..(s + LOCKSTEP).min(episodes))
+        .collect();
+    let per: Vec<Counts> = groups
         .into_par_iter()
-        .map(|index| {
-            let mut rng = episode_rng(seed, index);
-            let mut world = World::reset(arena, 3, &mut rng);
-            let mut counts = Counts::new();
-            let mut runner: RawRunner = policy.raw_runner(2)?;
-            let (mut q, mut att) = (Vec::new(), Vec::new());
-            let w = obs_width(2);
-            let mut obs64 = vec![0.0; 3 * w];
-            loop {
-                world.observe(env.perception, &mut obs64);
-                let obs: Vec<f32> = obs64.iter().map(|&x| x as f32).collect();
-                // One batch: the decision's rows and the rows with a neighbour removed.
-                runner.infer(&rows_for(&world, &obs), &mut q, &mut att)?;
-                let attention: Vec<f64> = att[..3 * 2].iter().map(|&x| x as f64).collect();
-                analyse_step(&env, &world, &obs, &q, &attention, &mut counts);
-                let params: Vec<ApfParams> = q[..3 * ACTIONS]
-                    .chunks(ACTIONS)
-                    .map(|r| decode_action(crate::policy::onnx::argmax(r)))
-                    .collect();
-                let rep = world.step(arena, &env, Mode::Validation, &params, &attention, &mut rng);
-                if rep.outcome.is_some() || world.t > env.max_steps {
-                    return Ok(counts);
-                }
-            }
-        })
+        .map(|group| fly_lockstep(policy, arena, &env, seed, group))
         .collect::<Result<_, PolicyError>>()?;
     let mut total = Counts::new();
     for c in &per {
@@ -302,6 +297,71 @@ pub fn simulated(
         total,
         started.elapsed().as_secs_f64(),
     ))
+}
+
+/// Flies `group`'s episodes to their ends, a step of all of them at a time.
+fn fly_lockstep(
+    policy: &OnnxPolicy,
+    arena: &Arena,
+    env: &EnvConfig,
+    seed: u64,
+    group: std::ops::Range<usize>,
+) -> Result<Counts, PolicyError> {
+    let w = obs_width(2);
+    let mut flying: Vec<Flying> = group
+        .map(|index| {
+            let mut rng = episode_rng(seed, index);
+            let world = World::reset(arena, 3, &mut rng);
+            Flying {
+                world,
+                rng,
+                obs: Vec::with_capacity(3 * w),
+                rows: (0, 0),
+                done: false,
+            }
+        })
+        .collect();
+    let mut counts = Counts::new();
+    let mut runner: RawRunner = policy.raw_runner(2)?;
+    let (mut q, mut att) = (Vec::new(), Vec::new());
+    let mut obs64 = vec![0.0; 3 * w];
+    let mut batch: Vec<f32> = Vec::new();
+    while flying.iter().any(|f| !f.done) {
+        batch.clear();
+        for f in flying.iter_mut().filter(|f| !f.done) {
+            f.world.observe(env.perception, &mut obs64);
+            f.obs.clear();
+            f.obs.extend(obs64.iter().map(|&x| x as f32));
+            // The decision's rows, then the rows with a neighbour removed.
+            let rows = rows_for(&f.world, &f.obs);
+            f.rows = (batch.len() / w, rows.len() / w);
+            batch.extend_from_slice(&rows);
+        }
+        runner.infer(&batch, &mut q, &mut att)?;
+        for f in flying.iter_mut().filter(|f| !f.done) {
+            let (first, n) = f.rows;
+            let q = &q[first * ACTIONS..(first + n) * ACTIONS];
+            let attention: Vec<f64> = att[first * 2..(first + 3) * 2]
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
+            analyse_step(env, &f.world, &f.obs, q, &attention, &mut counts);
+            let params: Vec<ApfParams> = q[..3 * ACTIONS]
+                .chunks(ACTIONS)
+                .map(|r| decode_action(crate::policy::onnx::argmax(r)))
+                .collect();
+            let rep = f.world.step(
+                arena,
+                env,
+                Mode::Validation,
+                &params,
+                &attention,
+                &mut f.rng,
+            );
+            f.done = rep.outcome.is_some() || f.world.t > env.max_steps;
+        }
+    }
+    Ok(counts)
 }
 
 /// Both analyses on a mission's recording: the observations, attention and state each
@@ -361,5 +421,18 @@ mod tests {
         );
         // p_0 − e = (10, 0); (p_1 − e) = (200, 0), (p_2 − e) = (0, 300): 2000 + 0.
         assert_eq!(formation_score(&w, 0, Vec2::new(1010.0, 1000.0)), 2000.0);
+    }
+
+    #[test]
+    fn episodes_flown_in_lockstep_count_as_when_flown_alone() {
+        let policy = crate::policy::default_policy().unwrap();
+        let (arena, env) = (Arena::training(), EnvConfig::default());
+        let together = fly_lockstep(&policy, &arena, &env, 3, 0..6).unwrap();
+        let mut alone = Counts::new();
+        for i in 0..6 {
+            alone.add(&fly_lockstep(&policy, &arena, &env, 3, i..i + 1).unwrap());
+        }
+        assert!(together.states > 0 && together.events.e1 > 0);
+        assert_eq!(together, alone);
     }
 }
