@@ -93,6 +93,17 @@ pub struct CampaignHandle {
 }
 
 impl CampaignHandle {
+    /// This handle, its trials' recording lines also sent to `tx` (see
+    /// [`MissionHandle::with_lines`]).
+    pub fn with_lines(
+        mut self,
+        tx: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
+    ) -> CampaignHandle {
+        self.root = self.root.with_lines(tx);
+        self.current = Arc::new(Mutex::new(self.root.clone()));
+        self
+    }
+
     /// A handle for campaign `id`, its report not yet predicted.
     pub fn new(id: &str, policy: &str, spec: &Spec) -> CampaignHandle {
         let root = MissionHandle::with_id(&report::trial_id(id, 0));

@@ -21,6 +21,9 @@ pub struct BenchApiArgs {
     /// REST clients, each looping on GET /api/v1/fleet.
     #[arg(long, default_value_t = 4)]
     rest_clients: usize,
+    /// Foxglove live-view viewers (each subscribed to every channel), beside the others.
+    #[arg(long, default_value_t = 0)]
+    foxglove_clients: usize,
     /// Seconds per measurement.
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
@@ -67,6 +70,11 @@ pub async fn run(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
         },
     ));
     let addr = bound_rx.await.context("the web server did not start")?;
+    let live = if a.foxglove_clients > 0 {
+        Some(dacoop::server::foxglove::start(app.clone(), "127.0.0.1:0".parse()?).await?)
+    } else {
+        None
+    };
     // A mission in flight, so that the stream carries every pursuer's decisions.
     let (code, body) =
         dacoop::server::load::request(addr, "POST", "/api/v1/missions", "{}").await?;
@@ -97,20 +105,26 @@ pub async fn run(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
     tokio::time::sleep(std::time::Duration::from_secs_f64(a.seconds)).await;
     let idle = (gateway_cpu_s() - c0) / t0.elapsed().as_secs_f64();
     let (c1, t1) = (gateway_cpu_s(), std::time::Instant::now());
-    let out = tokio::process::Command::new(std::env::current_exe()?)
-        .args([
-            "load",
-            &addr.to_string(),
-            "--live",
-            &a.clients.to_string(),
-            "--rest",
-            &a.rest_clients.to_string(),
-            "--seconds",
-            &a.seconds.to_string(),
-        ])
-        .output()
-        .await
-        .context("running the load process")?;
+    let mut load = tokio::process::Command::new(std::env::current_exe()?);
+    load.args([
+        "load",
+        &addr.to_string(),
+        "--live",
+        &a.clients.to_string(),
+        "--rest",
+        &a.rest_clients.to_string(),
+        "--seconds",
+        &a.seconds.to_string(),
+    ]);
+    if let Some(live) = &live {
+        load.args([
+            "--foxglove".to_string(),
+            format!("ws://{}/", live.addr),
+            "--foxglove-clients".to_string(),
+            a.foxglove_clients.to_string(),
+        ]);
+    }
+    let out = load.output().await.context("running the load process")?;
     let busy = (gateway_cpu_s() - c1) / t1.elapsed().as_secs_f64();
     if !out.status.success() {
         bail!(
@@ -122,6 +136,9 @@ pub async fn run(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
     report["drones"] = a.drones.into();
     report["gateway_cpu_percent_no_clients"] = (idle * 100.0).into();
     report["gateway_cpu_percent_under_load"] = (busy * 100.0).into();
+    if let Some(live) = live {
+        live.stop().await;
+    }
     app.shutdown().await;
     let _ = stop_srv.send(());
     fleet.close();

@@ -31,6 +31,11 @@ pub struct ServeArgs {
     /// policies_dir, `policies`).
     #[arg(long, value_name = "DIR")]
     policies: Option<PathBuf>,
+    /// Also serve the Foxglove live view (Foxglove WebSocket protocol) here, e.g.
+    /// 127.0.0.1:8765 (or [server] foxglove); off by default. Beyond loopback it needs
+    /// the token.
+    #[arg(long, value_name = "ADDR:PORT")]
+    foxglove: Option<std::net::SocketAddr>,
 }
 
 pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
@@ -46,6 +51,10 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         .filter(|t| !t.is_empty());
     if !a.bind.ip().is_loopback() && token.is_none() {
         return Err(dacoop::server::ServerError::NoToken(a.bind).into());
+    }
+    let foxglove = a.foxglove.or(cfg.server.foxglove);
+    if let Some(fg) = foxglove.filter(|fg| !fg.ip().is_loopback() && token.is_none()) {
+        return Err(dacoop::server::ServerError::NoFoxgloveToken(fg).into());
     }
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     // The configured policy must load before anything flies.
@@ -71,6 +80,14 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         };
     };
     println!("dacoop serve: dashboard and API at http://{addr}/");
+    let live = match foxglove {
+        Some(fg) => {
+            let live = dacoop::server::foxglove::start(app.clone(), fg).await?;
+            println!("dacoop serve: Foxglove live view at ws://{}/", live.addr);
+            Some(live)
+        }
+        None => None,
+    };
     eprintln!(
         "{} drones, mocap {}, recordings in {}; Ctrl-C or SIGTERM lands the fleet and exits",
         cfg.drones.len(),
@@ -91,6 +108,9 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         }
     };
     report_landing(&landing);
+    if let Some(live) = live {
+        live.stop().await;
+    }
     let _ = stop_tx.send(());
     fleet.close();
     report_sim(sim.as_ref());

@@ -483,6 +483,11 @@ pub struct ServerConfig {
     /// connection is closed; idle keep-alive connections close after it too.
     #[serde(default = "default_header_timeout")]
     pub header_timeout_s: f64,
+    /// Where the Foxglove live view (Foxglove WebSocket protocol) listens, e.g.
+    /// `"127.0.0.1:8765"`; off when absent. `serve --foxglove` overrides it. Beyond
+    /// loopback it needs the token, as the API does.
+    #[serde(default)]
+    pub foxglove: Option<std::net::SocketAddr>,
 }
 
 impl Default for ServerConfig {
@@ -494,6 +499,7 @@ impl Default for ServerConfig {
             max_missions_kept: default_missions_kept(),
             max_connections: default_max_connections(),
             header_timeout_s: default_header_timeout(),
+            foxglove: None,
         }
     }
 }

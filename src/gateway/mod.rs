@@ -100,6 +100,9 @@ pub struct MissionHandle {
     estopped: Arc<std::sync::atomic::AtomicBool>,
     abort: Arc<tokio::sync::Notify>,
     aborted: Arc<std::sync::atomic::AtomicBool>,
+    /// Where the mission's recording lines are also sent as they are written (the
+    /// Foxglove live view), when anyone listens.
+    lines: Option<tokio::sync::broadcast::Sender<Arc<serde_json::Value>>>,
 }
 
 impl Default for MissionHandle {
@@ -112,6 +115,7 @@ impl Default for MissionHandle {
             estopped: Arc::default(),
             abort: Arc::default(),
             aborted: Arc::default(),
+            lines: None,
         }
     }
 }
@@ -140,6 +144,22 @@ impl MissionHandle {
             live: Arc::new(watch::channel(None).0),
             state: watch::channel(MissionState::default()).0,
             ..self.clone()
+        }
+    }
+    /// This handle, its mission's recording lines also sent to `tx` (and those of the
+    /// missions [`in_series`](Self::in_series) with it).
+    pub fn with_lines(
+        mut self,
+        tx: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
+    ) -> MissionHandle {
+        self.lines = Some(tx);
+        self
+    }
+    /// Sends a recording line to the listeners of [`with_lines`](Self::with_lines), if
+    /// there are any (a slow listener misses lines; the mission never waits).
+    pub(crate) fn tap(&self, line: &serde_json::Value) {
+        if let Some(tx) = self.lines.as_ref().filter(|tx| tx.receiver_count() > 0) {
+            let _ = tx.send(Arc::new(line.clone()));
         }
     }
     /// Whether an abort has been asked for.

@@ -196,7 +196,14 @@ impl Flight {
 
     fn event(&mut self, event: &str, detail: serde_json::Value) -> Result<(), MissionError> {
         let line = json!({"kind": "event", "t_s": self.ts(), "event": event, "detail": detail});
-        Ok(self.rec.write(&line)?)
+        self.record(&line)
+    }
+
+    /// Writes a line to the recording and hands it to the live listeners.
+    fn record(&mut self, line: &serde_json::Value) -> Result<(), MissionError> {
+        self.rec.write(line)?;
+        self.handle.tap(line);
+        Ok(())
     }
 
     /// An emergency stop or an abort has been asked for.
@@ -576,7 +583,7 @@ impl Flight {
                 .collect();
             let line = json!({"kind": "positioning", "t_s": self.ts(), "stage": stage,
                               "stages": stages, "drones": drones});
-            self.rec.write(&line)?;
+            self.record(&line)?;
         }
     }
 
@@ -735,7 +742,7 @@ impl Flight {
                 &fleet,
                 &decided,
             );
-            self.rec.write(&line)?;
+            self.record(&line)?;
             if let Some(o) = out.outcome {
                 let name = match o {
                     Outcome::Captured => "captured",
@@ -875,7 +882,7 @@ impl Flight {
             error: None,
         };
         let line = json!({"kind": "summary", "t_s": self.ts(), "summary": summary});
-        self.rec.write(&line)?;
+        self.record(&line)?;
         self.rec.flush()?;
         Ok(summary)
     }

@@ -405,7 +405,7 @@ fn tensor_f32(t: &TensorProto) -> Result<(Vec<usize>, Vec<f32>), String> {
         .map(|&d| usize::try_from(d).map_err(|_| format!("tensor {}: dimension {d}", t.name)))
         .collect::<Result<Vec<_>, _>>()?;
     let data: Vec<f32> = if !t.raw_data.is_empty() {
-        if t.raw_data.len() % 4 != 0 {
+        if !t.raw_data.len().is_multiple_of(4) {
             return Err(format!("tensor {}: raw data not a float32 array", t.name));
         }
         t.raw_data

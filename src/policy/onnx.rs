@@ -395,7 +395,7 @@ impl OnnxRunner {
         mut each: impl FnMut(&[f32], &[f32]),
     ) -> Result<(), PolicyError> {
         let width = 5 + 2 * self.k;
-        if obs.len() % width != 0 {
+        if !obs.len().is_multiple_of(width) {
             return Err(PolicyError::Invalid(format!(
                 "{} numbers is not a whole number of {width}-wide rows",
                 obs.len()

@@ -653,7 +653,7 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         params: resolved,
         cfg,
         policy,
-        handle: MissionHandle::with_id(&id),
+        handle: MissionHandle::with_id(&id).with_lines(app.lines.clone()),
         started: false,
         summary: None,
         error: None,

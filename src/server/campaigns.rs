@@ -150,7 +150,7 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
         .unwrap_or_default();
     let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let id = format!("campaign-{}-{:03}-{n}", now.as_secs(), now.subsec_millis());
-    let handle = CampaignHandle::new(&id, &policy.describe(), &spec);
+    let handle = CampaignHandle::new(&id, &policy.describe(), &spec).with_lines(app.lines.clone());
     // The claim is made here, so that a busy fleet is a 409 now, not a failed campaign.
     let slot = app
         .fleet

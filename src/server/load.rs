@@ -142,6 +142,81 @@ async fn rest_client(
     Ok((lat, errors))
 }
 
+/// Runs `n` Foxglove viewers on the live view at `url` (`ws://…/`) for `seconds`: each
+/// subscribes to every channel advertised and counts messages and bytes.
+pub async fn foxglove(url: &str, n: usize, seconds: f64) -> std::io::Result<serde_json::Value> {
+    let until = Instant::now() + Duration::from_secs_f64(seconds);
+    let mut viewers = Vec::new();
+    for _ in 0..n {
+        viewers.push(tokio::spawn(foxglove_viewer(url.to_string(), until)));
+    }
+    let (mut messages, mut bytes) = (Vec::new(), Vec::new());
+    for v in viewers {
+        let (m, b) = v.await.map_err(std::io::Error::other)??;
+        messages.push(m as f64 / seconds);
+        bytes.push(b as f64 / seconds);
+    }
+    Ok(json!({
+        "foxglove_clients": n,
+        "foxglove_messages_per_s_per_client": messages,
+        "foxglove_bytes_per_s_per_client": bytes,
+    }))
+}
+
+/// One Foxglove viewer: (messages, bytes) of message data received until `until`.
+async fn foxglove_viewer(url: String, until: Instant) -> std::io::Result<(u64, u64)> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::Message;
+    let bad = |e: tokio_tungstenite::tungstenite::Error| std::io::Error::other(e.to_string());
+    let mut req = url.as_str().into_client_request().map_err(bad)?;
+    req.headers_mut().insert(
+        "sec-websocket-protocol",
+        tokio_tungstenite::tungstenite::http::HeaderValue::from_static("foxglove.sdk.v1"),
+    );
+    let host = url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap_or_default();
+    let tcp = TcpStream::connect(host).await?;
+    let (mut ws, _) = tokio_tungstenite::client_async(req, tcp)
+        .await
+        .map_err(bad)?;
+    let (mut messages, mut bytes, mut next_id) = (0u64, 0u64, 1u64);
+    while Instant::now() < until {
+        let left = until.saturating_duration_since(Instant::now());
+        let msg = match tokio::time::timeout(left, ws.next()).await {
+            Ok(Some(m)) => m.map_err(bad)?,
+            Ok(None) | Err(_) => break,
+        };
+        match msg {
+            Message::Text(t) => {
+                let v: serde_json::Value = serde_json::from_str(&t).unwrap_or_default();
+                if v["op"] == "advertise" {
+                    let subs: Vec<serde_json::Value> = v["channels"]
+                        .as_array()
+                        .into_iter()
+                        .flatten()
+                        .map(|c| {
+                            next_id += 1;
+                            json!({"id": next_id, "channelId": c["id"]})
+                        })
+                        .collect();
+                    let sub = json!({"op": "subscribe", "subscriptions": subs});
+                    ws.send(Message::text(sub.to_string())).await.map_err(bad)?;
+                }
+            }
+            Message::Binary(b) => {
+                messages += 1;
+                bytes += b.len() as u64;
+            }
+            _ => {}
+        }
+    }
+    Ok((messages, bytes))
+}
+
 /// One request on a fresh connection: (status, body). For the benchmark's setup.
 pub async fn request(
     addr: SocketAddr,

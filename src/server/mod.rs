@@ -8,6 +8,7 @@
 mod api;
 mod callers;
 mod campaigns;
+pub mod foxglove;
 mod live;
 pub mod load;
 mod policies;
@@ -52,6 +53,11 @@ pub enum ServerError {
          needs one (--token, DACOOP_TOKEN or [server] token)"
     )]
     NoToken(SocketAddr),
+    #[error(
+        "refusing to serve the Foxglove live view on {0} without a token: beyond loopback every \
+         viewer needs one (--token, DACOOP_TOKEN or [server] token)"
+    )]
+    NoFoxgloveToken(SocketAddr),
     #[error("cannot listen on {addr}: {source}")]
     Bind {
         addr: SocketAddr,
@@ -168,6 +174,8 @@ pub struct App {
     pub(crate) policies: policies::Cache,
     /// Campaigns started over the API, oldest first.
     pub(crate) campaigns: Mutex<Vec<crate::campaign::CampaignHandle>>,
+    /// Every mission's recording lines as they are written (for the Foxglove live view).
+    pub(crate) lines: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
 }
 
 impl App {
@@ -191,6 +199,7 @@ impl App {
             allowed: OnceLock::new(),
             policies: policies::Cache::default(),
             campaigns: Mutex::new(Vec::new()),
+            lines: tokio::sync::broadcast::channel(256).0,
         })
     }
 

@@ -573,7 +573,7 @@ impl Trainer<'_> {
                 self.run.learn_s += t1.elapsed().as_secs_f64();
             }
             self.run.wall_s += started.elapsed().as_secs_f64();
-            let at_checkpoint = last % cfg.validate_every == 0 || last == cfg.episodes;
+            let at_checkpoint = last.is_multiple_of(cfg.validate_every) || last == cfg.episodes;
             if at_checkpoint {
                 let t2 = Instant::now();
                 self.checkpoint()?;
@@ -627,7 +627,7 @@ impl Trainer<'_> {
             self.run.window.loss_sum += report.loss as f64;
             self.run.window.losses += 1;
         }
-        if self.run.learning_steps % self.cfg.target_sync == 0 {
+        if self.run.learning_steps.is_multiple_of(self.cfg.target_sync) {
             self.learner.sync_target()?;
         }
         Ok(())

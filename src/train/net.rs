@@ -59,7 +59,7 @@ impl QNet {
     /// cheap on the CPU (candle's reductions over a middle axis are slow).
     pub fn forward(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let (b, w) = obs.dims2()?;
-        if w < LOCAL + 2 || (w - LOCAL) % 2 != 0 {
+        if w < LOCAL + 2 || !(w - LOCAL).is_multiple_of(2) {
             return Err(candle_core::Error::Msg(format!(
                 "observations of width {w}: the network needs 5 + 2K, K ≥ 1"
             )));

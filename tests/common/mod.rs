@@ -320,6 +320,8 @@ pub struct Serve {
     child: std::process::Child,
     /// `http://127.0.0.1:PORT`, as the server printed it.
     pub url: String,
+    /// The rest of its stdout (kept open: a closed pipe would fail its next print).
+    out: std::io::BufReader<std::process::ChildStdout>,
 }
 
 impl Serve {
@@ -336,8 +338,8 @@ impl Serve {
             .expect("start dacoop serve");
         // The first stdout line names the URL.
         let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().expect("piped stdout"))
-            .read_line(&mut line)
+        let mut out = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
+        out.read_line(&mut line)
             .expect("read the server's first line");
         let url = line
             .split_whitespace()
@@ -345,7 +347,15 @@ impl Serve {
             .unwrap_or_else(|| panic!("no URL in {line:?}"))
             .trim_end_matches('/')
             .to_string();
-        Serve { child, url }
+        Serve { child, url, out }
+    }
+
+    /// The next line the server prints on stdout ("" at its end).
+    pub fn next_line(&mut self) -> String {
+        use std::io::BufRead;
+        let mut line = String::new();
+        let _ = self.out.read_line(&mut line);
+        line
     }
 
     /// The process id (to read its memory from /proc).

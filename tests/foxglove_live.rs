@@ -1,0 +1,235 @@
+//! The Foxglove live view (`serve --foxglove`): a WebSocket client speaking the Foxglove
+//! subprotocol (tokio-tungstenite, the SDK server's own WebSocket library) gets the
+//! recording's channels advertised, subscribes, and receives every control tick of a
+//! mission; with a token, a viewer without it is refused; beyond loopback without a token
+//! the server does not start.
+
+mod common;
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use common::{http, Serve};
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::{self, Message};
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// The subprotocol of Foxglove's SDK server (it refuses a connection offering none).
+const SUBPROTOCOL: &str = "foxglove.sdk.v1";
+
+/// `ws://…/` from the server's "Foxglove live view at" line.
+fn live_url(serve: &mut Serve) -> String {
+    loop {
+        let line = serve.next_line();
+        assert!(!line.is_empty(), "serve ended without a Foxglove line");
+        if let Some(u) = line.split_whitespace().find(|w| w.starts_with("ws://")) {
+            return u.to_string();
+        }
+    }
+}
+
+async fn connect(url: &str) -> Result<Ws, tungstenite::Error> {
+    let mut req = url.into_client_request()?;
+    req.headers_mut()
+        .insert("sec-websocket-protocol", SUBPROTOCOL.parse().unwrap());
+    tokio_tungstenite::connect_async(req)
+        .await
+        .map(|(ws, _)| ws)
+}
+
+/// The next message, with a deadline (a stalled server fails the test, not hangs it).
+async fn next(ws: &mut Ws) -> Message {
+    tokio::time::timeout(Duration::from_secs(30), ws.next())
+        .await
+        .expect("a message within 30 s")
+        .expect("the connection open")
+        .expect("a well-formed message")
+}
+
+/// Channel advertisements until every channel of `want` is known: topic → (id, schema name,
+/// encoding).
+async fn advertised(ws: &mut Ws, want: &[&str]) -> HashMap<String, (u64, String, String)> {
+    let mut channels = HashMap::new();
+    while !want.iter().all(|t| channels.contains_key(*t)) {
+        if let Message::Text(t) = next(ws).await {
+            let v: Value = serde_json::from_str(&t).unwrap();
+            if v["op"] == "advertise" {
+                for c in v["channels"].as_array().unwrap() {
+                    channels.insert(
+                        c["topic"].as_str().unwrap().to_string(),
+                        (
+                            c["id"].as_u64().unwrap(),
+                            c["schemaName"].as_str().unwrap_or_default().to_string(),
+                            c["encoding"].as_str().unwrap_or_default().to_string(),
+                        ),
+                    );
+                }
+            }
+        }
+    }
+    channels
+}
+
+/// A binary message-data frame: (subscription id, log time ns, payload).
+fn message_data(b: &[u8]) -> Option<(u32, u64, &[u8])> {
+    (b.len() >= 13 && b[0] == 1).then(|| {
+        (
+            u32::from_le_bytes(b[1..5].try_into().unwrap()),
+            u64::from_le_bytes(b[5..13].try_into().unwrap()),
+            &b[13..],
+        )
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Serve::start(work.path(), &["--foxglove", "127.0.0.1:0"]);
+    let url = live_url(&mut serve);
+    let mut ws = connect(&url).await.expect("the live view accepts a viewer");
+    let want = [
+        "/arena",
+        "/scene",
+        "/tf",
+        "/log",
+        "/drones/p1/pose",
+        "/drones/evader/pose",
+        "/dacoop/tick",
+    ];
+    let ch = advertised(&mut ws, &want).await;
+    for (topic, schema) in [
+        ("/arena", "foxglove.SceneUpdate"),
+        ("/scene", "foxglove.SceneUpdate"),
+        ("/tf", "foxglove.FrameTransforms"),
+        ("/log", "foxglove.Log"),
+        ("/drones/p1/pose", "foxglove.PoseInFrame"),
+    ] {
+        assert_eq!(ch[topic].1, schema, "{topic}");
+        assert_eq!(ch[topic].2, "protobuf", "{topic}");
+    }
+    assert_eq!(ch["/dacoop/tick"].2, "json");
+
+    let subs = [("/scene", 1), ("/drones/p1/pose", 2), ("/dacoop/tick", 3)];
+    let subscriptions: Vec<Value> = subs
+        .iter()
+        .map(|(t, id)| json!({"id": id, "channelId": ch[*t].0}))
+        .collect();
+    ws.send(Message::text(
+        json!({"op": "subscribe", "subscriptions": subscriptions}).to_string(),
+    ))
+    .await
+    .unwrap();
+
+    // Between missions: the fleet's poses.
+    let mut poses = Vec::new();
+    while poses.len() < 3 {
+        if let Message::Binary(b) = next(&mut ws).await {
+            if let Some((2, t, payload)) = message_data(&b) {
+                assert!(!payload.is_empty());
+                poses.push(t);
+            }
+        }
+    }
+
+    // A mission: every control tick, in order, a control period apart.
+    let (st, m) = http(
+        &serve.url,
+        "POST",
+        "/api/v1/missions",
+        Some(r#"{"max_duration_s": 30, "policy": "apf"}"#),
+    );
+    assert_eq!(st, 201, "{m}");
+    let id = m["id"].as_str().unwrap().to_string();
+    let (st, _) = http(
+        &serve.url,
+        "POST",
+        &format!("/api/v1/missions/{id}/start"),
+        None,
+    );
+    assert_eq!(st, 202);
+    let (mut ticks, mut scenes, mut pose_times) = (Vec::new(), 0, Vec::new());
+    while ticks.len() < 30 {
+        let Message::Binary(b) = next(&mut ws).await else {
+            continue;
+        };
+        let Some((sub, t, payload)) = message_data(&b) else {
+            continue;
+        };
+        match sub {
+            1 => scenes += usize::from(!ticks.is_empty()),
+            2 => pose_times.push(t),
+            3 => {
+                let line: Value = serde_json::from_slice(payload).unwrap();
+                assert_eq!(line["kind"], "tick");
+                ticks.push((line["step"].as_u64().unwrap(), t));
+            }
+            other => panic!("a message for subscription {other}, never made"),
+        }
+    }
+    for w in ticks.windows(2) {
+        assert_eq!(w[1].0, w[0].0 + 1, "a tick missed between {w:?}");
+    }
+    let mut gaps: Vec<u64> = ticks.windows(2).map(|w| w[1].1 - w[0].1).collect();
+    gaps.sort();
+    let median = gaps[gaps.len() / 2] as f64 / 1e9;
+    assert!(
+        (0.08..=0.12).contains(&median),
+        "ticks are logged {median} s apart, the control period is 0.1 s"
+    );
+    assert!(
+        scenes >= ticks.len() - 2,
+        "{scenes} scenes for {} ticks",
+        ticks.len()
+    );
+    assert!(
+        pose_times.windows(2).all(|w| w[1] >= w[0]),
+        "{pose_times:?}"
+    );
+    let (st, _) = http(
+        &serve.url,
+        "POST",
+        &format!("/api/v1/missions/{id}/abort"),
+        None,
+    );
+    assert_eq!(st, 202);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_a_token_a_viewer_needs_it() {
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Serve::start(
+        work.path(),
+        &["--token", "s3cret", "--foxglove", "127.0.0.1:0"],
+    );
+    let url = live_url(&mut serve);
+    for bad in [url.clone(), format!("{url}?token=wrong")] {
+        match connect(&bad).await {
+            Err(tungstenite::Error::Http(r)) => assert_eq!(r.status(), 401, "{bad}"),
+            Err(e) => panic!("{bad}: refused with {e}, not 401"),
+            Ok(_) => panic!("{bad}: a viewer without the token was let in"),
+        }
+    }
+    let mut ws = connect(&format!("{url}?token=s3cret"))
+        .await
+        .expect("the token lets a viewer in");
+    let ch = advertised(&mut ws, &["/scene"]).await;
+    assert_eq!(ch["/scene"].1, "foxglove.SceneUpdate");
+}
+
+#[test]
+fn beyond_loopback_without_a_token_the_live_view_does_not_start() {
+    let out = common::dacoop(&[
+        "serve",
+        "--sim",
+        "--bind",
+        "127.0.0.1:0",
+        "--foxglove",
+        "0.0.0.0:0",
+    ]);
+    assert!(!out.status.success());
+    common::assert_one_line_error(&out, &["Foxglove", "0.0.0.0:0", "token"]);
+}
