@@ -10,6 +10,7 @@ pub mod arena;
 pub mod campaign;
 pub mod conformance;
 pub mod counterfactual;
+pub mod foxglove;
 pub mod frames;
 pub mod gateway;
 pub mod geom;

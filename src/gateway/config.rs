@@ -331,8 +331,30 @@ pub struct GatewayConfig {
     /// Where the pursuit starts.
     #[serde(default)]
     pub mission: MissionConfig,
+    /// What a mission is recorded as, besides its JSON lines.
+    #[serde(default)]
+    pub recording: RecordingConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
+}
+
+/// `[recording]`: the files a mission writes to `recordings_dir`.
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingConfig {
+    /// `<id>.mcap` beside `<id>.jsonl`, for Foxglove (default true).
+    #[serde(default = "default_true")]
+    pub mcap: bool,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        RecordingConfig { mcap: true }
+    }
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// `[mission]`: where the pursuit starts (see [`crate::gateway::positioning`]).

@@ -131,8 +131,19 @@ impl Flight {
         handle: MissionHandle,
         id: &str,
     ) -> Result<Flight, MissionError> {
+        let t0 = Instant::now();
+        let started_unix_ms = crate::foxglove::unix_ms_now();
         let mut rec = Recorder::create(&cfg.recordings_dir, id)?;
+        if cfg.recording.mcap {
+            let drones: Vec<(String, Role)> = cfg
+                .drones
+                .iter()
+                .map(|d| (d.name.clone(), d.role))
+                .collect();
+            rec = rec.with_mcap(&arena, &drones, started_unix_ms.saturating_mul(1_000_000))?;
+        }
         rec.write(&json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name,
+            "started_unix_ms": started_unix_ms,
             "policy": policy.describe(), "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
             "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() }))?;
         let same = fleet.names().len() == cfg.drones.len()
@@ -169,8 +180,8 @@ impl Flight {
             arena,
             handle,
             rec,
-            started: Instant::now(),
-            t0: Instant::now(),
+            started: t0,
+            t0,
             members,
             flying,
             env,
@@ -192,6 +203,11 @@ impl Flight {
 
     fn ts(&self) -> f64 {
         self.t0.elapsed().as_secs_f64()
+    }
+
+    /// `t_s` of the instant `at`.
+    fn since_t0(&self, at: Instant) -> f64 {
+        at.saturating_duration_since(self.t0).as_secs_f64()
     }
 
     fn event(&mut self, event: &str, detail: serde_json::Value) -> Result<(), MissionError> {
@@ -481,8 +497,10 @@ impl Flight {
                 ));
                 return Ok(Next::Stop);
             }
-            let positions: Vec<Option<Arena3>> = (0..n)
-                .map(|i| fleet.pose_at(i).map(|p| p.position))
+            let samples: Vec<_> = (0..n).map(|i| fleet.pose_at(i)).collect();
+            let positions: Vec<Option<Arena3>> = samples
+                .iter()
+                .map(|s| s.as_ref().map(|p| p.position))
                 .collect();
             let here: Vec<positioning::P2> = movers
                 .iter()
@@ -565,16 +583,18 @@ impl Flight {
                     .collect(),
                 pursuers: Vec::new(),
             })));
+            let line_at = Instant::now();
             let drones: Vec<_> = (0..n)
                 .map(|i| {
                     let p = positions[i].unwrap_or_default();
-                    json!({"name": self.members[i].name, "position": [p.x, p.y, p.z],
+                    let age = samples[i].as_ref().map(|s| age_ms(line_at, s.received));
+                    json!({"name": self.members[i].name, "position": [p.x, p.y, p.z], "pose_age_ms": age,
                            "start": starts.get(i).copied().flatten(),
                            "setpoint": [setpoints[i].x, setpoints[i].y],
                            "command": if hover[i] { "hover" } else { "velocity" }})
                 })
                 .collect();
-            let line = json!({"kind": "positioning", "t_s": self.ts(), "stage": stage,
+            let line = json!({"kind": "positioning", "t_s": self.since_t0(line_at), "stage": stage,
                               "stages": stages, "drones": drones});
             self.rec.write(&line)?;
         }
@@ -703,8 +723,10 @@ impl Flight {
             if self.members[evader].role == Role::Evader {
                 setpoints[evader] = out.evader_velocity;
             }
-            let positions: Vec<Option<Arena3>> = (0..n)
-                .map(|i| fleet.pose_at(i).map(|p| p.position))
+            let samples: Vec<_> = (0..n).map(|i| fleet.pose_at(i)).collect();
+            let positions: Vec<Option<Arena3>> = samples
+                .iter()
+                .map(|s| s.as_ref().map(|p| p.position))
                 .collect();
             self.send_filtered(&mut l, &positions, &mut setpoints, &mut hover);
             lag = Some(l);
@@ -725,14 +747,19 @@ impl Flight {
                 let d = world[k] / 1000.0;
                 self.members[i].min_evader = self.members[i].min_evader.min(d);
             }
+            let line_at = Instant::now();
+            let received: Vec<Option<Instant>> = samples
+                .iter()
+                .map(|s| s.as_ref().map(|p| p.received))
+                .collect();
             let line = tick_line(
-                self.ts(),
+                (self.since_t0(line_at), line_at),
                 &out,
                 &self.members,
                 &positions,
                 &setpoints,
                 &hover,
-                &fleet,
+                &received,
                 &decided,
             );
             self.rec.write(&line)?;
@@ -982,23 +1009,30 @@ fn live_tick(
 }
 
 #[allow(clippy::too_many_arguments)]
+/// The age (ms) at `now` of a pose received at `received`.
+fn age_ms(now: Instant, received: Instant) -> f64 {
+    now.saturating_duration_since(received).as_secs_f64() * 1000.0
+}
+
+/// A tick's line at `(t_s, the instant of t_s)`; the poses' ages are at that instant, of the
+/// samples the positions are (received at `received`), so that `t_s − pose_age_ms` is
+/// each sample's receive time.
 fn tick_line(
-    t: f64,
+    (t, now): (f64, Instant),
     out: &control::TickOutput,
     members: &[Member],
     positions: &[Option<Arena3>],
     setpoints: &[Arena3],
     hover: &[bool],
-    fleet: &Fleet,
+    received: &[Option<Instant>],
     decided: &(Vec<crate::geom::Vec2>, crate::geom::Vec2),
 ) -> serde_json::Value {
-    let now = Instant::now();
     let drones: Vec<_> = members
         .iter()
         .enumerate()
         .map(|(i, m)| {
             let p = positions[i].unwrap_or_default();
-            let age = fleet.pose_at(i).map(|s| now.duration_since(s.received).as_secs_f64() * 1000.0);
+            let age = received[i].map(|r| age_ms(now, r));
             json!({"name": m.name, "position": [p.x, p.y, p.z], "pose_age_ms": age,
                    "setpoint": [setpoints[i].x, setpoints[i].y], "command": if hover[i] { "hover" } else { "velocity" }})
         })

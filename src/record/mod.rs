@@ -1,5 +1,7 @@
 //! Mission recordings: JSON lines written as the mission runs (flushed at least every
-//! second, so a `kill -9` loses at most the last second), and export to CSV.
+//! second, so a `kill -9` loses at most the last second), the same as MCAP beside them
+//! (`<id>.mcap`, through [`crate::foxglove::Publisher`], flushed with the lines: a chunk
+//! at least every second), and export to CSV.
 //!
 //! Owns: the recording format and files. Must not touch: links, mocap, the mission logic.
 //!
@@ -32,11 +34,33 @@ pub enum RecordError {
     Format { path: PathBuf, message: String },
 }
 
-/// Appends JSON lines to a mission file.
+/// Appends JSON lines to a mission file (and, with [`Recorder::with_mcap`], MCAP).
 pub struct Recorder {
     path: PathBuf,
     out: BufWriter<File>,
     last_flush: Instant,
+    mcap: Option<Mcap>,
+}
+
+/// The MCAP twin of a recording: its own context, so that only this mission's channels
+/// are written to it.
+struct Mcap {
+    path: PathBuf,
+    publisher: crate::foxglove::Publisher,
+    writer: Option<::foxglove::McapWriterHandle<BufWriter<File>>>,
+    base_ns: u64,
+    _ctx: std::sync::Arc<::foxglove::Context>,
+}
+
+impl Mcap {
+    /// Finishes the file (summary and footer); a second call does nothing.
+    fn close(&mut self) -> Result<(), String> {
+        if let Some(w) = self.writer.take() {
+            let mut f = w.close().map_err(|e| e.to_string())?;
+            f.flush().map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
 }
 
 impl Recorder {
@@ -55,7 +79,45 @@ impl Recorder {
             path,
             out: BufWriter::new(f),
             last_flush: Instant::now(),
+            mcap: None,
         })
+    }
+
+    /// Also writes every line as MCAP to `dir/<id>.mcap` beside the lines (channels for
+    /// `arena` and `drones`; `base_ns` = unix ns of `t_s` = 0). The MCAP file is the
+    /// secondary copy: once it fails to be written it is given up (with a warning), and
+    /// the mission and its lines go on.
+    pub fn with_mcap(
+        mut self,
+        arena: &crate::arena::Arena,
+        drones: &[(String, crate::gateway::config::Role)],
+        base_ns: u64,
+    ) -> Result<Recorder, RecordError> {
+        let path = self.path.with_extension("mcap");
+        let io = |source| RecordError::Io {
+            path: path.clone(),
+            source,
+        };
+        let f = File::create(&path).map_err(io)?;
+        let ctx = ::foxglove::Context::new();
+        let writer = ctx
+            .mcap_writer()
+            .create(BufWriter::new(f))
+            .map_err(|e| io(std::io::Error::other(e)))?;
+        let publisher = crate::foxglove::Publisher::new(&ctx, arena, drones);
+        self.mcap = Some(Mcap {
+            path,
+            publisher,
+            writer: Some(writer),
+            base_ns,
+            _ctx: ctx,
+        });
+        Ok(self)
+    }
+
+    /// The MCAP file being written, if any.
+    pub fn mcap_path(&self) -> Option<&Path> {
+        self.mcap.as_ref().map(|m| m.path.as_path())
     }
 
     /// The file being written.
@@ -71,25 +133,57 @@ impl Recorder {
         };
         serde_json::to_writer(&mut self.out, line).map_err(|e| io(std::io::Error::other(e)))?;
         self.out.write_all(b"\n").map_err(io)?;
+        if let Some(m) = &mut self.mcap {
+            if m.writer.is_some() {
+                m.publisher.line(line, m.base_ns);
+            }
+        }
         if self.last_flush.elapsed() >= Duration::from_secs(1) {
             self.flush()?;
         }
         Ok(())
     }
 
-    /// Flushes buffered lines to the file.
+    /// Flushes buffered lines to the file, and finishes the MCAP file's chunk.
     pub fn flush(&mut self) -> Result<(), RecordError> {
         self.last_flush = Instant::now();
+        if let Some(m) = &mut self.mcap {
+            if let Some(w) = &m.writer {
+                if let Err(e) = w.flush() {
+                    tracing::warn!(path = %m.path.display(), error = %e,
+                        "cannot write the MCAP recording; going on with the JSON lines alone");
+                    m.writer = None;
+                }
+            }
+        }
         self.out.flush().map_err(|source| RecordError::Io {
             path: self.path.clone(),
             source,
         })
+    }
+
+    /// Flushes the lines and finishes the MCAP file (its summary and footer). Dropping
+    /// does the same, silently.
+    pub fn close(mut self) -> Result<(), RecordError> {
+        self.flush()?;
+        if let Some(m) = &mut self.mcap {
+            m.close().map_err(|e| RecordError::Io {
+                path: m.path.clone(),
+                source: std::io::Error::other(e),
+            })?;
+        }
+        Ok(())
     }
 }
 
 impl Drop for Recorder {
     fn drop(&mut self) {
         let _ = self.out.flush();
+        if let Some(m) = &mut self.mcap {
+            if let Err(e) = m.close() {
+                tracing::warn!(path = %m.path.display(), error = %e, "cannot finish the MCAP recording");
+            }
+        }
     }
 }
 

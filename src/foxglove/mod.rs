@@ -1,0 +1,490 @@
+//! Recording lines as Foxglove channels: the translator behind the missions' MCAP files,
+//! `dacoop export --mcap` and the Foxglove live view.
+//!
+//! Owns: which channels a recording becomes and what goes on them. Must not touch: the
+//! recording format (src/record), the mission logic.
+//!
+//! Channels (log time = the line's time, `base_ns` + `t_s`, never the time of writing):
+//! - `/arena` `foxglove.SceneUpdate`: boundary and obstacles, at the header.
+//! - `/scene` `foxglove.SceneUpdate`: drones, headings, attention arrows, APF-A and plain
+//!   inter-robot forces, per tick, positioning and idle line.
+//! - `/tf` `foxglove.FrameTransforms`: `arena` → each drone.
+//! - `/drones/<name>/pose` `foxglove.PoseInFrame` (frame `arena`): one per new mocap
+//!   sample, logged at its receive time (`t_s` − `pose_age_ms`).
+//! - `/drones/<name>/setpoint` JSON: velocity setpoint and command.
+//! - `/pursuers/<name>/metrics` JSON: distance to the evader, attention by teammate, λ, η,
+//!   action, status.
+//! - `/log` `foxglove.Log`: events (faults as warnings and errors), header and summary.
+//! - `/dacoop/tick`, `/dacoop/positioning`, `/dacoop/mission` JSON: the lines verbatim.
+
+pub mod convert;
+pub mod scene;
+mod schemas;
+
+use std::sync::Arc;
+
+use ::foxglove::messages::{
+    log::Level, FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Quaternion, SceneUpdate,
+    Vector3,
+};
+use ::foxglove::{Channel, ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
+use serde_json::{json, Value};
+
+use crate::arena::Arena;
+use crate::gateway::config::Role;
+
+pub use convert::{export_mcap, ExportError, ExportStats};
+
+/// Two receive times closer than this are the same mocap sample (the line's time and the
+/// pose's age are taken microseconds apart).
+const SAME_SAMPLE_NS: u64 = 500_000;
+
+/// Why a line was not (entirely) translated.
+#[derive(Debug, thiserror::Error)]
+pub enum LineError {
+    #[error("a {kind} line without a number `t_s`")]
+    NoTime { kind: String },
+    #[error("a {kind} line at t_s = {t_s}: the time is negative or not finite")]
+    BadTime { kind: String, t_s: f64 },
+    #[error("a line without a string `kind`")]
+    NoKind,
+    #[error("a {kind} line at t_s = {t_s}: {what}")]
+    Field {
+        kind: String,
+        t_s: f64,
+        what: String,
+    },
+}
+
+struct Drone {
+    name: String,
+    /// Index among the pursuers (their colour, their row in a tick's `pursuers`).
+    pursuer: Option<usize>,
+    pose: Channel<PoseInFrame>,
+    setpoint: Arc<RawChannel>,
+    metrics: Option<Arc<RawChannel>>,
+    /// The last mocap sample's receive time logged (ns).
+    last_rx_ns: Option<u64>,
+}
+
+/// Owns the channels of one context: feed it recording lines.
+pub struct Publisher {
+    arena: Arena,
+    drones: Vec<Drone>,
+    arena_scene: Channel<SceneUpdate>,
+    scene: Channel<SceneUpdate>,
+    tf: Channel<FrameTransforms>,
+    log: Channel<Log>,
+    tick: Arc<RawChannel>,
+    positioning: Arc<RawChannel>,
+    mission: Arc<RawChannel>,
+}
+
+fn json_channel(
+    ctx: &Arc<Context>,
+    topic: &str,
+    schema_name: &str,
+    schema: String,
+) -> Arc<RawChannel> {
+    ChannelBuilder::new(topic)
+        .context(ctx)
+        .message_encoding("json")
+        .schema(Schema::new(schema_name, "jsonschema", schema.into_bytes()))
+        .build_raw()
+        // Only a missing message encoding fails, and it is set.
+        .unwrap_or_else(|_| unreachable!("a JSON channel has its encoding"))
+}
+
+fn log_json(ch: &RawChannel, v: &Value, t_ns: u64) {
+    if let Ok(bytes) = serde_json::to_vec(v) {
+        ch.log_with_meta(&bytes, PartialMetadata::with_log_time(t_ns));
+    }
+}
+
+/// `[x, y, z]` (or `[x, y]`, z = 0) from a JSON array of numbers.
+fn xyz(v: &Value) -> Option<[f64; 3]> {
+    let a = v.as_array()?;
+    let x = a.first()?.as_f64()?;
+    let y = a.get(1)?.as_f64()?;
+    let z = match a.get(2) {
+        Some(z) => z.as_f64()?,
+        None => 0.0,
+    };
+    [x, y, z].iter().all(|c| c.is_finite()).then_some([x, y, z])
+}
+
+fn xy(v: &Value) -> Option<[f64; 2]> {
+    let [x, y, _] = xyz(v)?;
+    Some([x, y])
+}
+
+/// `base_ns` + `t_s` seconds (saturating at 0 and `u64::MAX`).
+fn at(base_ns: u64, t_s: f64) -> u64 {
+    (base_ns as i128 + (t_s * 1e9).round() as i128).clamp(0, u64::MAX as i128) as u64
+}
+
+impl Publisher {
+    /// Channels for this arena and these drones (name, role) on `ctx`.
+    pub fn new(ctx: &Arc<Context>, arena: &Arena, drones: &[(String, Role)]) -> Publisher {
+        let pursuer_names: Vec<&str> = drones
+            .iter()
+            .filter(|(_, r)| *r == Role::Pursuer)
+            .map(|(n, _)| n.as_str())
+            .collect();
+        let mut k = 0;
+        let drones = drones
+            .iter()
+            .map(|(name, role)| {
+                let pursuer = (*role == Role::Pursuer).then(|| {
+                    k += 1;
+                    k - 1
+                });
+                let mates: Vec<&str> = pursuer_names
+                    .iter()
+                    .copied()
+                    .filter(|n| *n != name)
+                    .collect();
+                Drone {
+                    name: name.clone(),
+                    pursuer,
+                    pose: ChannelBuilder::new(format!("/drones/{name}/pose"))
+                        .context(ctx)
+                        .build(),
+                    setpoint: json_channel(
+                        ctx,
+                        &format!("/drones/{name}/setpoint"),
+                        "dacoop.Setpoint",
+                        schemas::SETPOINT.into(),
+                    ),
+                    metrics: pursuer.map(|_| {
+                        json_channel(
+                            ctx,
+                            &format!("/pursuers/{name}/metrics"),
+                            "dacoop.PursuerMetrics",
+                            schemas::metrics(&mates),
+                        )
+                    }),
+                    last_rx_ns: None,
+                }
+            })
+            .collect();
+        Publisher {
+            arena: arena.clone(),
+            drones,
+            arena_scene: ChannelBuilder::new("/arena").context(ctx).build(),
+            scene: ChannelBuilder::new("/scene").context(ctx).build(),
+            tf: ChannelBuilder::new("/tf").context(ctx).build(),
+            log: ChannelBuilder::new("/log").context(ctx).build(),
+            tick: json_channel(ctx, "/dacoop/tick", "dacoop.Tick", schemas::TICK.into()),
+            positioning: json_channel(
+                ctx,
+                "/dacoop/positioning",
+                "dacoop.Positioning",
+                schemas::POSITIONING.into(),
+            ),
+            mission: json_channel(
+                ctx,
+                "/dacoop/mission",
+                "dacoop.Mission",
+                schemas::MISSION.into(),
+            ),
+        }
+    }
+
+    /// The arena scene (boundary, obstacles) at `t_ns` (unix ns); the live view re-sends
+    /// it now and then.
+    pub fn arena(&self, t_ns: u64) {
+        self.arena_scene
+            .log_with_time(&scene::arena(&self.arena, t_ns), t_ns);
+    }
+
+    /// One recording line; `base_ns` = unix ns of the line's `t_s` = 0. A line that cannot
+    /// be translated is skipped (see [`Publisher::try_line`] for why).
+    pub fn line(&mut self, line: &Value, base_ns: u64) {
+        if let Err(e) = self.try_line(line, base_ns) {
+            tracing::debug!(error = %e, "line not shown in Foxglove");
+        }
+    }
+
+    /// [`Publisher::line`], saying what was wrong with a line. What could be translated
+    /// before the fault has been logged; a drone entry without a name or position is
+    /// skipped alone.
+    pub fn try_line(&mut self, line: &Value, base_ns: u64) -> Result<(), LineError> {
+        let kind = line["kind"].as_str().ok_or(LineError::NoKind)?;
+        // The supervisor's appended failure lines have no time: at the start, as 0.
+        let t_s = match &line["t_s"] {
+            Value::Null if matches!(kind, "event" | "summary") => 0.0,
+            v => v
+                .as_f64()
+                .ok_or_else(|| LineError::NoTime { kind: kind.into() })?,
+        };
+        if !(t_s.is_finite() && t_s >= 0.0) {
+            return Err(LineError::BadTime {
+                kind: kind.into(),
+                t_s,
+            });
+        }
+        let t_ns = at(base_ns, t_s);
+        match kind {
+            "header" => {
+                self.arena(t_ns);
+                log_json(&self.mission, line, t_ns);
+                self.log_text(
+                    t_ns,
+                    Level::Info,
+                    format!(
+                        "mission {}: arena {}, policy {}, {} drones at {} Hz",
+                        line["id"].as_str().unwrap_or("?"),
+                        line["arena"].as_str().unwrap_or("?"),
+                        line["policy"].as_str().unwrap_or("?"),
+                        line["drones"].as_array().map_or(0, Vec::len),
+                        line["rate_hz"]
+                    ),
+                );
+                Ok(())
+            }
+            "summary" => {
+                log_json(&self.mission, line, t_ns);
+                let s = &line["summary"];
+                let outcome = s["outcome"].as_str().unwrap_or("?");
+                let level = if !s["error"].is_null() {
+                    Level::Error
+                } else if outcome == "aborted" || s["emergency_stopped"] == true {
+                    Level::Warning
+                } else {
+                    Level::Info
+                };
+                let mut text = format!("summary: {outcome}");
+                for k in ["reason", "error"] {
+                    if let Some(r) = s[k].as_str() {
+                        text.push_str(&format!(", {k}: {r}"));
+                    }
+                }
+                if let Some(c) = s["capture_time_s"].as_f64() {
+                    text.push_str(&format!(", captured after {c:.2} s"));
+                }
+                self.log_text(t_ns, level, text);
+                Ok(())
+            }
+            "event" => {
+                let event = line["event"].as_str().unwrap_or("?");
+                let level = match event {
+                    "failed" | "landing_timeout" | "emergency_stop" => Level::Error,
+                    "aborted" => Level::Warning,
+                    _ => Level::Info,
+                };
+                let detail = &line["detail"];
+                let text = match detail {
+                    Value::Null => event.to_string(),
+                    Value::Object(m) if m.is_empty() => event.to_string(),
+                    d => format!("{event}: {d}"),
+                };
+                self.log_text(t_ns, level, text);
+                Ok(())
+            }
+            "tick" | "positioning" | "idle" => {
+                match kind {
+                    "tick" => log_json(&self.tick, line, t_ns),
+                    "positioning" => log_json(&self.positioning, line, t_ns),
+                    _ => {}
+                }
+                self.state(kind, line, t_s, base_ns, t_ns)
+            }
+            _ => Ok(()),
+        }
+    }
+
+    fn log_text(&self, t_ns: u64, level: Level, message: String) {
+        self.log.log_with_time(
+            &Log {
+                timestamp: Some(scene::timestamp(t_ns)),
+                level: level as i32,
+                message,
+                name: "dacoop".into(),
+                file: String::new(),
+                line: 0,
+            },
+            t_ns,
+        );
+    }
+
+    /// Poses, tf, setpoints, metrics and the scene of a tick, positioning or idle line.
+    fn state(
+        &mut self,
+        kind: &str,
+        line: &Value,
+        t_s: f64,
+        base_ns: u64,
+        t_ns: u64,
+    ) -> Result<(), LineError> {
+        let entries = line["drones"].as_array().ok_or_else(|| LineError::Field {
+            kind: kind.into(),
+            t_s,
+            what: "no `drones` list".into(),
+        })?;
+        // (drone index, position, the entry)
+        let mut here: Vec<(usize, [f64; 3], &Value)> = Vec::with_capacity(entries.len());
+        for d in entries {
+            let Some(i) = d["name"]
+                .as_str()
+                .and_then(|n| self.drones.iter().position(|x| x.name == n))
+            else {
+                continue;
+            };
+            let Some(p) = xyz(&d["position"]) else {
+                continue;
+            };
+            here.push((i, p, d));
+        }
+        let pursuers = line["pursuers"].as_array();
+        // Poses: one per new mocap sample, at its receive time.
+        for &(i, p, d) in &here {
+            let Some(age_ms) = d["pose_age_ms"]
+                .as_f64()
+                .filter(|a| a.is_finite() && *a >= 0.0)
+            else {
+                continue;
+            };
+            let rx_ns = at(base_ns, t_s - age_ms / 1000.0);
+            let dr = &mut self.drones[i];
+            if dr
+                .last_rx_ns
+                .is_some_and(|last| rx_ns <= last + SAME_SAMPLE_NS)
+            {
+                continue;
+            }
+            dr.last_rx_ns = Some(rx_ns);
+            dr.pose.log_with_time(
+                &PoseInFrame {
+                    timestamp: Some(scene::timestamp(rx_ns)),
+                    frame_id: scene::FRAME.into(),
+                    pose: Some(Pose {
+                        position: Some(Vector3 {
+                            x: p[0],
+                            y: p[1],
+                            z: p[2],
+                        }),
+                        orientation: Some(Quaternion {
+                            x: 0.0,
+                            y: 0.0,
+                            z: 0.0,
+                            w: 1.0,
+                        }),
+                    }),
+                },
+                rx_ns,
+            );
+        }
+        // Frames.
+        if !here.is_empty() {
+            let transforms = here
+                .iter()
+                .map(|&(i, p, _)| FrameTransform {
+                    timestamp: Some(scene::timestamp(t_ns)),
+                    parent_frame_id: scene::FRAME.into(),
+                    child_frame_id: self.drones[i].name.clone(),
+                    translation: Some(Vector3 {
+                        x: p[0],
+                        y: p[1],
+                        z: p[2],
+                    }),
+                    rotation: Some(Quaternion {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                        w: 1.0,
+                    }),
+                })
+                .collect();
+            self.tf.log_with_time(&FrameTransforms { transforms }, t_ns);
+        }
+        // Setpoints.
+        for &(i, _, d) in &here {
+            if let Some([vx, vy]) = xy(&d["setpoint"]) {
+                let v = json!({"vx_mps": vx, "vy_mps": vy,
+                               "command": d["command"].as_str().unwrap_or("velocity")});
+                log_json(&self.drones[i].setpoint, &v, t_ns);
+            }
+        }
+        // Pursuers' decisions: the k-th row of `pursuers` is the k-th pursuer; its k-th
+        // attention score is on the k-th of its teammates in the drones' order.
+        let names: Vec<&str> = {
+            let mut v: Vec<(usize, &str)> = self
+                .drones
+                .iter()
+                .filter_map(|d| d.pursuer.map(|k| (k, d.name.as_str())))
+                .collect();
+            v.sort();
+            v.into_iter().map(|(_, n)| n).collect()
+        };
+        let evader = self.drones.iter().position(|d| d.pursuer.is_none());
+        let evader_at = evader.and_then(|e| here.iter().find(|h| h.0 == e).map(|h| h.1));
+        let mut decisions = Vec::new();
+        let mut headings: Vec<(usize, [f64; 2])> = Vec::new();
+        for (k, row) in pursuers.into_iter().flatten().enumerate() {
+            let Some(&name) = names.get(k) else { break };
+            let mates: Vec<&str> = names.iter().copied().filter(|n| *n != name).collect();
+            let attention: Vec<(&str, f64)> = row["attention"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .zip(&mates)
+                .filter_map(|(s, m)| Some((*m, s.as_f64()?)))
+                .collect();
+            let Some(i) = self.drones.iter().position(|d| d.name == name) else {
+                continue;
+            };
+            if let Some(h) = xy(&row["heading"]) {
+                headings.push((i, h));
+            }
+            let me = here.iter().find(|h| h.0 == i).map(|h| h.1);
+            let distance = match (me, evader_at) {
+                (Some(a), Some(b)) => Some((a[0] - b[0]).hypot(a[1] - b[1])),
+                _ => None,
+            };
+            if let Some(ch) = &self.drones[i].metrics {
+                let att: serde_json::Map<String, Value> = attention
+                    .iter()
+                    .map(|(m, s)| ((*m).to_string(), json!(s)))
+                    .collect();
+                let v = json!({"step": line["step"], "distance_m": distance, "attention": att,
+                               "lambda": row["lambda"], "eta": row["eta"],
+                               "action": row["action"], "status": row["status"]});
+                log_json(ch, &v, t_ns);
+            }
+            decisions.push(scene::Decision {
+                name,
+                attention,
+                f_inter: xy(&row["f_inter"]),
+                f_inter_plain: xy(&row["f_inter_plain"]),
+            });
+        }
+        let bodies: Vec<scene::Body> = here
+            .iter()
+            .map(|&(i, p, d)| {
+                let dr = &self.drones[i];
+                scene::Body {
+                    name: &dr.name,
+                    position: p,
+                    evader: dr.pursuer.is_none(),
+                    colour: scene::drone_colour(dr.pursuer),
+                    heading: headings
+                        .iter()
+                        .find(|h| h.0 == i)
+                        .map(|h| h.1)
+                        .or_else(|| xy(&d["setpoint"])),
+                }
+            })
+            .collect();
+        self.scene
+            .log_with_time(&scene::scene(&bodies, &decisions, t_ns), t_ns);
+        Ok(())
+    }
+}
+
+/// Unix time now, in ms (for a header's `started_unix_ms`).
+pub fn unix_ms_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
