@@ -488,3 +488,196 @@ pub fn unix_ms_now() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ::foxglove::messages::SceneUpdate;
+    use ::foxglove::{Decode, FoxgloveError, Metadata, Sink, SinkId};
+    use std::sync::Mutex;
+
+    /// Keeps every message logged on its context: (topic, log time, bytes).
+    struct Capture {
+        id: SinkId,
+        got: Mutex<Vec<(String, u64, Vec<u8>)>>,
+    }
+
+    impl Sink for Capture {
+        fn id(&self) -> SinkId {
+            self.id
+        }
+        fn log(&self, ch: &RawChannel, msg: &[u8], meta: &Metadata) -> Result<(), FoxgloveError> {
+            self.got
+                .lock()
+                .unwrap()
+                .push((ch.topic().to_string(), meta.log_time, msg.to_vec()));
+            Ok(())
+        }
+    }
+
+    fn setup() -> (Publisher, Arc<Capture>, Arc<Context>) {
+        let ctx = Context::new();
+        let cap = Arc::new(Capture {
+            id: SinkId::next(),
+            got: Mutex::new(Vec::new()),
+        });
+        ctx.add_sink(cap.clone());
+        let drones: Vec<(String, Role)> = [
+            ("p1", Role::Pursuer),
+            ("p2", Role::Pursuer),
+            ("p3", Role::Pursuer),
+            ("ev", Role::Evader),
+        ]
+        .iter()
+        .map(|(n, r)| (n.to_string(), *r))
+        .collect();
+        (Publisher::new(&ctx, &Arena::training(), &drones), cap, ctx)
+    }
+
+    fn on(cap: &Capture, topic: &str) -> Vec<(u64, Vec<u8>)> {
+        cap.got
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(t, _, _)| t == topic)
+            .map(|(_, t, b)| (*t, b.clone()))
+            .collect()
+    }
+
+    fn tick(t_s: f64, age_ms: f64, p: [[f64; 3]; 4], attention: [[f64; 2]; 3]) -> Value {
+        let names = ["p1", "p2", "p3", "ev"];
+        json!({"kind": "tick", "t_s": t_s, "step": 1,
+            "drones": names.iter().zip(p).map(|(n, p)| json!({"name": n, "position": p,
+                "pose_age_ms": age_ms, "setpoint": [0.1, 0.0], "command": "velocity"})).collect::<Vec<_>>(),
+            "pursuers": attention.iter().map(|a| json!({"attention": a, "heading": [1.0, 0.0],
+                "f_inter": [0.0, 2.0], "f_inter_plain": [0.0, -1.0], "lambda": 1.0, "eta": 2.0,
+                "action": 3, "status": "active"})).collect::<Vec<_>>()})
+    }
+
+    const P: [[f64; 3]; 4] = [
+        [1.0, 1.0, 0.5],
+        [3.0, 1.0, 0.5],
+        [2.0, 3.0, 0.5],
+        [2.0, 2.0, 0.5],
+    ];
+
+    #[test]
+    fn bad_or_missing_fields_are_errors_or_skipped_never_a_panic() {
+        let (mut p, cap, _ctx) = setup();
+        assert!(matches!(
+            p.try_line(&json!({"t_s": 1.0}), 0),
+            Err(LineError::NoKind)
+        ));
+        assert!(matches!(
+            p.try_line(&json!({"kind": "tick"}), 0),
+            Err(LineError::NoTime { .. })
+        ));
+        assert!(matches!(
+            p.try_line(&json!({"kind": "tick", "t_s": "soon"}), 0),
+            Err(LineError::NoTime { .. })
+        ));
+        assert!(matches!(
+            p.try_line(&json!({"kind": "tick", "t_s": -1.0}), 0),
+            Err(LineError::BadTime { .. })
+        ));
+        let e = p
+            .try_line(&json!({"kind": "tick", "t_s": 1.0, "drones": 7}), 0)
+            .unwrap_err();
+        assert!(e.to_string().contains("drones"), "{e}");
+        // Junk inside a line: each bad entry is skipped, the rest is shown.
+        let junk = [
+            json!({"kind": "tick", "t_s": 1.0, "drones": [7, null, {"name": 3},
+                {"name": "p1", "position": ["a", 1, 2]}, {"name": "nobody", "position": [0, 0, 0]},
+                {"name": "p2", "position": [1.0, 2.0], "pose_age_ms": "old", "setpoint": "fast"}],
+                "pursuers": [null, {"attention": "much", "heading": {}}, 5, 6, 7]}),
+            json!({"kind": "positioning", "t_s": 2.0, "drones": [{"name": "p1", "position": [f64::INFINITY, 0, 0]}]}),
+            json!({"kind": "event", "t_s": 3.0}),
+            json!({"kind": "summary", "t_s": 4.0, "summary": 5}),
+            json!({"kind": "header", "t_s": 0.0, "drones": "many"}),
+            json!({"kind": "idle", "t_s": 5.0, "drones": [{"name": "ev", "position": [1, 1, 1], "pose_age_ms": -3}]}),
+            json!({"kind": "something new", "t_s": 6.0}),
+            json!([1, 2]),
+            json!(null),
+        ];
+        for l in &junk {
+            let _ = p.try_line(l, 0);
+        }
+        // p2's entry had a position (z defaulting to 0) but no usable age: no pose.
+        assert!(on(&cap, "/drones/p2/pose").is_empty());
+        assert!(on(&cap, "/drones/p1/pose").is_empty());
+        let scenes = on(&cap, "/scene");
+        assert_eq!(scenes.len(), 3, "tick, positioning, idle");
+        let s = SceneUpdate::decode(&scenes[0].1[..]).unwrap();
+        let ids: Vec<&str> = s.entities.iter().map(|e| e.id.as_str()).collect();
+        assert_eq!(ids, ["drone/p2"]);
+    }
+
+    #[test]
+    fn attention_arrows_point_at_the_teammate_scored() {
+        let (mut p, cap, _ctx) = setup();
+        // p2 (at [3, 1]) looks at p1 (its first teammate) with 0.9, p3 with 0.1.
+        p.try_line(&tick(1.0, 0.0, P, [[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]]), 0)
+            .unwrap();
+        let (_, bytes) = &on(&cap, "/scene")[0];
+        let s = SceneUpdate::decode(&bytes[..]).unwrap();
+        let e = s.entities.iter().find(|e| e.id == "decision/p2").unwrap();
+        // Two attention arrows, then APF-A and plain forces.
+        assert_eq!(e.arrows.len(), 4);
+        let dir = |a: &::foxglove::messages::ArrowPrimitive| {
+            let q = a.pose.unwrap().orientation.unwrap();
+            // +x rotated by q, in the plane.
+            [
+                1.0 - 2.0 * (q.y * q.y + q.z * q.z),
+                2.0 * (q.x * q.y + q.w * q.z),
+            ]
+        };
+        let to_p1 = dir(&e.arrows[0]);
+        assert!(
+            (to_p1[0] + 1.0).abs() < 1e-9 && to_p1[1].abs() < 1e-9,
+            "{to_p1:?}"
+        );
+        let to_p3 = dir(&e.arrows[1]);
+        let want = [-1.0 / 5f64.sqrt(), 2.0 / 5f64.sqrt()];
+        assert!((to_p3[0] - want[0]).abs() < 1e-9 && (to_p3[1] - want[1]).abs() < 1e-9);
+        // Heavier attention, thicker and more opaque.
+        assert!(e.arrows[0].shaft_diameter > e.arrows[1].shaft_diameter);
+        assert!(e.arrows[0].color.unwrap().a > e.arrows[1].color.unwrap().a);
+        // The metrics name the teammates.
+        let (_, m) = &on(&cap, "/pursuers/p2/metrics")[0];
+        let m: Value = serde_json::from_slice(m).unwrap();
+        assert_eq!(m["attention"], json!({"p1": 0.9, "p3": 0.1}));
+        assert!((m["distance_m"].as_f64().unwrap() - 2f64.sqrt()).abs() < 1e-12);
+        let (_, m) = &on(&cap, "/pursuers/p3/metrics")[0];
+        let m: Value = serde_json::from_slice(m).unwrap();
+        assert_eq!(m["attention"], json!({"p1": 0.2, "p2": 0.8}));
+    }
+
+    #[test]
+    fn a_pose_per_mocap_sample_at_its_receive_time() {
+        let (mut p, cap, _ctx) = setup();
+        let base = 1_000_000_000_000;
+        let att = [[0.5, 0.5]; 3];
+        // Received at 0.95 s; the next tick still has it (100 ms older); then a new one.
+        p.try_line(&tick(1.0, 50.0, P, att), base).unwrap();
+        p.try_line(&tick(1.1, 150.0, P, att), base).unwrap();
+        p.try_line(&tick(1.2, 10.0, P, att), base).unwrap();
+        let poses = on(&cap, "/drones/p1/pose");
+        let times: Vec<u64> = poses.iter().map(|(t, _)| *t).collect();
+        assert_eq!(times, [base + 950_000_000, base + 1_190_000_000]);
+        let pose = PoseInFrame::decode(&poses[0].1[..]).unwrap();
+        assert_eq!(pose.frame_id, "arena");
+        let v = pose.pose.unwrap().position.unwrap();
+        assert_eq!([v.x, v.y, v.z], P[0]);
+        assert_eq!(pose.timestamp.unwrap().total_nanos(), base + 950_000_000);
+        // The other channels at the lines' times.
+        let tf: Vec<u64> = on(&cap, "/tf").iter().map(|(t, _)| *t).collect();
+        assert_eq!(
+            tf,
+            [
+                base + 1_000_000_000,
+                base + 1_100_000_000,
+                base + 1_200_000_000
+            ]
+        );
+    }
+}

@@ -322,7 +322,9 @@ pub fn scene(bodies: &[Body], decisions: &[Decision], t_ns: u64) -> SceneUpdate 
                 e.arrows.extend(arrow(from, to, width, colour(hex, 1.0)));
             }
         }
-        entities.push(e);
+        if !e.arrows.is_empty() {
+            entities.push(e);
+        }
     }
     SceneUpdate {
         deletions: vec![all_deleted(t_ns)],
