@@ -32,7 +32,8 @@ if mode == "seek":
     out["summary_counts"] = {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}
 else:
     reader = NonSeekingReader(f)
-it = reader.iter_messages()
+# In the file's order: a log-time order would hold everything back until the end.
+it = reader.iter_messages(log_time_order=(mode == "seek"))
 while True:
     try:
         schema, channel, message = next(it)
@@ -286,12 +287,40 @@ fn a_simulated_mission_is_recorded_as_mcap_with_every_tick_and_mocap_sample() {
             "{topic} differs between the live and the exported MCAP"
         );
     }
-    assert_eq!(m["json"], m2["json"]);
+    for (topic, msgs) in m["json"].as_object().unwrap() {
+        let again = m2["json"][topic].as_array().unwrap();
+        assert_eq!(msgs.as_array().unwrap().len(), again.len(), "{topic}");
+        for (k, (a, b)) in msgs.as_array().unwrap().iter().zip(again).enumerate() {
+            if let Some(at) = differs(a, b, "") {
+                panic!("{topic} message {k}: the live and the exported MCAP differ at {at}");
+            }
+        }
+    }
 }
 
-/// The live stream's frames until `done` says stop (or `limit` passes): the mission's step.
+/// Where two JSON values differ (numbers within 1e-12 relative are the same: serde_json
+/// reads a few decimal floats an ulp off, and the export reads the lines back).
+fn differs(a: &Value, b: &Value, at: &str) -> Option<String> {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            ((x - y).abs() > 1e-12 * x.abs().max(y.abs())).then(|| format!("{at}: {x} vs {y}"))
+        }
+        (Value::Array(x), Value::Array(y)) if x.len() == y.len() => x
+            .iter()
+            .zip(y)
+            .enumerate()
+            .find_map(|(i, (x, y))| differs(x, y, &format!("{at}[{i}]"))),
+        (Value::Object(x), Value::Object(y)) if x.len() == y.len() => x
+            .iter()
+            .find_map(|(k, v)| differs(v, y.get(k).unwrap_or(&Value::Null), &format!("{at}.{k}"))),
+        _ => (a != b).then(|| format!("{at}: {a} vs {b}")),
+    }
+}
+
+/// Reads the live stream until mission `id` is pursuing at step `at_least` or later
+/// (within `limit`); returns that step.
 fn wait_for_step(url: &str, id: &str, at_least: u64, limit: Duration) -> u64 {
-    use std::io::Read;
     let host = url.trim_start_matches("http://");
     let mut s = std::net::TcpStream::connect(host).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
@@ -300,7 +329,7 @@ fn wait_for_step(url: &str, id: &str, at_least: u64, limit: Duration) -> u64 {
         "GET /api/v1/live?hz=20 HTTP/1.1\r\nHost: {host}\r\nAccept: text/event-stream\r\n\r\n"
     )
     .unwrap();
-    let mut r = BufReader::new(s.by_ref());
+    let mut r = BufReader::new(s);
     let end = Instant::now() + limit;
     let mut line = String::new();
     loop {
@@ -368,6 +397,7 @@ fn a_killed_gateway_leaves_an_mcap_whose_ticks_reach_the_last_second() {
         .map(|t| t["step"].as_u64().unwrap())
         .collect();
     let last = *steps.last().expect("some ticks");
+    eprintln!("killed at step {noted} or later; the MCAP's ticks reach step {last}");
     // At most a second (and the tick that flushes) is lost.
     assert!(
         last + rate_hz as u64 + 1 >= noted,
