@@ -239,10 +239,13 @@ fn sigterm_during_dacoop_run_lands_every_drone_and_exits_0() {
     let mut run = Proc::spawn(dir.path(), &["run", "--sim", "--config", &cfg]);
     // Pursuing: the recording has tick lines.
     wait(Duration::from_secs(40), "the pursuit", || {
+        // The mission's lines (its .mcap twin is beside them).
         std::fs::read_dir(dir.path().join("rec"))
             .ok()
-            .and_then(|mut d| d.next())
-            .and_then(|e| e.ok())
+            .and_then(|d| {
+                d.filter_map(|e| e.ok())
+                    .find(|e| e.path().extension().is_some_and(|x| x == "jsonl"))
+            })
             .and_then(|e| std::fs::read_to_string(e.path()).ok())
             .is_some_and(|t| t.contains("\"pursuing\""))
     });

@@ -1008,7 +1008,6 @@ fn live_tick(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
 /// The age (ms) at `now` of a pose received at `received`.
 fn age_ms(now: Instant, received: Instant) -> f64 {
     now.saturating_duration_since(received).as_secs_f64() * 1000.0
@@ -1017,6 +1016,7 @@ fn age_ms(now: Instant, received: Instant) -> f64 {
 /// A tick's line at `(t_s, the instant of t_s)`; the poses' ages are at that instant, of the
 /// samples the positions are (received at `received`), so that `t_s − pose_age_ms` is
 /// each sample's receive time.
+#[allow(clippy::too_many_arguments)]
 fn tick_line(
     (t, now): (f64, Instant),
     out: &control::TickOutput,
