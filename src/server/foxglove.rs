@@ -157,11 +157,17 @@ async fn feed(app: Arc<App>, ctx: Arc<foxglove::Context>, viewers: Arc<Viewers>)
                 Ok(line) if !viewers.any() => {
                     if line["kind"] == "summary" {
                         base = None;
+                    } else if let Some(ms) = line["started_unix_ms"].as_u64() {
+                        base = Some(ms.saturating_mul(1_000_000));
                     }
                 }
                 Ok(line) => {
+                    // The mission's own clock, as its MCAP file has it; a viewer that
+                    // came in mid-mission places t_s = 0 by the first line it sees.
                     let t_s = line["t_s"].as_f64().unwrap_or(0.0);
-                    if line["kind"] == "header" || base.is_none() {
+                    if let Some(ms) = line["started_unix_ms"].as_u64() {
+                        base = Some(ms.saturating_mul(1_000_000));
+                    } else if base.is_none() {
                         base = Some(unix_ns().saturating_sub((t_s * 1e9) as u64));
                     }
                     if line["kind"] == "summary" {
