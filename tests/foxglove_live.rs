@@ -233,3 +233,17 @@ fn beyond_loopback_without_a_token_the_live_view_does_not_start() {
     assert!(!out.status.success());
     common::assert_one_line_error(&out, &["Foxglove", "0.0.0.0:0", "token"]);
 }
+
+#[test]
+fn the_config_can_ask_for_the_live_view_and_is_held_to_the_same_rule() {
+    let work = tempfile::tempdir().unwrap();
+    let text = include_str!("../configs/default.toml").replace(
+        "header_timeout_s = 10.0\n",
+        "header_timeout_s = 10.0\nfoxglove = \"0.0.0.0:0\"\n",
+    );
+    assert!(text.contains("foxglove = \"0.0.0.0:0\""));
+    let cfg = common::write(work.path(), "gw.toml", &text);
+    let out = common::dacoop(&["serve", "--sim", "--bind", "127.0.0.1:0", "--config", &cfg]);
+    assert!(!out.status.success());
+    common::assert_one_line_error(&out, &["Foxglove", "0.0.0.0:0", "token"]);
+}
