@@ -156,8 +156,11 @@ const TOPICS: [(&str, &str, &str); 8] = [
     ("/pursuers/p1/metrics", "dacoop.PursuerMetrics", "json"),
 ];
 
+/// Six seconds of pursuit after positioning to the starts of a reset (positioning lines
+/// too).
 fn short_mission(dir: &Path) -> String {
-    let text = four_drone_config(dir, "").replace("max_duration_s = 60.0", "max_duration_s = 6.0");
+    let text = four_drone_config(dir, "").replace("max_duration_s = 60.0", "max_duration_s = 6.0")
+        + "[mission]\nstart = \"reset\"\n";
     write(dir, "gw.toml", &text)
 }
 
@@ -218,6 +221,7 @@ fn a_simulated_mission_is_recorded_as_mcap_with_every_tick_and_mocap_sample() {
         );
     }
     let positioning = lines.iter().filter(|l| l["kind"] == "positioning").count();
+    assert!(positioning > 0, "no positioning lines");
     assert_eq!(count(&m, "/dacoop/positioning"), positioning);
     assert_eq!(count(&m, "/scene"), ticks.len() + positioning);
     assert_eq!(count(&m, "/tf"), ticks.len() + positioning);
