@@ -78,6 +78,8 @@ pub struct Publisher {
     tick: Arc<RawChannel>,
     positioning: Arc<RawChannel>,
     mission: Arc<RawChannel>,
+    /// The last line's `t_s`: the time of a line without one.
+    last_t_s: f64,
 }
 
 fn json_channel(
@@ -188,6 +190,7 @@ impl Publisher {
                 "dacoop.Mission",
                 schemas::MISSION.into(),
             ),
+            last_t_s: 0.0,
         }
     }
 
@@ -211,9 +214,9 @@ impl Publisher {
     /// skipped alone.
     pub fn try_line(&mut self, line: &Value, base_ns: u64) -> Result<(), LineError> {
         let kind = line["kind"].as_str().ok_or(LineError::NoKind)?;
-        // The supervisor's appended failure lines have no time: at the start, as 0.
+        // The supervisor's appended failure lines have no time: the last line's.
         let t_s = match &line["t_s"] {
-            Value::Null if matches!(kind, "event" | "summary") => 0.0,
+            Value::Null if matches!(kind, "event" | "summary") => self.last_t_s,
             v => v
                 .as_f64()
                 .ok_or_else(|| LineError::NoTime { kind: kind.into() })?,
@@ -224,6 +227,7 @@ impl Publisher {
                 t_s,
             });
         }
+        self.last_t_s = t_s;
         let t_ns = at(base_ns, t_s);
         match kind {
             "header" => {
@@ -670,6 +674,17 @@ mod tests {
         assert_eq!([v.x, v.y, v.z], P[0]);
         assert_eq!(pose.timestamp.unwrap().total_nanos(), base + 950_000_000);
         // The other channels at the lines' times.
+        // A line without a time (the supervisor's failure lines) is at the last one's.
+        p.try_line(
+            &json!({"kind": "event", "event": "failed", "detail": {"error": "x"}}),
+            base,
+        )
+        .unwrap();
+        let log = on(&cap, "/log");
+        assert_eq!(log.last().unwrap().0, base + 1_200_000_000);
+        let msg = Log::decode(&log.last().unwrap().1[..]).unwrap();
+        assert_eq!(msg.level, Level::Error as i32);
+        assert!(msg.message.contains("failed"), "{}", msg.message);
         let tf: Vec<u64> = on(&cap, "/tf").iter().map(|(t, _)| *t).collect();
         assert_eq!(
             tf,
