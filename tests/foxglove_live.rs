@@ -99,6 +99,7 @@ async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
         "/drones/p1/pose",
         "/drones/evader/pose",
         "/dacoop/tick",
+        "/dacoop/mission",
     ];
     let ch = advertised(&mut ws, &want).await;
     for (topic, schema) in [
@@ -113,7 +114,12 @@ async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
     }
     assert_eq!(ch["/dacoop/tick"].2, "json");
 
-    let subs = [("/scene", 1), ("/drones/p1/pose", 2), ("/dacoop/tick", 3)];
+    let subs = [
+        ("/scene", 1),
+        ("/drones/p1/pose", 2),
+        ("/dacoop/tick", 3),
+        ("/dacoop/mission", 4),
+    ];
     let subscriptions: Vec<Value> = subs
         .iter()
         .map(|(t, id)| json!({"id": id, "channelId": ch[*t].0}))
@@ -152,6 +158,7 @@ async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
     );
     assert_eq!(st, 202);
     let (mut ticks, mut scenes, mut pose_times) = (Vec::new(), 0, Vec::new());
+    let mut header = None;
     while ticks.len() < 30 {
         let Message::Binary(b) = next(&mut ws).await else {
             continue;
@@ -167,9 +174,13 @@ async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
                 assert_eq!(line["kind"], "tick");
                 ticks.push((line["step"].as_u64().unwrap(), t));
             }
+            4 => header = Some(serde_json::from_slice::<Value>(payload).unwrap()),
             other => panic!("a message for subscription {other}, never made"),
         }
     }
+    let header = header.expect("the mission's header line, before its ticks");
+    assert_eq!(header["kind"], "header");
+    assert_eq!(header["id"], id.as_str());
     for w in ticks.windows(2) {
         assert_eq!(w[1].0, w[0].0 + 1, "a tick missed between {w:?}");
     }

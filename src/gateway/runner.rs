@@ -142,10 +142,12 @@ impl Flight {
                 .collect();
             rec = rec.with_mcap(&arena, &drones, started_unix_ms.saturating_mul(1_000_000))?;
         }
-        rec.write(&json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name,
+        let header = json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name,
             "started_unix_ms": started_unix_ms,
             "policy": policy.describe(), "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
-            "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() }))?;
+            "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() });
+        rec.write(&header)?;
+        handle.tap(&header);
         let same = fleet.names().len() == cfg.drones.len()
             && fleet
                 .names()
