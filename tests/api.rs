@@ -541,11 +541,39 @@ async fn a_mission_over_rest_flies_streams_and_leaves_a_recording() {
     assert_eq!(lines[0]["kind"], "header");
     assert_eq!(lines.last().unwrap()["kind"], "summary");
     assert_eq!(lines.iter().filter(|l| l["kind"] == "tick").count(), 60);
+    // Its MCAP copy: downloadable, a whole file (magic at both ends), the size listed.
+    let mcap = call(
+        r,
+        Method::GET,
+        &format!("/api/v1/recordings/{id}/mcap"),
+        None,
+    )
+    .await;
+    assert_eq!(mcap.status, StatusCode::OK);
+    assert_eq!(mcap.content_type, "application/octet-stream");
+    assert_eq!(mcap.body.len() as u64, rec["mcap_bytes"].as_u64().unwrap());
+    assert!(mcap.body.starts_with(b"\x89MCAP0\r\n"));
+    assert!(mcap.body.ends_with(b"\x89MCAP0\r\n"), "a finished file");
     let del = call(r, Method::DELETE, &format!("/api/v1/recordings/{id}"), None).await;
     assert_eq!(del.status, StatusCode::NO_CONTENT);
     call(r, Method::GET, &format!("/api/v1/recordings/{id}"), None)
         .await
         .assert_error(StatusCode::NOT_FOUND, "not_found", &id);
+    call(
+        r,
+        Method::GET,
+        &format!("/api/v1/recordings/{id}/mcap"),
+        None,
+    )
+    .await
+    .assert_error(StatusCode::NOT_FOUND, "not_found", &id);
+    assert!(
+        std::fs::read_dir(s._dir.path().join("rec"))
+            .unwrap()
+            .flatten()
+            .all(|e| !e.file_name().to_string_lossy().starts_with(&id)),
+        "both files of the recording are gone"
+    );
     // The fleet stayed connected: the next mission can fly.
     let again = call(
         r,

@@ -47,6 +47,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(abort_mission))
         .routes(routes!(recordings))
         .routes(routes!(recording, delete_recording))
+        .routes(routes!(recording_mcap))
         .routes(routes!(counterfactual))
         .routes(routes!(super::live::live));
     super::campaigns::routes(r)
@@ -278,6 +279,8 @@ pub struct MissionList {
 pub struct RecordingView {
     id: String,
     bytes: u64,
+    /// The size of its MCAP copy (`/recordings/{id}/mcap`), when there is one.
+    mcap_bytes: Option<u64>,
     modified_unix_s: f64,
     /// The mission it records, when the server flew it.
     mission: Option<String>,
@@ -902,8 +905,10 @@ async fn recordings(State(app): AppState) -> ApiResult<Json<RecordingList>> {
                 .ok()
                 .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
                 .map_or(0.0, |d| d.as_secs_f64());
+            let mcap = p.with_extension("mcap");
             out.push(RecordingView {
                 mission: known.contains(&id).then(|| id.clone()),
+                mcap_bytes: std::fs::metadata(&mcap).ok().map(|m| m.len()),
                 id,
                 bytes: meta.len(),
                 modified_unix_s: modified,
@@ -937,6 +942,33 @@ async fn recording(State(app): AppState, Id(id): Id) -> ApiResult<Response> {
         .into_response())
 }
 
+/// The recording's MCAP copy, for Foxglove and other robotics tools (written beside the
+/// lines while the mission flies; up to its last flush while it still does).
+#[utoipa::path(get, path = "/api/v1/recordings/{id}/mcap",
+    params(("id" = String, Path, description = "recording id")),
+    responses((status = 200, content_type = "application/octet-stream", body = String),
+              (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+async fn recording_mcap(State(app): AppState, Id(id): Id) -> ApiResult<Response> {
+    let p = recording_path(&app, &id)?.with_extension("mcap");
+    let bytes = tokio::fs::read(&p).await.map_err(|_| {
+        ApiError::not_found(format!(
+            "recording '{id}' has no MCAP copy (recorded with [recording] mcap = false, or \
+             before it): `dacoop export {id}.jsonl --mcap` makes one"
+        ))
+    })?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{id}.mcap\""),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
 #[utoipa::path(delete, path = "/api/v1/recordings/{id}",
     params(("id" = String, Path, description = "recording id")),
     responses((status = 204), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
@@ -953,5 +985,7 @@ async fn delete_recording(State(app): AppState, Id(id): Id) -> ApiResult<Respons
             format!("cannot delete recording '{id}': {e}"),
         )
     })?;
+    // Its MCAP copy goes with it (there may be none).
+    let _ = std::fs::remove_file(p.with_extension("mcap"));
     Ok(StatusCode::NO_CONTENT.into_response())
 }
