@@ -210,13 +210,16 @@ async fn a_viewer_gets_the_channels_and_every_control_tick_of_a_mission() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn with_a_token_a_viewer_needs_it() {
+async fn beyond_loopback_a_viewer_needs_the_token() {
     let work = tempfile::tempdir().unwrap();
+    // Beyond loopback (every address of the machine), as a lab would serve it.
     let mut serve = Serve::start(
         work.path(),
-        &["--token", "s3cret", "--foxglove", "127.0.0.1:0"],
+        &["--token", "s3cret", "--foxglove", "0.0.0.0:0"],
     );
     let url = live_url(&mut serve);
+    assert!(url.starts_with("ws://0.0.0.0:"), "{url}");
+    let url = url.replace("0.0.0.0", "127.0.0.1");
     for bad in [url.clone(), format!("{url}?token=wrong")] {
         match connect(&bad).await {
             Err(tungstenite::Error::Http(r)) => assert_eq!(r.status(), 401, "{bad}"),
