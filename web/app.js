@@ -831,7 +831,15 @@
       const dl = el('a', { class: 'btn btn-small', href: '/api/v1/recordings/' + encodeURIComponent(r.id), download: /\.jsonl?$/.test(r.id) ? r.id : r.id + '.jsonl', 'data-testid': 'download-' + r.id }, 'Download');
       const del = el('button', { type: 'button', class: 'btn btn-small btn-warn', 'data-testid': 'delete-' + r.id }, 'Delete');
       del.addEventListener('click', () => deleteRecording(r.id));
-      actions.append(replay, dl, del);
+      actions.append(replay, dl);
+      if (isNum(r.mcap_bytes)) {
+        // The MCAP copy, for Foxglove (README "Recordings in Foxglove").
+        actions.append(el('a', {
+          class: 'btn btn-small', href: '/api/v1/recordings/' + encodeURIComponent(r.id) + '/mcap',
+          download: r.id + '.mcap', title: `MCAP for Foxglove, ${sizeText(r.mcap_bytes)}`, 'data-testid': 'mcap-' + r.id,
+        }, 'MCAP'));
+      }
+      actions.append(del);
       tr.append(name, el('td', { class: 'num' }, sizeText(r.bytes)), el('td', null, when), actions);
       body.append(tr);
     }

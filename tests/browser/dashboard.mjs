@@ -331,6 +331,15 @@ async function main() {
     } catch (e) {
       fail(`no Replay button [data-testid="replay-${rec.id}"] in the recordings list`);
     }
+    // Its MCAP copy, offered beside the lines: the link fetches an MCAP file.
+    const mcapLink = page.getByTestId(`mcap-${rec.id}`);
+    if (!(await mcapLink.count())) fail(`no MCAP link [data-testid="mcap-${rec.id}"] for a recording with mcap_bytes ${rec.mcap_bytes}`);
+    const magic = await page.evaluate(async (href) => {
+      const b = new Uint8Array(await (await fetch(href)).arrayBuffer());
+      return Array.from(b.slice(0, 8));
+    }, await mcapLink.getAttribute('href'));
+    if (magic.join(',') !== '137,77,67,65,80,48,13,10') fail(`the MCAP link gave bytes ${magic} (not the MCAP magic)`);
+    log(`MCAP link: ${rec.mcap_bytes} bytes, magic ok`);
     await replayBtn.click();
     await poll('replay mode on the arena', async () => {
       const mode = await page.getByTestId('arena').getAttribute('data-mode');
