@@ -71,6 +71,8 @@ struct Drone {
 pub struct Publisher {
     arena: Arena,
     drones: Vec<Drone>,
+    /// The pursuers' indices in `drones`, in pursuer order (a tick's `pursuers` rows).
+    pursuers: Vec<usize>,
     arena_scene: Channel<SceneUpdate>,
     scene: Channel<SceneUpdate>,
     tf: Channel<FrameTransforms>,
@@ -134,7 +136,7 @@ impl Publisher {
             .map(|(n, _)| n.as_str())
             .collect();
         let mut k = 0;
-        let drones = drones
+        let drones: Vec<Drone> = drones
             .iter()
             .map(|(name, role)| {
                 let pursuer = (*role == Role::Pursuer).then(|| {
@@ -170,9 +172,13 @@ impl Publisher {
                 }
             })
             .collect();
+        let pursuers = (0..drones.len())
+            .filter(|&i| drones[i].pursuer.is_some())
+            .collect();
         Publisher {
             arena: arena.clone(),
             drones,
+            pursuers,
             arena_scene: ChannelBuilder::new("/arena").context(ctx).build(),
             scene: ChannelBuilder::new("/scene").context(ctx).build(),
             tf: ChannelBuilder::new("/tf").context(ctx).build(),
@@ -412,32 +418,27 @@ impl Publisher {
         }
         // Pursuers' decisions: the k-th row of `pursuers` is the k-th pursuer; its k-th
         // attention score is on the k-th of its teammates in the drones' order.
-        let names: Vec<&str> = {
-            let mut v: Vec<(usize, &str)> = self
-                .drones
-                .iter()
-                .filter_map(|d| d.pursuer.map(|k| (k, d.name.as_str())))
-                .collect();
-            v.sort();
-            v.into_iter().map(|(_, n)| n).collect()
-        };
         let evader = self.drones.iter().position(|d| d.pursuer.is_none());
         let evader_at = evader.and_then(|e| here.iter().find(|h| h.0 == e).map(|h| h.1));
         let mut decisions = Vec::new();
         let mut headings: Vec<(usize, [f64; 2])> = Vec::new();
         for (k, row) in pursuers.into_iter().flatten().enumerate() {
-            let Some(&name) = names.get(k) else { break };
-            let mates: Vec<&str> = names.iter().copied().filter(|n| *n != name).collect();
+            let Some(&i) = self.pursuers.get(k) else {
+                break;
+            };
+            let name = self.drones[i].name.as_str();
+            let mates = self
+                .pursuers
+                .iter()
+                .filter(|&&j| j != i)
+                .map(|&j| self.drones[j].name.as_str());
             let attention: Vec<(&str, f64)> = row["attention"]
                 .as_array()
                 .into_iter()
                 .flatten()
-                .zip(&mates)
-                .filter_map(|(s, m)| Some((*m, s.as_f64()?)))
+                .zip(mates)
+                .filter_map(|(s, m)| Some((m, s.as_f64()?)))
                 .collect();
-            let Some(i) = self.drones.iter().position(|d| d.name == name) else {
-                continue;
-            };
             if let Some(h) = xy(&row["heading"]) {
                 headings.push((i, h));
             }
@@ -486,11 +487,16 @@ impl Publisher {
     }
 }
 
-/// Unix time now, in ms (for a header's `started_unix_ms`).
-pub fn unix_ms_now() -> u64 {
+/// Unix time now, in ns.
+pub fn unix_ns_now() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// Unix time now, in ms (for a header's `started_unix_ms`).
+pub fn unix_ms_now() -> u64 {
+    unix_ns_now() / 1_000_000
 }
 
 #[cfg(test)]

@@ -115,11 +115,6 @@ impl Recorder {
         Ok(self)
     }
 
-    /// The MCAP file being written, if any.
-    pub fn mcap_path(&self) -> Option<&Path> {
-        self.mcap.as_ref().map(|m| m.path.as_path())
-    }
-
     /// The file being written.
     pub fn path(&self) -> &Path {
         &self.path

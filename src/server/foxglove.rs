@@ -15,7 +15,7 @@
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use serde_json::{json, Value};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -25,6 +25,7 @@ use tokio::sync::Semaphore;
 
 use super::api::drone_view;
 use super::{constant_time_eq, percent_decode, App, ServerError};
+use crate::foxglove::unix_ns_now;
 
 /// Connections the front relays at once; more get 503.
 const MAX_CLIENTS: usize = 16;
@@ -71,13 +72,6 @@ impl FoxgloveLive {
         }
         self.server.stop().wait().await;
     }
-}
-
-/// Unix time now (ns).
-fn unix_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// Starts the live view on `bind` for `app`'s fleet, with `app`'s token.
@@ -149,35 +143,30 @@ async fn feed(app: Arc<App>, ctx: Arc<foxglove::Context>, viewers: Arc<Viewers>)
     let mut base: Option<u64> = None;
     let mut last_line = tokio::time::Instant::now() - MISSION_QUIET;
     let started = tokio::time::Instant::now();
-    let idle_base = unix_ns();
+    let idle_base = unix_ns_now();
     let mut watched = false;
     loop {
         tokio::select! {
             line = lines.recv() => match line {
-                Ok(line) if !viewers.any() => {
-                    if line["kind"] == "summary" {
-                        base = None;
-                    } else if let Some(ms) = line["started_unix_ms"].as_u64() {
-                        base = Some(ms.saturating_mul(1_000_000));
-                    }
-                }
                 Ok(line) => {
+                    let summary = line["kind"] == "summary";
+                    let watching = viewers.any();
                     // The mission's own clock, as its MCAP file has it; a viewer that
                     // came in mid-mission places t_s = 0 by the first line it sees.
-                    let t_s = line["t_s"].as_f64().unwrap_or(0.0);
                     if let Some(ms) = line["started_unix_ms"].as_u64() {
                         base = Some(ms.saturating_mul(1_000_000));
-                    } else if base.is_none() {
-                        base = Some(unix_ns().saturating_sub((t_s * 1e9) as u64));
+                    } else if watching && base.is_none() {
+                        let t_s = line["t_s"].as_f64().unwrap_or(0.0);
+                        base = Some(unix_ns_now().saturating_sub((t_s * 1e9) as u64));
                     }
-                    if line["kind"] == "summary" {
+                    if watching {
                         publisher.line(&line, base.unwrap_or(0));
-                        base = None;
-                        last_line = tokio::time::Instant::now() - MISSION_QUIET;
-                        continue;
+                        let now = tokio::time::Instant::now();
+                        last_line = if summary { now - MISSION_QUIET } else { now };
                     }
-                    last_line = tokio::time::Instant::now();
-                    publisher.line(&line, base.unwrap_or(0));
+                    if summary {
+                        base = None;
+                    }
                 }
                 Err(RecvError::Lagged(_)) => continue,
                 Err(RecvError::Closed) => return,
@@ -185,7 +174,7 @@ async fn feed(app: Arc<App>, ctx: Arc<foxglove::Context>, viewers: Arc<Viewers>)
             _ = idle.tick() => {
                 // A first viewer gets the arena at once.
                 if viewers.any() && !watched {
-                    publisher.arena(unix_ns());
+                    publisher.arena(unix_ns_now());
                 }
                 watched = viewers.any();
                 if watched && last_line.elapsed() >= MISSION_QUIET {
@@ -194,7 +183,7 @@ async fn feed(app: Arc<App>, ctx: Arc<foxglove::Context>, viewers: Arc<Viewers>)
                 }
             }
             _ = arena.tick() => if viewers.any() {
-                publisher.arena(unix_ns())
+                publisher.arena(unix_ns_now())
             },
         }
     }
