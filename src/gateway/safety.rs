@@ -21,7 +21,11 @@
 //!    links hold the altitude themselves) or zeroed by a hover.
 //! 3. **Obstacle standoff.** Inside `obstacle_margin_m` of the nearest arena sample (an
 //!    obstacle's or the boundary's, the samples the pursuit core measures collisions
-//!    against) the setpoint has no component towards that sample.
+//!    against) the setpoint has no component towards that sample. Outside the margin, its
+//!    component towards the nearest sample is at most `(d − margin) / lifetime`, where
+//!    `lifetime` is the longest a setpoint may run ([`SETPOINT_LIFETIME_PERIODS`] control
+//!    periods: ticks that come late, then the fleet's watchdog): whatever a late tick
+//!    does, no setpoint carries the drone into the margin before it is replaced.
 //! 4. **Separation.** Two airborne drones (z > 5 cm) closer in the plane than their
 //!    separation — `min_separation_m` between teammates, `evader_separation_m` between a
 //!    pursuer and the evader — each have no component towards the other, so the distance
@@ -53,6 +57,13 @@ const SAME_SPOT_M: f64 = 1e-9;
 /// A plane velocity or unit direction (m/s or unitless), arena frame.
 type V2 = [f64; 2];
 
+/// A half-plane of velocities, `w · n ≤ c`: a unit normal `n` and `c ≥ 0` (m/s).
+type Half = (V2, f64);
+
+/// The longest a velocity setpoint may run, in control periods: the fleet's watchdog
+/// replaces one older than 3 periods with a hover, and looks once a period.
+pub const SETPOINT_LIFETIME_PERIODS: f64 = 4.0;
+
 /// Filters every drone's setpoint in place (see the module header for what it guarantees).
 /// `positions`, `setpoints` and `hover` follow `cfg.drones`; a `hover` flag already set is
 /// kept. On return every hovering drone's setpoint is zero.
@@ -77,7 +88,7 @@ pub fn safety_filter(
     }
     let role = |i: usize| cfg.drones.get(i).map(|d| d.role);
     let mut input: Vec<V2> = vec![[0.0; 2]; n];
-    let mut walls: Vec<Vec<V2>> = vec![Vec::new(); n];
+    let mut walls: Vec<Vec<Half>> = vec![Vec::new(); n];
     for i in 0..n {
         let max_speed = match role(i) {
             Some(Role::Pursuer) => Some(cfg.pursuer_speed_mps),
@@ -86,7 +97,7 @@ pub fn safety_filter(
         };
         let (Some(max_speed), Some(w), true) = (
             max_speed,
-            standoff(arena, cfg, pos[i]),
+            standoff(arena, cfg, pos[i], max_speed.unwrap_or(0.0)),
             finite(&setpoints[i]),
         ) else {
             hover[i] = true;
@@ -147,9 +158,9 @@ pub fn safety_filter(
             let mut normals = walls[i].clone();
             for p in pairs.iter().filter(|p| p.active) {
                 if p.i == i {
-                    normals.push(p.u);
+                    normals.push((p.u, 0.0));
                 } else if p.j == i {
-                    normals.push([-p.u[0], -p.u[1]]);
+                    normals.push(([-p.u[0], -p.u[1]], 0.0));
                 }
             }
             match constrain(input[i], &normals, &geofence(arena, cfg, pos[i])) {
@@ -262,10 +273,12 @@ fn geofence(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Vec<V2> {
     n
 }
 
-/// The constraints of where `p` stands: the geofence walls and the direction to the nearest
-/// sample inside the obstacle margin. `None` when the drone must hover: outside the arena,
-/// inside an obstacle, or on a sample.
-fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Option<Vec<V2>> {
+/// The constraints of where `p` stands: the geofence walls, and towards the nearest
+/// sample none inside the obstacle margin, at most what reaches the margin within a
+/// setpoint's lifetime outside it (for a drone as fast as `max_speed`, only where that can
+/// bind). `None` when the drone must hover: outside the arena, inside an obstacle, or on a
+/// sample.
+fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3, max_speed: f64) -> Option<Vec<Half>> {
     let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
     if !((lo.x..=hi.x).contains(&p.x) && (lo.y..=hi.y).contains(&p.y)) {
         return None;
@@ -274,41 +287,64 @@ fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Option<Vec<V2>> {
     if arena.obstacles.iter().any(|o| o.contains(at)) {
         return None;
     }
-    let mut n = geofence(arena, cfg, p);
+    let mut n: Vec<Half> = geofence(arena, cfg, p)
+        .into_iter()
+        .map(|w| (w, 0.0))
+        .collect();
     let margin = cfg.safety.obstacle_margin_m;
+    let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
     if margin > 0.0 {
+        let reach = if lifetime > 0.0 { max_speed * lifetime } else { 0.0 };
         let (k, d_mm) = arena.nearest_sample(at);
-        if let Some(q) = arena.samples().get(k).filter(|_| d_mm < margin * 1000.0) {
+        let near = |_: &_| d_mm < (margin + reach) * 1000.0;
+        if let Some(q) = arena.samples().get(k).filter(near) {
             let t = [q.x / 1000.0 - p.x, q.y / 1000.0 - p.y];
             let d = norm(t);
             if d < SAME_SPOT_M {
                 return None;
             }
-            n.push([t[0] / d, t[1] / d]);
+            let c = if d < margin || lifetime <= 0.0 {
+                0.0
+            } else {
+                (d - margin) / lifetime
+            };
+            n.push(([t[0] / d, t[1] / d], c));
         }
     }
     Some(n)
 }
 
-/// `v` projected onto {w : w·n ≤ 0 for every n in `normals`} (the nearest such velocity),
-/// then the geofence applied literally, then checked: `None` if anything still fails.
-fn constrain(v: V2, normals: &[V2], fence: &[V2]) -> Option<V2> {
+/// `v` projected onto {w : w·n ≤ c for every (n, c) in `halves`} (the nearest such
+/// velocity), then the geofence applied literally, then checked: `None` if anything still
+/// fails.
+fn constrain(v: V2, halves: &[Half], fence: &[V2]) -> Option<V2> {
     let speed = norm(v);
     let tol = 1e-12 * speed.max(1.0);
-    let ok = |w: V2, tol: f64| normals.iter().all(|n| dot(w, *n) <= tol);
+    let ok = |w: V2, tol: f64| halves.iter().all(|(n, c)| dot(w, *n) <= c + tol);
     let mut w = v;
     if !ok(v, tol) {
-        // The set is a cone in the plane: its nearest point to v lies on one of the
-        // constraint lines or is zero. Try each line's projection; keep the nearest
-        // that satisfies every constraint.
+        // The set is a convex polygon holding zero (every c ≥ 0): its nearest point to v
+        // is zero, the projection onto one constraint line, or where two lines meet. Try
+        // each; keep the nearest that satisfies every constraint.
         w = [0.0; 2];
+        let dist = |c: V2| (c[0] - v[0]).powi(2) + (c[1] - v[1]).powi(2);
         let mut best = speed * speed;
-        for n in normals {
-            let a = dot(v, *n);
-            let c = [v[0] - a * n[0], v[1] - a * n[1]];
-            if a * a < best && ok(c, tol) {
-                best = a * a;
-                w = c;
+        let mut try_point = |c: V2, w: &mut V2| {
+            if c.iter().all(|x| x.is_finite()) && dist(c) < best && ok(c, tol) {
+                best = dist(c);
+                *w = c;
+            }
+        };
+        for (k, (n, c)) in halves.iter().enumerate() {
+            let a = dot(v, *n) - c;
+            try_point([v[0] - a * n[0], v[1] - a * n[1]], &mut w);
+            for (m, c2) in &halves[k + 1..] {
+                let det = n[0] * m[1] - n[1] * m[0];
+                if det.abs() > 1e-9 {
+                    let x = (c * m[1] - c2 * n[1]) / det;
+                    let y = (n[0] * c2 - m[0] * c) / det;
+                    try_point([x, y], &mut w);
+                }
             }
         }
     }
@@ -399,6 +435,50 @@ mod tests {
         safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
         assert_eq!(sp[0], away);
         assert_eq!(hover, [false; 4]);
+    }
+
+    /// Issue 22, reproduction 7: with ticks 0.7 s late, a pursuer 0.150 m from an obstacle
+    /// got a setpoint straight at it and was 0.058 m away a step later. Just outside the
+    /// margin, the setpoint towards the nearest sample is now slow enough that over its
+    /// whole lifetime (until the watchdog hovers it) the drone stays outside the margin.
+    #[test]
+    fn regression_a_setpoint_that_runs_until_the_watchdog_stays_outside_the_margin() {
+        let arena = Arena::training();
+        let cfg = GatewayConfig::builtin();
+        let margin = cfg.safety.obstacle_margin_m;
+        let q = arena.samples()[arena.samples().len() - 1] / 1000.0;
+        let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
+        for gap in [0.001, 0.02, 0.05, 0.1] {
+            // Outside the obstacle's corner sample, `margin + gap` from it.
+            let r = (margin + gap) / 2f64.sqrt();
+            let p = Arena3::new(q.x - r, q.y - r, 0.5);
+            let (k, d) = arena.nearest_sample(p.plane_mm());
+            assert!(d >= margin * 1000.0, "{d} mm");
+            let near = arena.samples()[k] / 1000.0;
+            let t = [near.x - p.x, near.y - p.y];
+            let u = [t[0] / norm(t), t[1] / norm(t)];
+            let at = cfg.pursuer_speed_mps;
+            let mut sp = [
+                Arena3::new(u[0] * at, u[1] * at, 0.0),
+                Arena3::default(),
+                Arena3::default(),
+                Arena3::default(),
+            ];
+            let mut hover = [false; 4];
+            let positions = [Some(p), aside(0), aside(1), aside(2)];
+            safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
+            assert!(!hover[0]);
+            let end = [p.x + sp[0].x * lifetime, p.y + sp[0].y * lifetime];
+            let left = (end[0] - near.x).hypot(end[1] - near.y);
+            assert!(
+                left >= margin - 1e-9,
+                "gap {gap}: {:?} for {lifetime} s ends {left:.3} m from the sample",
+                sp[0]
+            );
+            // It still closes, as fast as that allows: the pursuit is slowed, not stopped.
+            let towards = sp[0].x * u[0] + sp[0].y * u[1];
+            assert!((towards - (d / 1000.0 - margin) / lifetime).abs() < 1e-9, "{towards}");
+        }
     }
 
     #[test]
@@ -991,6 +1071,23 @@ mod properties {
         }
     }
 
+    impl Case {
+        /// Whether drone `i`'s input, held for a setpoint's lifetime, would end inside the
+        /// obstacle margin of the nearest sample (from outside it).
+        fn approaching_the_margin(&self, p: Arena3, i: usize) -> bool {
+            let margin = self.cfg.safety.obstacle_margin_m;
+            let lifetime = SETPOINT_LIFETIME_PERIODS / self.cfg.rate_hz;
+            let (k, d) = self.arena.nearest_sample(p.plane_mm());
+            if margin <= 0.0 || d < margin * 1000.0 {
+                return false;
+            }
+            let q = self.arena.samples()[k] / 1000.0;
+            let v = cap(Case::xy(self.input[i]), self.max_speed(i));
+            let u = [(q.x - p.x) * 1000.0 / d, (q.y - p.y) * 1000.0 / d];
+            dot(v, u) > (d / 1000.0 - margin) / lifetime
+        }
+    }
+
     /// Always: finite outputs; a hover is kept and means a zero setpoint.
     fn outputs_are_finite_and_hovers_are_still(c: &Case) -> Result<(), TestCaseError> {
         for i in 0..c.out.len() {
@@ -1077,6 +1174,33 @@ mod properties {
         Ok(())
     }
 
+    /// (5) Outside the obstacle margin: held for a setpoint's whole lifetime (late ticks,
+    /// then the watchdog), no output carries a drone into the margin of its nearest sample.
+    fn no_stale_setpoint_reaches_the_obstacle_margin(c: &Case) -> Result<(), TestCaseError> {
+        let Some(pos) = c.known() else { return Ok(()) };
+        let margin = c.cfg.safety.obstacle_margin_m;
+        let lifetime = SETPOINT_LIFETIME_PERIODS / c.cfg.rate_hz;
+        for (i, &p) in pos.iter().enumerate() {
+            if margin <= 0.0 || c.outside(p) || c.in_obstacle(p) || c.hover[i] {
+                continue;
+            }
+            let (k, d) = c.arena.nearest_sample(p.plane_mm());
+            if d < margin * 1000.0 {
+                continue;
+            }
+            let q = c.arena.samples()[k] / 1000.0;
+            let o = Case::xy(c.out[i]);
+            let end = [p.x + o[0] * lifetime - q.x, p.y + o[1] * lifetime - q.y];
+            prop_assert!(
+                norm(end) >= margin - 1e-9,
+                "drone {i} at {p:?}, {d:.1} mm from a sample: {o:?} for {lifetime} s ends \
+                 {:.1} mm from it, inside the {margin} m margin",
+                norm(end) * 1000.0
+            );
+        }
+        Ok(())
+    }
+
     /// (2) Two airborne drones inside their separation: neither moves towards the other
     /// (so the distance does not shrink), and inside half of it a pursuer hovers. A pursuer
     /// and the evader: if the outputs close at `c > 0`, then `d − c / rate_hz ≥ sep`.
@@ -1123,6 +1247,7 @@ mod properties {
                 && !c.in_obstacle(p)
                 && c.bands(p).iter().all(|b| !b)
                 && c.near_sample(p).is_none()
+                && !c.approaching_the_margin(p, i)
                 && c.pairs(&pos).iter().all(|&(a, b, d, _)| {
                     let k = if a == i {
                         b
@@ -1185,6 +1310,11 @@ mod properties {
         }
 
         #[test]
+        fn no_output_held_past_late_ticks_reaches_the_obstacle_margin(r in recipe()) {
+            no_stale_setpoint_reaches_the_obstacle_margin(&run(&r))?;
+        }
+
+        #[test]
         fn no_output_closes_on_another_drone_inside_the_separation(r in recipe()) {
             nothing_closes_inside_the_separation(&run(&r))?;
         }
@@ -1210,6 +1340,7 @@ mod properties {
             "look-ahead beyond the separation",
             "two or more rules on one drone",
             "constrained but still moving",
+            "approaching the obstacle margin too fast for late ticks",
         ];
         let counts: Vec<AtomicUsize> = names.iter().map(|_| AtomicUsize::new(0)).collect();
         let hit = |k: usize| counts[k].fetch_add(1, Relaxed);
@@ -1224,7 +1355,7 @@ mod properties {
         runner
             .run(&recipe(), |r| {
                 let c = run(&r);
-                let mut seen = [false; 9];
+                let mut seen = [false; 10];
                 let Some(pos) = c.known() else {
                     hit(0);
                     return Ok(());
@@ -1252,6 +1383,10 @@ mod properties {
                     }
                     if c.near_sample(p).is_some_and(|t| dot(v, t) > 0.0) {
                         seen[4] = true;
+                        rules[i] += 1;
+                    }
+                    if c.approaching_the_margin(p, i) {
+                        seen[9] = true;
                         rules[i] += 1;
                     }
                 }
