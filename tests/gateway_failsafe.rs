@@ -260,7 +260,8 @@ async fn a_policy_error_or_panic_mid_pursuit_lands_every_drone_and_the_mission_f
 async fn a_stalled_control_loop_makes_the_drones_hover_instead_of_flying_on() {
     let _one = ONE_AT_A_TIME.lock().await;
     let tmp = tempfile::tempdir().unwrap();
-    let r = rig(config(tmp.path(), "")).await;
+    // A deadline beyond the stall: the mission is to go on after it.
+    let r = rig(config(tmp.path(), "decision_deadline_periods = 100.0")).await;
     let stall = Duration::from_secs(3);
     let (policy, ticks) = faulty(20, Fault::Stall(stall));
     let fleet = r.fleet.clone();
@@ -293,6 +294,38 @@ async fn a_stalled_control_loop_makes_the_drones_hover_instead_of_flying_on() {
     assert!(s.pursuit_steps > 20, "{s:#?}");
     assert_eq!(phases(&s).last(), Some(&"landed"), "{s:#?}");
     all_landed_under_command(&r.sim).await;
+}
+
+/// A decision that never comes (an inference of minutes): at the deadline the mission
+/// fails with the reason and lands every drone, without waiting for the decision.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_past_its_deadline_fails_the_mission_and_lands_every_drone() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig(config(tmp.path(), "")).await;
+    let (policy, ticks) = faulty(20, Fault::Stall(Duration::from_secs(600)));
+    let mission = fly_mission(
+        &r.fleet,
+        &r.cfg,
+        r.arena.clone(),
+        policy,
+        MissionHandle::new(),
+    );
+    // Bounded far below the stall: the mission does not wait for the decision.
+    let s = tokio::time::timeout(Duration::from_secs(60), mission)
+        .await
+        .expect("the mission ended without the stalled decision")
+        .expect("the mission started");
+    assert!(ticks.load(Ordering::SeqCst) > 20, "the stall was reached");
+    assert_eq!(s.outcome, "failed", "{s:#?}");
+    let error = s.error.as_deref().unwrap_or("");
+    assert!(error.contains("deadline"), "{s:#?}");
+    assert!(error.contains("decision_deadline_periods"), "{s:#?}");
+    let p = phases(&s);
+    assert_eq!(p[p.len() - 2..], ["landing", "failed"], "{p:?}");
+    all_landed_under_command(&r.sim).await;
+    assert!(r.fleet.running().is_none());
+    r.fleet.close();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

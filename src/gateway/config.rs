@@ -145,6 +145,17 @@ pub struct SafetyConfig {
     /// releases the hold.
     #[serde(default = "default_land_timeout")]
     pub land_timeout_s: f64,
+    /// A control tick's decision (policy inference and the end-game's planning) must come
+    /// within this many control periods; past it every drone hovers at once and the
+    /// mission fails (lands, `failed`), and the late decision is dropped. The setpoint
+    /// watchdog hovers a drone whose setpoint is 3 periods old, so the default (3) fails
+    /// the mission as the watchdog takes over.
+    #[serde(default = "default_decision_deadline")]
+    pub decision_deadline_periods: f64,
+}
+
+fn default_decision_deadline() -> f64 {
+    3.0
 }
 
 fn default_stale_land() -> f64 {
@@ -187,6 +198,7 @@ impl Default for SafetyConfig {
             setup_timeout_s: default_setup_timeout(),
             positioning_timeout_s: default_positioning_timeout(),
             land_timeout_s: default_land_timeout(),
+            decision_deadline_periods: default_decision_deadline(),
         }
     }
 }
@@ -700,6 +712,13 @@ impl GatewayConfig {
         ] {
             within(key, v, 0.001, 86_400.0, "s")?;
         }
+        within(
+            "safety.decision_deadline_periods",
+            self.safety.decision_deadline_periods,
+            1.0,
+            100.0,
+            "control periods",
+        )?;
         if self.mocap.stale_ms > 60_000 {
             return Err(bad(
                 "mocap.stale_ms",
@@ -960,6 +979,12 @@ impl GatewayConfig {
     /// The control period.
     pub fn period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+
+    /// How long a control tick's decision may take (`[safety] decision_deadline_periods`).
+    pub fn decision_deadline(&self) -> Duration {
+        self.period()
+            .mul_f64(self.safety.decision_deadline_periods)
     }
 
     /// The pursuit's environment for this config: its speeds (mm/s), control step and

@@ -184,6 +184,25 @@ impl MissionHandle {
             .store(true, std::sync::atomic::Ordering::SeqCst);
         self.estop.notify_waiters();
     }
+    /// Resolves once an abort or an emergency stop has been asked for (at once if one
+    /// already was): what every bounded wait of a mission selects on, so that no wait
+    /// outlives a stop.
+    pub async fn stop_requested(&self) {
+        loop {
+            let (abort, estop) = (self.abort.notified(), self.estop.notified());
+            tokio::pin!(abort, estop);
+            // Registered before the flags are read: a stop between the two is not missed.
+            abort.as_mut().enable();
+            estop.as_mut().enable();
+            if self.is_aborted() || self.is_estopped() {
+                return;
+            }
+            tokio::select! {
+                _ = abort => {}
+                _ = estop => {}
+            }
+        }
+    }
     /// Ends the pursuit; the fleet lands.
     pub fn abort(&self) {
         self.aborted

@@ -33,6 +33,47 @@ pub(crate) enum MissionError {
     Panic(String),
     #[error("positioning failed: {0}")]
     Positioning(String),
+    #[error("the policy missed its deadline: {0}")]
+    Deadline(String),
+}
+
+/// The pursuit's decisions (inference, the end-game's planning: CPU work) on a thread of
+/// the mission's own, off the async workers, so that however long one takes the links,
+/// mocap, the watchdog and every command go on. A std thread rather than
+/// `spawn_blocking`: a decision that never returns must not hold up the runtime's
+/// shutdown, and the process exits without it.
+struct Decider {
+    jobs: std::sync::mpsc::Sender<Box<dyn FnOnce() + Send>>,
+}
+
+type Decided<T> = tokio::sync::oneshot::Receiver<std::thread::Result<T>>;
+
+impl Decider {
+    fn start() -> Result<Decider, MissionError> {
+        let (jobs, rx) = std::sync::mpsc::channel::<Box<dyn FnOnce() + Send>>();
+        std::thread::Builder::new()
+            .name("decisions".into())
+            .spawn(move || {
+                while let Ok(job) = rx.recv() {
+                    job();
+                }
+            })
+            .map_err(|e| MissionError::Setup(format!("cannot start the decision thread: {e}")))?;
+        Ok(Decider { jobs })
+    }
+
+    /// Runs `f` on the thread; its result (or its panic) arrives on the receiver.
+    fn run<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> Decided<T> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let job = move || {
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+            // Nobody waits for a late decision: it is dropped.
+            let _ = tx.send(r);
+        };
+        // A send fails only if the thread has gone: the receiver then says so.
+        let _ = self.jobs.send(Box::new(job));
+        rx
+    }
 }
 
 /// How a flight begins and ends. A mission takes off and lands; a campaign's trials fly
@@ -661,6 +702,8 @@ impl Flight {
         let mut lag = Some(lag::Lag::new(&self.cfg));
         // The end-game's path planning is CPU work too: it runs with the tick.
         let cfg = Arc::new(self.cfg.clone());
+        let decider = Decider::start()?;
+        let deadline = self.cfg.decision_deadline();
         loop {
             // Tick on the first mocap frame after the deadline, or at the deadline plus a
             // period if mocap is silent (so that safety still runs).
@@ -708,16 +751,35 @@ impl Flight {
                 return Err(MissionError::Setup("the lag state is missing".into()));
             };
             let (arena, tick_cfg) = (self.arena.clone(), cfg.clone());
-            let (p, mut l, out) = tokio::task::spawn_blocking(move || {
+            let decision = decider.run(move || {
                 let out = p.tick(&ps, ev).map(|out| {
                     let mut v = out.pursuer_velocity.clone();
                     l.endgame(&arena, &tick_cfg, p.world(), &mut v);
                     (out, v)
                 });
                 (p, l, out)
-            })
-            .await
-            .map_err(|e| MissionError::Panic(join_message(e)))?;
+            });
+            // The decision has a deadline, and a stop never waits for it: either way the
+            // late decision is dropped when it comes (its thread then ends).
+            let handle = self.handle.clone();
+            let (p, mut l, out) = tokio::select! {
+                r = decision => match r {
+                    Ok(Ok(v)) => v,
+                    Ok(Err(panic)) => return Err(MissionError::Panic(panic_message(panic))),
+                    Err(_) => return Err(MissionError::Setup("the decision thread ended".into())),
+                },
+                _ = tokio::time::sleep(deadline) => {
+                    self.fleet.hover_airborne();
+                    return Err(MissionError::Deadline(format!(
+                        "no decision within {:.0} ms ({} control periods, [safety] \
+                         decision_deadline_periods) at step {}: every drone hovers and lands",
+                        deadline.as_secs_f64() * 1000.0,
+                        self.cfg.safety.decision_deadline_periods,
+                        self.steps + 1
+                    )));
+                }
+                _ = handle.stop_requested() => return Ok(()),
+            };
             let (out, pursuer_velocity) = out?;
             let world = p.world().evader_distance.clone();
             // The poses the tick decided on (mm), for a replay to decide on them again.
@@ -944,13 +1006,17 @@ impl Flight {
 /// What a task that did not finish said: its panic's message, or why it was cancelled.
 pub(crate) fn join_message(e: tokio::task::JoinError) -> String {
     match e.try_into_panic() {
-        Ok(p) => p
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| p.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "a panic without a message".into()),
+        Ok(p) => panic_message(p),
         Err(e) => e.to_string(),
     }
+}
+
+/// A panic's message.
+fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
 }
 
 fn quantile(sorted: &[f64], q: f64) -> Option<f64> {

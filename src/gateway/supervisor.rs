@@ -17,6 +17,10 @@ use super::{DroneStats, GatewayError, MissionHandle, MissionSummary, Phase};
 use crate::arena::Arena;
 use crate::policy::Policy;
 
+/// How much longer than its hover and the land timeout a stopped flight may take to end
+/// before the supervisor takes over.
+const STOPPED_GRACE: Duration = Duration::from_secs(2);
+
 /// Flies one mission with a connected fleet: claims it (refused while an emergency stop or
 /// a landing hold is latched, or another mission flies), then [`supervise`]s the flight.
 /// `cfg` must name the same drones as the fleet's. Errors only when the mission could not
@@ -75,9 +79,29 @@ pub async fn supervise_legs(
         id.clone(),
         legs,
     ));
-    let result = match flight.await {
-        Ok(r) => r,
-        Err(e) => Err(MissionError::Panic(runner::join_message(e))),
+    // A stopped flight (abort, land, shutdown, emergency stop) lands within its hover
+    // second and the land timeout; one that has not ended well after that is stuck
+    // somewhere no deadline reached, and the supervisor lands the fleet itself.
+    let bound = Duration::from_secs(1)
+        + Duration::from_secs_f64(cfg.safety.land_timeout_s)
+        + STOPPED_GRACE;
+    let stuck = async {
+        handle.stop_requested().await;
+        tokio::time::sleep(bound).await;
+    };
+    let abort = flight.abort_handle();
+    let result = tokio::select! {
+        r = flight => match r {
+            Ok(r) => r,
+            Err(e) => Err(MissionError::Panic(runner::join_message(e))),
+        },
+        _ = stuck => {
+            abort.abort();
+            Err(MissionError::Setup(format!(
+                "the flight did not end within {:.0} s of the stop: the supervisor lands the fleet",
+                bound.as_secs_f64()
+            )))
+        }
     };
     match result {
         Ok(s) => s,
