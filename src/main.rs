@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod cli;
 
-use cli::shared::runtime;
+use cli::shared::block_on;
 use cli::{
     analyse::AnalyseArgs, bench_api::BenchApiArgs, bench_loop::BenchLoopArgs,
     campaign::CampaignArgs, conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs,
@@ -102,18 +102,18 @@ fn main() -> ExitCode {
         Command::Validate(a) => cli::validate::run(a),
         Command::Conformance(a) => cli::conformance::run(a),
         Command::Train(a) => cli::train::run(a),
-        Command::Run(a) => runtime().and_then(|rt| rt.block_on(cli::run::run(a))),
-        Command::Campaign(a) => runtime().and_then(|rt| rt.block_on(cli::campaign::run(a))),
-        Command::Serve(a) => runtime().and_then(|rt| rt.block_on(cli::serve::run(a))),
-        Command::Sim(a) => runtime().and_then(|rt| rt.block_on(cli::sim::run(a))),
+        Command::Run(a) => block_on(cli::run::run(a)),
+        Command::Campaign(a) => block_on(cli::campaign::run(a)),
+        Command::Serve(a) => block_on(cli::serve::run(a)),
+        Command::Sim(a) => block_on(cli::sim::run(a)),
         Command::Export(a) => cli::export::run(a),
         Command::Replay(a) => cli::replay::run(a),
         Command::Analyse(a) => cli::analyse::run(a),
-        Command::BenchLoop(a) => runtime().and_then(|rt| rt.block_on(cli::bench_loop::run(a))),
-        Command::BenchApi(a) => runtime().and_then(|rt| rt.block_on(cli::bench_api::run(a))),
-        Command::Load(a) => runtime().and_then(|rt| rt.block_on(cli::load::run(a))),
+        Command::BenchLoop(a) => block_on(cli::bench_loop::run(a)),
+        Command::BenchApi(a) => block_on(cli::bench_api::run(a)),
+        Command::Load(a) => block_on(cli::load::run(a)),
         Command::Mocap { command } => {
-            runtime().and_then(|rt| rt.block_on(cli::mocap::run(command)))
+            block_on(cli::mocap::run(command))
         }
     };
     match result {

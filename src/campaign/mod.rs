@@ -25,7 +25,7 @@ use crate::gateway::{
 use crate::policy::{Policy, PolicyError};
 use crate::validate::VehicleModel;
 
-pub use predict::{predict, Prediction};
+pub use predict::{predict, predict_until, Prediction};
 pub use report::{EndedBy, Predicted, Rates, Report, Status, Trial};
 
 /// The most trials one campaign flies.
@@ -187,32 +187,67 @@ pub async fn run(
             tracing::warn!(path = %path.display(), error = %e, "cannot write the campaign report");
         }
     };
-    // The predictions: CPU work, off the async workers.
-    let predicted = {
+    // The predictions: CPU work, on a thread of their own (a std thread: the runtime's
+    // shutdown does not wait for it). An abort, a land or an emergency stop cancels them
+    // and never waits for them.
+    let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (tx, predicted) = tokio::sync::oneshot::channel();
+    {
         let (policy, arena, cfg, spec) = (policy.clone(), arena.clone(), cfg.clone(), spec.clone());
-        tokio::task::spawn_blocking(move || {
-            let ideal = predict(
-                policy.as_ref(),
-                &arena,
-                &cfg,
-                spec.seed,
-                spec.trials,
-                &VehicleModel::ideal(),
-            )?;
-            let lagged = predict(
-                policy.as_ref(),
-                &arena,
-                &cfg,
-                spec.seed,
-                spec.trials,
-                &spec.vehicle,
-            )?;
-            Ok::<_, PolicyError>((ideal, lagged))
-        })
-        .await
+        let cancel = cancel.clone();
+        let job = move || {
+            let stop = || cancel.load(std::sync::atomic::Ordering::Relaxed);
+            let both = (|| {
+                let Some(ideal) = predict_until(
+                    policy.as_ref(),
+                    &arena,
+                    &cfg,
+                    spec.seed,
+                    spec.trials,
+                    &VehicleModel::ideal(),
+                    &stop,
+                )?
+                else {
+                    return Ok(None);
+                };
+                let lagged = predict_until(
+                    policy.as_ref(),
+                    &arena,
+                    &cfg,
+                    spec.seed,
+                    spec.trials,
+                    &spec.vehicle,
+                    &stop,
+                )?;
+                Ok::<_, PolicyError>(lagged.map(|l| (ideal, l)))
+            })();
+            let _ = tx.send(both);
+        };
+        if let Err(e) = std::thread::Builder::new()
+            .name("predictions".into())
+            .spawn(job)
+        {
+            return finish(
+                &handle,
+                &fleet,
+                started,
+                Status::Failed,
+                format!("cannot start the predictions: {e}"),
+                &save,
+            )
+            .await;
+        }
+    }
+    let root = handle.root.clone();
+    let predicted = tokio::select! {
+        p = predicted => p,
+        _ = root.stop_requested() => {
+            cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+            Ok(Ok(None))
+        }
     };
     match predicted {
-        Ok(Ok((ideal, lagged))) => handle.update(|r| {
+        Ok(Ok(Some((ideal, lagged)))) => handle.update(|r| {
             for ((t, i), l) in r.trials.iter_mut().zip(ideal).zip(lagged) {
                 t.predicted = Some(Predicted {
                     ideal: i,
@@ -221,9 +256,38 @@ pub async fn run(
             }
             r.status = Status::Flying;
         }),
+        // Stopped while predicting: nothing has flown, but whatever is up lands.
+        Ok(Ok(None)) => {
+            let status = if root.is_estop_requested() {
+                Status::EmergencyStopped
+            } else {
+                Status::Aborted
+            };
+            return finish(
+                &handle,
+                &fleet,
+                started,
+                status,
+                "stopped while predicting".into(),
+                &save,
+            )
+            .await;
+        }
         // Nothing has flown: the campaign ends here, and says why.
-        Ok(Err(e)) => return finish(&handle, started, Status::Failed, format!("{e}"), &save),
-        Err(e) => return finish(&handle, started, Status::Failed, e.to_string(), &save),
+        Ok(Err(e)) => {
+            return finish(&handle, &fleet, started, Status::Failed, format!("{e}"), &save).await
+        }
+        Err(_) => {
+            return finish(
+                &handle,
+                &fleet,
+                started,
+                Status::Failed,
+                "the predictions' thread ended without an answer".into(),
+                &save,
+            )
+            .await
+        }
     }
     let report = handle.report();
     save(&report);
@@ -316,30 +380,15 @@ pub async fn run(
         }
     }
     // Whatever is still up lands; after an emergency stop nothing is commanded again.
-    let estopped = || handle.root.is_estop_requested() || fleet.emergency_stop_latched();
-    let landing = if estopped() {
-        fleet.emergency_stop();
-        Some("emergency_stopped")
-    } else if airborne {
-        handle.update(|r| r.status = Status::Landing);
-        fleet.hover_airborne();
-        Some(match fleet.land_and_wait(estopped).await {
-            Landing::Landed => "landed",
-            Landing::TimedOut(_) => "landing_timeout",
-            Landing::EmergencyStopped => {
-                fleet.emergency_stop();
-                "emergency_stopped"
-            }
-        })
-    } else if flew {
-        // The ending trial landed the fleet itself.
-        Some(match handle.current_trial().state().phase {
-            crate::gateway::Phase::LandingTimeout => "landing_timeout",
-            crate::gateway::Phase::EmergencyStopped => "emergency_stopped",
-            _ => "landed",
-        })
+    let landing = if flew && !airborne {
+        // The ending trial landed the fleet itself; its phase says how.
+        match handle.current_trial().state().phase {
+            crate::gateway::Phase::LandingTimeout => Some("landing_timeout"),
+            crate::gateway::Phase::EmergencyStopped => Some("emergency_stopped"),
+            _ => land_what_is_up(&handle, &fleet).await.or(Some("landed")),
+        }
     } else {
-        None
+        land_what_is_up(&handle, &fleet).await
     };
     drop(slot);
     let status = match (&ended, landing) {
@@ -360,27 +409,64 @@ pub async fn run(
     report
 }
 
-/// Ends a campaign that never flew.
-fn finish(
+/// Ends a campaign that never flew. Whatever is up (a manual takeoff before it) lands:
+/// a campaign never leaves a drone flying.
+async fn finish(
     handle: &CampaignHandle,
+    fleet: &Fleet,
     started: Instant,
     status: Status,
     why: String,
     save: &impl Fn(&Report),
 ) -> Report {
-    tracing::error!(campaign = handle.id, error = %why, "campaign failed before its first trial");
+    tracing::error!(campaign = handle.id, error = %why, "campaign ended before its first trial");
+    let landing = land_what_is_up(handle, fleet).await;
+    let status = if landing == Some("emergency_stopped") {
+        Status::EmergencyStopped
+    } else {
+        status
+    };
     handle.update(|r| {
         r.status = status;
         r.ended_by = Some(EndedBy {
             trial: 0,
-            outcome: "failed".into(),
+            outcome: if status == Status::Failed {
+                "failed"
+            } else {
+                "aborted"
+            }
+            .into(),
             reason: Some(why),
         });
+        r.landing = landing.map(String::from);
         r.duration_s = started.elapsed().as_secs_f64();
     });
     let r = handle.report();
     save(&r);
     r
+}
+
+/// Lands every drone not confirmed down, and says how that ended (`None`: all were down).
+/// After an emergency stop nothing is commanded again.
+async fn land_what_is_up(handle: &CampaignHandle, fleet: &Fleet) -> Option<&'static str> {
+    let estopped = || handle.root.is_estop_requested() || fleet.emergency_stop_latched();
+    if estopped() {
+        fleet.emergency_stop();
+        return Some("emergency_stopped");
+    }
+    if fleet.commanded().all(|i| fleet.landed(i)) {
+        return None;
+    }
+    handle.update(|r| r.status = Status::Landing);
+    fleet.hover_airborne();
+    Some(match fleet.land_and_wait(estopped).await {
+        Landing::Landed => "landed",
+        Landing::TimedOut(_) => "landing_timeout",
+        Landing::EmergencyStopped => {
+            fleet.emergency_stop();
+            "emergency_stopped"
+        }
+    })
 }
 
 /// Seconds from entering phase `from` to entering `to`, if both were entered.

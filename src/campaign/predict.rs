@@ -41,6 +41,20 @@ pub fn predict(
     trials: u32,
     model: &VehicleModel,
 ) -> Result<Vec<Prediction>, PolicyError> {
+    predict_until(policy, arena, cfg, seed, trials, model, &|| false).map(Option::unwrap_or_default)
+}
+
+/// [`predict`], cancelled when `stop` says so: `None` then, within one trial's flight
+/// of the call that says so (each trial asks before it flies).
+pub fn predict_until(
+    policy: &dyn Policy,
+    arena: &Arc<Arena>,
+    cfg: &GatewayConfig,
+    seed: u64,
+    trials: u32,
+    model: &VehicleModel,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Option<Vec<Prediction>>, PolicyError> {
     let n = pursuers(cfg);
     let env = cfg.env();
     let flown = Flown {
@@ -48,9 +62,12 @@ pub fn predict(
         gateway: cfg.clone(),
     };
     let gateway = flown.gateway_for(n);
-    (0..trials as usize)
+    let all: Vec<Option<Prediction>> = (0..trials as usize)
         .into_par_iter()
         .map(|k| {
+            if stop() {
+                return Ok(None);
+            }
             let mut rng = episode_rng(seed, k);
             let world = World::reset(arena, n, &mut rng);
             let (outcome, steps) = fly(
@@ -63,11 +80,12 @@ pub fn predict(
                 rng,
                 timing_rng(seed, k),
             )?;
-            Ok(Prediction {
+            Ok(Some(Prediction {
                 outcome,
                 steps,
                 capture_time_s: (outcome == Outcome::Captured).then_some(steps as f64 * env.dt),
-            })
+            }))
         })
-        .collect()
+        .collect::<Result<_, PolicyError>>()?;
+    Ok(all.into_iter().collect())
 }

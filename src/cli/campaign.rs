@@ -81,6 +81,9 @@ pub async fn run(a: CampaignArgs) -> anyhow::Result<ExitCode> {
         let sig = signals.next().await;
         eprintln!("{sig}: aborting the campaign, the fleet lands (again to emergency-stop)");
         h.abort();
+        // Shutting down: no new flight, and "land" lands whatever else is commanding.
+        f.begin_shutdown();
+        let _ = f.land(None);
         let sig = signals.next().await;
         eprintln!("{sig}: emergency stop");
         f.emergency_stop();

@@ -63,6 +63,10 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     let sim = start_sim(a.sim, &mut cfg, &arena).await?;
     let fleet = dacoop::gateway::Fleet::connect(&cfg).await?;
     let app = dacoop::server::App::new(cfg.clone(), arena, fleet.clone(), token);
+    let sim = sim.map(Arc::new);
+    if let Some(sim) = &sim {
+        app.attach_sim(sim.clone());
+    }
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(dacoop::server::serve(
@@ -95,7 +99,10 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         cfg.recordings_dir.display()
     );
     let sig = signals.next().await;
-    eprintln!("{sig}: aborting the mission and landing the fleet (again to emergency-stop)");
+    eprintln!(
+        "{sig}: shutting down: no new flight; aborting what flies and landing the fleet \
+         (again to emergency-stop)"
+    );
     let landing = tokio::select! {
         l = fleet.shutdown() => l,
         sig = signals.next() => {
@@ -113,6 +120,13 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     }
     let _ = stop_tx.send(());
     fleet.close();
-    report_sim(sim.as_ref());
-    Ok(ExitCode::SUCCESS)
+    report_sim(sim.as_deref());
+    // Drones not confirmed down: the operator must look (and a supervisor sees a failure).
+    Ok(match landing {
+        dacoop::gateway::Landing::TimedOut(_) => ExitCode::from(LANDING_UNCONFIRMED),
+        _ => ExitCode::SUCCESS,
+    })
 }
+
+/// The exit status of a shutdown whose landing was not confirmed in time.
+pub const LANDING_UNCONFIRMED: u8 = 3;

@@ -75,6 +75,18 @@ pub fn report_sim(sim: Option<&SimFleet>) {
     }
 }
 
+/// Runs a command on the async runtime, then shuts the runtime down without waiting more
+/// than a second for blocking work still running (a decision or a replay nobody waits
+/// for any more): the process's exit is bounded.
+pub fn block_on(
+    f: impl std::future::Future<Output = anyhow::Result<std::process::ExitCode>>,
+) -> anyhow::Result<std::process::ExitCode> {
+    let rt = runtime()?;
+    let out = rt.block_on(f);
+    rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    out
+}
+
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -104,6 +104,8 @@ pub enum Refusal {
     NoDrone(String),
     #[error("'{0}' is tracked only: it has no link to command")]
     NoLink(String),
+    #[error("the gateway is shutting down: it lands the fleet and takes no new flight")]
+    ShuttingDown,
 }
 
 /// One member of the fleet, in config order.
@@ -124,8 +126,15 @@ struct Control {
     mission: Option<(String, MissionHandle)>,
     /// The last command given to each member, and when (for the setpoint watchdog).
     sent: Vec<Option<(Command, Instant)>>,
-    /// Bumped by every takeoff, so that a manual landing's watcher knows it was overtaken.
+    /// Bumped by every takeoff and every mission start, so that a landing's watcher knows
+    /// it was overtaken.
     takeoffs: u64,
+    /// Members told to land: until a takeoff or a mission start, nothing but `Land` and
+    /// `EmergencyStop` reaches them (a mission's hover, the watchdog's, a stale setpoint),
+    /// so that "land" lands whoever else is commanding.
+    landing: Vec<bool>,
+    /// From the first shutdown signal on: no takeoff, no start (see [`Fleet::shutdown`]).
+    shutting_down: bool,
 }
 
 /// How a landing ended.
@@ -199,6 +208,7 @@ impl Fleet {
             members,
             control: Mutex::new(Control {
                 sent: vec![None; n],
+                landing: vec![false; n],
                 ..Control::default()
             }),
             period,
@@ -253,7 +263,8 @@ impl Fleet {
         let Some(link) = self.link_at(i) else {
             return false;
         };
-        if c.estop_latched && !matches!(cmd, Command::EmergencyStop | Command::Land) {
+        let held = c.estop_latched || c.landing.get(i).copied().unwrap_or(false);
+        if held && !matches!(cmd, Command::EmergencyStop | Command::Land) {
             return false;
         }
         if let Some(slot) = c.sent.get_mut(i) {
@@ -324,6 +335,9 @@ impl Fleet {
     }
 
     fn may_fly(c: &Control) -> Result<(), Refusal> {
+        if c.shutting_down {
+            return Err(Refusal::ShuttingDown);
+        }
         if c.estop_latched {
             return Err(Refusal::EmergencyStopLatched);
         }
@@ -347,6 +361,8 @@ impl Fleet {
         let mut c = self.control();
         Self::may_fly(&c)?;
         c.mission = Some((id.to_string(), handle.clone()));
+        c.takeoffs += 1;
+        c.landing.iter_mut().for_each(|l| *l = false);
         Ok(MissionSlot {
             fleet: self.clone(),
             id: id.to_string(),
@@ -385,22 +401,31 @@ impl Fleet {
         Self::may_fly(&c)?;
         c.takeoffs += 1;
         for &i in &which {
+            if let Some(l) = c.landing.get_mut(i) {
+                *l = false;
+            }
             self.send_locked(&mut c, i, Command::Takeoff { altitude });
         }
         Ok(which.iter().map(|&i| self.names[i].clone()).collect())
     }
 
-    /// Manual landing of one drone or of all. During a mission, the mission is aborted
-    /// instead (it lands the whole fleet) and every drone's name is returned. A watcher
-    /// confirms the landing and holds the fleet if it is not confirmed in time.
+    /// "Land" in every phase: the drones named (one, or every drone with a link) land now,
+    /// whoever claims the fleet. During a mission or a campaign (in any phase, predicting
+    /// included) it is aborted too and every drone lands, since the mission lands the
+    /// whole fleet. Until the next takeoff or start, the drones told to land take no
+    /// command but `Land` and `EmergencyStop`. A watcher confirms the landing and holds
+    /// the fleet if it is not confirmed within the land timeout. Returns the names told.
     pub fn land(self: &Arc<Self>, only: Option<&str>) -> Result<Vec<String>, Refusal> {
-        let which = self.select(only)?;
+        let mut which = self.select(only)?;
         let mut c = self.control();
         if let Some((_, h)) = &c.mission {
             h.abort();
-            return Ok(self.commanded_names());
+            which = self.commanded().collect();
         }
         for &i in &which {
+            if let Some(l) = c.landing.get_mut(i) {
+                *l = true;
+            }
             self.send_locked(&mut c, i, Command::Land);
         }
         let generation = c.takeoffs;
@@ -409,17 +434,26 @@ impl Fleet {
         let deadline = Instant::now() + self.land_timeout;
         let names = which.iter().map(|&i| self.names[i].clone()).collect();
         tokio::spawn(async move {
+            let mut resent = Instant::now();
             loop {
                 // Done (overtaken, or down), time to hold, or look again.
                 let done = {
                     let Some(f) = fleet.upgrade() else { return };
                     let c = f.control();
-                    let overtaken =
-                        c.takeoffs != generation || c.mission.is_some() || c.estop_latched;
+                    let overtaken = c.takeoffs != generation || c.estop_latched;
                     drop(c);
                     let up = f.not_landed(&which);
                     if !overtaken && !up.is_empty() && Instant::now() >= deadline {
                         f.hold_landing(&up);
+                    }
+                    // A lossy radio may have dropped the land command: repeat it now and then.
+                    if !overtaken && resent.elapsed() >= Duration::from_secs(1) {
+                        for n in &up {
+                            if let Some(i) = f.index(n) {
+                                f.send(i, Command::Land);
+                            }
+                        }
+                        resent = Instant::now();
                     }
                     overtaken || up.is_empty() || Instant::now() >= deadline
                 };
@@ -539,12 +573,41 @@ impl Fleet {
         }
     }
 
-    /// For a process that is going away (SIGINT, SIGTERM): the flying mission, if any, is
-    /// aborted and lands the fleet; then whatever is still up (a manual takeoff) lands too.
-    /// Returns once every drone has confirmed it is down, or at the land timeout.
-    pub async fn shutdown(&self) -> Landing {
-        self.abort_mission().await;
-        self.land_and_wait(|| false).await
+    /// Shutting down is a state: from now on every takeoff and start is refused
+    /// ([`Refusal::ShuttingDown`]).
+    pub fn begin_shutdown(&self) {
+        self.control().shutting_down = true;
+    }
+
+    /// Whether [`Self::begin_shutdown`] was called.
+    pub fn shutting_down(&self) -> bool {
+        self.control().shutting_down
+    }
+
+    /// For a process that is going away (SIGINT, SIGTERM), in a bounded time: refuses new
+    /// flights, aborts whatever flies (mission or campaign, in any phase) and lands every
+    /// drone at once ([`Self::land`]), then waits until each has confirmed it is down (or
+    /// the land timeout) and the mission has ended (at most 3 s longer: a mission that
+    /// does not end by then is left behind, its drones already landing).
+    pub async fn shutdown(self: &Arc<Self>) -> Landing {
+        self.begin_shutdown();
+        let _ = self.land(None);
+        let bound = Instant::now() + self.land_timeout + Duration::from_secs(3);
+        let landing = self.land_and_wait(|| false).await;
+        let mut rx = self.running().map(|(_, h)| h.subscribe());
+        while self.running().is_some() && Instant::now() < bound {
+            match rx.as_mut() {
+                // The mission's end touches its state; the timeout only bounds a missed wake.
+                Some(rx) => {
+                    let _ = tokio::time::timeout(Duration::from_millis(100), rx.changed()).await;
+                }
+                None => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+        if let Some((id, _)) = self.running() {
+            tracing::error!(mission = %id, "the mission did not end in time; exiting without it");
+        }
+        landing
     }
 
     /// Closes the links and stops reading mocap.
@@ -584,6 +647,9 @@ impl MissionSlot {
     /// an emergency stop is latched.
     pub fn hand_over(&mut self, id: &str, handle: &MissionHandle) -> Result<(), Refusal> {
         let mut c = self.fleet.control();
+        if c.shutting_down {
+            return Err(Refusal::ShuttingDown);
+        }
         if c.estop_latched {
             return Err(Refusal::EmergencyStopLatched);
         }
