@@ -289,6 +289,10 @@ async fn a_stalled_control_loop_makes_the_drones_hover_instead_of_flying_on() {
         );
     }
     // The loop comes back and the mission goes on; aborted, it lands as usual.
+    until(Duration::from_secs(10), "the loop back", || {
+        ticks.load(Ordering::SeqCst) > 24
+    })
+    .await;
     handle.abort();
     let s = mission.await.unwrap().expect("the mission started");
     assert!(s.pursuit_steps > 20, "{s:#?}");

@@ -42,6 +42,10 @@ pub(crate) enum MissionError {
 /// mocap, the watchdog and every command go on. A std thread rather than
 /// `spawn_blocking`: a decision that never returns must not hold up the runtime's
 /// shutdown, and the process exits without it.
+/// After a missed deadline, how long a late decision may still turn out to be a panic
+/// (whose message then names the failure) while the drones hover.
+const PANIC_GRACE: Duration = Duration::from_secs(2);
+
 struct Decider {
     jobs: std::sync::mpsc::Sender<Box<dyn FnOnce() + Send>>,
 }
@@ -751,7 +755,7 @@ impl Flight {
                 return Err(MissionError::Setup("the lag state is missing".into()));
             };
             let (arena, tick_cfg) = (self.arena.clone(), cfg.clone());
-            let decision = decider.run(move || {
+            let mut decision = decider.run(move || {
                 let out = p.tick(&ps, ev).map(|out| {
                     let mut v = out.pursuer_velocity.clone();
                     l.endgame(&arena, &tick_cfg, p.world(), &mut v);
@@ -763,20 +767,34 @@ impl Flight {
             // late decision is dropped when it comes (its thread then ends).
             let handle = self.handle.clone();
             let (p, mut l, out) = tokio::select! {
-                r = decision => match r {
+                r = &mut decision => match r {
                     Ok(Ok(v)) => v,
                     Ok(Err(panic)) => return Err(MissionError::Panic(panic_message(panic))),
                     Err(_) => return Err(MissionError::Setup("the decision thread ended".into())),
                 },
                 _ = tokio::time::sleep(deadline) => {
                     self.fleet.hover_airborne();
-                    return Err(MissionError::Deadline(format!(
+                    let late = format!(
                         "no decision within {:.0} ms ({} control periods, [safety] \
                          decision_deadline_periods) at step {}: every drone hovers and lands",
                         deadline.as_secs_f64() * 1000.0,
                         self.cfg.safety.decision_deadline_periods,
                         self.steps + 1
-                    )));
+                    );
+                    // The drones hover already. A decision that is only slow to fail (a
+                    // panic whose backtrace is being written) says why within a moment.
+                    let failed = tokio::select! {
+                        r = &mut decision => match r {
+                            Ok(Err(panic)) => Some(panic_message(panic)),
+                            _ => None,
+                        },
+                        _ = tokio::time::sleep(PANIC_GRACE) => None,
+                        _ = handle.stop_requested() => None,
+                    };
+                    return Err(match failed {
+                        Some(panic) => MissionError::Panic(panic),
+                        None => MissionError::Deadline(late),
+                    });
                 }
                 _ = handle.stop_requested() => return Ok(()),
             };
