@@ -50,7 +50,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(recording_mcap))
         .routes(routes!(counterfactual))
         .routes(routes!(super::live::live));
-    super::campaigns::routes(r)
+    super::sim::routes(super::campaigns::routes(r))
 }
 
 #[derive(utoipa::OpenApi)]
@@ -463,6 +463,7 @@ impl From<Refusal> for ApiError {
             }
             Refusal::NoDrone(_) => (StatusCode::NOT_FOUND, "not_found"),
             Refusal::NoLink(_) => (StatusCode::CONFLICT, "conflict"),
+            Refusal::ShuttingDown => (StatusCode::CONFLICT, "shutting_down"),
         };
         ApiError {
             status,
@@ -635,6 +636,7 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         .get(&app.cfg, p.policy.as_deref(), k)
         .await
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let policy = app.flown(policy);
     let now = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .unwrap_or_default();

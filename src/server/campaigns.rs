@@ -145,6 +145,7 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
         .get(&app.cfg, p.policy.as_deref(), k)
         .await
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let policy = app.flown(policy);
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap_or_default();

@@ -12,6 +12,7 @@ pub mod foxglove;
 mod live;
 pub mod load;
 mod policies;
+pub mod sim;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -82,7 +83,7 @@ pub struct ErrorBody {
 #[derive(Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// `bad_request`, `unauthorized`, `forbidden` (a foreign `Host` or `Origin`),
-    /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched` (409),
+    /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched`, `landing_unconfirmed`, `shutting_down` (409),
     /// `payload_too_large`, `unsupported_media_type` or `unavailable` (503: the server is
     /// at its connection limit).
     pub code: String,
@@ -176,6 +177,8 @@ pub struct App {
     pub(crate) campaigns: Mutex<Vec<crate::campaign::CampaignHandle>>,
     /// Every mission's recording lines as they are written (for the Foxglove live view).
     pub(crate) lines: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
+    /// `serve --sim`'s simulated fleet and fault switches (see [`sim`]).
+    pub(crate) sim: OnceLock<sim::SimControl>,
 }
 
 impl App {
@@ -200,7 +203,28 @@ impl App {
             policies: policies::Cache::default(),
             campaigns: Mutex::new(Vec::new()),
             lines: tokio::sync::broadcast::channel(256).0,
+            sim: OnceLock::new(),
         })
+    }
+
+    /// Serves `serve --sim`'s endpoints for this simulated fleet, and wraps every
+    /// mission's policy in its stall switch (`POST /api/v1/sim/faults`). Once.
+    pub fn attach_sim(&self, fleet: Arc<crate::sim::fleet::SimFleet>) {
+        let _ = self.sim.set(sim::SimControl {
+            fleet,
+            stall: crate::sim::stall::Stall::new(),
+        });
+    }
+
+    /// The policy a mission flies: `policy`, in the stall switch with `--sim`.
+    pub(crate) fn flown(&self, policy: Arc<dyn Policy>) -> Arc<dyn Policy> {
+        match self.sim.get() {
+            Some(c) => Arc::new(crate::sim::stall::Stallable {
+                inner: policy,
+                stall: c.stall.clone(),
+            }),
+            None => policy,
+        }
     }
 
     /// Answers requests addressed to `addr` (and the configured `[server] hosts`) from

@@ -12,6 +12,7 @@ pub mod crazyflie;
 pub mod dynamics;
 pub mod fleet;
 pub mod px4;
+pub mod stall;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
