@@ -2,7 +2,8 @@
 //! (`examples/mission.py`, Python's standard library as the HTTP client) flies a mission
 //! and downloads its recording; the dashboard's files are served; callers from other
 //! sites are refused; the header timeout, the connection cap (with the emergency stop
-//! still answered) and the memory of many missions.
+//! still answered, even against connections that trickle their requests), the
+//! per-client connection limit and the memory of many missions.
 
 mod common;
 
@@ -29,26 +30,37 @@ fn get(url: &str, path: &str) -> (String, String) {
 /// CRLF): (status code, body).
 fn request(url: &str, method: &str, path: &str, head: &str, body: &str) -> (u16, String) {
     let addr = url.trim_start_matches("http://");
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let s = TcpStream::connect(addr).unwrap();
+    try_request(s, method, path, head, body).unwrap()
+}
+
+/// [`request`] on a connected stream; an error when the server resets or closes it
+/// without an answer.
+fn try_request(
+    mut s: TcpStream,
+    method: &str,
+    path: &str,
+    head: &str,
+    body: &str,
+) -> std::io::Result<(u16, String)> {
+    s.set_read_timeout(Some(Duration::from_secs(30)))?;
     write!(
         s,
         "{method} {path} HTTP/1.1\r\nConnection: close\r\n{head}Content-Length: {}\r\n\r\n{body}",
         body.len()
-    )
-    .unwrap();
+    )?;
     let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
+    s.read_to_string(&mut text)?;
     let code = text
         .split_whitespace()
         .nth(1)
         .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
+        .ok_or_else(|| std::io::Error::other(format!("no status line in {text:?}")))?;
     let body = text
         .split_once("\r\n\r\n")
         .map(|(_, b)| b.to_string())
         .unwrap_or_default();
-    (code, body)
+    Ok((code, body))
 }
 
 /// The `Host` line a client of `url` sends.
@@ -290,6 +302,211 @@ fn at_the_connection_cap_the_emergency_stop_still_answers() {
         f["emergency_stop_latched"], true,
         "the stop took effect: {f}"
     );
+}
+
+/// A connection from `from` (any address of the loopback network) to `addr`.
+fn connect_from(from: std::net::IpAddr, addr: std::net::SocketAddr) -> std::io::Result<TcpStream> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let sock = tokio::net::TcpSocket::new_v4()?;
+        sock.bind(std::net::SocketAddr::new(from, 0))?;
+        let s = tokio::time::timeout(Duration::from_secs(5), sock.connect(addr))
+            .await
+            .map_err(|_| std::io::Error::other("connect timed out"))??;
+        let s = s.into_std()?;
+        s.set_nonblocking(false)?;
+        Ok(s)
+    })
+}
+
+/// `n` connections from `from` that each send a request head one byte every 100 ms and
+/// never finish it (slowloris); a connection the server closes is opened again.
+struct Trickler {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl Trickler {
+    fn start(addr: std::net::SocketAddr, from: std::net::IpAddr, n: usize) -> Trickler {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async move {
+                let text = b"GET /api/v1/health HTTP/1.1\r\nX-Slow: ";
+                let mut conns: Vec<Option<(tokio::net::TcpStream, usize)>> =
+                    (0..n).map(|_| None).collect();
+                let mut opened = 0u64;
+                while !flag.load(Ordering::SeqCst) {
+                    for c in conns.iter_mut() {
+                        match c {
+                            None => {
+                                let Ok(sock) = tokio::net::TcpSocket::new_v4() else {
+                                    continue;
+                                };
+                                if sock.bind(std::net::SocketAddr::new(from, 0)).is_err() {
+                                    continue;
+                                }
+                                let conn = tokio::time::timeout(
+                                    Duration::from_millis(200),
+                                    sock.connect(addr),
+                                );
+                                if let Ok(Ok(s)) = conn.await {
+                                    opened += 1;
+                                    *c = Some((s, 0));
+                                }
+                            }
+                            Some((s, at)) => {
+                                let b = text.get(*at).copied().unwrap_or(b'a');
+                                match s.try_write(&[b]) {
+                                    Ok(_) => *at += 1,
+                                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                                    Err(_) => *c = None,
+                                }
+                            }
+                        }
+                    }
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                opened
+            })
+        });
+        Trickler {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Closes every connection; how many were opened in all.
+    fn stop(mut self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.thread.take().map_or(0, |t| t.join().unwrap_or(0))
+    }
+}
+
+impl Drop for Trickler {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+/// Polls `GET /api/v1/health` (from `from`) until it gets 503, for at most 20 s: the
+/// limits are reached. Its body.
+fn until_unavailable(url: &str, from: std::net::IpAddr) -> String {
+    let addr = url.trim_start_matches("http://").parse().unwrap();
+    let end = Instant::now() + Duration::from_secs(20);
+    loop {
+        let got = connect_from(from, addr)
+            .and_then(|s| try_request(s, "GET", "/api/v1/health", &host(url), ""));
+        match got {
+            Ok((503, body)) => return body,
+            other if Instant::now() > end => panic!("the limits were never reached: {other:?}"),
+            _ => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+}
+
+/// After the connections are gone: `GET /api/v1/fleet` once it answers again (20 s at
+/// most).
+fn fleet_when_free(url: &str) -> serde_json::Value {
+    let addr = url.trim_start_matches("http://");
+    let end = Instant::now() + Duration::from_secs(20);
+    loop {
+        let got = TcpStream::connect(addr)
+            .and_then(|s| try_request(s, "GET", "/api/v1/fleet", &host(url), ""));
+        match got {
+            Ok((200, body)) => return serde_json::from_str(&body).unwrap(),
+            other if Instant::now() > end => panic!("the server never answered again: {other:?}"),
+            _ => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+}
+
+/// Issue 22, reproduction 6: connections that trickle their request heads used to hold
+/// every slot and every spare (the spares were handed out before anything was read), so
+/// every emergency stop was reset. Now a connection beyond the limits is read first and
+/// only an emergency stop is served; slow senders are closed or replaced.
+#[test]
+fn trickled_connections_cannot_starve_the_emergency_stop() {
+    let work = tempfile::tempdir().unwrap();
+    let cfg = config(
+        work.path(),
+        &[("max_connections = 256", "max_connections = 8")],
+    );
+    let serve = Serve::start(work.path(), &["--config", &cfg]);
+    let url = serve.url.clone();
+    let addr: std::net::SocketAddr = url.trim_start_matches("http://").parse().unwrap();
+    let loopback: std::net::IpAddr = [127, 0, 0, 1].into();
+    // Far more than the 8 slots and the 8 spares there were, from the operator's own
+    // address (loopback is one client).
+    let trickler = Trickler::start(addr, loopback, 150);
+    let body = until_unavailable(&url, loopback);
+    assert!(
+        body.contains("\"unavailable\"") && body.contains("emergency-stop"),
+        "{body}"
+    );
+    let json = format!("{}Content-Type: application/json\r\n", host(&url));
+    for attempt in 0..5 {
+        let got = TcpStream::connect(addr)
+            .and_then(|s| try_request(s, "POST", "/api/v1/emergency-stop", &json, ""));
+        match got {
+            Ok((200, body)) => assert!(body.contains("\"stopped\""), "{body}"),
+            other => panic!("emergency stop {attempt} did not get through: {other:?}"),
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let opened = trickler.stop();
+    assert!(
+        opened > 150,
+        "the slow connections were never closed: {opened}"
+    );
+    let f = fleet_when_free(&url);
+    assert_eq!(f["emergency_stop_latched"], true, "the fleet latched: {f}");
+}
+
+/// Issue 22, build item 5: one client (here 127.0.0.2, another address of the loopback
+/// network) holds at most `[server] max_connections_per_client`; another client is
+/// served as usual, and the first can still emergency-stop.
+#[test]
+fn one_client_holds_its_share_of_connections_and_no_more() {
+    let work = tempfile::tempdir().unwrap();
+    let cfg = config(
+        work.path(),
+        &[
+            ("max_connections = 256", "max_connections = 16"),
+            (
+                "max_connections_per_client = 32",
+                "max_connections_per_client = 4",
+            ),
+        ],
+    );
+    let serve = Serve::start(work.path(), &["--config", &cfg]);
+    let url = serve.url.clone();
+    let addr: std::net::SocketAddr = url.trim_start_matches("http://").parse().unwrap();
+    let other: std::net::IpAddr = [127, 0, 0, 2].into();
+    let trickler = Trickler::start(addr, other, 40);
+    let body = until_unavailable(&url, other);
+    assert!(body.contains("max_connections_per_client = 4"), "{body}");
+    // The server is not full: 127.0.0.1 is served.
+    for _ in 0..20 {
+        let (code, body) = request(&url, "GET", "/api/v1/fleet", &host(&url), "");
+        assert_eq!(code, 200, "{body}");
+    }
+    let json = format!("{}Content-Type: application/json\r\n", host(&url));
+    let got = connect_from(other, addr)
+        .and_then(|s| try_request(s, "POST", "/api/v1/emergency-stop", &json, ""));
+    assert!(
+        matches!(&got, Ok((200, b)) if b.contains("\"stopped\"")),
+        "{got:?}"
+    );
+    trickler.stop();
+    assert_eq!(fleet_when_free(&url)["emergency_stop_latched"], true);
 }
 
 /// VmRSS of a process, in MB.

@@ -501,6 +501,11 @@ pub struct ServerConfig {
     /// Connections served at once; a few more are kept for the emergency stop alone.
     #[serde(default = "default_max_connections")]
     pub max_connections: usize,
+    /// Connections one client (an IPv4 address, or an IPv6 /64) may hold at once: one
+    /// client cannot take every slot. Beyond it, as beyond `max_connections`, a connection
+    /// is read first and answered only if it is the emergency stop.
+    #[serde(default = "default_max_connections_per_client")]
+    pub max_connections_per_client: usize,
     /// A client must send a request's whole header within this long (s), or the
     /// connection is closed; idle keep-alive connections close after it too.
     #[serde(default = "default_header_timeout")]
@@ -510,6 +515,12 @@ pub struct ServerConfig {
     /// loopback it needs the token, as the API does.
     #[serde(default)]
     pub foxglove: Option<std::net::SocketAddr>,
+    /// Web apps (origins, `https://host[:port]`) whose pages may open the Foxglove live
+    /// view, besides this server's own; any other `Origin` gets 403, so that no other web
+    /// page in the operator's browser can read the view. Clients that send no `Origin`
+    /// (Foxglove's desktop app, scripts) are not concerned.
+    #[serde(default = "default_foxglove_origins")]
+    pub foxglove_origins: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -520,8 +531,10 @@ impl Default for ServerConfig {
             policies_dir: default_policies_dir(),
             max_missions_kept: default_missions_kept(),
             max_connections: default_max_connections(),
+            max_connections_per_client: default_max_connections_per_client(),
             header_timeout_s: default_header_timeout(),
             foxglove: None,
+            foxglove_origins: default_foxglove_origins(),
         }
     }
 }
@@ -534,6 +547,15 @@ fn default_missions_kept() -> usize {
 }
 fn default_max_connections() -> usize {
     256
+}
+/// A dashboard holds a few (a browser opens up to six per host, plus the live stream);
+/// scripts and a benchmark's clients more.
+fn default_max_connections_per_client() -> usize {
+    32
+}
+/// Foxglove's own web app.
+fn default_foxglove_origins() -> Vec<String> {
+    vec!["https://app.foxglove.dev".into()]
 }
 fn default_header_timeout() -> f64 {
     10.0
@@ -920,9 +942,31 @@ impl GatewayConfig {
         for (key, v) in [
             ("server.max_missions_kept", self.server.max_missions_kept),
             ("server.max_connections", self.server.max_connections),
+            (
+                "server.max_connections_per_client",
+                self.server.max_connections_per_client,
+            ),
         ] {
             if !(1..=100_000).contains(&v) {
                 return Err(bad(key, format!("{v}: between 1 and 100000")));
+            }
+        }
+        for (i, o) in self.server.foxglove_origins.iter().enumerate() {
+            let rest = o
+                .strip_prefix("https://")
+                .or_else(|| o.strip_prefix("http://"));
+            let ok = rest.is_some_and(|r| {
+                let r = r.trim_end_matches('/');
+                !r.is_empty()
+                    && r.chars().all(|c| {
+                        c.is_ascii_alphanumeric() || matches!(c, '-' | '.' | ':' | '[' | ']')
+                    })
+            });
+            if !ok {
+                return Err(bad(
+                    &format!("server.foxglove_origins[{i}]"),
+                    format!("'{o}': an origin, http(s)://host[:port] (no path)"),
+                ));
             }
         }
         for (i, h) in self.server.hosts.iter().enumerate() {

@@ -5,6 +5,7 @@
 //! Owns: HTTP, access control, the list of missions and which one runs. Must not touch:
 //! the mission logic itself (`gateway::fly_mission`), wire protocols. See docs/api.md.
 
+mod accept;
 mod api;
 mod callers;
 mod campaigns;
@@ -31,19 +32,13 @@ use crate::gateway::config::GatewayConfig;
 use crate::gateway::{Fleet, MissionHandle, MissionSummary};
 use crate::policy::Policy;
 
+pub use accept::{SCREENED_CONNECTIONS, SCREEN_TIMEOUT, SPARE_CONNECTIONS};
 pub use api::{DroneView, MissionParams};
 pub use callers::Allowed;
 pub use live::LiveFrame;
 
 /// Largest request body accepted (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
-
-/// Connections beyond `[server] max_connections` that are still accepted, to answer
-/// `POST /api/v1/emergency-stop` only: a full server can still be stopped.
-pub const SPARE_CONNECTIONS: usize = 8;
-
-/// The header timeout on a spare connection (s): it is there for one quick request.
-const SPARE_HEADER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Why the server could not start.
 #[derive(Debug, thiserror::Error)]
@@ -408,10 +403,11 @@ async fn dashboard_css() -> impl IntoResponse {
 /// Binds `addr` (refusing a non-loopback address without a token) and serves until
 /// `shutdown` resolves. Returns the bound address through `bound` as soon as it listens.
 ///
-/// At most `[server] max_connections` connections are served at once, each closed when a
-/// request's header takes longer than `[server] header_timeout_s`; beyond that,
-/// [`SPARE_CONNECTIONS`] more answer the emergency stop alone (anything else on them gets
-/// 503), and connections beyond those are closed at once.
+/// At most `[server] max_connections` connections are served at once, at most
+/// `[server] max_connections_per_client` of them from one client, each closed when a
+/// request's header takes longer than `[server] header_timeout_s`. A connection beyond
+/// either limit is read first (within [`SCREEN_TIMEOUT`]) and served only if it is
+/// `POST /api/v1/emergency-stop`; anything else gets 503 (see `accept`).
 pub async fn serve(
     app: Arc<App>,
     addr: SocketAddr,
@@ -441,57 +437,14 @@ pub async fn serve(
 }
 
 async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
-    use hyper_util::rt::{TokioIo, TokioTimer};
-    use hyper_util::service::TowerToHyperService;
-    let max = app.cfg.server.max_connections;
-    let header_timeout = Duration::from_secs_f64(app.cfg.server.header_timeout_s);
+    let limits = accept::Limits {
+        max: app.cfg.server.max_connections,
+        per_client: app.cfg.server.max_connections_per_client,
+        header_timeout: Duration::from_secs_f64(app.cfg.server.header_timeout_s),
+    };
     let full = router(app.clone());
-    let spare = router(app).layer(axum::middleware::from_fn_with_state(max, spare_only));
-    let slots = Arc::new(tokio::sync::Semaphore::new(max));
-    let spares = Arc::new(tokio::sync::Semaphore::new(SPARE_CONNECTIONS));
-    let mut conns = tokio::task::JoinSet::new();
-    loop {
-        let stream = match listener.accept().await {
-            Ok((s, _)) => s,
-            Err(e) => {
-                // Out of file descriptors, or a connection reset before it was accepted:
-                // wait a little rather than spin.
-                tracing::warn!(error = %e, "accept failed");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                continue;
-            }
-        };
-        while conns.try_join_next().is_some() {}
-        let (permit, svc, timeout, keep_alive) = match slots.clone().try_acquire_owned() {
-            Ok(p) => (p, full.clone(), header_timeout, true),
-            Err(_) => match spares.clone().try_acquire_owned() {
-                Ok(p) => (
-                    p,
-                    spare.clone(),
-                    header_timeout.min(SPARE_HEADER_TIMEOUT),
-                    false,
-                ),
-                Err(_) => {
-                    tracing::debug!(
-                        max,
-                        "connection closed: the spare connections are in use too"
-                    );
-                    continue;
-                }
-            },
-        };
-        let mut b = hyper::server::conn::http1::Builder::new();
-        b.timer(TokioTimer::new())
-            .header_read_timeout(timeout)
-            .keep_alive(keep_alive);
-        let conn = b.serve_connection(TokioIo::new(stream), TowerToHyperService::new(svc));
-        conns.spawn(async move {
-            let _slot = permit;
-            if let Err(e) = conn.await {
-                tracing::debug!(error = %e, "connection ended");
-            }
-        });
-    }
+    let spare = router(app).layer(axum::middleware::from_fn_with_state(limits.max, spare_only));
+    accept::run(listener, limits, full, spare).await
 }
 
 #[cfg(test)]
