@@ -543,3 +543,120 @@ fn a_thousand_missions_keep_the_server_under_60_mb() {
     assert_eq!(kept, cap, "the newest {cap} are kept");
     assert!(after < 60.0, "{after:.1} MB after 1000 missions");
 }
+
+/// A recording in `dir/recordings` (where `serve` run in `dir` finds them): a short mission
+/// flown by `dacoop run --sim`, its ticks repeated `times` over (a replay runs one decision
+/// per tick, so a long recording is a long replay). Its id.
+fn long_recording(dir: &Path, times: usize) -> String {
+    let rec_dir = dir.join("recordings");
+    let cfg = config(
+        dir,
+        &[
+            (
+                "recordings_dir = \"recordings\"",
+                &format!("recordings_dir = \"{}\"", rec_dir.display()),
+            ),
+            ("max_duration_s = 100.0", "max_duration_s = 3.0"),
+        ],
+    );
+    let out = common::dacoop(&["run", "--sim", "--config", &cfg]);
+    assert!(out.status.success(), "{}", common::stderr(&out));
+    let flown = std::path::PathBuf::from(common::json(&out)["recording"].as_str().unwrap());
+    let text = std::fs::read_to_string(&flown).unwrap();
+    let ticks: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"tick\""))
+        .collect();
+    assert!(ticks.len() > 10, "{} ticks", ticks.len());
+    let mut long = String::new();
+    for l in text.lines().filter(|l| !l.contains("\"kind\":\"tick\"")) {
+        if l.contains("\"kind\":\"summary\"") {
+            for _ in 0..times {
+                for t in &ticks {
+                    long.push_str(t);
+                    long.push('\n');
+                }
+            }
+        }
+        long.push_str(l);
+        long.push('\n');
+    }
+    std::fs::write(rec_dir.join("long.jsonl"), long).unwrap();
+    "long".into()
+}
+
+/// Issue 22, reproduction 9: a counterfactual replay (seconds of inference) needed no
+/// token on a token server, and any number ran at once beside the control loop. Now with
+/// a token it needs it (other reads do not), and replays run one at a time with a bounded
+/// queue: a burst of them gets 503 `busy` for those beyond it, never a pile-up, and the
+/// server answers replays again afterwards.
+#[test]
+fn counterfactual_replays_need_the_token_and_beyond_their_queue_get_busy() {
+    let work = tempfile::tempdir().unwrap();
+    let id = long_recording(work.path(), 200);
+    let serve = Serve::start(work.path(), &["--token", "t0ken"]);
+    let url = serve.url.clone();
+    let path = format!("/api/v1/recordings/{id}/counterfactual?policy=default");
+    let (code, body) = request(&url, "GET", &path, &host(&url), "");
+    assert_eq!(code, 401, "{body}");
+    assert!(body.contains("\"unauthorized\""), "{body}");
+    let (code, body) = request(
+        &url,
+        "GET",
+        &format!("/api/v1/recordings/{id}"),
+        &host(&url),
+        "",
+    );
+    assert_eq!(code, 200, "other reads need no token: {body}");
+    let authed = format!("{}Authorization: Bearer t0ken\r\n", host(&url));
+    let started = Instant::now();
+    let (code, body) = request(&url, "GET", &path, &authed, "");
+    let one = started.elapsed();
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["action_agreement"], 1.0, "the policy that flew it");
+    println!("one replay of the long recording: {one:?}");
+    // Bursts of 8 at once: 1 runs and 2 wait, the rest are refused at once. (Retried a few
+    // times in case a burst happened to be spread out over the replays' time.)
+    let mut seen_busy = false;
+    for _ in 0..5 {
+        let gate = std::sync::Arc::new(std::sync::Barrier::new(8));
+        let burst: Vec<_> = (0..8)
+            .map(|_| {
+                let (url, path, authed, gate) =
+                    (url.clone(), path.clone(), authed.clone(), gate.clone());
+                std::thread::spawn(move || {
+                    let s = TcpStream::connect(url.trim_start_matches("http://")).unwrap();
+                    gate.wait();
+                    try_request(s, "GET", &path, &authed, "").unwrap()
+                })
+            })
+            .collect();
+        let answers: Vec<(u16, String)> = burst.into_iter().map(|t| t.join().unwrap()).collect();
+        let ok = answers.iter().filter(|(c, _)| *c == 200).count();
+        let busy = answers
+            .iter()
+            .filter(|(c, b)| *c == 503 && b.contains("\"busy\""))
+            .count();
+        assert_eq!(
+            ok + busy,
+            8,
+            "only 200 or 503 busy: {:?}",
+            answers.iter().map(|a| a.0).collect::<Vec<_>>()
+        );
+        assert!(ok >= 1, "one replay at least is run");
+        assert!(ok <= 8 - busy);
+        if busy > 0 {
+            assert!(
+                busy <= 5,
+                "1 running and 2 waiting are served: {busy} refused"
+            );
+            seen_busy = true;
+            break;
+        }
+    }
+    assert!(seen_busy, "8 replays at once, none refused");
+    // The queue drains: replays are served again.
+    let (code, body) = request(&url, "GET", &path, &authed, "");
+    assert_eq!(code, 200, "{body}");
+}

@@ -106,7 +106,8 @@
     // (what keeps other sites' forms from flying the fleet).
     if (method !== 'GET') headers['Content-Type'] = 'application/json';
     if (body !== undefined) opts.body = JSON.stringify(body);
-    if (TOKEN && method !== 'GET') headers.Authorization = 'Bearer ' + TOKEN;
+    // Mutations and heavy reads (a counterfactual replay) need the token; reads take it.
+    if (TOKEN) headers.Authorization = 'Bearer ' + TOKEN;
     let res;
     try {
       res = await fetch(path, opts);

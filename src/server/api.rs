@@ -828,11 +828,16 @@ pub struct CounterfactualView {
 }
 
 /// What another policy would have chosen at every tick of a recording (see `dacoop
-/// replay`): its action and APF-A heading beside the flown ones.
+/// replay`): its action and APF-A heading beside the flown ones. Seconds of inference:
+/// with a token set it needs the token, and it runs on the heavy-work thread (one at a
+/// time, at a low priority, a bounded queue; beyond it 503 `busy`).
 #[utoipa::path(get, path = "/api/v1/recordings/{id}/counterfactual",
     params(("id" = String, Path, description = "recording id"),
            ("policy" = String, Query, description = "a mission's `policy`: default, apf, or a model in the policies directory")),
-    responses((status = 200, body = CounterfactualView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = CounterfactualView), (status = 400, body = ErrorBody),
+              (status = 401, body = ErrorBody, description = "a token is set and the request lacks it"),
+              (status = 404, body = ErrorBody),
+              (status = 503, body = ErrorBody, description = "`busy`: replays run one at a time, a few may wait")))]
 async fn counterfactual(
     State(app): AppState,
     Id(id): Id,
@@ -848,23 +853,31 @@ async fn counterfactual(
         .map(super::percent_decode)
         .ok_or_else(|| ApiError::bad_request("query: policy: missing (?policy=NAME)"))?;
     // Every policy the recording could need: its neighbour count is only known once read.
-    let lines = crate::record::read(&path).map_err(|e| ApiError::bad_request(e.to_string()))?;
-    let n = lines
-        .iter()
-        .find(|l| l["kind"] == "tick")
-        .and_then(|l| l["pursuers"].as_array().map(Vec::len))
-        .unwrap_or(0);
+    // Reading and replaying run on the heavy-work thread (low priority, bounded queue).
+    let heavy = app.heavy.ticket()?;
+    let read = path.clone();
+    let n = heavy
+        .run(move || {
+            let lines = crate::record::read(&read)?;
+            Ok::<_, crate::record::RecordError>(
+                lines
+                    .iter()
+                    .find(|l| l["kind"] == "tick")
+                    .and_then(|l| l["pursuers"].as_array().map(Vec::len))
+                    .unwrap_or(0),
+            )
+        })?
+        .await?
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
     let policy = app
         .policies
         .get(&app.cfg, Some(&spec), n.saturating_sub(1))
         .await
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
-    let (report, decisions) = tokio::task::spawn_blocking(move || {
-        crate::counterfactual::replay(&path, policy.as_ref(), None, 0)
-    })
-    .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| ApiError::bad_request(e.to_string()))?;
+    let (report, decisions) = heavy
+        .run(move || crate::counterfactual::replay(&path, policy.as_ref(), None, 0))?
+        .await?
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
     Ok(Json(CounterfactualView {
         policy: report.policy,
         flown_policy: report.flown_policy,

@@ -10,6 +10,7 @@ mod api;
 mod callers;
 mod campaigns;
 pub mod foxglove;
+mod heavy;
 mod live;
 pub mod load;
 mod policies;
@@ -78,8 +79,8 @@ pub struct ErrorBody {
 pub struct ErrorDetail {
     /// `bad_request`, `unauthorized`, `forbidden` (a foreign `Host` or `Origin`),
     /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched` (409),
-    /// `payload_too_large`, `unsupported_media_type` or `unavailable` (503: the server is
-    /// at its connection limit).
+    /// `payload_too_large`, `unsupported_media_type`, `unavailable` (503: the server is
+    /// at its connection limit) or `busy` (503: heavy work is queued to its bound).
     pub code: String,
     pub message: String,
 }
@@ -171,6 +172,9 @@ pub struct App {
     pub(crate) campaigns: Mutex<Vec<crate::campaign::CampaignHandle>>,
     /// Every mission's recording lines as they are written (for the Foxglove live view).
     pub(crate) lines: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
+    /// Where heavy GETs (counterfactual replays) run: one low-priority thread, a bounded
+    /// queue.
+    pub(crate) heavy: heavy::Pool,
 }
 
 impl App {
@@ -195,6 +199,7 @@ impl App {
             policies: policies::Cache::default(),
             campaigns: Mutex::new(Vec::new()),
             lines: tokio::sync::broadcast::channel(256).0,
+            heavy: heavy::Pool::new(heavy::QUEUE),
         })
     }
 
@@ -301,7 +306,14 @@ async fn method_not_allowed(req: Request) -> ApiError {
     )
 }
 
-/// Mutating requests and the live stream need the token, when one is configured.
+/// GETs that cost seconds of CPU (a counterfactual replay runs a policy over a whole
+/// recording): with a token set they need it, like every mutation.
+fn heavy_get(path: &str) -> bool {
+    path.starts_with("/api/v1/recordings/") && path.ends_with("/counterfactual")
+}
+
+/// Mutating requests, heavy GETs and the live stream need the token, when one is
+/// configured.
 async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
     let Some(token) = &app.token else {
         return next.run(req).await;
@@ -309,7 +321,7 @@ async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Respon
     let path = req.uri().path();
     let live = path == "/api/v1/live";
     let reads = matches!(*req.method(), Method::GET | Method::HEAD);
-    if reads && !live {
+    if reads && !live && !heavy_get(path) {
         return next.run(req).await;
     }
     let bearer = req
@@ -449,6 +461,14 @@ async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn counterfactual_replays_are_the_heavy_gets() {
+        assert!(super::heavy_get("/api/v1/recordings/m-1/counterfactual"));
+        assert!(!super::heavy_get("/api/v1/recordings/m-1"));
+        assert!(!super::heavy_get("/api/v1/recordings/m-1/mcap"));
+        assert!(!super::heavy_get("/api/v1/fleet"));
+    }
+
     #[test]
     fn query_tokens_are_percent_decoded() {
         assert_eq!(super::percent_decode("a%2Bb%20c+d"), "a+b c d");
