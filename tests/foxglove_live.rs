@@ -1,8 +1,9 @@
 //! The Foxglove live view (`serve --foxglove`): a WebSocket client speaking the Foxglove
 //! subprotocol (tokio-tungstenite, the SDK server's own WebSocket library) gets the
 //! recording's channels advertised, subscribes, and receives every control tick of a
-//! mission; with a token, a viewer without it is refused; beyond loopback without a token
-//! the server does not start.
+//! mission; with a token, a viewer without it is refused, no other port of the process
+//! serves the view, a page of another site is refused, idle connections cannot take the
+//! viewers' places; beyond loopback without a token the server does not start.
 
 mod common;
 
@@ -33,12 +34,68 @@ fn live_url(serve: &mut Serve) -> String {
 }
 
 async fn connect(url: &str) -> Result<Ws, tungstenite::Error> {
+    connect_with(url, &[]).await
+}
+
+/// [`connect`] with extra request headers (e.g. `Origin`), within 10 s.
+async fn connect_with(
+    url: &str,
+    headers: &[(&'static str, &str)],
+) -> Result<Ws, tungstenite::Error> {
     let mut req = url.into_client_request()?;
     req.headers_mut()
         .insert("sec-websocket-protocol", SUBPROTOCOL.parse().unwrap());
-    tokio_tungstenite::connect_async(req)
-        .await
-        .map(|(ws, _)| ws)
+    for (k, v) in headers {
+        req.headers_mut()
+            .insert(*k, tungstenite::http::HeaderValue::from_str(v).unwrap());
+    }
+    tokio::time::timeout(
+        Duration::from_secs(10),
+        tokio_tungstenite::connect_async(req),
+    )
+    .await
+    .map_err(|_| tungstenite::Error::ConnectionClosed)?
+    .map(|(ws, _)| ws)
+}
+
+/// The HTTP status a refused connection got (0 when it was not refused with one).
+fn refused_with(r: Result<Ws, tungstenite::Error>) -> u16 {
+    match r {
+        Err(tungstenite::Error::Http(resp)) => resp.status().as_u16(),
+        Err(_) => 0,
+        Ok(_) => 101,
+    }
+}
+
+/// The TCP ports process `pid` listens on (from /proc: its socket inodes, then the
+/// kernel's tables of TCP sockets).
+fn listening_ports(pid: u32) -> Vec<u16> {
+    let inodes: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read_link(e.path()).ok())
+        .filter_map(|l| {
+            let l = l.to_string_lossy().into_owned();
+            l.strip_prefix("socket:[")
+                .and_then(|r| r.strip_suffix(']'))
+                .map(String::from)
+        })
+        .collect();
+    let mut ports = Vec::new();
+    for table in ["tcp", "tcp6"] {
+        let text = std::fs::read_to_string(format!("/proc/{pid}/net/{table}")).unwrap_or_default();
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            // local_address, st (0A: LISTEN), inode.
+            if f.len() > 9 && f[3] == "0A" && inodes.iter().any(|i| i == f[9]) {
+                let port = f[1].rsplit(':').next().unwrap_or_default();
+                ports.push(u16::from_str_radix(port, 16).unwrap());
+            }
+        }
+    }
+    ports.sort();
+    ports.dedup();
+    ports
 }
 
 /// The next message, with a deadline (a stalled server fails the test, not hangs it).
@@ -232,6 +289,116 @@ async fn beyond_loopback_a_viewer_needs_the_token() {
         .expect("the token lets a viewer in");
     let ch = advertised(&mut ws, &["/scene"]).await;
     assert_eq!(ch["/scene"].1, "foxglove.SceneUpdate");
+}
+
+/// Issue 22, reproduction 8: with a token, the SDK's server listened on a loopback port of
+/// its own behind the token check, reachable without a token (and from any web page in a
+/// browser on the machine). Now the process has no port but the API's and the view's
+/// that serves the view: every other port it listens on refuses a Foxglove viewer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_other_port_of_the_process_serves_the_view_without_the_token() {
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Serve::start(
+        work.path(),
+        &["--token", "s3cret", "--foxglove", "127.0.0.1:0"],
+    );
+    let url = live_url(&mut serve);
+    let front: u16 = url
+        .trim_start_matches("ws://127.0.0.1:")
+        .trim_end_matches('/')
+        .parse()
+        .unwrap();
+    let api: u16 = serve.url.rsplit(':').next().unwrap().parse().unwrap();
+    let ports = listening_ports(serve.pid());
+    assert!(ports.contains(&front) && ports.contains(&api), "{ports:?}");
+    for port in ports.into_iter().filter(|p| *p != front && *p != api) {
+        let other = format!("ws://127.0.0.1:{port}/");
+        let got = connect(&other).await;
+        assert!(
+            got.is_err(),
+            "port {port} serves the live view without the token"
+        );
+    }
+    assert_eq!(refused_with(connect(&url).await), 401);
+}
+
+/// Issue 22, reproduction 8: the SDK's server accepted any `Origin`, so a page of any site
+/// open in the operator's browser could read the view. Now another site's page gets 403,
+/// on loopback without a token too; this server's own origin and Foxglove's web app pass.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_page_of_another_site_cannot_open_the_view() {
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Serve::start(work.path(), &["--foxglove", "127.0.0.1:0"]);
+    let url = live_url(&mut serve);
+    let own = url.trim_end_matches('/').replace("ws://", "http://");
+    for (origin, want) in [
+        ("http://evil.example", 403),
+        ("null", 403),
+        (own.as_str(), 101),
+        ("https://app.foxglove.dev", 101),
+    ] {
+        let got = refused_with(connect_with(&url, &[("origin", origin)]).await);
+        assert_eq!(got, want, "Origin {origin}");
+    }
+    // DNS rebinding: a page whose name now points here still names itself in Host.
+    let rebound = connect_with(&url, &[("host", "evil.example:8765")]).await;
+    assert_eq!(refused_with(rebound), 403);
+}
+
+/// Issue 22, reproduction 8: 16 idle unauthenticated sockets took every viewer's place, so
+/// the token holder got 503. Now only viewers that passed the checks take a place (16),
+/// and a socket that sends no upgrade request is closed after a short timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_connections_cannot_take_the_viewers_places() {
+    use tokio::io::AsyncReadExt;
+    let work = tempfile::tempdir().unwrap();
+    let mut serve = Serve::start(
+        work.path(),
+        &["--token", "s3cret", "--foxglove", "127.0.0.1:0"],
+    );
+    let url = live_url(&mut serve);
+    let addr = url
+        .trim_start_matches("ws://")
+        .trim_end_matches('/')
+        .to_string();
+    let mut idle = Vec::new();
+    for _ in 0..40 {
+        idle.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+    }
+    let with_token = format!("{url}?token=s3cret");
+    let mut viewers = Vec::new();
+    for i in 0..16 {
+        match connect(&with_token).await {
+            Ok(ws) => viewers.push(ws),
+            Err(e) => panic!("viewer {i} with the token was refused: {e}"),
+        }
+    }
+    assert_eq!(
+        refused_with(connect(&with_token).await),
+        503,
+        "16 viewers at most"
+    );
+    drop(viewers.pop());
+    // The place is given back once the server has seen the close.
+    let end = std::time::Instant::now() + Duration::from_secs(10);
+    let again = loop {
+        match connect(&with_token).await {
+            Ok(ws) => break ws,
+            Err(_) if std::time::Instant::now() < end => {
+                tokio::time::sleep(Duration::from_millis(50)).await
+            }
+            Err(e) => panic!("the freed place was not given again: {e}"),
+        }
+    };
+    drop(again);
+    // The idle sockets were closed by the server (EOF or reset), within the timeout.
+    let mut s = idle.pop().unwrap();
+    let mut b = [0u8; 16];
+    let r = tokio::time::timeout(Duration::from_secs(10), s.read(&mut b)).await;
+    assert!(
+        matches!(r, Ok(Ok(0)) | Ok(Err(_))),
+        "an idle socket was not closed: {r:?}"
+    );
 }
 
 #[test]
