@@ -11,7 +11,7 @@ use std::sync::{mpsc, Arc};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-/// Requests that may wait while one runs; more get [`Busy`].
+/// Requests that may wait while one runs; more get [`HeavyError::Busy`].
 pub const QUEUE: usize = 2;
 
 /// The worker thread's nice value (the control loop runs at the process's own, 0 usually).
