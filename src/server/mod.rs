@@ -5,10 +5,12 @@
 //! Owns: HTTP, access control, the list of missions and which one runs. Must not touch:
 //! the mission logic itself (`gateway::fly_mission`), wire protocols. See docs/api.md.
 
+mod accept;
 mod api;
 mod callers;
 mod campaigns;
 pub mod foxglove;
+mod heavy;
 mod live;
 pub mod load;
 mod policies;
@@ -32,19 +34,13 @@ use crate::gateway::config::GatewayConfig;
 use crate::gateway::{Fleet, MissionHandle, MissionSummary};
 use crate::policy::Policy;
 
+pub use accept::{SCREENED_CONNECTIONS, SCREEN_TIMEOUT, SPARE_CONNECTIONS};
 pub use api::{DroneView, MissionParams};
 pub use callers::Allowed;
 pub use live::LiveFrame;
 
 /// Largest request body accepted (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
-
-/// Connections beyond `[server] max_connections` that are still accepted, to answer
-/// `POST /api/v1/emergency-stop` only: a full server can still be stopped.
-pub const SPARE_CONNECTIONS: usize = 8;
-
-/// The header timeout on a spare connection (s): it is there for one quick request.
-const SPARE_HEADER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Why the server could not start.
 #[derive(Debug, thiserror::Error)]
@@ -83,9 +79,10 @@ pub struct ErrorBody {
 #[derive(Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// `bad_request`, `unauthorized`, `forbidden` (a foreign `Host` or `Origin`),
-    /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched`, `landing_unconfirmed`, `shutting_down` (409),
-    /// `payload_too_large`, `unsupported_media_type` or `unavailable` (503: the server is
-    /// at its connection limit).
+    /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched`,
+    /// `landing_unconfirmed`, `shutting_down` (409), `payload_too_large`,
+    /// `unsupported_media_type`, `unavailable` (503: the server is at its connection
+    /// limit) or `busy` (503: heavy work is queued to its bound).
     pub code: String,
     pub message: String,
 }
@@ -179,6 +176,9 @@ pub struct App {
     pub(crate) lines: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
     /// `serve --sim`'s simulated fleet and fault switches (see [`sim`]).
     pub(crate) sim: OnceLock<sim::SimControl>,
+    /// Where heavy GETs (counterfactual replays) run: one low-priority thread, a bounded
+    /// queue.
+    pub(crate) heavy: heavy::Pool,
 }
 
 impl App {
@@ -204,6 +204,7 @@ impl App {
             campaigns: Mutex::new(Vec::new()),
             lines: tokio::sync::broadcast::channel(256).0,
             sim: OnceLock::new(),
+            heavy: heavy::Pool::new(heavy::QUEUE),
         })
     }
 
@@ -330,7 +331,14 @@ async fn method_not_allowed(req: Request) -> ApiError {
     )
 }
 
-/// Mutating requests and the live stream need the token, when one is configured.
+/// GETs that cost seconds of CPU (a counterfactual replay runs a policy over a whole
+/// recording): with a token set they need it, like every mutation.
+fn heavy_get(path: &str) -> bool {
+    path.starts_with("/api/v1/recordings/") && path.ends_with("/counterfactual")
+}
+
+/// Mutating requests, heavy GETs and the live stream need the token, when one is
+/// configured.
 async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
     let Some(token) = &app.token else {
         return next.run(req).await;
@@ -338,7 +346,7 @@ async fn access(State(app): State<Arc<App>>, req: Request, next: Next) -> Respon
     let path = req.uri().path();
     let live = path == "/api/v1/live";
     let reads = matches!(*req.method(), Method::GET | Method::HEAD);
-    if reads && !live {
+    if reads && !live && !heavy_get(path) {
         return next.run(req).await;
     }
     let bearer = req
@@ -432,10 +440,11 @@ async fn dashboard_css() -> impl IntoResponse {
 /// Binds `addr` (refusing a non-loopback address without a token) and serves until
 /// `shutdown` resolves. Returns the bound address through `bound` as soon as it listens.
 ///
-/// At most `[server] max_connections` connections are served at once, each closed when a
-/// request's header takes longer than `[server] header_timeout_s`; beyond that,
-/// [`SPARE_CONNECTIONS`] more answer the emergency stop alone (anything else on them gets
-/// 503), and connections beyond those are closed at once.
+/// At most `[server] max_connections` connections are served at once, at most
+/// `[server] max_connections_per_client` of them from one client, each closed when a
+/// request's header takes longer than `[server] header_timeout_s`. A connection beyond
+/// either limit is read first (within [`SCREEN_TIMEOUT`]) and served only if it is
+/// `POST /api/v1/emergency-stop`; anything else gets 503 (see `accept`).
 pub async fn serve(
     app: Arc<App>,
     addr: SocketAddr,
@@ -465,61 +474,26 @@ pub async fn serve(
 }
 
 async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
-    use hyper_util::rt::{TokioIo, TokioTimer};
-    use hyper_util::service::TowerToHyperService;
-    let max = app.cfg.server.max_connections;
-    let header_timeout = Duration::from_secs_f64(app.cfg.server.header_timeout_s);
+    let limits = accept::Limits {
+        max: app.cfg.server.max_connections,
+        per_client: app.cfg.server.max_connections_per_client,
+        header_timeout: Duration::from_secs_f64(app.cfg.server.header_timeout_s),
+    };
     let full = router(app.clone());
-    let spare = router(app).layer(axum::middleware::from_fn_with_state(max, spare_only));
-    let slots = Arc::new(tokio::sync::Semaphore::new(max));
-    let spares = Arc::new(tokio::sync::Semaphore::new(SPARE_CONNECTIONS));
-    let mut conns = tokio::task::JoinSet::new();
-    loop {
-        let stream = match listener.accept().await {
-            Ok((s, _)) => s,
-            Err(e) => {
-                // Out of file descriptors, or a connection reset before it was accepted:
-                // wait a little rather than spin.
-                tracing::warn!(error = %e, "accept failed");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                continue;
-            }
-        };
-        while conns.try_join_next().is_some() {}
-        let (permit, svc, timeout, keep_alive) = match slots.clone().try_acquire_owned() {
-            Ok(p) => (p, full.clone(), header_timeout, true),
-            Err(_) => match spares.clone().try_acquire_owned() {
-                Ok(p) => (
-                    p,
-                    spare.clone(),
-                    header_timeout.min(SPARE_HEADER_TIMEOUT),
-                    false,
-                ),
-                Err(_) => {
-                    tracing::debug!(
-                        max,
-                        "connection closed: the spare connections are in use too"
-                    );
-                    continue;
-                }
-            },
-        };
-        let mut b = hyper::server::conn::http1::Builder::new();
-        b.timer(TokioTimer::new())
-            .header_read_timeout(timeout)
-            .keep_alive(keep_alive);
-        let conn = b.serve_connection(TokioIo::new(stream), TowerToHyperService::new(svc));
-        conns.spawn(async move {
-            let _slot = permit;
-            if let Err(e) = conn.await {
-                tracing::debug!(error = %e, "connection ended");
-            }
-        });
-    }
+    let spare = router(app).layer(axum::middleware::from_fn_with_state(limits.max, spare_only));
+    accept::run(listener, limits, full, spare).await
 }
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn counterfactual_replays_are_the_heavy_gets() {
+        assert!(super::heavy_get("/api/v1/recordings/m-1/counterfactual"));
+        assert!(!super::heavy_get("/api/v1/recordings/m-1"));
+        assert!(!super::heavy_get("/api/v1/recordings/m-1/mcap"));
+        assert!(!super::heavy_get("/api/v1/fleet"));
+    }
+
     #[test]
     fn query_tokens_are_percent_decoded() {
         assert_eq!(super::percent_decode("a%2Bb%20c+d"), "a+b c d");
