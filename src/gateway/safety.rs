@@ -29,7 +29,9 @@
 //! 4. **Separation.** Two airborne drones (z > 5 cm) closer in the plane than their
 //!    separation — `min_separation_m` between teammates, `evader_separation_m` between a
 //!    pursuer and the evader — each have no component towards the other, so the distance
-//!    does not shrink; inside half of it a pursuer hovers. A pursuer and the evader also
+//!    does not shrink; inside half of it a pursuer hovers. Outside it, teammates each close
+//!    at most `(d − sep) / (2 · lifetime)`: held for a setpoint's lifetime, they do not
+//!    reach it. A pursuer and the evader also
 //!    look one control period ahead: if their filtered setpoints close at speed `c` and
 //!    `d − c / rate_hz` would end inside the separation, the same rule applies. Two drones
 //!    at the same spot both hover.
@@ -136,6 +138,12 @@ pub fn safety_filter(
                 hover[i] |= pursuer(ri);
                 hover[j] |= pursuer(rj);
             }
+            // Teammates outside their separation share what a setpoint's lifetime allows:
+            // each closes at most (d − sep) / (2 · lifetime), so that together they do not
+            // reach it before the watchdog could hover them.
+            let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
+            let budget = (!chase && d >= sep && lifetime > 0.0)
+                .then(|| (d - sep) / (2.0 * lifetime));
             pairs.push(Pair {
                 i,
                 j,
@@ -144,6 +152,7 @@ pub fn safety_filter(
                 sep,
                 chase,
                 active: d < sep,
+                budget,
             });
         }
     }
@@ -156,11 +165,16 @@ pub fn safety_filter(
                 continue;
             }
             let mut normals = walls[i].clone();
-            for p in pairs.iter().filter(|p| p.active) {
+            for p in &pairs {
+                let c = match (p.active, p.budget) {
+                    (true, _) => 0.0,
+                    (false, Some(c)) => c,
+                    (false, None) => continue,
+                };
                 if p.i == i {
-                    normals.push((p.u, 0.0));
+                    normals.push((p.u, c));
                 } else if p.j == i {
-                    normals.push(([-p.u[0], -p.u[1]], 0.0));
+                    normals.push(([-p.u[0], -p.u[1]], c));
                 }
             }
             match constrain(input[i], &normals, &geofence(arena, cfg, pos[i])) {
@@ -205,6 +219,9 @@ struct Pair {
     chase: bool,
     /// Neither may move towards the other.
     active: bool,
+    /// Teammates outside the separation: each may close on the other at most this fast
+    /// (m/s).
+    budget: Option<f64>,
 }
 
 /// Every drone hovers.
@@ -1225,6 +1242,14 @@ mod properties {
                 }
             }
             let closing = dot(oi, u) - dot(oj, u);
+            let lifetime = SETPOINT_LIFETIME_PERIODS / c.cfg.rate_hz;
+            if !chase && d >= sep && !c.hover[i] && !c.hover[j] {
+                prop_assert!(
+                    d - closing * lifetime >= sep - 1e-9,
+                    "teammates {i} and {j} close at {closing} m/s from {d} m: inside {sep} m \
+                     within a setpoint's lifetime"
+                );
+            }
             if chase && closing > TOL {
                 prop_assert!(
                     d - closing * horizon >= sep,
@@ -1257,10 +1282,11 @@ mod properties {
                         return true;
                     };
                     let (sep, chase) = c.separation(a, b);
+                    let lifetime = SETPOINT_LIFETIME_PERIODS / c.cfg.rate_hz;
                     let reach = if chase {
                         (c.max_speed(i) + c.max_speed(k)) * horizon
                     } else {
-                        0.0
+                        2.0 * c.max_speed(i) * lifetime
                     };
                     d >= sep + reach
                 });
