@@ -588,3 +588,112 @@ async fn udpin_with_a_named_peer_rejects_a_stranger_heard_first() {
     s.abort();
     v.abort();
 }
+
+/// What a stranger says to look like the vehicle at rest: a disarmed, standby heartbeat of
+/// system `sysid` and an "on ground" extended state.
+fn disarmed_on_ground(sysid: u8) -> Vec<Vec<u8>> {
+    use dacoop::link::mavlink::codec::{self, common::*};
+    let header = mavlink::MavHeader {
+        system_id: sysid.into(),
+        component_id: 1,
+        sequence: 0,
+    };
+    vec![
+        codec::encode(
+            header,
+            &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                system_status: MavState::MAV_STATE_STANDBY,
+                mavlink_version: 3,
+            }),
+        ),
+        codec::encode(
+            header,
+            &MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                landed_state: MavLandedState::MAV_LANDED_STATE_ON_GROUND,
+            }),
+        ),
+    ]
+}
+
+/// Regression (issue 22, reproduction 3): `udpin:HOST:PORT?sysid=N` never learnt its
+/// vehicle's address, so it sent nothing (packets_out stayed 0 and a takeoff did
+/// nothing), and it believed a stranger's "disarmed, on ground" from another port.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udpin_with_sysid_sends_to_its_vehicle_and_rejects_a_strangers_disarmed_heartbeat() {
+    let link = MavlinkLink::connect("udpin:127.0.0.1:0?sysid=1", &LinkOptions::default())
+        .await
+        .expect("link");
+    let link_addr = link.local_addr().expect("bound");
+    let reg = Registry::new();
+    let tuning = SimMavTuning {
+        peer: Some(link_addr),
+        ..Default::default()
+    };
+    let sim = SimMav::spawn_with(
+        any_port(),
+        options(false, Arena3::default()),
+        tuning,
+        reg.clone(),
+    )
+    .await
+    .expect("sim");
+    assert!(
+        wait_until(Duration::from_secs(5), || link.telemetry().connected).await,
+        "never heard the vehicle: {:?}",
+        link.telemetry()
+    );
+    link.command(Command::Takeoff { altitude: ALT });
+    assert!(
+        wait_until(Duration::from_secs(20), || body(&reg).position.z
+            > ALT - 0.1)
+        .await,
+        "udpin?sysid= takeoff failed: {:?} {:?}",
+        body(&reg),
+        link.telemetry()
+    );
+    assert!(
+        wait_until(Duration::from_secs(3), || {
+            let t = link.telemetry();
+            t.armed && t.airborne
+        })
+        .await,
+        "{:?}",
+        link.telemetry()
+    );
+    let t = link.telemetry();
+    assert!(t.packets_out > 0, "{t:?}");
+    assert!(
+        !sim.observed().commands.is_empty(),
+        "the vehicle got no command"
+    );
+    // A stranger on another port claims to be system 1, disarmed and on the ground.
+    let stranger = tokio::net::UdpSocket::bind(any_port()).await.expect("bind");
+    let rejected0 = t.packets_rejected;
+    let lies = disarmed_on_ground(1);
+    let mut sent = 0u64;
+    for _ in 0..10 {
+        for m in &lies {
+            stranger.send_to(m, link_addr).await.expect("send");
+            sent += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        wait_until(Duration::from_secs(3), || link.telemetry().packets_rejected
+            >= rejected0 + sent)
+        .await,
+        "rejected {} of {sent}",
+        link.telemetry().packets_rejected - rejected0
+    );
+    let t = link.telemetry();
+    assert!(
+        t.armed && t.airborne,
+        "a stranger's heartbeat was believed: {t:?}"
+    );
+    assert!(body(&reg).armed && body(&reg).position.z > ALT - 0.2);
+}

@@ -6,8 +6,9 @@
 //!   from it; so do ArduPilot SITL, mavlink-router and our simulated vehicles). Frames
 //!   from any other address are rejected.
 //! - `udpin:` does not know the vehicle in advance and locks onto the address of the first
-//!   vehicle heartbeat it hears (or the `peer=` the URI names). The lock never moves: a
-//!   spoofer cannot re-point the link, and its heartbeats cannot keep a lost link alive.
+//!   vehicle heartbeat it hears — of system N when the URI says `sysid=N` — (or the
+//!   `peer=` the URI names). It sends nothing until then. The lock never moves: a spoofer
+//!   cannot re-point the link, and its heartbeats cannot keep a lost link alive.
 //! - In every mode the vehicle's system id is learnt from that first heartbeat (or fixed
 //!   by `sysid=`), and frames from other system ids are rejected too. Traffic a vehicle
 //!   forwards from other systems is therefore counted as rejected; it was never used.
@@ -81,6 +82,12 @@ impl PeerFilter {
 
     /// Decides whether to believe `frame` from `from` (None on serial), learning the
     /// vehicle's address and system id from its first heartbeat.
+    ///
+    /// A `udpin:` link that is still learning its address locks onto the first vehicle
+    /// heartbeat that passes the system-id check: with `sysid=N`, the first heartbeat of
+    /// system N; without, the first vehicle heartbeat at all. Until then it has no address
+    /// to send to (so it sends nothing) and frames pass, but the vehicle state ignores them
+    /// for want of a target. Once locked, frames from any other address are rejected.
     pub fn admit(&mut self, from: Option<SocketAddr>, frame: &Frame) -> Result<(), Rejection> {
         let sysid = u8::try_from(frame.header.system_id).unwrap_or(0);
         if let (Some(want), Some(from)) = (self.addr, from) {
@@ -89,18 +96,19 @@ impl PeerFilter {
             }
         }
         if let Some(want) = self.sysid {
-            return if want == sysid {
-                Ok(())
-            } else {
-                Err(Rejection::SystemId { sysid })
-            };
+            if want != sysid {
+                return Err(Rejection::SystemId { sysid });
+            }
         }
-        // Nothing learnt yet. Only a vehicle's heartbeat names the vehicle (a ground
-        // station's on the same port does not); until then frames pass, and the vehicle
-        // state ignores them for want of a target.
+        let learning_addr = self.learn_addr && self.addr.is_none() && from.is_some();
+        if !(learning_addr || self.sysid.is_none()) {
+            return Ok(());
+        }
+        // Something is still to learn. Only a vehicle's heartbeat names the vehicle (a
+        // ground station's on the same port does not).
         if is_vehicle_heartbeat(&frame.msg) {
             self.sysid = Some(sysid);
-            if self.learn_addr && self.addr.is_none() {
+            if learning_addr {
                 self.addr = from;
             }
             tracing::info!(
@@ -178,6 +186,42 @@ mod tests {
         );
         assert_eq!(f.peer(), a("127.0.0.1:14580"), "the peer was re-pointed");
         assert_eq!(f.admit(a("[::ffff:127.0.0.1]:14580"), &hb(1)), Ok(()));
+    }
+
+    /// Regression (issue 22.3): with `sysid=` the address was never learnt (the link
+    /// never sent) and frames from any address with that system id were believed.
+    #[test]
+    fn udpin_with_a_sysid_learns_the_address_from_that_systems_heartbeat() {
+        let mut f = PeerFilter::learn(Some(1));
+        assert_eq!((f.peer(), f.sysid()), (None, Some(1)));
+        // Another system's heartbeat is rejected and teaches nothing.
+        assert_eq!(
+            f.admit(a("127.0.0.1:14590"), &hb(2)),
+            Err(Rejection::SystemId { sysid: 2 })
+        );
+        // A ground station with the right id is no vehicle: nothing learnt.
+        assert_eq!(
+            f.admit(a("127.0.0.1:9000"), &frame(1, MavType::MAV_TYPE_GCS)),
+            Ok(())
+        );
+        assert_eq!(f.peer(), None);
+        // The first heartbeat of system 1 names the vehicle's address.
+        assert_eq!(f.admit(a("127.0.0.1:14580"), &hb(1)), Ok(()));
+        assert_eq!(f.peer(), a("127.0.0.1:14580"));
+        // Now the same system id from another port is a stranger.
+        assert_eq!(
+            f.admit(a("127.0.0.1:14581"), &hb(1)),
+            Err(Rejection::Address {
+                from: "127.0.0.1:14581".parse().unwrap()
+            })
+        );
+        assert_eq!(
+            f.admit(a("127.0.0.1:14580"), &hb(9)),
+            Err(Rejection::SystemId { sysid: 9 })
+        );
+        assert_eq!(f.peer(), a("127.0.0.1:14580"), "the peer was re-pointed");
+        assert_eq!(f.sysid(), Some(1));
+        assert_eq!(f.admit(a("127.0.0.1:14580"), &hb(1)), Ok(()));
     }
 
     #[test]
