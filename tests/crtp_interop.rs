@@ -275,3 +275,74 @@ async fn cflibs_udp_driver_flies_the_sim() {
     // notify-setpoint-stop handed it to the high-level commander, holding position.
     assert_eq!(s.mode, "hl-hold", "{s:?}");
 }
+
+/// cflib's full `Crazyflie` object connects to the simulated Crazyflie (protocol version,
+/// memories, log and parameter TOCs, every parameter's value), reads `supervisor.info`
+/// and `pm.vbat` from a log block, sees the supervisor's bits follow the simulated state
+/// (on the ground, flying after a takeoff, locked after an emergency stop), and writes a
+/// parameter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cflibs_crazyflie_object_connects_and_logs_the_supervisor_state() {
+    if !have_cflib() {
+        return;
+    }
+    let registry = Registry::new();
+    let sim = SimCf::spawn(
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        SimCfOptions {
+            name: "cf8".into(),
+            start: Arena3::new(0.0, 0.0, 0.0),
+        },
+        registry.clone(),
+    )
+    .await
+    .unwrap();
+    let port = sim.addr.port();
+    let run = tokio::task::spawn_blocking(move || {
+        Proc::new(python())
+            .arg(script())
+            .args(["connect", &port.to_string()])
+            .output()
+            .unwrap_or_else(|e| panic!("start {}: {e}", python().display()))
+    });
+    let out = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .expect("cflib connect within 60 s")
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "cflib connect failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let r: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(r["protocol_version"].as_u64(), Some(12), "{r}");
+    let names = |k: &str| -> Vec<String> {
+        r[k].as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|v| v.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let log = names("log_toc");
+    assert!(
+        log.contains(&"supervisor.info".to_string()) && log.contains(&"pm.vbat".to_string()),
+        "{r}"
+    );
+    assert_eq!(names("param_toc").len(), 3, "{r}");
+    assert_eq!(r["params"]["commander.enHighLevel"], "1", "{r}");
+    let info = |k: &str| r[k]["supervisor.info"].as_u64().unwrap_or(u64::MAX);
+    // On the ground: can be armed and can fly; not armed, not flying, not locked.
+    assert_eq!(info("ground"), 0x09, "{r}");
+    let vbat = r["ground"]["pm.vbat"].as_f64().unwrap_or(0.0);
+    assert!((3.0..=4.2).contains(&vbat), "{r}");
+    // After cflib's high-level takeoff: armed and flying.
+    assert_eq!(info("flying") & 0x12, 0x12, "{r}");
+    // After its emergency stop: locked, neither armed nor flying.
+    assert_eq!(info("stopped") & 0x52, 0x40, "{r}");
+    assert!(sim.status().emergency_stopped);
+    assert_eq!(r["written"], "2", "{r}");
+    assert_eq!(sim.status().packets_malformed, 0);
+}

@@ -1,8 +1,10 @@
 //! The gateway's CRTP link against the simulated Crazyflie over real UDP on 127.0.0.1:
 //! takeoff, velocity flight, landing, emergency stop, the commander and emergency-stop
-//! watchdogs, link loss, packet loss and hostile datagrams.
+//! watchdogs, link loss, packet loss and hostile datagrams; and landings confirmed by
+//! the Crazyflie's own supervisor state, not by the command sent.
 
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -40,10 +42,18 @@ struct Rig {
     link: Arc<CrtpLink>,
     registry: Registry,
     mocap: tokio::task::JoinHandle<()>,
+    /// Whether the gateway's mocap loop forwards poses.
+    mocap_on: Arc<AtomicBool>,
 }
 
 impl Rig {
     async fn new(opts: LinkOptions, estop_watchdog: bool) -> Rig {
+        Rig::with_mocap(opts, estop_watchdog, true).await
+    }
+
+    /// A rig whose gateway forwards mocap poses (`mocap`) or none at all (until
+    /// `mocap_on` says otherwise).
+    async fn with_mocap(opts: LinkOptions, estop_watchdog: bool, mocap: bool) -> Rig {
         let registry = Registry::new();
         let sim = SimCf::spawn(
             any_port(),
@@ -63,10 +73,15 @@ impl Rig {
         );
         // The gateway's mocap loop: forward the true pose at 50 Hz.
         let (l, r) = (link.clone(), registry.clone());
+        let mocap_on = Arc::new(AtomicBool::new(mocap));
+        let on = mocap_on.clone();
         let mocap = tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_millis(20));
             loop {
                 tick.tick().await;
+                if !on.load(Ordering::Relaxed) {
+                    continue;
+                }
                 if let Some(b) = r.get(NAME) {
                     l.forward_pose(b.position, b.orientation, Instant::now());
                 }
@@ -77,6 +92,7 @@ impl Rig {
             link,
             registry,
             mocap,
+            mocap_on,
         }
     }
 
@@ -155,8 +171,17 @@ async fn takeoff_fly_and_land() {
         rig.sim.status()
     );
     assert_eq!(rig.sim.status().mode, "idle");
+    // Confirmed by the Crazyflie's next supervisor report (one log period, 100 ms).
+    assert!(
+        wait_for(Duration::from_secs(1), || {
+            let t = rig.link.telemetry();
+            !t.armed && !t.airborne
+        })
+        .await,
+        "{:?}",
+        rig.link.telemetry()
+    );
     let t = rig.link.telemetry();
-    assert!(!t.armed && !t.airborne, "{t:?}");
     assert!(
         t.packets_in > 0 && t.packets_out > 50 && t.packets_dropped == 0,
         "{t:?}"
@@ -181,9 +206,16 @@ async fn emergency_stop_cuts_the_motors_within_one_control_period() {
     let (arrived, off) = (s.estop_at.unwrap(), s.motors_off_at.expect("motors off"));
     assert!(off - arrived <= 0.1, "{arrived} -> {off}");
     assert!(!s.armed && s.emergency_stopped);
-    let t = rig.link.telemetry();
-    assert_eq!(t.mode, "stopped");
-    assert!(!t.armed, "{t:?}");
+    // Disarmed once the Crazyflie itself says it is locked (its next log sample).
+    assert!(
+        wait_for(Duration::from_secs(1), || {
+            let t = rig.link.telemetry();
+            t.mode == "locked" && !t.armed
+        })
+        .await,
+        "{:?}",
+        rig.link.telemetry()
+    );
     assert!(wait_for(Duration::from_secs(1), || !rig.body().armed).await);
     assert!(wait_for(Duration::from_secs(5), || rig.body().position.z == 0.0).await);
     // It stays stopped: a takeoff is refused.
@@ -472,5 +504,135 @@ async fn the_link_counts_malformed_packets_from_its_drone() {
     let t = link.telemetry();
     assert!(t.connected && t.last_heard_s.is_some());
     assert!(t.packets_dropped >= 1, "{t:?}");
+    link.close();
+}
+
+/// Regression (issue 22, reproduction 5): with its mocap stale, 0.2 s after a land command
+/// the link reported "armed: false, airborne: false" while the Crazyflie was still at
+/// 0.157 m: it inferred both from the last command sent. Now only the Crazyflie's own
+/// supervisor state (or fresh mocap) says it is down.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_mocap_a_landing_is_confirmed_by_the_crazyflies_supervisor_not_the_command() {
+    landing_confirmed_by_the_supervisor(false).await;
+}
+
+/// The same with mocap that goes stale: forwarded through the takeoff, silent from the
+/// land command on (stale one second into the three-second descent).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_mocap_gone_stale_a_landing_is_confirmed_by_the_crazyflies_supervisor() {
+    landing_confirmed_by_the_supervisor(true).await;
+}
+
+/// Takes off (with mocap forwarded if `mocap_until_land`), lands with no mocap
+/// forwarded, and checks the link never says landed while the Crazyflie is above 5 cm,
+/// and does once it is down.
+async fn landing_confirmed_by_the_supervisor(mocap_until_land: bool) {
+    let rig = Rig::with_mocap(LinkOptions::default(), false, mocap_until_land).await;
+    // The log session is up: the Crazyflie's own report (its battery) arrives.
+    assert!(
+        wait_for(Duration::from_secs(20), || rig
+            .link
+            .telemetry()
+            .battery_v
+            .is_some())
+        .await,
+        "no supervisor report: {:?}",
+        rig.link.telemetry()
+    );
+    let t = rig.link.telemetry();
+    assert!(
+        !t.armed && !t.airborne,
+        "on the ground before takeoff: {t:?}"
+    );
+    rig.take_off(1.0).await;
+    assert!(
+        wait_for(Duration::from_secs(2), || {
+            let t = rig.link.telemetry();
+            t.armed && t.airborne
+        })
+        .await,
+        "{:?}",
+        rig.link.telemetry()
+    );
+    rig.mocap_on.store(false, Ordering::Relaxed);
+    rig.link.command(Command::Land);
+    let landing = Instant::now();
+    let mut at_200ms = None;
+    let mut samples = 0;
+    loop {
+        let before = rig.body().position.z;
+        let t = rig.link.telemetry();
+        let after = rig.body().position.z;
+        if after <= 0.05 {
+            break;
+        }
+        assert!(
+            t.armed && t.airborne,
+            "the link says landed {:?} after the land command with the Crazyflie at {before:.3}..{after:.3} m: {t:?}",
+            landing.elapsed()
+        );
+        if at_200ms.is_none() && landing.elapsed() >= Duration::from_millis(200) {
+            at_200ms = Some(after);
+        }
+        samples += 1;
+        assert!(
+            landing.elapsed() < Duration::from_secs(20),
+            "never landed: {:?}",
+            rig.sim.status()
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(
+        at_200ms.is_some_and(|z| z > 0.05),
+        "checked 0.2 s after the land command: {at_200ms:?}"
+    );
+    assert!(samples > 50, "only {samples} samples while descending");
+    // Down: once its supervisor says neither armed nor flying, the link says so.
+    assert!(
+        wait_for(Duration::from_secs(3), || {
+            let t = rig.link.telemetry();
+            !t.armed && !t.airborne
+        })
+        .await,
+        "{:?} {:?}",
+        rig.link.telemetry(),
+        rig.sim.status()
+    );
+    let s = rig.sim.status();
+    assert!(!s.armed && s.position.z == 0.0, "{s:?}");
+    assert_eq!(s.supervisor_info & 0x12, 0, "{s:?}");
+}
+
+/// With neither a supervisor report nor mocap (a drone that answers only the link echo,
+/// as firmware without the log subsystem would), a landing is never confirmed: the link
+/// keeps the unsafe "armed, airborne" after a flight was commanded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_no_word_from_the_vehicle_a_land_command_is_not_a_landing() {
+    let drone = UdpSocket::bind(any_port()).await.unwrap();
+    let uri = format!("udp://{}", drone.local_addr().unwrap());
+    let link = CrtpLink::connect(&uri, &LinkOptions::default())
+        .await
+        .unwrap();
+    // The drone answers echoes only.
+    let echo = tokio::spawn(async move {
+        let mut buf = [0u8; 64];
+        while let Ok((n, from)) = drone.recv_from(&mut buf).await {
+            if buf[..n] == packet::link_echo()[..] {
+                let _ = drone.send_to(&buf[..n], from).await;
+            }
+        }
+    });
+    assert!(wait_for(Duration::from_secs(3), || link.telemetry().connected).await);
+    let t = link.telemetry();
+    assert!(!t.armed && !t.airborne, "never flown: {t:?}");
+    link.command(Command::Takeoff { altitude: 1.0 });
+    link.command(Command::Land);
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(600) {
+        let t = link.telemetry();
+        assert!(t.connected && t.armed && t.airborne, "{t:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    echo.abort();
     link.close();
 }

@@ -2,17 +2,28 @@
 //! (`udp://host:port`, cflib's simulator convention: one CRTP packet per datagram).
 //!
 //! Owns: turning [`Command`]s into the Crazyflie's own packets at the control rate (generic
-//! setpoints, high-level commander, localization), forwarding mocap positions, and link
-//! health (echo keepalive, loss timeout, packet counters). The byte layouts live in
-//! [`packet`], pure and socket-free. Must not touch: mission logic, mocap parsing.
+//! setpoints, high-level commander, localization), forwarding mocap positions, link
+//! health (echo keepalive, loss timeout, packet counters), and what the Crazyflie says
+//! about itself (its supervisor's state bits and battery, from a log block). The byte
+//! layouts live in [`packet`], pure and socket-free; the rule that turns the vehicle's
+//! word into `armed` / `airborne` lives in [`supervisor`], pure too. Must not touch:
+//! mission logic, mocap parsing.
 //!
-//! Three tasks per link: a writer draining a bounded outbox onto the transport, a reader
-//! counting what comes back, and a control loop streaming the current command.
+//! Four tasks per link: a writer draining a bounded outbox onto the transport, a reader
+//! counting what comes back, a control loop streaming the current command, and a log
+//! session: Bitcraze's `crazyflie-lib` on the same transport ([`lib_link`]) downloads the
+//! log and parameter TOCs and streams `supervisor.info` and `pm.vbat` every 100 ms.
 //! [`DroneLink`] methods only update shared state or `try_send` to the outbox: they
 //! never block.
+//!
+//! Landed is confirmed by the vehicle, never inferred from the last command sent: see
+//! [`supervisor`] for the rule (the vehicle's fresh report, else fresh mocap, else the
+//! unsafe value: armed and airborne once a flight was commanded).
 
+pub mod lib_link;
 pub mod packet;
 mod radio;
+pub mod supervisor;
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -25,6 +36,7 @@ use tokio::sync::{mpsc, watch};
 use super::{Command, DroneLink, LinkError, LinkOptions, Telemetry};
 use crate::frames::Arena3;
 use packet::PackedPosition;
+use supervisor::{Evidence, Report, SupervisorBits};
 
 /// Climb/descent speed used to size high-level takeoff and land durations (m/s).
 pub const HL_SPEED: f64 = 0.3;
@@ -46,6 +58,15 @@ const ESTOP_WATCHDOG_PERIOD: Duration = Duration::from_millis(500);
 const POSE_STALE: Duration = Duration::from_secs(1);
 /// Outbox capacity (packets).
 const OUTBOX: usize = 256;
+/// How long crazyflie-lib may take to connect (protocol version, memories, log and
+/// parameter TOCs) and to set up the log block.
+const LIB_CONNECT_TIMEOUT: Duration = Duration::from_secs(20);
+/// Pause before a new log session after one failed or ended.
+const LIB_RETRY: Duration = Duration::from_secs(2);
+/// The log block's period (ms): five samples per [`supervisor::REPORT_STALE`].
+const LOG_PERIOD_MS: u64 = 100;
+/// A log block silent this long ends its session (and a new one starts).
+const LOG_SILENCE: Duration = Duration::from_secs(3);
 
 enum Transport {
     Udp { sock: UdpSocket, peer: SocketAddr },
@@ -101,6 +122,10 @@ struct State {
     packets_out: u64,
     packets_dropped: u64,
     warned_no_pose: bool,
+    /// The Crazyflie's latest supervisor report (log block), however old.
+    report: Option<Report>,
+    /// When a flight command (takeoff, velocity, hover) was last given.
+    last_flight_command: Option<Instant>,
 }
 
 struct Shared {
@@ -113,6 +138,8 @@ struct Shared {
     /// Wakes the control task when a new command arrives, so a setpoint goes out at once
     /// rather than at the next tick.
     wake: tokio::sync::Notify,
+    /// The running log session's inbox, fed by the reader.
+    lib_inbox: lib_link::LibInbox,
 }
 
 impl Shared {
@@ -208,10 +235,13 @@ impl CrtpLink {
                 packets_out: 0,
                 packets_dropped: 0,
                 warned_no_pose: false,
+                report: None,
+                last_flight_command: None,
             }),
             outbox,
             shutdown,
             estop_watchdog: AtomicBool::new(false),
+            lib_inbox: Default::default(),
         });
         let local = match &transport {
             Transport::Udp { sock, .. } => sock.local_addr().ok(),
@@ -225,6 +255,7 @@ impl CrtpLink {
         tokio::spawn(writer(shared.clone(), transport.clone(), rx));
         tokio::spawn(reader(shared.clone(), transport));
         tokio::spawn(control(shared.clone()));
+        tokio::spawn(vehicle_log(shared.clone()));
         tracing::info!(uri, "CRTP link open");
         Ok(CrtpLink { shared, local })
     }
@@ -286,9 +317,12 @@ async fn reader(shared: Arc<Shared>, transport: Arc<Transport>) {
         };
         match got {
             Ok(Received::Packet(bytes)) if packet::well_formed(&bytes) => {
-                let mut s = shared.lock();
-                s.packets_in += 1;
-                s.last_heard = Some(Instant::now());
+                {
+                    let mut s = shared.lock();
+                    s.packets_in += 1;
+                    s.last_heard = Some(Instant::now());
+                }
+                to_lib(&shared, bytes);
             }
             Ok(Received::Packet(bytes)) => {
                 tracing::debug!(uri = %shared.uri, len = bytes.len(), "malformed CRTP packet dropped");
@@ -413,9 +447,124 @@ async fn control(shared: Arc<Shared>) {
     }
 }
 
+/// Whether `cmd` keeps the motors running (takeoff, velocity, hover).
+fn is_flight(cmd: Option<Command>) -> bool {
+    matches!(
+        cmd,
+        Some(Command::Takeoff { .. } | Command::Velocity { .. } | Command::Hover)
+    )
+}
+
+/// Hands a packet from the drone to the running log session, if it serves its port and
+/// the library can take it; a full inbox drops it (the library re-asks what it needs).
+fn to_lib(shared: &Shared, bytes: Vec<u8>) {
+    let port = bytes.first().map(|h| packet::split_header(*h).0);
+    if !port.is_some_and(|p| lib_link::LIB_PORTS.contains(&p)) {
+        return;
+    }
+    if !lib_link::lib_safe(&bytes) {
+        tracing::debug!(uri = %shared.uri, len = bytes.len(), "CRTP reply too short for crazyflie-lib: dropped");
+        shared.lock().packets_dropped += 1;
+        return;
+    }
+    let inbox = shared.lib_inbox.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(tx) = inbox.as_ref() {
+        let _ = tx.try_send(bytes);
+    }
+}
+
+/// Runs log sessions one after another until the link closes: each in a task of its
+/// own, so that a panic inside crazyflie-lib ends the session, not the link.
+async fn vehicle_log(shared: Arc<Shared>) {
+    let mut stop = shared.shutdown.subscribe();
+    let mut warned = false;
+    loop {
+        let session = tokio::spawn(log_session(shared.clone()));
+        let abort = session.abort_handle();
+        let ended = tokio::select! {
+            r = session => r,
+            _ = stop.wait_for(|s| *s) => {
+                abort.abort();
+                break;
+            }
+        };
+        *shared.lib_inbox.lock().unwrap_or_else(|p| p.into_inner()) = None;
+        let why = match ended {
+            Ok(Ok(())) => "the log stream ended".to_string(),
+            Ok(Err(e)) => e,
+            Err(e) => format!("crazyflie-lib failed: {e}"),
+        };
+        if warned {
+            tracing::debug!(uri = %shared.uri, why, "Crazyflie log session ended; retrying");
+        } else {
+            warned = true;
+            tracing::warn!(uri = %shared.uri, why,
+                "no supervisor state from the Crazyflie (landings stay unconfirmed without fresh mocap); retrying");
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(LIB_RETRY) => {}
+            _ = stop.wait_for(|s| *s) => break,
+        }
+    }
+    *shared.lib_inbox.lock().unwrap_or_else(|p| p.into_inner()) = None;
+}
+
+/// One crazyflie-lib connection over the link: connect, start a log block of
+/// `supervisor.info` and `pm.vbat`, and record every sample as the vehicle's report.
+async fn log_session(shared: Arc<Shared>) -> Result<(), String> {
+    use crazyflie_lib::subsystems::log::LogPeriod;
+    let (tap, feed) = lib_link::Tap::new(shared.outbox.clone(), shared.shutdown.subscribe());
+    *shared.lib_inbox.lock().unwrap_or_else(|p| p.into_inner()) = Some(feed);
+    let setup = async {
+        let cf = crazyflie_lib::Crazyflie::connect_from_link(
+            tap.into_connection(),
+            crazyflie_lib::NoTocCache,
+        )
+        .await?;
+        let mut block = cf.log.create_block().await?;
+        block.add_variable("supervisor.info").await?;
+        block.add_variable("pm.vbat").await?;
+        let period = LogPeriod::from_millis(LOG_PERIOD_MS)?;
+        let stream = block.start(period).await?;
+        Ok::<_, crazyflie_lib::Error>((cf, stream))
+    };
+    let (_cf, stream) = tokio::time::timeout(LIB_CONNECT_TIMEOUT, setup)
+        .await
+        .map_err(|_| format!("crazyflie-lib did not connect within {LIB_CONNECT_TIMEOUT:?}"))?
+        .map_err(|e| format!("crazyflie-lib: {e}"))?;
+    tracing::info!(uri = %shared.uri, "logging the Crazyflie's supervisor.info and pm.vbat");
+    loop {
+        let sample = tokio::time::timeout(LOG_SILENCE, stream.next())
+            .await
+            .map_err(|_| format!("no log sample for {LOG_SILENCE:?}"))?
+            .map_err(|e| format!("log stream: {e}"))?;
+        let bits = sample
+            .data
+            .get("supervisor.info")
+            .map(|v| v.to_f64_lossy())
+            .filter(|b| (0.0..=f64::from(u16::MAX)).contains(b))
+            .map(|b| SupervisorBits(b as u16));
+        let vbat = sample
+            .data
+            .get("pm.vbat")
+            .map(|v| v.to_f64_lossy())
+            .filter(|v| v.is_finite());
+        if let Some(bits) = bits {
+            shared.lock().report = Some(Report {
+                bits,
+                vbat,
+                at: Instant::now(),
+            });
+        }
+    }
+}
+
 impl DroneLink for CrtpLink {
     fn command(&self, cmd: Command) {
         let mut s = self.shared.lock();
+        if is_flight(Some(cmd)) {
+            s.last_flight_command = Some(Instant::now());
+        }
         match cmd {
             Command::Takeoff { altitude } | Command::Velocity { altitude, .. } => {
                 s.hold_alt = Some(altitude)
@@ -457,23 +606,26 @@ impl DroneLink for CrtpLink {
         t.connected = s
             .last_heard
             .is_some_and(|h| now.saturating_duration_since(h) < self.shared.opts.loss_timeout);
-        t.mode = mode_of(s.cmd).to_string();
+        let fresh = s
+            .report
+            .filter(|r| now.saturating_duration_since(r.at) < supervisor::REPORT_STALE);
+        t.mode = fresh
+            .and_then(|r| r.bits.mode())
+            .unwrap_or(mode_of(s.cmd))
+            .to_string();
         let mocap_z = s
             .pose
             .filter(|(_, at)| now.saturating_duration_since(*at) < POSE_STALE)
             .map(|(p, _)| p.z);
-        t.airborne = match mocap_z {
-            Some(z) => z > 0.05,
-            None => matches!(
-                s.cmd,
-                Some(Command::Takeoff { .. } | Command::Velocity { .. } | Command::Hover)
-            ),
+        // The vehicle's word, else fresh mocap, else the unsafe value (supervisor.rs).
+        let evidence = Evidence {
+            report: s.report,
+            mocap_z,
+            flying_command: is_flight(s.cmd),
+            last_flight_command: s.last_flight_command,
         };
-        t.armed = match s.cmd {
-            None | Some(Command::EmergencyStop) => false,
-            Some(Command::Land) => t.airborne,
-            Some(_) => true,
-        };
+        (t.armed, t.airborne) = supervisor::confirm(&evidence, now);
+        t.battery_v = s.report.and_then(|r| r.vbat);
         t.packets_in = s.packets_in;
         t.packets_out = s.packets_out;
         t.packets_dropped = s.packets_dropped;
@@ -527,6 +679,8 @@ mod tests {
             packets_out: 0,
             packets_dropped: 0,
             warned_no_pose: false,
+            report: None,
+            last_flight_command: None,
         };
         assert!((alt_hold(Some(0.8), Some(1.0), &mut s, "t") - 0.2).abs() < 1e-12);
         assert_eq!(alt_hold(Some(0.0), Some(3.0), &mut s, "t"), ALT_VZ_MAX);

@@ -7,6 +7,11 @@
 //! high-level takeoff / land / stop / go-to, emergency stop and its watchdog, external
 //! position input and the link echo. Physics runs at 100 Hz on [`Vehicle`] in simulated
 //! time (ticks × 10 ms) and writes the true state into the [`Registry`] every tick.
+//! It also serves what cflib's `Crazyflie` and crazyflie-lib ask at connection and for
+//! logging ([`services`]: platform version, memories, log and parameter TOCs, log blocks,
+//! parameter reads and writes), with the supervisor's state bits (`supervisor.info`:
+//! armed, flying, locked after an emergency stop, crashed after falling with its motors
+//! off) and the battery (`pm.vbat`) taken from the simulated state.
 //! Must not touch: the gateway (it only sees the socket).
 //!
 //! Packets are decoded with the gateway's own pure codec
@@ -25,6 +30,10 @@ use super::dynamics::{DynamicsParams, Vehicle};
 use super::{BodyState, Faults, Registry};
 use crate::frames::Arena3;
 use crate::link::crtp::packet::{self, Incoming};
+use crate::link::crtp::supervisor::SupervisorBits;
+
+pub mod services;
+use services::Services;
 
 /// Physics step (s): 100 Hz.
 pub const DT: f64 = 0.01;
@@ -38,6 +47,10 @@ pub const ESTOP_WATCHDOG: f64 = 1.0;
 const HOLD_KP: f64 = 2.0;
 /// Below this height the vehicle counts as on the ground (m).
 const GROUND: f64 = 0.02;
+/// Battery: full charge (V), drain while the motors run (V/s), and the floor (V).
+const VBAT_FULL: f64 = 4.15;
+const VBAT_DRAIN: f64 = 0.002;
+const VBAT_EMPTY: f64 = 3.0;
 
 /// Options of a simulated Crazyflie.
 #[derive(Debug, Clone)]
@@ -80,6 +93,12 @@ pub struct SimCfStatus {
     /// The firmware's own failsafes that fired, with the height (m) they fired at: the
     /// commander watchdog cutting the motors, the emergency-stop watchdog.
     pub failsafes: Vec<(&'static str, f64)>,
+    /// It hit the ground with its motors off (cleared by the next flight command, unless
+    /// emergency-stopped: then only a restart clears it).
+    pub crashed: bool,
+    /// What its supervisor reports (`supervisor.info`), and its battery (`pm.vbat`, V).
+    pub supervisor_info: u16,
+    pub battery_v: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -130,6 +149,10 @@ struct Cf {
     ctl: Ctl,
     status: SimCfStatus,
     estop_wd_last: Option<f64>,
+    /// Log blocks and parameters.
+    services: Services,
+    /// The motors went off in the air: it is falling.
+    falling: bool,
 }
 
 impl Cf {
@@ -139,6 +162,7 @@ impl Cf {
 
     fn motors_off(&mut self) {
         if self.ctl != Ctl::MotorsOff {
+            self.falling = self.airborne();
             self.ctl = Ctl::MotorsOff;
             self.status.armed = false;
             self.status.motors_off_at = Some(self.now());
@@ -156,6 +180,43 @@ impl Cf {
 
     fn airborne(&self) -> bool {
         self.vehicle.position.z > GROUND
+    }
+
+    /// Whether the motors run under a controller ("is flying" to the supervisor).
+    fn flying(&self) -> bool {
+        self.status.armed && !matches!(self.ctl, Ctl::Idle | Ctl::MotorsOff)
+    }
+
+    /// The supervisor's state bits, from the simulated state (no auto-arm: "armed" is
+    /// set by a flight command and cleared when the motors stop).
+    fn supervisor_info(&self) -> u16 {
+        let locked = self.status.emergency_stopped;
+        let mut b = 0;
+        if !locked && !self.status.crashed {
+            b |= SupervisorBits::CAN_BE_ARMED | SupervisorBits::CAN_FLY;
+        }
+        if self.status.armed {
+            b |= SupervisorBits::IS_ARMED;
+        }
+        if self.flying() {
+            b |= SupervisorBits::IS_FLYING;
+        }
+        if locked {
+            b |= SupervisorBits::IS_LOCKED;
+        }
+        if self.status.crashed {
+            b |= SupervisorBits::IS_CRASHED;
+        }
+        b
+    }
+
+    /// The log variables now.
+    fn sample(&self) -> services::Sample {
+        services::Sample {
+            supervisor_info: self.status.supervisor_info,
+            vbat: self.status.battery_v as f32,
+            z: self.vehicle.position.z as f32,
+        }
     }
 
     /// Applies one decoded packet; returns whether it was acted on.
@@ -209,6 +270,7 @@ impl Cf {
                 }
                 let rate = vertical_rate(z - self.vehicle.position.z, duration);
                 self.status.armed = true;
+                self.status.crashed = false;
                 self.ctl = Ctl::HlTakeoff { z, rate };
             }
             Incoming::HlLand {
@@ -282,6 +344,7 @@ impl Cf {
             tracing::warn!(name = %self.name, "setpoint before any external position");
         }
         self.status.armed = true;
+        self.status.crashed = false;
         self.ctl = Ctl::Setpoint {
             sp,
             at: t,
@@ -391,12 +454,20 @@ impl Cf {
             Some(v) => self.vehicle.step(v, DT, &self.dynamics),
             None => self.vehicle.fall(DT),
         }
+        if self.falling && self.vehicle.position.z <= 0.0 {
+            self.falling = false;
+            self.status.crashed = true;
+        }
         if self.ctl == Ctl::MotorsOff
             && self.vehicle.position.z <= 0.0
             && !self.status.emergency_stopped
         {
             self.ctl = Ctl::Idle;
         }
+        if self.flying() {
+            self.status.battery_v = (self.status.battery_v - VBAT_DRAIN * DT).max(VBAT_EMPTY);
+        }
+        self.status.supervisor_info = self.supervisor_info();
         self.status.position = self.vehicle.position;
         self.status.velocity = self.vehicle.velocity;
         self.status.mode = self.mode();
@@ -498,13 +569,25 @@ impl SimCf {
                 motors_off_at: None,
                 last_peer: None,
                 failsafes: Vec::new(),
+                crashed: false,
+                supervisor_info: SupervisorBits::CAN_BE_ARMED | SupervisorBits::CAN_FLY,
+                battery_v: VBAT_FULL,
             },
             estop_wd_last: None,
+            services: Services::default(),
+            falling: false,
         };
         registry.set(&opts.name, cf.body());
         let cf = Arc::new(Mutex::new(cf));
         let (stop, _) = watch::channel(false);
         tokio::spawn(physics(cf.clone(), registry, stop.subscribe()));
+        tokio::spawn(logger(
+            cf.clone(),
+            sock.clone(),
+            faults.clone(),
+            stop.subscribe(),
+            addr.port(),
+        ));
         tokio::spawn(radio(
             cf.clone(),
             sock,
@@ -566,6 +649,41 @@ async fn physics(cf: Arc<Mutex<Cf>>, registry: Registry, stop: watch::Receiver<b
     }
 }
 
+/// Sends the started log blocks' data to whoever the vehicle last heard, every 10 ms of
+/// wall time at each block's period in simulated time.
+async fn logger(
+    cf: Arc<Mutex<Cf>>,
+    sock: Arc<UdpSocket>,
+    faults: Arc<Faults>,
+    stop: watch::Receiver<bool>,
+    seed: u16,
+) {
+    let stop = until_stopped(stop);
+    tokio::pin!(stop);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0x05EE_D106 ^ u64::from(seed));
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(DT));
+    loop {
+        tokio::select! {
+            _ = &mut stop => break,
+            _ = tick.tick() => {}
+        }
+        let (peer, packets) = {
+            let mut c = lock(&cf);
+            let (now, sample) = (c.now(), c.sample());
+            (c.status.last_peer, c.services.due(now, &sample))
+        };
+        let Some(peer) = peer else { continue };
+        if faults.is_dead() {
+            continue;
+        }
+        for pk in packets {
+            if !faults.drop_packet(&mut rng) {
+                let _ = sock.send_to(&pk, peer).await;
+            }
+        }
+    }
+}
+
 async fn radio(
     cf: Arc<Mutex<Cf>>,
     sock: Arc<UdpSocket>,
@@ -593,28 +711,37 @@ async fn radio(
             continue;
         }
         let bytes = buf.get(..n).unwrap_or_default();
-        let decoded = packet::decode(bytes);
-        let reply = {
+        let service = bytes
+            .split_first()
+            .filter(|_| packet::well_formed(bytes))
+            .map(|(h, d)| (packet::split_header(*h), d))
+            .filter(|((port, channel), _)| Services::serves(*port, *channel));
+        let replies = {
             let mut c = lock(&cf);
             c.status.packets_in += 1;
             c.status.last_peer = Some(src);
-            match decoded {
-                Err(e) => {
-                    c.status.packets_malformed += 1;
-                    tracing::debug!(error = %e, %src, "sim Crazyflie dropped a malformed packet");
-                    None
-                }
-                // The link layer answers: echo back, and answer the null probe.
-                Ok(Incoming::Echo) | Ok(Incoming::Null) => Some(bytes.to_vec()),
-                Ok(pk) => {
-                    if !c.apply(pk) {
-                        c.status.packets_ignored += 1;
+            if let Some(((port, channel), d)) = service {
+                let now = c.now();
+                c.services.handle(port, channel, d, now)
+            } else {
+                match packet::decode(bytes) {
+                    Err(e) => {
+                        c.status.packets_malformed += 1;
+                        tracing::debug!(error = %e, %src, "sim Crazyflie dropped a malformed packet");
+                        vec![]
                     }
-                    None
+                    // The link layer answers: echo back, and answer the null probe.
+                    Ok(Incoming::Echo) | Ok(Incoming::Null) => vec![bytes.to_vec()],
+                    Ok(pk) => {
+                        if !c.apply(pk) {
+                            c.status.packets_ignored += 1;
+                        }
+                        vec![]
+                    }
                 }
             }
         };
-        if let Some(reply) = reply {
+        for reply in replies {
             if faults.drop_packet(&mut rng) {
                 continue;
             }
@@ -660,8 +787,13 @@ mod tests {
                 motors_off_at: None,
                 last_peer: None,
                 failsafes: Vec::new(),
+                crashed: false,
+                supervisor_info: SupervisorBits::CAN_BE_ARMED | SupervisorBits::CAN_FLY,
+                battery_v: VBAT_FULL,
             },
             estop_wd_last: None,
+            services: Services::default(),
+            falling: false,
         }
     }
 

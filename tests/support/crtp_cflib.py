@@ -10,6 +10,11 @@ Modes:
   drive    `drive PORT SECONDS`: open udp://127.0.0.1:PORT with cflib's own UDP driver,
            check the link echo is answered, then stream cflib hover setpoints
            (vx 0.3 m/s, height 0.5 m) and external positions for SECONDS. Prints JSON.
+  connect  `connect PORT`: cflib's full `Crazyflie` object (SyncCrazyflie) on
+           udp://127.0.0.1:PORT, connected until all parameters are read; then a log
+           block of supervisor.info and pm.vbat (SyncLogger) on the ground, after a
+           high-level takeoff, and after an emergency stop; and a parameter write read
+           back. Prints JSON: the TOCs, parameter values and the samples.
 """
 import json
 import struct
@@ -172,10 +177,68 @@ def main_drive(port, seconds):
                       'setpoints_sent': n}))
 
 
+def main_connect(port):
+    import logging
+    from cflib.crazyflie import Crazyflie
+    from cflib.crazyflie.log import LogConfig
+    from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
+    from cflib.crazyflie.syncLogger import SyncLogger
+    logging.basicConfig(level=logging.ERROR)
+    cflib.crtp.init_drivers()
+    uri = 'udp://127.0.0.1:%d' % port
+    out = {}
+    deadline = time.time() + 30
+
+    def sample(scf):
+        conf = LogConfig(name='state', period_in_ms=100)
+        conf.add_variable('supervisor.info', 'uint16_t')
+        conf.add_variable('pm.vbat', 'float')
+        with SyncLogger(scf, conf) as logger:
+            for _, data, _ in logger:
+                return data
+        return None
+
+    with SyncCrazyflie(uri, cf=Crazyflie(rw_cache=None)) as scf:
+        scf.wait_for_params()
+        cf = scf.cf
+        out['protocol_version'] = cf.platform.get_protocol_version()
+        out['log_toc'] = sorted('%s.%s' % (g, n) for g in cf.log.toc.toc
+                                for n in cf.log.toc.toc[g])
+        out['param_toc'] = sorted('%s.%s' % (g, n) for g in cf.param.toc.toc
+                                  for n in cf.param.toc.toc[g])
+        out['params'] = {k: cf.param.get_value(k) for k in out['param_toc']}
+        out['ground'] = sample(scf)
+        cf.high_level_commander.takeoff(0.5, 1.0)
+        flying = None
+        while time.time() < deadline:
+            flying = sample(scf)
+            if flying and flying['supervisor.info'] & 0x10:
+                break
+        out['flying'] = flying
+        cf.supervisor.send_emergency_stop()
+        stopped = None
+        while time.time() < deadline:
+            stopped = sample(scf)
+            if stopped and stopped['supervisor.info'] & 0x40:
+                break
+        out['stopped'] = stopped
+        cf.param.set_value('stabilizer.controller', 2)
+        written = None
+        while time.time() < deadline:
+            written = cf.param.get_value('stabilizer.controller')
+            if written == '2':
+                break
+            time.sleep(0.05)
+        out['written'] = written
+    print(json.dumps(out))
+
+
 if __name__ == '__main__':
     if len(sys.argv) >= 2 and sys.argv[1] == 'decode':
         main_decode()
     elif len(sys.argv) >= 4 and sys.argv[1] == 'drive':
         main_drive(int(sys.argv[2]), float(sys.argv[3]))
+    elif len(sys.argv) >= 3 and sys.argv[1] == 'connect':
+        main_connect(int(sys.argv[2]))
     else:
         raise SystemExit(__doc__)
