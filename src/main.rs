@@ -112,9 +112,7 @@ fn main() -> ExitCode {
         Command::BenchLoop(a) => block_on(cli::bench_loop::run(a)),
         Command::BenchApi(a) => block_on(cli::bench_api::run(a)),
         Command::Load(a) => block_on(cli::load::run(a)),
-        Command::Mocap { command } => {
-            block_on(cli::mocap::run(command))
-        }
+        Command::Mocap { command } => block_on(cli::mocap::run(command)),
     };
     match result {
         Ok(code) => code,

@@ -298,7 +298,11 @@ impl Rig {
             "max_duration_s = 60.0",
             &format!(
                 "max_duration_s = {}\naltitude_m = {}",
-                if cell.phase == Phase::BetweenTrials { 2.0 } else { 60.0 },
+                if cell.phase == Phase::BetweenTrials {
+                    2.0
+                } else {
+                    60.0
+                },
                 cell.altitude_m()
             ),
             1,
@@ -487,9 +491,8 @@ impl Rig {
                 };
                 let pid = self.proc.child.id() as libc::pid_t;
                 // SAFETY: prlimit with a valid rlimit and no old-limit pointer.
-                let r = unsafe {
-                    libc::prlimit(pid, libc::RLIMIT_FSIZE, &limit, std::ptr::null_mut())
-                };
+                let r =
+                    unsafe { libc::prlimit(pid, libc::RLIMIT_FSIZE, &limit, std::ptr::null_mut()) };
                 if r != 0 {
                     return Err(format!("prlimit: {}", std::io::Error::last_os_error()));
                 }
@@ -529,7 +532,6 @@ impl Rig {
             }
         }
     }
-
 }
 
 /// Every live vehicle on the ground and disarmed.
@@ -564,9 +566,13 @@ fn run(cell: Cell) -> Check {
                 dead,
             )
         })?,
-        Cmd::Land => until(settle, "every vehicle down", || rig.all_vehicles(down, dead))?,
+        Cmd::Land => until(settle, "every vehicle down", || {
+            rig.all_vehicles(down, dead)
+        })?,
         Cmd::Abort if code == 202 && !cell.stopped() => {
-            until(settle, "every vehicle down", || rig.all_vehicles(down, dead))?
+            until(settle, "every vehicle down", || {
+                rig.all_vehicles(down, dead)
+            })?
         }
         Cmd::Takeoff if code == 202 => until(settle, "every drone airborne", || rig.airborne())?,
         Cmd::Start if code == 202 => {
@@ -596,7 +602,9 @@ fn run(cell: Cell) -> Check {
     // ends nothing: the fleet hovers until told, which the shutdown below does).
     let ends = cell.fault != Fault::None && !(cell.phase == Phase::Predicting);
     if ends && !matches!(cell.cmd, Cmd::Estop | Cmd::Term | Cmd::Int) {
-        until(settle, "the fault's landing", || rig.all_vehicles(down, dead))?;
+        until(settle, "the fault's landing", || {
+            rig.all_vehicles(down, dead)
+        })?;
     }
     // Then the process is told to go (unless that was the command, or it is going).
     let signalled = match cell.cmd {
@@ -633,12 +641,16 @@ fn run(cell: Cell) -> Check {
     }
     // The reader thread takes the last lines once the pipe closes.
     let err = rig.proc.err.clone();
-    until(Duration::from_secs(5), "the simulated fleet's report", || {
-        err.lock()
-            .unwrap()
-            .iter()
-            .any(|l| l.starts_with("simulated fleet at exit: "))
-    })?;
+    until(
+        Duration::from_secs(5),
+        "the simulated fleet's report",
+        || {
+            err.lock()
+                .unwrap()
+                .iter()
+                .any(|l| l.starts_with("simulated fleet at exit: "))
+        },
+    )?;
     let report = rig.proc.sim_report();
     for v in &report {
         if Some(v["name"].as_str().unwrap_or("")) == dead {
@@ -706,7 +718,10 @@ fn every_command_in_every_phase_under_every_fault() {
                     Ok(()) => eprintln!("ok   {:<45} {took:5.1} s", cell.name()),
                     Err(e) => {
                         eprintln!("FAIL {:<45} {took:5.1} s: {e}", cell.name());
-                        failures.lock().unwrap().push(format!("{}: {e}", cell.name()));
+                        failures
+                            .lock()
+                            .unwrap()
+                            .push(format!("{}: {e}", cell.name()));
                     }
                 }
             })
@@ -721,5 +736,10 @@ fn every_command_in_every_phase_under_every_fault() {
         failures.len(),
         t.elapsed().as_secs_f64()
     );
-    assert!(failures.is_empty(), "{} cells failed:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} cells failed:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
 }

@@ -275,7 +275,15 @@ pub async fn run(
         }
         // Nothing has flown: the campaign ends here, and says why.
         Ok(Err(e)) => {
-            return finish(&handle, &fleet, started, Status::Failed, format!("{e}"), &save).await
+            return finish(
+                &handle,
+                &fleet,
+                started,
+                Status::Failed,
+                format!("{e}"),
+                &save,
+            )
+            .await
         }
         Err(_) => {
             return finish(

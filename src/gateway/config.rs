@@ -1027,8 +1027,7 @@ impl GatewayConfig {
 
     /// How long a control tick's decision may take (`[safety] decision_deadline_periods`).
     pub fn decision_deadline(&self) -> Duration {
-        self.period()
-            .mul_f64(self.safety.decision_deadline_periods)
+        self.period().mul_f64(self.safety.decision_deadline_periods)
     }
 
     /// The pursuit's environment for this config: its speeds (mm/s), control step and

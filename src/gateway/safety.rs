@@ -142,8 +142,8 @@ pub fn safety_filter(
             // each closes at most (d − sep) / (2 · lifetime), so that together they do not
             // reach it before the watchdog could hover them.
             let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
-            let budget = (!chase && d >= sep && lifetime > 0.0)
-                .then(|| (d - sep) / (2.0 * lifetime));
+            let budget =
+                (!chase && d >= sep && lifetime > 0.0).then(|| (d - sep) / (2.0 * lifetime));
             pairs.push(Pair {
                 i,
                 j,
@@ -311,7 +311,11 @@ fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3, max_speed: f64) -> Op
     let margin = cfg.safety.obstacle_margin_m;
     let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
     if margin > 0.0 {
-        let reach = if lifetime > 0.0 { max_speed * lifetime } else { 0.0 };
+        let reach = if lifetime > 0.0 {
+            max_speed * lifetime
+        } else {
+            0.0
+        };
         let (k, d_mm) = arena.nearest_sample(at);
         let near = |_: &_| d_mm < (margin + reach) * 1000.0;
         if let Some(q) = arena.samples().get(k).filter(near) {
@@ -494,7 +498,10 @@ mod tests {
             );
             // It still closes, as fast as that allows: the pursuit is slowed, not stopped.
             let towards = sp[0].x * u[0] + sp[0].y * u[1];
-            assert!((towards - (d / 1000.0 - margin) / lifetime).abs() < 1e-9, "{towards}");
+            assert!(
+                (towards - (d / 1000.0 - margin) / lifetime).abs() < 1e-9,
+                "{towards}"
+            );
         }
     }
 

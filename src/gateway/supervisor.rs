@@ -82,9 +82,8 @@ pub async fn supervise_legs(
     // A stopped flight (abort, land, shutdown, emergency stop) lands within its hover
     // second and the land timeout; one that has not ended well after that is stuck
     // somewhere no deadline reached, and the supervisor lands the fleet itself.
-    let bound = Duration::from_secs(1)
-        + Duration::from_secs_f64(cfg.safety.land_timeout_s)
-        + STOPPED_GRACE;
+    let bound =
+        Duration::from_secs(1) + Duration::from_secs_f64(cfg.safety.land_timeout_s) + STOPPED_GRACE;
     let stuck = async {
         handle.stop_requested().await;
         tokio::time::sleep(bound).await;

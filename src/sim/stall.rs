@@ -86,7 +86,9 @@ mod tests {
             "no decision while stalled"
         );
         stall.set(false);
-        let got = rx.recv_timeout(Duration::from_secs(5)).expect("decided once released");
+        let got = rx
+            .recv_timeout(Duration::from_secs(5))
+            .expect("decided once released");
         t.join().unwrap();
         assert_eq!(format!("{got:?}"), format!("{want:?}"));
     }
