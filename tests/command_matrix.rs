@@ -19,7 +19,6 @@
 mod common;
 
 use std::collections::VecDeque;
-use std::io::{Read, Write};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -232,36 +231,10 @@ fn cells() -> Vec<Cell> {
     all
 }
 
-/// One HTTP request, `Connection: close`: (status, JSON body); status 0 when the server
-/// cannot be reached (it has exited).
+/// One HTTP request: (status, JSON body); status 0 when the server cannot be reached (it
+/// has exited).
 fn http(url: &str, method: &str, path: &str, body: &str) -> (u16, Value) {
-    let host = url.trim_start_matches("http://");
-    let Ok(mut s) = std::net::TcpStream::connect(host) else {
-        return (0, Value::Null);
-    };
-    let _ = s.set_read_timeout(Some(Duration::from_secs(10)));
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n\
-         Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    if s.write_all(req.as_bytes()).is_err() {
-        return (0, Value::Null);
-    }
-    let mut text = String::new();
-    if s.read_to_string(&mut text).is_err() {
-        return (0, Value::Null);
-    }
-    let status = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let json = text
-        .split_once("\r\n\r\n")
-        .and_then(|(_, b)| serde_json::from_str(b).ok())
-        .unwrap_or(Value::Null);
-    (status, json)
+    common::try_http(url, method, path, Some(body)).unwrap_or((0, Value::Null))
 }
 
 type Check = Result<(), String>;

@@ -290,21 +290,31 @@ pub async fn wait_until(timeout: std::time::Duration, mut cond: impl FnMut() -> 
 /// One HTTP/1.1 request as curl sends it (JSON content type, the body if any):
 /// (status, JSON body or null).
 pub fn http(url: &str, method: &str, path: &str, body: Option<&str>) -> (u16, serde_json::Value) {
+    try_http(url, method, path, body)
+        .unwrap_or_else(|e| panic!("{method} {path} to {url}: {e}"))
+}
+
+/// [`http`], or the I/O error when the server cannot be reached or hangs up (a server that
+/// has exited).
+pub fn try_http(
+    url: &str,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+) -> std::io::Result<(u16, serde_json::Value)> {
     use std::io::{Read, Write};
     let host = url.trim_start_matches("http://");
     let body = body.unwrap_or("");
-    let mut s = std::net::TcpStream::connect(host).unwrap();
-    s.set_read_timeout(Some(std::time::Duration::from_secs(30)))
-        .unwrap();
+    let mut s = std::net::TcpStream::connect(host)?;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(30)))?;
     write!(
         s,
         "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n\
          Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
         body.len()
-    )
-    .unwrap();
+    )?;
     let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
+    s.read_to_string(&mut text)?;
     let status = text
         .split_whitespace()
         .nth(1)
@@ -314,7 +324,7 @@ pub fn http(url: &str, method: &str, path: &str, body: Option<&str>) -> (u16, se
         .split_once("\r\n\r\n")
         .and_then(|(_, b)| serde_json::from_str(b).ok())
         .unwrap_or(serde_json::Value::Null);
-    (status, json)
+    Ok((status, json))
 }
 
 /// A `dacoop serve --sim` process on a free loopback port, killed when dropped.
