@@ -448,7 +448,7 @@ mod tests {
         assert_eq!(q.predict(&[Some(at(3.0))]), vec![Some(at(3.0))]);
     }
 
-    /// A pursuer coasting towards an obstacle: the plain filter lets it on until the
+    /// A pursuer coasting towards an obstacle: the plain filter slows it until the
     /// measured pose is inside the margin; with the lead, the predicted pose stops it a
     /// period earlier.
     #[test]
@@ -480,10 +480,12 @@ mod tests {
             }
             sp[0]
         };
-        assert_eq!(
-            run(Lag::plain(&cfg)).y,
-            0.3,
-            "outside the margin: untouched"
+        // Outside the margin the plain filter only slows it, to what reaches the margin
+        // within a setpoint's lifetime (see safety.rs); it does not stop it.
+        let plain = run(Lag::plain(&cfg)).y;
+        assert!(
+            plain > 0.0 && plain < 0.3,
+            "outside the margin: slowed, not stopped: {plain}"
         );
         let led = run(Lag::new(&cfg));
         // Where the lead puts it: 1.2 periods on at 0.3 m/s, inside the margin.
