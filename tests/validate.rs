@@ -509,7 +509,10 @@ fn control_off_config(dir: &std::path::Path) -> String {
 
 /// Issue 13: with lagged vehicles the filter let drones coast into each other (≤ 0.2 m) and
 /// the last pursuer was held off the evader after the first capture. With `[control]` at
-/// its defaults the same episodes collide less and capture more.
+/// its defaults the same episodes collide less and capture more. (Since issue 22 the
+/// filter's lifetime rule — no approach that a setpoint held four periods would carry into
+/// a margin — keeps even the `[control]`-off episodes from colliding, so the collisions
+/// compare as no more.)
 #[test]
 fn regression_lagged_vehicles_collide_less_and_capture_more_with_the_control_defaults() {
     let fx = need_fixtures!();
@@ -536,12 +539,9 @@ fn regression_lagged_vehicles_collide_less_and_capture_more_with_the_control_def
     };
     let (before, after) = (run(Some(&off)), run(None));
     let count = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap();
+    assert!(count(&before, "timeouts") > 0, "the premise: {before}");
     assert!(
-        count(&before, "collisions") > 0 && count(&before, "timeouts") > 0,
-        "the premise: {before}"
-    );
-    assert!(
-        count(&after, "collisions") < count(&before, "collisions"),
+        count(&after, "collisions") <= count(&before, "collisions"),
         "{before}\n{after}"
     );
     assert!(

@@ -290,8 +290,7 @@ pub async fn wait_until(timeout: std::time::Duration, mut cond: impl FnMut() -> 
 /// One HTTP/1.1 request as curl sends it (JSON content type, the body if any):
 /// (status, JSON body or null).
 pub fn http(url: &str, method: &str, path: &str, body: Option<&str>) -> (u16, serde_json::Value) {
-    try_http(url, method, path, body)
-        .unwrap_or_else(|e| panic!("{method} {path} to {url}: {e}"))
+    try_http(url, method, path, body).unwrap_or_else(|e| panic!("{method} {path} to {url}: {e}"))
 }
 
 /// [`http`], or the I/O error when the server cannot be reached or hangs up (a server that

@@ -327,12 +327,23 @@ impl Controller {
                     || (v.autopilot == Autopilot::ArduPilot
                         && v.heartbeat_since(self.since)
                         && v.custom_mode == COPTER_LAND);
+                // Disarmed out of OFFBOARD, by a heartbeat newer than the command: nothing
+                // to feed. (A land during a takeoff can find the vehicle in OFFBOARD not yet
+                // armed, or armed by a command still on its way.)
+                let down = !v.armed
+                    && v.heartbeat_since(self.since)
+                    && !v.in_px4_mode(PX4_MAIN_OFFBOARD, None);
                 if !landing && v.armed {
                     self.retry(&mut out, now, ts, tc, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]);
-                    if v.autopilot == Autopilot::Px4 && self.streaming_since.is_some() {
-                        // Keep OFFBOARD fed until the vehicle takes over the landing.
-                        stream = Some((Arena3::default(), 0.0));
-                    }
+                }
+                if !landing
+                    && !down
+                    && v.autopilot == Autopilot::Px4
+                    && self.streaming_since.is_some()
+                {
+                    // Keep OFFBOARD fed until the vehicle takes over the landing (or is
+                    // disarmed out of it), so that its offboard-loss failsafe never has to.
+                    stream = Some((Arena3::default(), 0.0));
                 }
             }
             Command::Takeoff { altitude } => match v.autopilot {
@@ -608,6 +619,34 @@ mod tests {
         let later = t0 + Duration::from_millis(50);
         let v = px4_vehicle(later, px4_custom_mode(6, 0), false);
         assert!(c.tick(&v, later).is_empty());
+    }
+
+    /// Found by the command matrix (land during a takeoff with mocap dark): the vehicle was
+    /// in OFFBOARD and not yet armed, the land stopped the setpoints, and its offboard-loss
+    /// failsafe fired. A land keeps OFFBOARD fed until the vehicle is out of it.
+    #[test]
+    fn px4_land_during_a_takeoff_keeps_offboard_fed_until_the_vehicle_leaves_it() {
+        let t0 = Instant::now();
+        let mut c = Controller::new(t0);
+        let v = px4_vehicle(t0, px4_custom_mode(6, 0), false);
+        c.set_command(Command::Takeoff { altitude: 1.0 }, t0);
+        assert!(!c.tick(&v, t0).is_empty());
+        let t1 = t0 + Duration::from_millis(100);
+        c.set_command(Command::Land, t1);
+        let setpoint = |out: &[MavMessage]| {
+            out.iter()
+                .any(|m| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_)))
+        };
+        for k in 0..10 {
+            // Disarmed in OFFBOARD, by heartbeats newer than the land: still fed.
+            let now = t1 + Duration::from_millis(100 * k);
+            let v = px4_vehicle(now, px4_custom_mode(6, 0), false);
+            assert!(setpoint(&c.tick(&v, now)), "tick {k}");
+        }
+        // Out of OFFBOARD and disarmed: nothing more.
+        let later = t1 + Duration::from_secs(2);
+        let v = px4_vehicle(later, px4_custom_mode(4, 3), false);
+        assert!(!setpoint(&c.tick(&v, later)));
     }
 
     #[test]
