@@ -197,30 +197,24 @@ pub async fn run(
         let cancel = cancel.clone();
         let job = move || {
             let stop = || cancel.load(std::sync::atomic::Ordering::Relaxed);
-            let both = (|| {
-                let Some(ideal) = predict_until(
+            let predict = |model: &VehicleModel| {
+                predict_until(
                     policy.as_ref(),
                     &arena,
                     &cfg,
                     spec.seed,
                     spec.trials,
-                    &VehicleModel::ideal(),
+                    model,
                     &stop,
-                )?
-                else {
-                    return Ok(None);
-                };
-                let lagged = predict_until(
-                    policy.as_ref(),
-                    &arena,
-                    &cfg,
-                    spec.seed,
-                    spec.trials,
-                    &spec.vehicle,
-                    &stop,
-                )?;
-                Ok::<_, PolicyError>(lagged.map(|l| (ideal, l)))
-            })();
+                )
+            };
+            // The ideal vehicles, then the campaign's model; None once cancelled.
+            let both = predict(&VehicleModel::ideal()).and_then(|ideal| {
+                Ok::<_, PolicyError>(match ideal {
+                    Some(i) => predict(&spec.vehicle)?.map(|l| (i, l)),
+                    None => None,
+                })
+            });
             let _ = tx.send(both);
         };
         if let Err(e) = std::thread::Builder::new()
