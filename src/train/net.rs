@@ -173,6 +173,10 @@ impl Default for LearnerConfig {
 #[derive(Debug, Clone)]
 pub struct StepReport {
     pub loss: f32,
+    /// KL(α_target ‖ α_online) of the attention scores on the batch, mean over its
+    /// samples: the regulariser's value, computed (and logged) for every algorithm that
+    /// attends, whether or not its loss has the term; 0 with mean embedding.
+    pub kl: f32,
     /// |TD error| per transition, for the replay's priorities.
     pub td_abs: Vec<f32>,
 }
@@ -409,18 +413,29 @@ impl Learner {
         let q_sa = q.gather(&actions, 1)?.squeeze(1)?;
         let td = (q_sa - y)?;
         let mut loss = (td.sqr()? * &weights)?.mean_all()?;
-        if kl {
-            let alpha_t = alpha_target.narrow(0, n, n)?;
+        let kl_of = |alpha_t: &Tensor, alpha: &Tensor| -> candle_core::Result<Tensor> {
             let p = alpha_t.detach();
             let eps = 1e-8;
-            let kl = (&p * ((p.affine(1.0, eps)?.log()? - alpha.affine(1.0, eps)?.log()?)?))?
+            (&p * ((p.affine(1.0, eps)?.log()? - alpha.affine(1.0, eps)?.log()?)?))?
                 .sum(1)?
-                .mean_all()?;
+                .mean_all()
+        };
+        let kl_value = if kl {
+            let kl = kl_of(&alpha_target.narrow(0, n, n)?, &alpha)?;
             loss = (loss + kl.affine(self.cfg.kl_weight, 0.0)?)?;
-        }
+            kl.to_scalar()?
+        } else if self.cfg.mean_embedding {
+            0.0
+        } else {
+            // Logged only: a pass of its own, so that the target values above are
+            // computed exactly as before.
+            let (_, alpha_t) = self.target.forward(&obs)?;
+            kl_of(&alpha_t, &alpha.detach())?.to_scalar()?
+        };
         self.opt.step(&loss)?;
         Ok(StepReport {
             loss: loss.to_scalar()?,
+            kl: kl_value,
             td_abs: td.abs()?.to_vec1()?,
         })
     }
@@ -546,6 +561,47 @@ mod tests {
         let td = l.learn(&b).unwrap().td_abs;
         assert_eq!(td.len(), 128);
         assert!(td.iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn the_attention_kl_is_reported_with_and_without_its_loss_term() {
+        let b = batch(64, 2, 5);
+        for kl_weight in [0.05, 0.0] {
+            let mut l = Learner::new(
+                LearnerConfig {
+                    lr: 1e-2,
+                    kl_weight,
+                    ..LearnerConfig::default()
+                },
+                &NetWeights::random(4),
+            )
+            .unwrap();
+            // Target and online start equal: no divergence.
+            let first = l.learn(&b).unwrap().kl;
+            assert!(first.abs() < 1e-6, "kl_weight {kl_weight}: {first}");
+            let mut later = 0.0;
+            for _ in 0..20 {
+                later = l.learn(&b).unwrap().kl;
+            }
+            assert!(later > 1e-7 && later.is_finite(), "kl_weight {kl_weight}: {later}");
+            l.sync_target().unwrap();
+            let synced = l.learn(&b).unwrap().kl;
+            assert!(synced.abs() < 1e-6, "kl_weight {kl_weight}: {synced}");
+        }
+        // Mean embedding attends uniformly: nothing to diverge.
+        let mut me = Learner::new(
+            LearnerConfig {
+                lr: 1e-2,
+                kl_weight: 0.0,
+                mean_embedding: true,
+                ..LearnerConfig::default()
+            },
+            &NetWeights::random(4),
+        )
+        .unwrap();
+        for _ in 0..5 {
+            assert_eq!(me.learn(&b).unwrap().kl, 0.0);
+        }
     }
 
     #[test]
