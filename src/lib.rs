@@ -22,5 +22,6 @@ pub mod pursuit;
 pub mod record;
 pub mod server;
 pub mod sim;
+pub mod sweep;
 pub mod train;
 pub mod validate;

@@ -34,6 +34,12 @@ enum Command {
     Conformance(ConformanceArgs),
     /// Train a policy with DACOOP-A (or one of the paper's comparisons) and export it.
     Train(TrainArgs),
+    /// The paper's learning experiments: algorithms × seeds, locally or on Slurm, and
+    /// the paper's tables from them.
+    Sweep {
+        #[command(subcommand)]
+        command: cli::sweep::SweepCommand,
+    },
     /// Fly one mission and print a JSON summary (default: the built-in fleet, simulated).
     Run(RunArgs),
     /// Fly N trials back to back from reset starts and report their success, collision and
@@ -102,6 +108,7 @@ fn main() -> ExitCode {
         Command::Validate(a) => cli::validate::run(a),
         Command::Conformance(a) => cli::conformance::run(a),
         Command::Train(a) => cli::train::run(a),
+        Command::Sweep { command } => cli::sweep::run(command),
         Command::Run(a) => block_on(cli::run::run(a)),
         Command::Campaign(a) => block_on(cli::campaign::run(a)),
         Command::Serve(a) => block_on(cli::serve::run(a)),

@@ -13,5 +13,6 @@ pub mod run;
 pub mod serve;
 pub mod shared;
 pub mod sim;
+pub mod sweep;
 pub mod train;
 pub mod validate;

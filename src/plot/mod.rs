@@ -215,6 +215,90 @@ pub fn lines(
     })
 }
 
+/// A line with a shaded band around it: `(x, y, low, high)` per point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Band {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// Lines with shaded bands (a mean and its interval), one colour each, on one chart
+/// with y from 0 to 1.
+pub fn bands(
+    path: &Path,
+    x_label: &str,
+    y_label: &str,
+    title: &str,
+    series: &[Band],
+    width: u32,
+    height: u32,
+) -> Result<(), PlotError> {
+    let xs: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|b| b.points.iter().map(|p| (p.0, p.1)))
+        .collect();
+    let x = x_range(xs.iter());
+    write(path, width, height, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x.clone(), padded(0.0, 1.0, 0.0))
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .x_label_formatter(&tick_label)
+            .y_label_formatter(&tick_label)
+            .max_light_lines(2)
+            .light_line_style(RGBColor(238, 238, 238))
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, b) in series.iter().enumerate() {
+            let c = colour(i);
+            let pts: Vec<_> = b
+                .points
+                .iter()
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                .collect();
+            if pts.len() > 1 {
+                let mut outline: Vec<(f64, f64)> =
+                    pts.iter().map(|p| (p.0, p.3.min(1.0))).collect();
+                outline.extend(pts.iter().rev().map(|p| (p.0, p.2.max(0.0))));
+                chart
+                    .draw_series(std::iter::once(Polygon::new(outline, c.mix(0.18).filled())))
+                    .map_err(|e| e.to_string())?;
+            }
+            let style = ShapeStyle::from(c).stroke_width(2);
+            chart
+                .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, p.1)), style))
+                .map_err(|e| e.to_string())?
+                .label(&b.label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+            chart
+                .draw_series(
+                    pts.iter()
+                        .map(|p| Circle::new((p.0, p.1), 3, style.filled())),
+                )
+                .map_err(|e| e.to_string())?;
+        }
+        if !series.is_empty() {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(150, 150, 150))
+                .label_font(("sans-serif", 13))
+                .draw()
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
+}
+
 /// The outcome names along the x axis of [`outcomes`].
 const OUTCOMES: [&str; 3] = ["success", "collision", "timeout"];
 

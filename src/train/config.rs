@@ -7,7 +7,19 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 /// The paper's algorithm and its comparisons (§ V).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Algo {
     /// Attention in the network and in the field (APF-A), KL regulariser.

@@ -16,6 +16,8 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod curve;
+pub mod episodes;
 pub mod net;
 pub mod replay;
 pub mod rollout;
@@ -34,6 +36,8 @@ use crate::policy::{OnnxPolicy, PolicyError};
 use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome};
 
 pub use config::{ActionSpace, Algo, TrainConfig};
+pub use curve::{plot_curve, read_curve_csv, write_curve_csv, CurveRow, CSV_HEADER};
+pub use episodes::{read_episodes_csv, EpisodeRow};
 use net::{Learner, LearnerConfig};
 use replay::{Replay, Transition};
 use rollout::{Rollout, RolloutOptions};
@@ -60,170 +64,14 @@ pub enum TrainError {
     Plot(#[from] crate::plot::PlotError),
 }
 
-/// One row of the learning curve: a validation checkpoint and the training since the
-/// previous one.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CurveRow {
-    pub episode: usize,
-    pub env_steps: u64,
-    pub learning_steps: u64,
-    pub epsilon: f64,
-    pub wall_s: f64,
-    /// Training episodes since the previous row that ended in capture.
-    pub train_success: f64,
-    pub train_collisions_per_episode: f64,
-    /// Mean raw return per pursuer.
-    pub train_return: f64,
-    /// Mean loss of the learning steps since the previous row (NaN before learning).
-    #[serde(deserialize_with = "nan_if_null")]
-    pub loss: f64,
-    pub val_success: f64,
-    pub val_collision: f64,
-    pub val_timeout: f64,
-}
-
-/// JSON has no NaN: serde_json writes one as null, and null reads back as NaN.
-fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
-}
-
-/// The columns of `curve.csv`, the fields of [`CurveRow`] in order.
-pub const CSV_HEADER: [&str; 12] = [
-    "episode",
-    "env_steps",
-    "learning_steps",
-    "epsilon",
-    "wall_s",
-    "train_success",
-    "train_collisions_per_episode",
-    "train_return",
-    "loss",
-    "val_success",
-    "val_collision",
-    "val_timeout",
-];
-
-impl CurveRow {
-    /// The row as `curve.csv` holds it: each value to the precision that matters.
-    fn csv_record(&self) -> [String; 12] {
-        [
-            self.episode.to_string(),
-            self.env_steps.to_string(),
-            self.learning_steps.to_string(),
-            format!("{:.4}", self.epsilon),
-            format!("{:.1}", self.wall_s),
-            format!("{:.4}", self.train_success),
-            format!("{:.4}", self.train_collisions_per_episode),
-            format!("{:.3}", self.train_return),
-            format!("{:.6}", self.loss),
-            format!("{:.4}", self.val_success),
-            format!("{:.4}", self.val_collision),
-            format!("{:.4}", self.val_timeout),
-        ]
-    }
-}
-
-/// Writes a learning curve as `curve.csv` holds it.
-pub fn write_curve_csv(path: &Path, rows: &[CurveRow]) -> Result<(), TrainError> {
-    let err = |e: csv::Error| TrainError::Write {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e),
-    };
-    let mut w = csv::Writer::from_path(path).map_err(err)?;
-    w.write_record(CSV_HEADER).map_err(err)?;
-    for r in rows {
-        w.write_record(r.csv_record()).map_err(err)?;
-    }
-    w.flush().map_err(write_err(path))
-}
-
-/// Reads a `curve.csv` back (as [`write_curve_csv`] writes it; `NaN` loss before learning).
-pub fn read_curve_csv(path: &Path) -> Result<Vec<CurveRow>, TrainError> {
-    let err = |e: csv::Error| TrainError::Config(format!("{}: {e}", path.display()));
-    let mut r = csv::Reader::from_path(path).map_err(err)?;
-    let header: Vec<String> = r.headers().map_err(err)?.iter().map(String::from).collect();
-    if header != CSV_HEADER {
-        return Err(TrainError::Config(format!(
-            "{}: the columns are {header:?}, not {CSV_HEADER:?}",
-            path.display()
-        )));
-    }
-    r.deserialize::<CurveRecord>()
-        .map(|row| row.map(CurveRow::from).map_err(err))
-        .collect()
-}
-
-/// A CSV row of the curve (loss as a plain float: `NaN` reads as NaN).
-#[derive(Deserialize)]
-struct CurveRecord {
-    episode: usize,
-    env_steps: u64,
-    learning_steps: u64,
-    epsilon: f64,
-    wall_s: f64,
-    train_success: f64,
-    train_collisions_per_episode: f64,
-    train_return: f64,
-    loss: f64,
-    val_success: f64,
-    val_collision: f64,
-    val_timeout: f64,
-}
-
-impl From<CurveRecord> for CurveRow {
-    fn from(r: CurveRecord) -> CurveRow {
-        CurveRow {
-            episode: r.episode,
-            env_steps: r.env_steps,
-            learning_steps: r.learning_steps,
-            epsilon: r.epsilon,
-            wall_s: r.wall_s,
-            train_success: r.train_success,
-            train_collisions_per_episode: r.train_collisions_per_episode,
-            train_return: r.train_return,
-            loss: r.loss,
-            val_success: r.val_success,
-            val_collision: r.val_collision,
-            val_timeout: r.val_timeout,
-        }
-    }
-}
-
-/// Draws a learning curve: validation outcomes and training success over episodes, and
-/// the mean training return per pursuer.
-pub fn plot_curve(path: &Path, rows: &[CurveRow]) -> Result<(), crate::plot::PlotError> {
-    use crate::plot::{Panel, Series};
-    let pick = |label: &str, f: fn(&CurveRow) -> f64| Series {
-        label: label.into(),
-        points: rows.iter().map(|r| (r.episode as f64, f(r))).collect(),
-    };
-    let panels = [
-        Panel {
-            title: "validation outcomes and training success".into(),
-            y_label: "rate".into(),
-            y_range: Some((0.0, 1.0)),
-            series: vec![
-                pick("val success", |r| r.val_success),
-                pick("val collision", |r| r.val_collision),
-                pick("val timeout", |r| r.val_timeout),
-                pick("train success", |r| r.train_success),
-            ],
-        },
-        Panel {
-            title: "training return per pursuer".into(),
-            y_label: "return".into(),
-            y_range: None,
-            series: vec![pick("return", |r| r.train_return)],
-        },
-    ];
-    crate::plot::lines(path, "episode", &panels, 900, 600)
-}
-
 /// Training since the last curve row.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 struct Window {
     episodes: usize,
     successes: usize,
+    /// Episodes with at least one collision.
+    #[serde(default)]
+    collided: usize,
     collisions: u64,
     returns: f64,
     loss_sum: f64,
@@ -302,6 +150,9 @@ struct RunState {
     window: Window,
     rows: Vec<CurveRow>,
     best: Option<(usize, f64)>,
+    /// One row per training episode so far (`episodes.csv`).
+    #[serde(default)]
+    episodes: Vec<EpisodeRow>,
 }
 
 /// Progress, after every round.
@@ -354,6 +205,9 @@ impl RunFiles {
     }
     pub fn png(&self) -> PathBuf {
         self.dir.join("curve.png")
+    }
+    pub fn episodes(&self) -> PathBuf {
+        self.dir.join("episodes.csv")
     }
     pub fn final_policy(&self) -> PathBuf {
         self.dir.join("policy.onnx")
@@ -491,6 +345,7 @@ pub fn train(
             window: Window::default(),
             rows: Vec::new(),
             best: None,
+            episodes: Vec::new(),
         };
         (learner, run, sampler, None)
     };
@@ -567,8 +422,20 @@ impl Trainer<'_> {
                 let t1 = Instant::now();
                 let beta = cfg.beta(last);
                 self.learner.set_lr(cfg.lr_at(first));
-                for _ in 0..(last - first) * cfg.learn_steps_per_episode {
-                    self.learn_step(beta)?;
+                // Each episode's share of the round's steps, in order, for its D_j.
+                for ep in first..last {
+                    let (mut kl_sum, mut n) = (0.0f64, 0u32);
+                    for _ in 0..cfg.learn_steps_per_episode {
+                        if let Some(kl) = self.learn_step(beta)? {
+                            kl_sum += kl as f64;
+                            n += 1;
+                        }
+                    }
+                    if let Some(row) = self.run.episodes.iter_mut().rev().find(|r| r.episode == ep)
+                    {
+                        row.learning_steps = n;
+                        row.kl = if n > 0 { kl_sum / n as f64 } else { f64::NAN };
+                    }
                 }
                 self.run.learn_s += t1.elapsed().as_secs_f64();
             }
@@ -602,8 +469,18 @@ impl Trainer<'_> {
         w.episodes += 1;
         w.successes += (r.outcome == Outcome::Captured) as usize;
         w.collisions += r.collisions as u64;
+        w.collided += (r.collisions > 0) as usize;
         w.returns += r.mean_return;
         self.run.env_steps += r.steps as u64;
+        self.run.episodes.push(EpisodeRow {
+            episode: r.index,
+            outcome: episodes::outcome_name(r.outcome).into(),
+            steps: r.steps,
+            collisions: r.collisions,
+            train_return: r.mean_return,
+            learning_steps: 0,
+            kl: f64::NAN,
+        });
         for t in &r.transitions {
             let reward = self.run.scale.normalise(t.reward, self.cfg.reward_clip);
             self.replay.push(&Transition {
@@ -616,9 +493,10 @@ impl Trainer<'_> {
         }
     }
 
-    fn learn_step(&mut self, beta: f64) -> Result<(), TrainError> {
+    /// One learning step; the attention KL it measured, if it took one.
+    fn learn_step(&mut self, beta: f64) -> Result<Option<f32>, TrainError> {
         let Some(sample) = self.replay.sample(self.cfg.batch, beta, &mut self.sampler) else {
-            return Ok(());
+            return Ok(None);
         };
         let report = self.learner.learn(&sample.batch)?;
         self.replay.update(&sample.slots, &report.td_abs);
@@ -630,7 +508,7 @@ impl Trainer<'_> {
         if self.run.learning_steps.is_multiple_of(self.cfg.target_sync) {
             self.learner.sync_target()?;
         }
-        Ok(())
+        Ok(Some(report.kl))
     }
 
     /// Validates the current network, appends a curve row, keeps the best export and
@@ -657,6 +535,7 @@ impl Trainer<'_> {
             wall_s: self.run.wall_s,
             train_success: w.successes as f64 / we,
             train_collisions_per_episode: w.collisions as f64 / we,
+            train_collision_rate: w.collided as f64 / we,
             train_return: w.returns / we,
             loss: if w.losses > 0 {
                 w.loss_sum / w.losses as f64
@@ -693,6 +572,7 @@ impl Trainer<'_> {
     /// checkpoint's, never half a row more).
     fn write_curve(&self) -> Result<(), TrainError> {
         write_curve_csv(&self.files.csv(), &self.run.rows)?;
+        episodes::write_episodes_csv(&self.files.episodes(), &self.run.episodes)?;
         Ok(plot_curve(&self.files.png(), &self.run.rows)?)
     }
 

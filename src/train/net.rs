@@ -583,7 +583,10 @@ mod tests {
             for _ in 0..20 {
                 later = l.learn(&b).unwrap().kl;
             }
-            assert!(later > 1e-7 && later.is_finite(), "kl_weight {kl_weight}: {later}");
+            assert!(
+                later > 1e-7 && later.is_finite(),
+                "kl_weight {kl_weight}: {later}"
+            );
             l.sync_target().unwrap();
             let synced = l.learn(&b).unwrap().kl;
             assert!(synced.abs() < 1e-6, "kl_weight {kl_weight}: {synced}");

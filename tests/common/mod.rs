@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod proc;
+pub mod slurm;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

@@ -1,0 +1,473 @@
+//! The paper's tables from a sweep's run directories.
+//!
+//! - TABLE AUC, per algorithm over its finished seeds (mean ± sample standard deviation):
+//!   AUC, the mean validation success over the run's checkpoints (`curve.csv`'s rows: the
+//!   paper's nine); MSR, the best of them; CRTP, the share of training episodes with a
+//!   collision (`train_collision_rate`, weighted by the episodes each row covers).
+//! - The learning curves: validation success at each checkpoint, mean over seeds with
+//!   its 95 % interval (Student's t).
+//! - TABLE kl, from `episodes.csv`: ∇D_j and ∇R_j by first-order forward difference of
+//!   the per-episode attention KL and return; for each c_grad, the points with
+//!   ∇D_j > c_grad, counted per algorithm (all its seeds), and Pearson(∇D, ∇R) over them
+//!   with its two-sided p-value, per algorithm and over DACOOP-A and No-KL together.
+//!
+//! Only finished cells are averaged; the others are named with their state (and a failed
+//! one with its log's last lines).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::stats::{ci95_half, mean, pearson, std};
+use super::{CellState, SweepDir};
+use crate::train::{read_curve_csv, read_episodes_csv, Algo, CurveRow};
+
+/// The paper's TABLE AUC: (AUC, MSR, CRTP), each (mean, std).
+pub fn paper_auc(a: Algo) -> [(f64, f64); 3] {
+    match a {
+        Algo::DacoopA => [(0.57, 0.03), (0.87, 0.03), (0.32, 0.01)],
+        Algo::Dacoop => [(0.51, 0.05), (0.81, 0.02), (0.35, 0.02)],
+        Algo::Me => [(0.47, 0.02), (0.86, 0.02), (0.48, 0.01)],
+        Algo::D3qnAtt => [(0.48, 0.03), (0.87, 0.03), (0.47, 0.01)],
+        Algo::DacoopAtt => [(0.54, 0.05), (0.85, 0.04), (0.33, 0.03)],
+        Algo::NoKl => [(0.48, 0.04), (0.80, 0.06), (0.35, 0.01)],
+    }
+}
+
+/// The paper's TABLE kl thresholds, and per threshold its Pearson r, p-value and the
+/// counts of No-KL and DACOOP-A.
+pub const C_GRAD: [f64; 4] = [1e-5, 3e-5, 5e-5, 7e-5];
+pub const PAPER_KL: [(f64, f64, usize, usize); 4] = [
+    (-0.33, 1e-19, 195, 149),
+    (-0.43, 5e-6, 22, 20),
+    (-0.46, 1e-3, 14, 6),
+    (-0.50, 0.01, 9, 3),
+];
+
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct MeanStd {
+    pub mean: f64,
+    /// NaN (null in JSON) for one seed.
+    pub std: f64,
+}
+
+impl MeanStd {
+    fn of(x: &[f64]) -> MeanStd {
+        MeanStd {
+            mean: mean(x),
+            std: std(x),
+        }
+    }
+}
+
+/// One cell's results (finished cells only have values).
+#[derive(Debug, Clone, Serialize)]
+pub struct CellResult {
+    pub name: String,
+    pub algo: &'static str,
+    pub seed: u64,
+    #[serde(flatten)]
+    pub state: CellState,
+    pub episodes: usize,
+    pub of: usize,
+    pub auc: Option<f64>,
+    pub msr: Option<f64>,
+    pub crtp: Option<f64>,
+    /// A failed cell's last log lines.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub log_tail: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct AlgoRow {
+    pub algo: &'static str,
+    /// Seeds averaged (finished cells).
+    pub seeds: usize,
+    pub auc: MeanStd,
+    pub msr: MeanStd,
+    pub crtp: MeanStd,
+    pub paper: PaperRow,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PaperRow {
+    pub auc: MeanStd,
+    pub msr: MeanStd,
+    pub crtp: MeanStd,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CurvePoint {
+    pub episode: usize,
+    pub mean: f64,
+    pub ci95: f64,
+    pub seeds: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct KlCell {
+    pub algo: String,
+    /// Points with ∇D > c_grad over all finished seeds.
+    pub points: usize,
+    pub pearson: Option<f64>,
+    pub p_value: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct KlRow {
+    pub c_grad: f64,
+    pub by_algo: Vec<KlCell>,
+    pub paper_pearson: f64,
+    pub paper_p_value: f64,
+    pub paper_points_no_kl: usize,
+    pub paper_points_dacoop_a: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub dir: String,
+    pub cells: Vec<CellResult>,
+    pub table: Vec<AlgoRow>,
+    pub curves: BTreeMap<&'static str, Vec<CurvePoint>>,
+    pub kl: Vec<KlRow>,
+    /// Cells not averaged in, with their state.
+    pub incomplete: Vec<String>,
+}
+
+/// AUC, MSR and CRTP of one learning curve.
+pub fn curve_metrics(rows: &[CurveRow]) -> (f64, f64, f64) {
+    let vals: Vec<f64> = rows.iter().map(|r| r.val_success).collect();
+    let auc = mean(&vals);
+    let msr = vals.iter().cloned().fold(f64::NAN, f64::max);
+    let (mut weighted, mut n, mut prev) = (0.0, 0usize, 0usize);
+    for r in rows {
+        let k = r.episode.saturating_sub(prev);
+        weighted += r.train_collision_rate * k as f64;
+        n += k;
+        prev = r.episode;
+    }
+    let crtp = if n > 0 { weighted / n as f64 } else { f64::NAN };
+    (auc, msr, crtp)
+}
+
+/// (∇D_j, ∇R_j) of one run's episode log: forward differences of consecutive episodes
+/// that both had learning steps.
+pub fn kl_gradients(dir: &Path) -> Result<Vec<(f64, f64)>, String> {
+    let rows = read_episodes_csv(&dir.join("episodes.csv")).map_err(|e| e.to_string())?;
+    Ok(rows
+        .windows(2)
+        .filter(|w| w[1].episode == w[0].episode + 1 && w[0].kl.is_finite() && w[1].kl.is_finite())
+        .map(|w| (w[1].kl - w[0].kl, w[1].train_return - w[0].train_return))
+        .collect())
+}
+
+/// The report of the sweep in `dir`.
+pub fn report(dir: &SweepDir) -> Result<Report, String> {
+    let sweep = dir.load()?;
+    let mut cells = Vec::new();
+    let mut curves_of: BTreeMap<Algo, Vec<Vec<CurveRow>>> = BTreeMap::new();
+    let mut grads_of: BTreeMap<Algo, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut incomplete = Vec::new();
+    for c in sweep.cells() {
+        let p = dir.progress(&c);
+        let cdir = dir.cell(&c.name);
+        let mut r = CellResult {
+            name: c.name.clone(),
+            algo: c.algo.name(),
+            seed: c.seed,
+            state: p.state,
+            episodes: p.episodes,
+            of: p.of,
+            auc: None,
+            msr: None,
+            crtp: None,
+            log_tail: Vec::new(),
+        };
+        match p.state {
+            CellState::Done => {
+                let rows = read_curve_csv(&cdir.join("curve.csv")).map_err(|e| e.to_string())?;
+                let (auc, msr, crtp) = curve_metrics(&rows);
+                (r.auc, r.msr, r.crtp) = (Some(auc), Some(msr), Some(crtp));
+                curves_of.entry(c.algo).or_default().push(rows);
+                if !c.algo.mean_embedding() {
+                    // A run without the log (trained before it existed) adds no points.
+                    if let Ok(g) = kl_gradients(&cdir) {
+                        grads_of.entry(c.algo).or_default().extend(g);
+                    }
+                }
+            }
+            CellState::Failed { code } => {
+                r.log_tail = dir.log_tail(&c, 6);
+                incomplete.push(format!("{} failed (exit {code})", c.name));
+            }
+            CellState::Partial => incomplete.push(format!(
+                "{} running or interrupted at episode {} of {}",
+                c.name, p.episodes, p.of
+            )),
+            CellState::NotStarted => incomplete.push(format!("{} not started", c.name)),
+        }
+        cells.push(r);
+    }
+    let mut table = Vec::new();
+    let mut curves = BTreeMap::new();
+    for &algo in &sweep.sweep.algos {
+        let done: Vec<&CellResult> = cells
+            .iter()
+            .filter(|r| r.algo == algo.name() && r.state == CellState::Done)
+            .collect();
+        let pick = |f: fn(&CellResult) -> Option<f64>| -> Vec<f64> {
+            done.iter().filter_map(|r| f(r)).collect()
+        };
+        let p = paper_auc(algo);
+        let ms = |(mean, std): (f64, f64)| MeanStd { mean, std };
+        table.push(AlgoRow {
+            algo: algo.name(),
+            seeds: done.len(),
+            auc: MeanStd::of(&pick(|r| r.auc)),
+            msr: MeanStd::of(&pick(|r| r.msr)),
+            crtp: MeanStd::of(&pick(|r| r.crtp)),
+            paper: PaperRow {
+                auc: ms(p[0]),
+                msr: ms(p[1]),
+                crtp: ms(p[2]),
+            },
+        });
+        let runs = curves_of.get(&algo).cloned().unwrap_or_default();
+        let mut by_episode: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+        for rows in &runs {
+            for r in rows {
+                by_episode.entry(r.episode).or_default().push(r.val_success);
+            }
+        }
+        curves.insert(
+            algo.name(),
+            by_episode
+                .into_iter()
+                .map(|(episode, v)| CurvePoint {
+                    episode,
+                    mean: mean(&v),
+                    ci95: ci95_half(&v),
+                    seeds: v.len(),
+                })
+                .collect(),
+        );
+    }
+    let mut kl = Vec::new();
+    for (i, &c) in C_GRAD.iter().enumerate() {
+        let above = |g: &[(f64, f64)]| -> (Vec<f64>, Vec<f64>) {
+            g.iter()
+                .filter(|(d, _)| *d > c)
+                .map(|&(d, r)| (d, r))
+                .unzip()
+        };
+        let mut by_algo = Vec::new();
+        let mut both = (Vec::new(), Vec::new());
+        for (algo, g) in &grads_of {
+            let (d, r) = above(g);
+            let pr = pearson(&d, &r);
+            if matches!(algo, Algo::DacoopA | Algo::NoKl) {
+                both.0.extend(&d);
+                both.1.extend(&r);
+            }
+            by_algo.push(KlCell {
+                algo: algo.name().into(),
+                points: d.len(),
+                pearson: pr.map(|p| p.0),
+                p_value: pr.map(|p| p.1),
+            });
+        }
+        if grads_of.contains_key(&Algo::DacoopA) && grads_of.contains_key(&Algo::NoKl) {
+            let pr = pearson(&both.0, &both.1);
+            by_algo.push(KlCell {
+                algo: "dacoop-a + no-kl".into(),
+                points: both.0.len(),
+                pearson: pr.map(|p| p.0),
+                p_value: pr.map(|p| p.1),
+            });
+        }
+        let p = PAPER_KL[i];
+        kl.push(KlRow {
+            c_grad: c,
+            by_algo,
+            paper_pearson: p.0,
+            paper_p_value: p.1,
+            paper_points_no_kl: p.2,
+            paper_points_dacoop_a: p.3,
+        });
+    }
+    Ok(Report {
+        dir: dir.root.display().to_string(),
+        cells,
+        table,
+        curves,
+        kl,
+        incomplete,
+    })
+}
+
+fn ms(m: MeanStd) -> String {
+    if m.mean.is_nan() {
+        "—".into()
+    } else if m.std.is_nan() {
+        format!("{:.2}", m.mean)
+    } else {
+        format!("{:.2} ± {:.2}", m.mean, m.std)
+    }
+}
+
+fn opt(x: Option<f64>, digits: usize) -> String {
+    x.map_or_else(|| "—".into(), |v| format!("{v:.digits$}"))
+}
+
+impl Report {
+    /// The tables as text.
+    pub fn text(&self) -> String {
+        let done = self
+            .cells
+            .iter()
+            .filter(|c| c.state == CellState::Done)
+            .count();
+        let mut s = format!(
+            "sweep {}: {} cells, {done} finished\n\n",
+            self.dir,
+            self.cells.len()
+        );
+        s += "TABLE AUC (mean ± std over finished seeds; the paper's beside)\n";
+        s += &format!(
+            "{:<11} {:>5}  {:<13} {:<13} {:<13}  {:<13} {:<13} {:<13}\n",
+            "algorithm", "seeds", "AUC", "MSR", "CRTP", "paper AUC", "paper MSR", "paper CRTP"
+        );
+        for r in &self.table {
+            s += &format!(
+                "{:<11} {:>5}  {:<13} {:<13} {:<13}  {:<13} {:<13} {:<13}\n",
+                r.algo,
+                r.seeds,
+                ms(r.auc),
+                ms(r.msr),
+                ms(r.crtp),
+                ms(r.paper.auc),
+                ms(r.paper.msr),
+                ms(r.paper.crtp)
+            );
+        }
+        s += "\ncells\n";
+        for c in &self.cells {
+            let state = match c.state {
+                CellState::Done => "done".to_string(),
+                CellState::Partial => "partial".into(),
+                CellState::NotStarted => "not started".into(),
+                CellState::Failed { code } => format!("failed ({code})"),
+            };
+            s += &format!(
+                "  {:<16} {:<12} {:>6}/{:<6} AUC {:<6} MSR {:<6} CRTP {}\n",
+                c.name,
+                state,
+                c.episodes,
+                c.of,
+                opt(c.auc, 3),
+                opt(c.msr, 3),
+                opt(c.crtp, 3)
+            );
+            for l in &c.log_tail {
+                s += &format!("      | {l}\n");
+            }
+        }
+        if !self.kl.is_empty() && self.kl.iter().any(|k| !k.by_algo.is_empty()) {
+            s += "\nTABLE kl (points with ∇D > c_grad; Pearson(∇D, ∇R) and p over them)\n";
+            for k in &self.kl {
+                s += &format!(
+                    "  c_grad {:.0e}: paper r {:.2} (p {:.0e}), points no-kl {} / dacoop-a {}\n",
+                    k.c_grad,
+                    k.paper_pearson,
+                    k.paper_p_value,
+                    k.paper_points_no_kl,
+                    k.paper_points_dacoop_a
+                );
+                for a in &k.by_algo {
+                    s += &format!(
+                        "    {:<18} points {:>6}  r {:<7} p {}\n",
+                        a.algo,
+                        a.points,
+                        opt(a.pearson, 3),
+                        a.p_value.map_or_else(|| "—".into(), |p| format!("{p:.1e}"))
+                    );
+                }
+            }
+        }
+        if !self.incomplete.is_empty() {
+            s += "\nnot averaged in:\n";
+            for i in &self.incomplete {
+                s += &format!("  {i}\n");
+            }
+        }
+        s
+    }
+
+    /// TABLE AUC as CSV, one row per algorithm.
+    pub fn write_csv(&self, path: &Path) -> Result<(), String> {
+        let err = |e: csv::Error| format!("cannot write {}: {e}", path.display());
+        let mut w = csv::Writer::from_path(path).map_err(err)?;
+        w.write_record([
+            "algo",
+            "seeds",
+            "auc_mean",
+            "auc_std",
+            "msr_mean",
+            "msr_std",
+            "crtp_mean",
+            "crtp_std",
+            "paper_auc",
+            "paper_msr",
+            "paper_crtp",
+        ])
+        .map_err(err)?;
+        let f = |x: f64| format!("{x:.4}");
+        for r in &self.table {
+            w.write_record([
+                r.algo.to_string(),
+                r.seeds.to_string(),
+                f(r.auc.mean),
+                f(r.auc.std),
+                f(r.msr.mean),
+                f(r.msr.std),
+                f(r.crtp.mean),
+                f(r.crtp.std),
+                f(r.paper.auc.mean),
+                f(r.paper.msr.mean),
+                f(r.paper.crtp.mean),
+            ])
+            .map_err(err)?;
+        }
+        w.flush()
+            .map_err(|e| format!("cannot write {}: {e}", path.display()))
+    }
+
+    /// The learning curves with their 95 % intervals, one colour per algorithm.
+    pub fn plot(&self, path: &Path) -> Result<(), String> {
+        let bands = self
+            .curves
+            .iter()
+            .map(|(algo, pts)| crate::plot::Band {
+                label: algo.to_string(),
+                points: pts
+                    .iter()
+                    .map(|p| {
+                        let h = if p.ci95.is_finite() { p.ci95 } else { 0.0 };
+                        (p.episode as f64, p.mean, p.mean - h, p.mean + h)
+                    })
+                    .collect(),
+            })
+            .collect::<Vec<_>>();
+        crate::plot::bands(
+            path,
+            "episode",
+            "validation success",
+            "learning curves (mean over seeds, 95 % interval)",
+            &bands,
+            900,
+            560,
+        )
+        .map_err(|e| e.to_string())
+    }
+}
