@@ -15,14 +15,15 @@ use common::proc::wait;
 use common::slurm::Cluster;
 use serde_json::Value;
 
-/// 2 algorithms × 2 seeds, 16 episodes, 4 checkpoints of 4 validation episodes.
+/// 2 algorithms × 2 seeds, 24 episodes, 4 checkpoints of 4 validation episodes (a few
+/// seconds a cell: long enough to cancel one after its first checkpoint).
 const TINY: &str = r#"
 [sweep]
 algos = ["dacoop-a", "me"]
 seeds = 2
 checkpoints = 4
 [train]
-episodes = 16
+episodes = 24
 parallel_episodes = 2
 memory = 4000
 learning_starts = 1500
@@ -186,7 +187,7 @@ fn a_sweep_on_slurm_resumes_a_cancelled_task_and_matches_the_local_engine() {
         "me-s1 was cancelled at {cut} episodes: {st}\n{}",
         cluster.logs()
     );
-    assert!(cut < 16, "me-s1 finished before the cancel landed: {st}");
+    assert!(cut < 24, "me-s1 finished before the cancel landed: {st}");
 
     // Resubmitting sends only what is neither done nor queued.
     let again = ok(&sweep(
@@ -229,7 +230,7 @@ fn a_sweep_on_slurm_resumes_a_cancelled_task_and_matches_the_local_engine() {
             std::fs::read_to_string(on_slurm.join("cells").join(c).join("episodes.csv")).unwrap();
         let b =
             std::fs::read_to_string(on_local.join("cells").join(c).join("episodes.csv")).unwrap();
-        assert_eq!(a.lines().count(), 17, "{c}: a row per episode");
+        assert_eq!(a.lines().count(), 25, "{c}: a row per episode");
         assert_eq!(a, b, "{c}: episode logs differ");
     }
     // Seeds differ from each other (the comparison above is not of constants).
@@ -386,7 +387,7 @@ fn a_failed_cell_is_named_with_its_log_and_not_averaged_in() {
     let one = TINY
         .replace("algos = [\"dacoop-a\", \"me\"]", "algos = [\"me\"]")
         .replace("seeds = 2", "seeds = [1, 2]")
-        .replace("episodes = 16", "episodes = 4")
+        .replace("episodes = 24", "episodes = 4")
         .replace("checkpoints = 4", "checkpoints = 2");
     let file = common::write(work.path(), "one.toml", &one);
     let dir = work.path().join("sweep");

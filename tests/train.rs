@@ -159,6 +159,19 @@ fn an_interrupted_run_resumes_exactly_where_it_stopped() {
         curve_without_time(&dir.path().join("straight")),
         curve_without_time(&cut)
     );
+    // The per-episode log (returns, and the attention KL of the learning steps) too.
+    let log = |run: &Path| std::fs::read_to_string(run.join("episodes.csv")).unwrap();
+    let straight = log(&dir.path().join("straight"));
+    assert_eq!(
+        straight.lines().count(),
+        1 + 4,
+        "a row per episode: {straight}"
+    );
+    assert!(
+        straight.lines().skip(1).any(|l| !l.ends_with("NaN")),
+        "learning steps logged their KL: {straight}"
+    );
+    assert_eq!(straight, log(&cut));
 
     // A finished run can be extended, not shortened, under a config that agrees with
     // what it did: here β must keep the horizon it had (4 episodes), and a new learning

@@ -62,6 +62,7 @@ pub fn run(
     on_event: &(dyn Fn(Event) + Sync),
 ) -> Result<Vec<CellRun>, String> {
     dir.prepare(sweep)?;
+    let _lock = lock(dir)?;
     let todo: VecDeque<(Cell, bool)> = sweep
         .cells()
         .into_iter()
@@ -90,6 +91,36 @@ pub fn run(
         }
     });
     Ok(ended.into_inner().expect("results"))
+}
+
+/// Holds the directory's `local.lock` (flock) while this process runs its cells: a second
+/// `sweep run` into the same directory would run the same cells into the same files.
+fn lock(dir: &SweepDir) -> Result<std::fs::File, String> {
+    use std::os::fd::AsRawFd;
+    let path = dir.root.join("local.lock");
+    let f = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    // SAFETY: flock on a descriptor this function owns.
+    if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let holder = std::fs::read_to_string(&path).unwrap_or_default();
+        return Err(format!(
+            "another `dacoop sweep run` is running this sweep ({}{}); wait for it, or stop it",
+            path.display(),
+            if holder.trim().is_empty() {
+                String::new()
+            } else {
+                format!(", pid {}", holder.trim())
+            }
+        ));
+    }
+    let _ = f.set_len(0);
+    let _ = std::io::Write::write_all(&mut &f, std::process::id().to_string().as_bytes());
+    Ok(f)
 }
 
 fn run_cell(dir: &SweepDir, cell: &Cell, opts: &LocalOptions) -> CellRun {
@@ -157,5 +188,24 @@ fn append(path: &Path, line: &str) {
     use std::io::Write;
     if let Ok(mut f) = OpenOptions::new().create(true).append(true).open(path) {
         let _ = writeln!(f, "{line}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_run_at_a_time_per_directory() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = SweepDir::new(tmp.path());
+        let held = lock(&dir).unwrap();
+        let e = lock(&dir).unwrap_err();
+        assert!(
+            e.contains("another") && e.contains(&std::process::id().to_string()),
+            "{e}"
+        );
+        drop(held);
+        lock(&dir).unwrap();
     }
 }

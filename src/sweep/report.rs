@@ -471,3 +471,136 @@ impl Report {
         .map_err(|e| e.to_string())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sweep::{Overrides, Sweep};
+    use crate::train::episodes::write_episodes_csv;
+    use crate::train::{write_curve_csv, EpisodeRow};
+
+    fn row(episode: usize, val: f64, collided: f64) -> CurveRow {
+        CurveRow {
+            episode,
+            env_steps: 0,
+            learning_steps: 0,
+            epsilon: 0.0,
+            wall_s: 0.0,
+            train_success: 0.0,
+            train_collisions_per_episode: 0.0,
+            train_collision_rate: collided,
+            train_return: 0.0,
+            loss: 0.0,
+            val_success: val,
+            val_collision: 1.0 - val,
+            val_timeout: 0.0,
+        }
+    }
+
+    fn log(kl: &[f64], ret: &[f64]) -> Vec<EpisodeRow> {
+        kl.iter()
+            .zip(ret)
+            .enumerate()
+            .map(|(episode, (&kl, &train_return))| EpisodeRow {
+                episode,
+                outcome: "timeout".into(),
+                steps: 1000,
+                collisions: 0,
+                train_return,
+                learning_steps: if kl.is_nan() { 0 } else { 10 },
+                kl,
+            })
+            .collect()
+    }
+
+    /// Finished cells with known curves and logs, one cell interrupted; the figures are
+    /// worked out by hand (AUC, MSR, CRTP, t intervals) and by scipy (Pearson and p).
+    #[test]
+    fn the_tables_from_known_run_directories() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = SweepDir::new(tmp.path());
+        let s = Sweep::parse(
+            "[sweep]\nalgos = [\"dacoop-a\", \"me\"]\nseeds = 2\ncheckpoints = 2\n[train]\nepisodes = 20\n",
+            &Overrides::default(),
+        )
+        .unwrap();
+        dir.prepare(&s).unwrap();
+        let finish = |name: &str, rows: &[CurveRow]| {
+            let d = dir.cell(name);
+            write_curve_csv(&d.join("curve.csv"), rows).unwrap();
+            std::fs::write(d.join("policy.onnx"), b"").unwrap();
+        };
+        finish("dacoop-a-s1", &[row(10, 0.2, 0.5), row(20, 0.6, 0.3)]);
+        finish("dacoop-a-s2", &[row(10, 0.4, 0.7), row(20, 0.8, 0.1)]);
+        finish("me-s1", &[row(10, 0.1, 0.9), row(20, 0.3, 0.7)]);
+        // me-s2 stopped after its first checkpoint.
+        let d = dir.cell("me-s2");
+        write_curve_csv(&d.join("curve.csv"), &[row(10, 0.9, 0.0)]).unwrap();
+        std::fs::write(d.join("checkpoint.safetensors"), b"").unwrap();
+        let nan = f64::NAN;
+        write_episodes_csv(
+            &dir.cell("dacoop-a-s1").join("episodes.csv"),
+            &log(&[nan, 1e-5, 5e-5, 2e-5, 8e-5], &[0.0, 1.0, -1.0, 2.0, -3.0]),
+        )
+        .unwrap();
+        write_episodes_csv(
+            &dir.cell("dacoop-a-s2").join("episodes.csv"),
+            &log(
+                &[1e-5, 3e-5, 7e-5, 7.5e-5, 2e-4],
+                &[0.0, -1.0, -3.0, -2.0, -10.0],
+            ),
+        )
+        .unwrap();
+
+        let r = report(&dir).unwrap();
+        let a = &r.table[0];
+        assert_eq!((a.algo, a.seeds), ("dacoop-a", 2));
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-9;
+        assert!(
+            close(a.auc.mean, 0.5) && close(a.auc.std, 0.02f64.sqrt()),
+            "{a:?}"
+        );
+        assert!(
+            close(a.msr.mean, 0.7) && close(a.msr.std, 0.02f64.sqrt()),
+            "{a:?}"
+        );
+        assert!(close(a.crtp.mean, 0.4) && close(a.crtp.std, 0.0), "{a:?}");
+        // ME: one finished seed (no deviation), the other named, not averaged in.
+        let me = &r.table[1];
+        assert_eq!(me.seeds, 1);
+        assert!(close(me.auc.mean, 0.2) && me.auc.std.is_nan());
+        assert!(close(me.crtp.mean, 0.8));
+        assert_eq!(r.incomplete.len(), 1);
+        assert!(r.incomplete[0].contains("me-s2") && r.incomplete[0].contains("episode 10"));
+        // The curve at episode 10: 0.3 ± t(0.975, 1)·s/√2 with s = √0.02.
+        let c = &r.curves["dacoop-a"][0];
+        assert_eq!((c.episode, c.seeds), (10, 2));
+        assert!(
+            close(c.mean, 0.3) && (c.ci95 - 12.706 * 0.02f64.sqrt() / 2f64.sqrt()).abs() < 1e-6
+        );
+        assert_eq!(r.curves["me"].len(), 2, "me-s1's checkpoints only");
+        // TABLE kl: ∇D above 1e-5 are 4e-5, 6e-5 (seed 1) and 2e-5, 4e-5, 1.25e-4 (seed 2).
+        let points: Vec<usize> = r.kl.iter().map(|k| k.by_algo[0].points).collect();
+        assert_eq!(points, [5, 4, 2, 1]);
+        let k = &r.kl[0].by_algo[0];
+        assert_eq!(k.algo, "dacoop-a");
+        // scipy.stats.pearsonr([4e-5, 6e-5, 2e-5, 4e-5, 1.25e-4], [-2, -5, -1, -2, -8]).
+        assert!(
+            (k.pearson.unwrap() - -0.971_345_794_469_426_9).abs() < 1e-9,
+            "{k:?}"
+        );
+        assert!(
+            (k.p_value.unwrap() - 0.005_797_502_092_796_524).abs() < 1e-6,
+            "{k:?}"
+        );
+        assert!(
+            r.kl.iter().all(|k| k.by_algo.len() == 1),
+            "ME attends to no one"
+        );
+        let text = r.text();
+        assert!(
+            text.contains("0.50 ± 0.14") && text.contains("me-s2 running or interrupted"),
+            "{text}"
+        );
+    }
+}

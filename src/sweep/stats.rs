@@ -193,7 +193,8 @@ mod tests {
         // r = 0.8; t = 0.8·√3/0.6 = 2.309, df 3: p = 0.104.
         let (r, p) = pearson(&a, &b).unwrap();
         assert!((r - 0.8).abs() < 1e-12, "{r}");
-        assert!((p - 0.1041).abs() < 5e-4, "{p}");
+        // scipy.stats.pearsonr: 0.10408803866182782.
+        assert!((p - 0.104_088_038_661_827_82).abs() < 1e-9, "{p}");
         assert!(pearson(&a, &[1.0; 5]).is_none());
         assert!(pearson(&a[..2], &b[..2]).is_none());
     }
