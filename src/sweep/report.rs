@@ -133,6 +133,46 @@ pub struct Report {
     pub kl: Vec<KlRow>,
     /// Cells not averaged in, with their state.
     pub incomplete: Vec<String>,
+    /// The paper's orderings, checked on the means, where the sweep has both sides.
+    pub claims: Vec<Claim>,
+}
+
+/// One of the paper's statements about TABLE AUC, and whether this sweep's means agree.
+#[derive(Debug, Clone, Serialize)]
+pub struct Claim {
+    pub claim: String,
+    pub holds: bool,
+}
+
+/// The paper's orderings (§ V-B) that a sweep can test: DACOOP-A's AUC above every other
+/// algorithm's, and the APF-based algorithms' CRTP below the heading-action ones'.
+fn claims(table: &[AlgoRow]) -> Vec<Claim> {
+    let done: Vec<&AlgoRow> = table.iter().filter(|r| r.seeds > 0).collect();
+    let mut out = Vec::new();
+    if let Some(a) = done.iter().find(|r| r.algo == Algo::DacoopA.name()) {
+        for o in done.iter().filter(|r| r.algo != a.algo) {
+            out.push(Claim {
+                claim: format!(
+                    "AUC: dacoop-a ({:.3}) above {} ({:.3})",
+                    a.auc.mean, o.algo, o.auc.mean
+                ),
+                holds: a.auc.mean > o.auc.mean,
+            });
+        }
+    }
+    let heading = |name: &str| name == Algo::Me.name() || name == Algo::D3qnAtt.name();
+    for apf in done.iter().filter(|r| !heading(r.algo)) {
+        for h in done.iter().filter(|r| heading(r.algo)) {
+            out.push(Claim {
+                claim: format!(
+                    "CRTP: {} ({:.3}) below {} ({:.3})",
+                    apf.algo, apf.crtp.mean, h.algo, h.crtp.mean
+                ),
+                holds: apf.crtp.mean < h.crtp.mean,
+            });
+        }
+    }
+    out
 }
 
 /// AUC, MSR and CRTP of one learning curve.
@@ -299,6 +339,7 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
     Ok(Report {
         dir: dir.root.display().to_string(),
         cells,
+        claims: claims(&table),
         table,
         curves,
         kl,
@@ -350,6 +391,12 @@ impl Report {
                 ms(r.paper.msr),
                 ms(r.paper.crtp)
             );
+        }
+        if !self.claims.is_empty() {
+            s += "\nthe paper's orderings, on these means:\n";
+            for c in &self.claims {
+                s += &format!("  {:<5} {}\n", if c.holds { "yes" } else { "NO" }, c.claim);
+            }
         }
         s += "\ncells\n";
         for c in &self.cells {
@@ -597,6 +644,15 @@ mod tests {
             r.kl.iter().all(|k| k.by_algo.len() == 1),
             "ME attends to no one"
         );
+        // DACOOP-A's AUC 0.5 above ME's 0.2; its CRTP 0.4 below ME's 0.8.
+        let claims: Vec<(bool, &str)> = r
+            .claims
+            .iter()
+            .map(|c| (c.holds, c.claim.as_str()))
+            .collect();
+        assert_eq!(claims.len(), 2, "{claims:?}");
+        assert!(claims[0].0 && claims[0].1.starts_with("AUC: dacoop-a (0.500) above me"));
+        assert!(claims[1].0 && claims[1].1.starts_with("CRTP: dacoop-a (0.400) below me"));
         let text = r.text();
         assert!(
             text.contains("0.50 ± 0.14") && text.contains("me-s2 running or interrupted"),
