@@ -1,4 +1,4 @@
-//! `dacoop serve --sim` over real sockets: the README's scripting example
+//! `dacoop serve --sim` over real sockets: docs/api.md's scripting example
 //! (`examples/mission.py`, Python's standard library as the HTTP client) flies a mission
 //! and downloads its recording; the dashboard's files are served; callers from other
 //! sites are refused; the header timeout, the connection cap (with the emergency stop

@@ -3,8 +3,8 @@
 //! emergency stop). Three pursuers (two MAVLink, one CRTP) and an evader drone (MAVLink).
 //!
 //! The live pursuit is chaotic (vehicle lag, mocap noise, scheduling): from most starts the
-//! authors' policy captures in 80–90% of live runs (README, "Live pursuit and vehicle
-//! lag"). These missions start from the end-game of a pursuit, the evader in the
+//! authors' policy captures in 80–90% of live runs (docs/operating.md, "Live pursuits and
+//! vehicle lag"). These missions start from the end-game of a pursuit, the evader in the
 //! south-west corner with the pursuers round it, where the former lag study (now `examples/lag_study.rs`, a start search) captured in
 //! 494 of 500 runs over vehicle time constants 0.05–0.15 s with timing jitter.
 
@@ -237,8 +237,8 @@ async fn twenty_percent_packet_loss_still_captures_or_aborts_safely() {
     }
     let s = run.mission.await.unwrap();
     // Loss makes the vehicles lag their setpoints a little more, and a live end-game can
-    // end in the stand-off the README describes (a teammate the safety filter will not let
-    // the last pursuer pass): a timeout is a safe end when the pursuit reached the evader.
+    // end in the stand-off docs/operating.md describes (a teammate the safety filter will not
+    // let the last pursuer pass): a timeout is a safe end when the pursuit reached the evader.
     let reached = s.drones.iter().any(|d| d.final_status == "captured");
     assert!(
         match s.outcome.as_str() {

@@ -361,9 +361,10 @@ fn recordings_hold_each_episode_with_its_outcome() {
 
 #[test]
 fn the_shipped_default_policy_captures_in_at_least_85_percent_of_1000_episodes() {
-    // No --policy: the project's own policy, trained by `dacoop train` (README,
-    // "Training"), built into the binary. Seed 0 is not among the trainer's checkpoint
-    // validation episodes (seed 1000003), so the checkpoint was not picked on these.
+    // No --policy: the project's own policy, trained by `dacoop train` (docs/training.md,
+    // "The default policy"), built into the binary. Seed 0 is not among the trainer's
+    // checkpoint validation episodes (seed 1000003), so the checkpoint was not picked on
+    // these.
     // Measured: 0.867 (95% [0.845, 0.887]); the target is 0.85 (issue 5).
     let v = json(&dacoop(&["validate", "--episodes", "1000", "--json"]));
     assert!(

@@ -834,7 +834,7 @@
       del.addEventListener('click', () => deleteRecording(r.id));
       actions.append(replay, dl);
       if (isNum(r.mcap_bytes)) {
-        // The MCAP copy, for Foxglove (README "Recordings in Foxglove").
+        // The MCAP copy, for Foxglove (docs/operating.md, "Recordings in Foxglove").
         actions.append(el('a', {
           class: 'btn btn-small', href: '/api/v1/recordings/' + encodeURIComponent(r.id) + '/mcap',
           download: r.id + '.mcap', title: `MCAP for Foxglove, ${sizeText(r.mcap_bytes)}`, 'data-testid': 'mcap-' + r.id,

@@ -13,7 +13,7 @@ use dacoop::pursuit::EnvConfig;
 use dacoop::validate::{self, Summary};
 
 /// λ of the fixed-parameter `apf` baseline when none is given: action 9's (4000/7), the
-/// pair with the fewest collisions of the 24 in a sweep (README, "Baselines").
+/// pair with the fewest collisions of the 24 in a sweep (docs/training.md, "Baselines").
 const DEFAULT_APF_LAMBDA: f64 = 4000.0 / 7.0;
 /// η of the fixed-parameter `apf` baseline when none is given (action 9's).
 const DEFAULT_APF_ETA: f64 = 1e7;
@@ -51,7 +51,8 @@ pub struct ValidateArgs {
     pursuers: usize,
     /// `reference` (the reference's kinematics, the paper's validation), or fly the
     /// episodes through the gateway's tick and safety filter with `ideal` vehicles, the
-    /// simulated fleet's `lagged` ones, or a vehicle FILE (README, "Validate a policy").
+    /// simulated fleet's `lagged` ones, or a vehicle FILE (docs/experiments.md, "Validate a
+    /// policy").
     #[arg(long, default_value = "reference")]
     vehicle: String,
     /// Gateway config whose `[safety]`, `[sim]` and `[mocap]` settings a `--vehicle` run

@@ -205,7 +205,8 @@ impl Default for SafetyConfig {
 
 /// `[control]`: how the pursuit's setpoints are made to survive real vehicles, which lag
 /// their setpoints (see [`crate::gateway::lag`]). The defaults are what
-/// `dacoop validate --vehicle lagged` was tuned with (README, "Live pursuits and vehicle lag").
+/// `dacoop validate --vehicle lagged` was tuned with (docs/operating.md, "Live pursuits and
+/// vehicle lag").
 #[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ControlConfig {

@@ -77,7 +77,7 @@ pub trait Runner: Send {
 }
 
 /// The spec of the project's own policy, `fixtures/policies/default.onnx`, trained by
-/// `dacoop train` (README, "Training") and built into the binary.
+/// `dacoop train` (docs/training.md, "The default policy") and built into the binary.
 pub const DEFAULT_SPEC: &str = "default";
 
 const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(
