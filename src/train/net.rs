@@ -5,10 +5,8 @@
 //! `layer2` (5+128→128), `layer3`/`layer5` the advantage stream (128→64→24),
 //! `layer4`/`layer6` the value stream (128→64→1).
 
-use std::collections::BTreeMap;
-
-use candle_core::{DType, Device, Module, Tensor, Var};
-use candle_nn::{linear, Linear, VarBuilder, VarMap};
+use candle_core::{Module, Tensor};
+use candle_nn::{linear, Linear, VarBuilder};
 
 use crate::policy::export::NetWeights;
 
@@ -192,15 +190,576 @@ pub struct LearnerState {
     pub adam_t: u64,
 }
 
+// ---------------------------------------------------------------------------------------
+// The hand-written network: forward, backward and Adam over one flat buffer of parameters.
+// ---------------------------------------------------------------------------------------
+
+/// Width of the attention layer's input: key, mean embedding, local.
+const ATT_IN: usize = KEY + EMBED + LOCAL;
+/// Width of layer2's input: local, attention-weighted embedding.
+const U: usize = LOCAL + EMBED;
+
+// Offsets of the parameters in the flat buffer. layer3 and layer4 sit side by side (weights,
+// then biases), so that the two streams' first layers are one 128×128 product.
+const W1: usize = 0;
+const B1: usize = W1 + EMBED * 2;
+const WK: usize = B1 + EMBED;
+const BK: usize = WK + KEY * EMBED;
+const WA: usize = BK + KEY;
+const BA: usize = WA + ATT_IN;
+const W2: usize = BA + 1;
+const B2: usize = W2 + HIDDEN * U;
+const W34: usize = B2 + HIDDEN;
+const B34: usize = W34 + 2 * STREAM * HIDDEN;
+const W5: usize = B34 + 2 * STREAM;
+const B5: usize = W5 + ACTIONS * STREAM;
+const W6: usize = B5 + ACTIONS;
+const B6: usize = W6 + STREAM;
+const N_PARAMS: usize = B6 + 1;
+
+/// Each parameter's name (the authors'), shape and offset in the flat buffer.
+const SLOTS: [(&str, &[usize], usize); 16] = [
+    ("layer1.weight", &[EMBED, 2], W1),
+    ("layer1.bias", &[EMBED], B1),
+    ("key.weight", &[KEY, EMBED], WK),
+    ("key.bias", &[KEY], BK),
+    ("attention.weight", &[1, ATT_IN], WA),
+    ("attention.bias", &[1], BA),
+    ("layer2.weight", &[HIDDEN, U], W2),
+    ("layer2.bias", &[HIDDEN], B2),
+    ("layer3.weight", &[STREAM, HIDDEN], W34),
+    ("layer4.weight", &[STREAM, HIDDEN], W34 + STREAM * HIDDEN),
+    ("layer3.bias", &[STREAM], B34),
+    ("layer4.bias", &[STREAM], B34 + STREAM),
+    ("layer5.weight", &[ACTIONS, STREAM], W5),
+    ("layer5.bias", &[ACTIONS], B5),
+    ("layer6.weight", &[1, STREAM], W6),
+    ("layer6.bias", &[1], B6),
+];
+
+/// The parameters a mean-embedding network never uses (key and attention, contiguous):
+/// they get no gradient, and Adam leaves them and their moments alone, as it did when the
+/// gradients came from autodiff.
+const UNUSED_WITH_MEAN: std::ops::Range<usize> = WK..W2;
+
+/// `w` in the flat layout; errors name a missing or misshapen parameter.
+fn flat_of(w: &NetWeights) -> candle_core::Result<Vec<f32>> {
+    let mut p = vec![0.0; N_PARAMS];
+    for (name, shape, at) in SLOTS {
+        let (s, data) = w
+            .tensors
+            .get(name)
+            .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))?;
+        let len: usize = shape.iter().product();
+        if s.as_slice() != shape || data.len() != len {
+            return Err(candle_core::Error::Msg(format!(
+                "parameter {name}: shape {s:?}, the network has {shape:?}"
+            )));
+        }
+        p[at..at + len].copy_from_slice(data);
+    }
+    Ok(p)
+}
+
+/// A flat buffer as named tensors.
+fn weights_of(p: &[f32]) -> NetWeights {
+    let tensors = SLOTS
+        .iter()
+        .map(|&(name, shape, at)| {
+            let len: usize = shape.iter().product();
+            (name.to_string(), (shape.to_vec(), p[at..at + len].to_vec()))
+        })
+        .collect();
+    NetWeights { tensors }
+}
+
+fn moment_of(w: &NetWeights, into: &mut [f32]) -> candle_core::Result<()> {
+    for (name, shape, at) in SLOTS {
+        let len: usize = shape.iter().product();
+        match w.tensors.get(name) {
+            Some((_, data)) if data.len() == len => into[at..at + len].copy_from_slice(data),
+            Some((_, data)) => {
+                return Err(candle_core::Error::Msg(format!(
+                    "Adam moment {name}: {} values, the parameter has {len}",
+                    data.len()
+                )))
+            }
+            None => return Err(candle_core::Error::Msg(format!("no Adam moment {name}"))),
+        }
+    }
+    Ok(())
+}
+
+/// K for observations `w` wide, or the error the network gives for them.
+fn neighbours(w: usize) -> candle_core::Result<usize> {
+    if w < LOCAL + 2 || !(w - LOCAL).is_multiple_of(2) {
+        return Err(candle_core::Error::Msg(format!(
+            "observations of width {w}: the network needs 5 + 2K, K ≥ 1"
+        )));
+    }
+    Ok((w - LOCAL) / 2)
+}
+
+/// `dst` (m×n, row stride `ldd`) = `dst` if `acc` (else 0) + A·B, where A(i, l) is
+/// `a[i·ars + l·acs]` and B(l, j) is `b[l·brs + j·bcs]`: any transposition is a choice of
+/// strides. One thread, so the same inputs give the same bits.
+fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    ldd: usize,
+    acc: bool,
+    (a, ars, acs): (&[f32], usize, usize),
+    (b, brs, bcs): (&[f32], usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= (m - 1) * ldd + n && ldd >= n);
+    if k == 0 {
+        if !acc {
+            for r in 0..m {
+                dst[r * ldd..r * ldd + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    assert!(a.len() > (m - 1) * ars + (k - 1) * acs);
+    assert!(b.len() > (k - 1) * brs + (n - 1) * bcs);
+    // SAFETY: the asserts above keep every element gemm reads or writes inside the slices;
+    // `dst` is borrowed mutably, so it aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            ldd as isize,
+            acc,
+            a.as_ptr(),
+            acs as isize,
+            ars as isize,
+            b.as_ptr(),
+            bcs as isize,
+            brs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// x·W^T for rows `x` (`rows`×`inp`, row stride `ldx`) and a weight `w` (`out`×`inp`), into
+/// `y` (`rows`×`out`).
+fn linear_nt(y: &mut [f32], x: &[f32], ldx: usize, w: &[f32], rows: usize, inp: usize, out: usize) {
+    matmul((rows, out, inp), y, out, false, (x, ldx, 1), (w, 1, inp));
+}
+
+/// Adds the bias to every row of `y` (`out` wide) and, if `relu`, clamps at zero.
+fn bias_act(y: &mut [f32], b: &[f32], relu: bool) {
+    for row in y.chunks_exact_mut(b.len()) {
+        for (v, &bb) in row.iter_mut().zip(b) {
+            let s = *v + bb;
+            *v = if relu && !(s > 0.0) { 0.0 } else { s };
+        }
+    }
+}
+
+/// `acc[c] += Σ_r y[r·ld + c]` over `rows` rows of `acc.len()` values.
+fn col_sums(acc: &mut [f32], y: &[f32], rows: usize, ld: usize) {
+    let n = acc.len();
+    for r in 0..rows {
+        for (a, &v) in acc.iter_mut().zip(&y[r * ld..r * ld + n]) {
+            *a += v;
+        }
+    }
+}
+
+/// Zeroes the gradient `d` where the ReLU's output `y` is not positive.
+fn relu_back(d: &mut [f32], y: &[f32]) {
+    for (g, &v) in d.iter_mut().zip(y) {
+        if !(v > 0.0) {
+            *g = 0.0;
+        }
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// One forward pass's activations, kept for the backward pass. Rows are samples; the
+/// neighbour rows are sample-major (row `i·K + j` is neighbour `j` of sample `i`).
+#[derive(Default)]
+struct Acts {
+    k: usize,
+    /// Neighbour inputs [R·K, 2].
+    x: Vec<f32>,
+    /// Embeddings f_e [R·K, 128].
+    e: Vec<f32>,
+    /// Keys [R·K, 64].
+    key: Vec<f32>,
+    /// Mean embedding [R, 128].
+    mean_e: Vec<f32>,
+    /// Attention [R, K].
+    alpha: Vec<f32>,
+    /// layer2's input, local and weighted embedding [F, 133].
+    u: Vec<f32>,
+    /// [F, 128].
+    h: Vec<f32>,
+    /// The two streams' hidden layers side by side [F, 64 + 64].
+    a34: Vec<f32>,
+    /// Q [F, 24].
+    q: Vec<f32>,
+}
+
+/// The network `p` on `rows` observations `obs` (`w` wide): attention for all of them, Q
+/// for the first `full` only (the rest are there for their attention).
+fn forward(
+    p: &[f32],
+    obs: &[f32],
+    w: usize,
+    rows: usize,
+    full: usize,
+    mean_embedding: bool,
+    a: &mut Acts,
+) {
+    let k = (w - LOCAL) / 2;
+    let rk = rows * k;
+    a.k = k;
+    a.x.resize(rk * 2, 0.0);
+    for r in 0..rows {
+        a.x[r * 2 * k..(r + 1) * 2 * k].copy_from_slice(&obs[r * w + LOCAL..(r + 1) * w]);
+    }
+    // layer1, 2 → 128: two products a unit.
+    let (w1, b1) = (&p[W1..B1], &p[B1..WK]);
+    let c0: Vec<f32> = (0..EMBED).map(|o| w1[2 * o]).collect();
+    let c1: Vec<f32> = (0..EMBED).map(|o| w1[2 * o + 1]).collect();
+    a.e.resize(rk * EMBED, 0.0);
+    for (row, x) in a.e.chunks_exact_mut(EMBED).zip(a.x.chunks_exact(2)) {
+        for o in 0..EMBED {
+            let s = x[0] * c0[o] + x[1] * c1[o] + b1[o];
+            row[o] = if s > 0.0 { s } else { 0.0 };
+        }
+    }
+    a.alpha.resize(rows * k, 0.0);
+    if mean_embedding {
+        a.alpha.fill(1.0 / k as f32);
+    } else {
+        let inv_k = (1.0 / k as f64) as f32;
+        a.mean_e.resize(rows * EMBED, 0.0);
+        for (m, es) in a
+            .mean_e
+            .chunks_exact_mut(EMBED)
+            .zip(a.e.chunks_exact(k * EMBED))
+        {
+            m.copy_from_slice(&es[..EMBED]);
+            for e in es.chunks_exact(EMBED).skip(1) {
+                m.iter_mut().zip(e).for_each(|(m, e)| *m += e);
+            }
+            m.iter_mut().for_each(|m| *m *= inv_k);
+        }
+        a.key.resize(rk * KEY, 0.0);
+        linear_nt(&mut a.key, &a.e, EMBED, &p[WK..BK], rk, EMBED, KEY);
+        bias_act(&mut a.key, &p[BK..WA], true);
+        let wa = &p[WA..BA];
+        let (wa_key, wa_mean, wa_local) = (&wa[..KEY], &wa[KEY..KEY + EMBED], &wa[KEY + EMBED..]);
+        for r in 0..rows {
+            // The part of the score every neighbour shares (softmax ignores it, but it is
+            // computed as the layer has it).
+            let shared = dot(&a.mean_e[r * EMBED..(r + 1) * EMBED], wa_mean)
+                + dot(&obs[r * w..r * w + LOCAL], wa_local)
+                + p[BA];
+            let s = &mut a.alpha[r * k..(r + 1) * k];
+            for (j, s) in s.iter_mut().enumerate() {
+                *s = dot(&a.key[(r * k + j) * KEY..(r * k + j + 1) * KEY], wa_key) + shared;
+            }
+            let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut z = 0.0;
+            for s in s.iter_mut() {
+                *s = (*s - max).exp();
+                z += *s;
+            }
+            s.iter_mut().for_each(|s| *s /= z);
+        }
+    }
+    a.u.resize(full * U, 0.0);
+    for r in 0..full {
+        let u = &mut a.u[r * U..(r + 1) * U];
+        u[..LOCAL].copy_from_slice(&obs[r * w..r * w + LOCAL]);
+        let weighted = &mut u[LOCAL..];
+        let es = &a.e[r * k * EMBED..(r + 1) * k * EMBED];
+        let al = &a.alpha[r * k..(r + 1) * k];
+        weighted
+            .iter_mut()
+            .zip(&es[..EMBED])
+            .for_each(|(v, e)| *v = e * al[0]);
+        for (e, &aj) in es.chunks_exact(EMBED).zip(al).skip(1) {
+            weighted.iter_mut().zip(e).for_each(|(v, e)| *v += e * aj);
+        }
+    }
+    a.h.resize(full * HIDDEN, 0.0);
+    linear_nt(&mut a.h, &a.u, U, &p[W2..B2], full, U, HIDDEN);
+    bias_act(&mut a.h, &p[B2..W34], true);
+    a.a34.resize(full * 2 * STREAM, 0.0);
+    linear_nt(
+        &mut a.a34,
+        &a.h,
+        HIDDEN,
+        &p[W34..B34],
+        full,
+        HIDDEN,
+        2 * STREAM,
+    );
+    bias_act(&mut a.a34, &p[B34..W5], true);
+    a.q.resize(full * ACTIONS, 0.0);
+    linear_nt(
+        &mut a.q,
+        &a.a34,
+        2 * STREAM,
+        &p[W5..B5],
+        full,
+        STREAM,
+        ACTIONS,
+    );
+    bias_act(&mut a.q, &p[B5..W6], false);
+    let (w6, b6) = (&p[W6..B6], p[B6]);
+    let inv_actions = (1.0 / ACTIONS as f64) as f32;
+    for (q, hid) in
+        a.q.chunks_exact_mut(ACTIONS)
+            .zip(a.a34.chunks_exact(2 * STREAM))
+    {
+        let val = dot(&hid[STREAM..], w6) + b6;
+        let mean = q.iter().sum::<f32>() * inv_actions;
+        q.iter_mut().for_each(|q| *q = *q - mean + val);
+    }
+}
+
+/// Gradient buffers of the backward pass, kept between steps.
+#[derive(Default)]
+struct Grads {
+    dq: Vec<f32>,
+    da34: Vec<f32>,
+    dh: Vec<f32>,
+    dw: Vec<f32>,
+    de: Vec<f32>,
+    dkey: Vec<f32>,
+    ds: Vec<f32>,
+    dsum: Vec<f32>,
+}
+
+/// Accumulates into `g` (flat layout, zeroed by the caller) the gradient of the loss for
+/// the `n` samples whose activations start at row `at` of `a`, given ∂loss/∂Q `dq` [n, 24]
+/// and ∂loss/∂α `dalpha` [n, K] (the KL term's; unused with mean embedding).
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    p: &[f32],
+    a: &Acts,
+    at: usize,
+    n: usize,
+    dalpha: &[f32],
+    mean_embedding: bool,
+    b: &mut Grads,
+    g: &mut [f32],
+) {
+    let k = a.k;
+    let nk = n * k;
+    let u = &a.u[at * U..(at + n) * U];
+    let h = &a.h[at * HIDDEN..(at + n) * HIDDEN];
+    let a34 = &a.a34[at * 2 * STREAM..(at + n) * 2 * STREAM];
+    let e = &a.e[at * k * EMBED..(at + n) * k * EMBED];
+    let x = &a.x[at * k * 2..(at + n) * k * 2];
+    let alpha = &a.alpha[at * k..(at + n) * k];
+
+    // The dueling head: Q = A − mean(A) + V.
+    let inv_actions = (1.0 / ACTIONS as f64) as f32;
+    b.da34.resize(n * 2 * STREAM, 0.0);
+    let w6 = &p[W6..B6];
+    for (i, dq) in b.dq.chunks_exact_mut(ACTIONS).enumerate() {
+        let dval: f32 = dq.iter().sum();
+        let dmean = dval * inv_actions;
+        dq.iter_mut().for_each(|d| *d -= dmean);
+        g[B6] += dval;
+        let hid = &a34[i * 2 * STREAM..(i + 1) * 2 * STREAM];
+        let d4 = &mut b.da34[i * 2 * STREAM + STREAM..(i + 1) * 2 * STREAM];
+        for ((gw, d), (&wv, &hv)) in g[W6..B6]
+            .iter_mut()
+            .zip(d4.iter_mut())
+            .zip(w6.iter().zip(&hid[STREAM..]))
+        {
+            *gw += dval * hv;
+            *d = dval * wv;
+        }
+    }
+    let dadv = &b.dq;
+    // layer5: ∂W = dAᵀ·a3, ∂a3 = dA·W.
+    matmul(
+        (ACTIONS, STREAM, n),
+        &mut g[W5..B5],
+        STREAM,
+        true,
+        (dadv, 1, ACTIONS),
+        (a34, 2 * STREAM, 1),
+    );
+    col_sums(&mut g[B5..W6], dadv, n, ACTIONS);
+    matmul(
+        (n, STREAM, ACTIONS),
+        &mut b.da34,
+        2 * STREAM,
+        false,
+        (dadv, ACTIONS, 1),
+        (&p[W5..B5], STREAM, 1),
+    );
+    relu_back(&mut b.da34, a34);
+    // layer3 and layer4.
+    matmul(
+        (2 * STREAM, HIDDEN, n),
+        &mut g[W34..B34],
+        HIDDEN,
+        true,
+        (&b.da34, 1, 2 * STREAM),
+        (h, HIDDEN, 1),
+    );
+    col_sums(&mut g[B34..W5], &b.da34, n, 2 * STREAM);
+    b.dh.resize(n * HIDDEN, 0.0);
+    matmul(
+        (n, HIDDEN, 2 * STREAM),
+        &mut b.dh,
+        HIDDEN,
+        false,
+        (&b.da34, 2 * STREAM, 1),
+        (&p[W34..B34], HIDDEN, 1),
+    );
+    relu_back(&mut b.dh, h);
+    // layer2; the local inputs need no gradient, the weighted embedding does.
+    matmul(
+        (HIDDEN, U, n),
+        &mut g[W2..B2],
+        U,
+        true,
+        (&b.dh, 1, HIDDEN),
+        (u, U, 1),
+    );
+    col_sums(&mut g[B2..W34], &b.dh, n, HIDDEN);
+    b.dw.resize(n * EMBED, 0.0);
+    matmul(
+        (n, EMBED, HIDDEN),
+        &mut b.dw,
+        EMBED,
+        false,
+        (&b.dh, HIDDEN, 1),
+        (&p[W2 + LOCAL..B2], U, 1),
+    );
+    // The weighted sum Σ_j α_j e_j, and through α the softmax and the attention layer.
+    b.de.resize(nk * EMBED, 0.0);
+    for i in 0..n {
+        let dw = &b.dw[i * EMBED..(i + 1) * EMBED];
+        for j in 0..k {
+            let aj = alpha[i * k + j];
+            let de = &mut b.de[(i * k + j) * EMBED..(i * k + j + 1) * EMBED];
+            de.iter_mut().zip(dw).for_each(|(d, w)| *d = w * aj);
+        }
+    }
+    if !mean_embedding {
+        let key = &a.key[at * k * KEY..(at + n) * k * KEY];
+        let mean_e = &a.mean_e[at * EMBED..(at + n) * EMBED];
+        let wa = &p[WA..BA];
+        b.ds.resize(nk, 0.0);
+        b.dsum.resize(n, 0.0);
+        for i in 0..n {
+            let dw = &b.dw[i * EMBED..(i + 1) * EMBED];
+            let al = &alpha[i * k..(i + 1) * k];
+            let ds = &mut b.ds[i * k..(i + 1) * k];
+            for j in 0..k {
+                ds[j] =
+                    dot(dw, &e[(i * k + j) * EMBED..(i * k + j + 1) * EMBED]) + dalpha[i * k + j];
+            }
+            let inner: f32 = al.iter().zip(ds.iter()).map(|(a, d)| a * d).sum();
+            ds.iter_mut()
+                .zip(al)
+                .for_each(|(d, &a)| *d = a * (*d - inner));
+            b.dsum[i] = ds.iter().sum();
+        }
+        // The attention layer over [key, mean embedding, local].
+        let (gwa, gba) = g[WA..W2].split_at_mut(ATT_IN);
+        for (r, &d) in b.ds.iter().enumerate() {
+            let kr = &key[r * KEY..(r + 1) * KEY];
+            gwa[..KEY]
+                .iter_mut()
+                .zip(kr)
+                .for_each(|(gw, &kv)| *gw += d * kv);
+        }
+        for i in 0..n {
+            let d = b.dsum[i];
+            let m = &mean_e[i * EMBED..(i + 1) * EMBED];
+            gwa[KEY..KEY + EMBED]
+                .iter_mut()
+                .zip(m)
+                .for_each(|(gw, &mv)| *gw += d * mv);
+            let local = &u[i * U..i * U + LOCAL];
+            gwa[KEY + EMBED..]
+                .iter_mut()
+                .zip(local)
+                .for_each(|(gw, &lv)| *gw += d * lv);
+            gba[0] += d;
+        }
+        b.dkey.resize(nk * KEY, 0.0);
+        for (r, dk) in b.dkey.chunks_exact_mut(KEY).enumerate() {
+            let d = b.ds[r];
+            dk.iter_mut().zip(&wa[..KEY]).for_each(|(v, &w)| *v = d * w);
+        }
+        relu_back(&mut b.dkey, key);
+        // key: ∂W = dKᵀ·e, ∂e += dK·W.
+        matmul(
+            (KEY, EMBED, nk),
+            &mut g[WK..BK],
+            EMBED,
+            true,
+            (&b.dkey, 1, KEY),
+            (e, EMBED, 1),
+        );
+        col_sums(&mut g[BK..WA], &b.dkey, nk, KEY);
+        matmul(
+            (nk, EMBED, KEY),
+            &mut b.de,
+            EMBED,
+            true,
+            (&b.dkey, KEY, 1),
+            (&p[WK..BK], EMBED, 1),
+        );
+        // The mean embedding, shared by the K scores.
+        let inv_k = (1.0 / k as f64) as f32;
+        let wa_mean = &wa[KEY..KEY + EMBED];
+        for i in 0..n {
+            let d = b.dsum[i] * inv_k;
+            for j in 0..k {
+                let de = &mut b.de[(i * k + j) * EMBED..(i * k + j + 1) * EMBED];
+                de.iter_mut().zip(wa_mean).for_each(|(v, &w)| *v += d * w);
+            }
+        }
+    }
+    relu_back(&mut b.de, e);
+    // layer1, 2 → 128.
+    let (gw1, gb1) = g[W1..WK].split_at_mut(2 * EMBED);
+    for (de, x) in b.de.chunks_exact(EMBED).zip(x.chunks_exact(2)) {
+        for o in 0..EMBED {
+            gw1[2 * o] += de[o] * x[0];
+            gw1[2 * o + 1] += de[o] * x[1];
+            gb1[o] += de[o];
+        }
+    }
+}
+
 /// Adam as PyTorch has it (β 0.9, 0.999, ε 1e-8, no weight decay), with its state out in
-/// the open for checkpoints. The gradients come from candle's autodiff; the update itself
-/// is one plain loop per parameter, far cheaper than a dozen tensor operations each.
+/// the open for checkpoints: one plain loop over the flat parameters.
 struct Adam {
     lr: f64,
     t: u64,
-    vars: Vec<(String, Var)>,
-    m: Vec<Vec<f32>>,
-    v: Vec<Vec<f32>>,
+    m: Vec<f32>,
+    v: Vec<f32>,
 }
 
 impl Adam {
@@ -208,51 +767,21 @@ impl Adam {
     const B2: f32 = 0.999;
     const EPS: f32 = 1e-8;
 
-    fn new(vars: &VarMap, lr: f64) -> Adam {
-        let vars = sorted_vars(vars);
-        let zeros = |v: &Var| vec![0.0; v.as_tensor().elem_count()];
-        Adam {
-            lr,
-            t: 0,
-            m: vars.iter().map(|(_, v)| zeros(v)).collect(),
-            v: vars.iter().map(|(_, v)| zeros(v)).collect(),
-            vars,
-        }
-    }
-
-    fn step(&mut self, loss: &Tensor) -> candle_core::Result<()> {
-        let grads = loss.backward()?;
+    /// One step over the parameters `ranges` of `p`, whose gradient is `g`.
+    fn step(&mut self, p: &mut [f32], g: &[f32], ranges: &[std::ops::Range<usize>]) {
         self.t += 1;
         let bc1 = 1.0 - Self::B1.powi(self.t as i32);
         let bc2_sqrt = (1.0 - Self::B2.powi(self.t as i32)).sqrt();
         let step = self.lr as f32 / bc1;
-        for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            let g = g.flatten_all()?.to_vec1::<f32>()?;
-            let t = var.as_tensor();
-            let mut p = t.flatten_all()?.to_vec1::<f32>()?;
-            let (m, v) = (&mut self.m[i], &mut self.v[i]);
+        for r in ranges {
+            let (p, g) = (&mut p[r.clone()], &g[r.clone()]);
+            let (m, v) = (&mut self.m[r.clone()], &mut self.v[r.clone()]);
             for j in 0..p.len() {
                 m[j] = flush(Self::B1 * m[j] + (1.0 - Self::B1) * g[j]);
                 v[j] = flush(Self::B2 * v[j] + (1.0 - Self::B2) * g[j] * g[j]);
                 p[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + Self::EPS);
             }
-            var.set(&Tensor::from_vec(p, t.dims(), t.device())?)?;
         }
-        Ok(())
-    }
-
-    /// The moments `ms` (`m` or `v`) in the checkpoint layout.
-    fn moments(&self, ms: &[Vec<f32>]) -> NetWeights {
-        let tensors = self
-            .vars
-            .iter()
-            .zip(ms)
-            .map(|((n, var), m)| (n.clone(), (var.as_tensor().dims().to_vec(), m.clone())))
-            .collect();
-        NetWeights { tensors }
     }
 }
 
@@ -268,96 +797,44 @@ fn flush(x: f32) -> f32 {
     }
 }
 
-fn sorted_vars(vars: &VarMap) -> Vec<(String, Var)> {
-    let data = vars.data().lock().unwrap_or_else(|p| p.into_inner());
-    let mut v: Vec<(String, Var)> = data.iter().map(|(n, v)| (n.clone(), v.clone())).collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
-fn to_weights(named: &[(String, Tensor)]) -> candle_core::Result<NetWeights> {
-    let mut tensors = BTreeMap::new();
-    for (name, t) in named {
-        tensors.insert(
-            name.clone(),
-            (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?),
-        );
-    }
-    Ok(NetWeights { tensors })
-}
-
-fn tensor_of(w: &NetWeights, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
-    let (shape, data) = w
-        .tensors
-        .get(name)
-        .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))?;
-    Tensor::from_slice(data, shape.as_slice(), dev)
-}
-
-fn moment_of(w: &NetWeights, name: &str, len: usize) -> candle_core::Result<Vec<f32>> {
-    match w.tensors.get(name) {
-        Some((_, data)) if data.len() == len => Ok(data.clone()),
-        Some((_, data)) => Err(candle_core::Error::Msg(format!(
-            "Adam moment {name}: {} values, the parameter has {len}",
-            data.len()
-        ))),
-        None => Err(candle_core::Error::Msg(format!("no Adam moment {name}"))),
-    }
-}
-
-fn load_vars(vars: &[(String, Var)], w: &NetWeights, dev: &Device) -> candle_core::Result<()> {
-    for (name, var) in vars {
-        let t = tensor_of(w, name, dev)?;
-        if t.dims() != var.as_tensor().dims() {
-            return Err(candle_core::Error::Msg(format!(
-                "parameter {name}: shape {:?}, the network has {:?}",
-                t.dims(),
-                var.as_tensor().dims()
-            )));
-        }
-        var.set(&t)?;
-    }
-    Ok(())
-}
-
 /// The online and target networks and the optimiser.
 pub struct Learner {
     pub cfg: LearnerConfig,
-    online_vars: Vec<(String, Var)>,
-    online: QNet,
-    target_vars: Vec<(String, Var)>,
-    target: QNet,
+    online: Vec<f32>,
+    target: Vec<f32>,
     opt: Adam,
-    device: Device,
+    /// The last step's gradient, flat.
+    grad: Vec<f32>,
+    work: Work,
+}
+
+/// The buffers of a learning step, kept so that a step allocates nothing.
+#[derive(Default)]
+struct Work {
+    input: Vec<f32>,
+    online: Acts,
+    target: Acts,
+    back: Grads,
+    dalpha: Vec<f32>,
 }
 
 impl Learner {
     /// Networks starting from `init` (both online and target), Adam fresh.
     pub fn new(cfg: LearnerConfig, init: &NetWeights) -> candle_core::Result<Learner> {
-        let device = Device::Cpu;
-        let online_map = VarMap::new();
-        let online = QNet::new(
-            VarBuilder::from_varmap(&online_map, DType::F32, &device),
-            cfg.mean_embedding,
-        )?;
-        let target_map = VarMap::new();
-        let target = QNet::new(
-            VarBuilder::from_varmap(&target_map, DType::F32, &device),
-            cfg.mean_embedding,
-        )?;
-        let online_vars = sorted_vars(&online_map);
-        let target_vars = sorted_vars(&target_map);
-        load_vars(&online_vars, init, &device)?;
-        load_vars(&target_vars, init, &device)?;
-        let opt = Adam::new(&online_map, cfg.lr);
+        let online = flat_of(init)?;
+        let opt = Adam {
+            lr: cfg.lr,
+            t: 0,
+            m: vec![0.0; N_PARAMS],
+            v: vec![0.0; N_PARAMS],
+        };
         Ok(Learner {
             cfg,
-            online_vars,
+            target: online.clone(),
             online,
-            target_vars,
-            target,
             opt,
-            device,
+            grad: vec![0.0; N_PARAMS],
+            work: Work::default(),
         })
     }
 
@@ -369,86 +846,167 @@ impl Learner {
 
     /// Copies the online parameters into the target network.
     pub fn sync_target(&mut self) -> candle_core::Result<()> {
-        for ((_, o), (_, t)) in self.online_vars.iter().zip(&self.target_vars) {
-            t.set(&o.as_tensor().copy()?)?;
-        }
+        self.target.copy_from_slice(&self.online);
         Ok(())
     }
 
     /// Q values and attention of the online network for `n` observations.
     pub fn act(&self, obs: &[f32], width: usize) -> candle_core::Result<(Vec<f32>, Vec<f32>)> {
+        let k = neighbours(width)?;
+        if !obs.len().is_multiple_of(width) {
+            return Err(candle_core::Error::Msg(format!(
+                "{} values are no whole number of observations {width} wide",
+                obs.len()
+            )));
+        }
         let n = obs.len() / width;
-        let x = Tensor::from_slice(obs, (n, width), &self.device)?;
-        let (q, a) = self.online.forward(&x)?;
-        Ok((q.flatten_all()?.to_vec1()?, a.flatten_all()?.to_vec1()?))
+        let mut a = Acts::default();
+        forward(
+            &self.online,
+            obs,
+            width,
+            n,
+            n,
+            self.cfg.mean_embedding,
+            &mut a,
+        );
+        a.alpha.truncate(n * k);
+        Ok((a.q, a.alpha))
     }
 
     /// One step of Adam on the IS-weighted squared double-Q TD error plus the KL
     /// regulariser.
     pub fn learn(&mut self, b: &Batch) -> candle_core::Result<StepReport> {
+        let report = self.gradient(b)?;
+        let mut ranges = vec![0..N_PARAMS];
+        if self.cfg.mean_embedding {
+            ranges = vec![0..UNUSED_WITH_MEAN.start, UNUSED_WITH_MEAN.end..N_PARAMS];
+        }
+        self.opt.step(&mut self.online, &self.grad, &ranges);
+        Ok(report)
+    }
+
+    /// The loss of a step on `b` and its gradient (into `self.grad`), parameters untouched.
+    fn gradient(&mut self, b: &Batch) -> candle_core::Result<StepReport> {
         let n = b.actions.len();
-        let dev = &self.device;
-        let obs = Tensor::from_slice(&b.obs, (n, b.width), dev)?;
-        let next = Tensor::from_slice(&b.next_obs, (n, b.width), dev)?;
-        let actions = Tensor::from_slice(&b.actions, (n, 1), dev)?;
-        let rewards = Tensor::from_slice(&b.rewards, n, dev)?;
-        let done = Tensor::from_slice(&b.done, n, dev)?;
-        let weights = Tensor::from_slice(&b.weights, n, dev)?;
+        let w = b.width;
+        let k = neighbours(w)?;
+        if b.obs.len() != n * w
+            || b.next_obs.len() != n * w
+            || b.rewards.len() != n
+            || b.done.len() != n
+            || b.weights.len() != n
+        {
+            return Err(candle_core::Error::Msg(format!(
+                "a batch of {n} actions, observations {w} wide, holds {} observations, {} \
+                 next, {} rewards, {} done flags and {} weights",
+                b.obs.len(),
+                b.next_obs.len(),
+                b.rewards.len(),
+                b.done.len(),
+                b.weights.len()
+            )));
+        }
+        if let Some(a) = b.actions.iter().find(|&&a| a as usize >= ACTIONS) {
+            return Err(candle_core::Error::Msg(format!(
+                "action {a}: the network has {ACTIONS}"
+            )));
+        }
+        let me = self.cfg.mean_embedding;
+        let kl = self.cfg.kl_weight > 0.0 && !me;
+        let wk = &mut self.work;
+        // One pass of each network over [next_obs; obs]. The online network's Q on next_obs
+        // picks the double-Q action, on obs gives Q(s, a) (its activations there are the
+        // ones the backward pass needs); the target network values the pick on next_obs,
+        // and on obs gives only its attention, for the KL (none with mean embedding).
+        wk.input.clear();
+        wk.input.extend_from_slice(&b.next_obs);
+        wk.input.extend_from_slice(&b.obs);
+        forward(&self.online, &wk.input, w, 2 * n, 2 * n, me, &mut wk.online);
+        let target_rows = if me { n } else { 2 * n };
+        forward(
+            &self.target,
+            &wk.input,
+            w,
+            target_rows,
+            n,
+            me,
+            &mut wk.target,
+        );
 
-        // Double-Q target: the online network picks, the target network values. The target
-        // network's attention on `obs`, for the KL term, comes from the same pass.
-        let kl = self.cfg.kl_weight > 0.0 && !self.cfg.mean_embedding;
-        let (q_next_online, _) = self.online.forward(&next)?;
-        let best = q_next_online.argmax_keepdim(1)?;
-        let (q_target, alpha_target) = if kl {
-            self.target.forward(&Tensor::cat(&[&next, &obs], 0)?)?
-        } else {
-            self.target.forward(&next)?
-        };
-        let v_next = q_target.narrow(0, 0, n)?.gather(&best, 1)?.squeeze(1)?;
-        let not_done = done.affine(-1.0, 1.0)?;
-        let y = (rewards + (v_next * not_done)?.affine(self.cfg.gamma, 0.0)?)?.detach();
+        let gamma = self.cfg.gamma as f32;
+        let (qo, qt) = (&wk.online.q, &wk.target.q);
+        let mut td_abs = Vec::with_capacity(n);
+        let mut td_loss = 0.0f32;
+        wk.back.dq.clear();
+        wk.back.dq.resize(n * ACTIONS, 0.0);
+        for i in 0..n {
+            let q_next = &qo[i * ACTIONS..(i + 1) * ACTIONS];
+            let mut best = 0;
+            for (c, &q) in q_next.iter().enumerate() {
+                if q > q_next[best] {
+                    best = c;
+                }
+            }
+            let v_next = qt[i * ACTIONS + best];
+            let not_done = b.done[i] * -1.0 + 1.0;
+            let y = b.rewards[i] + (v_next * not_done) * gamma;
+            let a = b.actions[i] as usize;
+            let td = qo[(n + i) * ACTIONS + a] - y;
+            td_loss += td * td * b.weights[i];
+            td_abs.push(td.abs());
+            wk.back.dq[i * ACTIONS + a] = 2.0 * td * b.weights[i] / n as f32;
+        }
+        let mut loss = td_loss / n as f32;
 
-        let (q, alpha) = self.online.forward(&obs)?;
-        let q_sa = q.gather(&actions, 1)?.squeeze(1)?;
-        let td = (q_sa - y)?;
-        let mut loss = (td.sqr()? * &weights)?.mean_all()?;
-        let kl_of = |alpha_t: &Tensor, alpha: &Tensor| -> candle_core::Result<Tensor> {
-            let p = alpha_t.detach();
-            let eps = 1e-8;
-            (&p * ((p.affine(1.0, eps)?.log()? - alpha.affine(1.0, eps)?.log()?)?))?
-                .sum(1)?
-                .mean_all()
-        };
-        let kl_value = if kl {
-            let kl = kl_of(&alpha_target.narrow(0, n, n)?, &alpha)?;
-            loss = (loss + kl.affine(self.cfg.kl_weight, 0.0)?)?;
-            kl.to_scalar()?
-        } else if self.cfg.mean_embedding {
-            0.0
-        } else {
-            // Logged only: a pass of its own, so that the target values above are
-            // computed exactly as before.
-            let (_, alpha_t) = self.target.forward(&obs)?;
-            kl_of(&alpha_t, &alpha.detach())?.to_scalar()?
-        };
-        self.opt.step(&loss)?;
+        // KL(α_target ‖ α_online) on obs, mean over the samples.
+        const EPS: f32 = 1e-8;
+        wk.dalpha.clear();
+        wk.dalpha.resize(n * k, 0.0);
+        let mut kl_value = 0.0;
+        if !me {
+            let pt = &wk.target.alpha[n * k..2 * n * k];
+            let po = &wk.online.alpha[n * k..2 * n * k];
+            let mut total = 0.0f32;
+            for i in 0..n {
+                let mut row = 0.0f32;
+                for j in i * k..(i + 1) * k {
+                    row += pt[j] * ((pt[j] + EPS).ln() - (po[j] + EPS).ln());
+                }
+                total += row;
+            }
+            kl_value = total / n as f32;
+            if kl {
+                let c = self.cfg.kl_weight as f32 / n as f32;
+                for ((d, &p), &a) in wk.dalpha.iter_mut().zip(pt).zip(po) {
+                    *d = -c * p / (a + EPS);
+                }
+                loss += kl_value * self.cfg.kl_weight as f32;
+            }
+        }
+
+        self.grad.fill(0.0);
+        backward(
+            &self.online,
+            &wk.online,
+            n,
+            n,
+            &wk.dalpha,
+            me,
+            &mut wk.back,
+            &mut self.grad,
+        );
         Ok(StepReport {
-            loss: loss.to_scalar()?,
+            loss,
             kl: kl_value,
-            td_abs: td.abs()?.to_vec1()?,
+            td_abs,
         })
     }
 
     /// The online network's weights in the runtime's layout. With mean embedding the
     /// attention layer is zeroed, so that its softmax is uniform: the mean.
     pub fn weights(&self) -> candle_core::Result<NetWeights> {
-        let named: Vec<(String, Tensor)> = self
-            .online_vars
-            .iter()
-            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-            .collect();
-        let mut w = to_weights(&named)?;
+        let mut w = weights_of(&self.online);
         if self.cfg.mean_embedding {
             for (name, (_, data)) in w.tensors.iter_mut() {
                 if name.starts_with("attention.") {
@@ -461,16 +1019,11 @@ impl Learner {
 
     /// The whole learner state, for a checkpoint.
     pub fn state(&self) -> candle_core::Result<LearnerState> {
-        let named = |vars: &[(String, Var)]| -> Vec<(String, Tensor)> {
-            vars.iter()
-                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-                .collect()
-        };
         Ok(LearnerState {
-            online: to_weights(&named(&self.online_vars))?,
-            target: to_weights(&named(&self.target_vars))?,
-            adam_m: self.opt.moments(&self.opt.m),
-            adam_v: self.opt.moments(&self.opt.v),
+            online: weights_of(&self.online),
+            target: weights_of(&self.target),
+            adam_m: weights_of(&self.opt.m),
+            adam_v: weights_of(&self.opt.v),
             adam_t: self.opt.t,
         })
     }
@@ -478,11 +1031,9 @@ impl Learner {
     /// A learner that goes on from `state`.
     pub fn restore(cfg: LearnerConfig, state: &LearnerState) -> candle_core::Result<Learner> {
         let mut l = Learner::new(cfg, &state.online)?;
-        load_vars(&l.target_vars, &state.target, &l.device)?;
-        for (i, (name, _)) in l.opt.vars.iter().enumerate() {
-            l.opt.m[i] = moment_of(&state.adam_m, name, l.opt.m[i].len())?;
-            l.opt.v[i] = moment_of(&state.adam_v, name, l.opt.v[i].len())?;
-        }
+        l.target = flat_of(&state.target)?;
+        moment_of(&state.adam_m, &mut l.opt.m)?;
+        moment_of(&state.adam_v, &mut l.opt.v)?;
         l.opt.t = state.adam_t;
         Ok(l)
     }
@@ -490,6 +1041,8 @@ impl Learner {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use super::*;
     use rand::{Rng, SeedableRng};
 
@@ -583,7 +1136,10 @@ mod tests {
             for _ in 0..20 {
                 later = l.learn(&b).unwrap().kl;
             }
-            assert!(later > 1e-7 && later.is_finite(), "kl_weight {kl_weight}: {later}");
+            assert!(
+                later > 1e-7 && later.is_finite(),
+                "kl_weight {kl_weight}: {later}"
+            );
             l.sync_target().unwrap();
             let synced = l.learn(&b).unwrap().kl;
             assert!(synced.abs() < 1e-6, "kl_weight {kl_weight}: {synced}");
@@ -616,18 +1172,16 @@ mod tests {
         .unwrap();
         let b = batch(32, 2, 4);
         l.learn(&b).unwrap();
-        let x = Tensor::from_slice(&b.obs, (32, b.width), &Device::Cpu).unwrap();
         let diff = |l: &Learner| {
-            let (a, _) = l.online.forward(&x).unwrap();
-            let (t, _) = l.target.forward(&x).unwrap();
-            (a - t)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+            let q = |p: &[f32]| {
+                let mut a = Acts::default();
+                forward(p, &b.obs, b.width, 32, 32, false, &mut a);
+                a.q
+            };
+            q(&l.online)
+                .iter()
+                .zip(&q(&l.target))
+                .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
         };
         assert!(
             diff(&l) > 1e-4,
@@ -723,5 +1277,384 @@ mod tests {
             init.tensors["attention.weight"]
         );
         assert_ne!(w.tensors["layer1.weight"], init.tensors["layer1.weight"]);
+    }
+
+    /// Whether `got` is `want` within `rel` of the largest |want| (or of `scale`, if larger).
+    fn close(got: &[f32], want: &[f32], rel: f32, scale: f32) -> Result<(), String> {
+        assert_eq!(got.len(), want.len());
+        let top = want.iter().fold(scale, |m, x| m.max(x.abs()));
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            if !((g - w).abs() <= rel * top) {
+                return Err(format!("[{i}]: {g} against {w} (scale {top})"));
+            }
+        }
+        Ok(())
+    }
+
+    fn configs() -> [(&'static str, LearnerConfig); 3] {
+        let cfg = |kl_weight, mean_embedding| LearnerConfig {
+            lr: 1e-3,
+            kl_weight,
+            mean_embedding,
+            ..LearnerConfig::default()
+        };
+        [
+            ("dacoop-a", cfg(0.05, false)),
+            ("no-kl", cfg(0.0, false)),
+            ("mean embedding", cfg(0.0, true)),
+        ]
+    }
+
+    /// A state whose target network differs from the online one (so that the KL and its
+    /// gradient are not zero), Adam fresh.
+    fn split_state(seed: u64) -> LearnerState {
+        let online = NetWeights::random(seed);
+        let zeros = |w: &NetWeights| {
+            let mut w = w.clone();
+            w.tensors
+                .values_mut()
+                .for_each(|(_, d)| d.iter_mut().for_each(|x| *x = 0.0));
+            w
+        };
+        LearnerState {
+            adam_m: zeros(&online),
+            adam_v: zeros(&online),
+            target: NetWeights::random(seed + 100),
+            online,
+            adam_t: 0,
+        }
+    }
+
+    /// A batch with uneven importance weights.
+    fn weighted_batch(n: usize, k: usize, seed: u64) -> Batch {
+        let mut b = batch(n, k, seed);
+        b.weights = (0..n)
+            .map(|i| 0.2 + 0.8 * ((i * 37) % 11) as f32 / 10.0)
+            .collect();
+        b
+    }
+
+    #[test]
+    fn the_hand_written_gradient_is_candles_autodiff() {
+        for (name, cfg) in configs() {
+            for k in [2, 4] {
+                let state = split_state(20 + k as u64);
+                let mut ours = Learner::restore(cfg.clone(), &state).unwrap();
+                let mut theirs = reference::Candle::restore(cfg.clone(), &state);
+                let b = weighted_batch(128, k, 30 + k as u64);
+                let (want, grads) = theirs.learn(&b);
+                let got = ours.gradient(&b).unwrap();
+                let what = format!("{name}, K = {k}");
+                close(&[got.loss], &[want.loss], 1e-5, 0.0)
+                    .map_err(|e| format!("{what}: loss {e}"))
+                    .unwrap();
+                close(&[got.kl], &[want.kl], 1e-4, 1e-6)
+                    .map_err(|e| format!("{what}: kl {e}"))
+                    .unwrap();
+                close(&got.td_abs, &want.td_abs, 1e-5, 0.0)
+                    .map_err(|e| format!("{what}: td {e}"))
+                    .unwrap();
+                if !cfg.mean_embedding {
+                    assert!(want.kl > 1e-4, "{what}: the networks differ ({})", want.kl);
+                }
+                let ours_g = weights_of(&ours.grad);
+                let attention_scale = |pname: &str| {
+                    if pname.starts_with("attention.") {
+                        grads["attention.weight"]
+                            .iter()
+                            .fold(0.0f32, |m, x| m.max(x.abs()))
+                    } else {
+                        0.0
+                    }
+                };
+                for (pname, (_, g)) in &ours_g.tensors {
+                    let Some(w) = grads.get(pname) else {
+                        // No gradient in the graph: a parameter mean embedding never uses.
+                        assert!(cfg.mean_embedding, "{what}: {pname} has no gradient");
+                        assert!(pname.starts_with("key.") || pname.starts_with("attention."));
+                        assert!(g.iter().all(|&x| x == 0.0), "{what}: {pname}");
+                        continue;
+                    };
+                    // The softmax ignores the part of the score its K inputs share, so the
+                    // attention bias's gradient (and the mean-embedding and local columns of
+                    // its weight) is zero up to rounding: measured against the weight's.
+                    let scale = attention_scale(pname);
+                    assert!(
+                        w.iter().any(|&x| x != 0.0),
+                        "{what}: {pname} has a gradient"
+                    );
+                    close(g, w, 1e-4, scale)
+                        .map_err(|e| format!("{what}: ∂{pname} {e}"))
+                        .unwrap();
+                }
+                // And the step is the same Adam on that gradient. A first step moves a
+                // parameter by about lr·sign(gradient): where the gradient stands clear of
+                // rounding (a thousandth of the tensor's largest, the attention weight's for
+                // the attention bias), by the same amount.
+                let stepped = ours.learn(&b).unwrap();
+                assert_eq!(stepped.loss, got.loss);
+                let (o, t) = (ours.state().unwrap(), theirs.state());
+                assert_eq!(o.adam_t, t.adam_t);
+                for (pname, w) in &grads {
+                    let top = w.iter().fold(attention_scale(pname), |m, x| m.max(x.abs()));
+                    let start = &state.online.tensors[pname].1;
+                    let (mine, want) = (&o.online.tensors[pname].1, &t.online.tensors[pname].1);
+                    for i in 0..w.len() {
+                        let (dm, dw) = (mine[i] - start[i], want[i] - start[i]);
+                        let tol = if w[i].abs() > 1e-3 * top {
+                            1e-3
+                        } else {
+                            2.0 + 1e-3
+                        };
+                        assert!(
+                            (dm - dw).abs() <= tol * cfg.lr as f32,
+                            "{what}: {pname}[{i}] moved {dm}, candle {dw}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_run_of_steps_tracks_candles() {
+        for (name, cfg) in configs() {
+            for k in [2, 4] {
+                let state = split_state(40 + k as u64);
+                let mut ours = Learner::restore(cfg.clone(), &state).unwrap();
+                let mut theirs = reference::Candle::restore(cfg.clone(), &state);
+                let batches = [weighted_batch(128, k, 50), weighted_batch(128, k, 51)];
+                for step in 0..10 {
+                    let b = &batches[step % 2];
+                    let (got, (want, _)) = (ours.learn(b).unwrap(), theirs.learn(b));
+                    let what = format!("{name}, K = {k}, step {step}");
+                    close(&[got.loss], &[want.loss], 1e-4, 0.0)
+                        .map_err(|e| format!("{what}: loss {e}"))
+                        .unwrap();
+                    close(&[got.kl], &[want.kl], 1e-3, 1e-6)
+                        .map_err(|e| format!("{what}: kl {e}"))
+                        .unwrap();
+                    close(&got.td_abs, &want.td_abs, 1e-4, 0.0)
+                        .map_err(|e| format!("{what}: td {e}"))
+                        .unwrap();
+                }
+                let (q, a) = ours.act(&batches[0].obs, batches[0].width).unwrap();
+                let (q_ref, a_ref) = theirs.forward(&batches[0].obs, batches[0].width);
+                close(&q, &q_ref, 1e-4, 0.0).unwrap();
+                close(&a, &a_ref, 1e-4, 0.0).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn act_is_candles_forward() {
+        for (name, cfg) in configs() {
+            let l = Learner::new(cfg.clone(), &NetWeights::random(9)).unwrap();
+            let r = reference::Candle::restore(cfg, &l.state().unwrap());
+            for k in [1, 2, 4, 5] {
+                let b = batch(33, k, k as u64);
+                let (q, a) = l.act(&b.obs, b.width).unwrap();
+                let (q_ref, a_ref) = r.forward(&b.obs, b.width);
+                close(&q, &q_ref, 1e-5, 0.0)
+                    .map_err(|e| format!("{name}, K = {k}: q {e}"))
+                    .unwrap();
+                close(&a, &a_ref, 1e-5, 0.0)
+                    .map_err(|e| format!("{name}, K = {k}: α {e}"))
+                    .unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn a_step_is_deterministic() {
+        let mut a = Learner::restore(LearnerConfig::default(), &split_state(3)).unwrap();
+        let mut b = Learner::restore(LearnerConfig::default(), &split_state(3)).unwrap();
+        for s in 0..3 {
+            let x = weighted_batch(128, 2, s);
+            let (ra, rb) = (a.learn(&x).unwrap(), b.learn(&x).unwrap());
+            assert_eq!((ra.loss, ra.kl, &ra.td_abs), (rb.loss, rb.kl, &rb.td_abs));
+        }
+        assert_eq!(a.state().unwrap(), b.state().unwrap());
+    }
+
+    /// The learning step as it was on candle's autodiff (forward through [`QNet`], `backward`,
+    /// the same Adam): the reference the hand-written gradients are checked against.
+    mod reference {
+        use super::*;
+        use candle_core::{DType, Device, Var};
+        use candle_nn::VarMap;
+
+        pub struct Candle {
+            cfg: LearnerConfig,
+            online_vars: Vec<(String, Var)>,
+            online: QNet,
+            target_vars: Vec<(String, Var)>,
+            target: QNet,
+            m: BTreeMap<String, Vec<f32>>,
+            v: BTreeMap<String, Vec<f32>>,
+            t: u64,
+        }
+
+        fn net(w: &NetWeights, me: bool) -> (Vec<(String, Var)>, QNet) {
+            let map = VarMap::new();
+            let net =
+                QNet::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), me).unwrap();
+            let data = map.data().lock().unwrap();
+            let mut vars: Vec<(String, Var)> =
+                data.iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            for (name, var) in &vars {
+                let (shape, d) = &w.tensors[name];
+                var.set(&Tensor::from_slice(d, shape.as_slice(), &Device::Cpu).unwrap())
+                    .unwrap();
+            }
+            (vars, net)
+        }
+
+        fn plain(w: &NetWeights) -> BTreeMap<String, Vec<f32>> {
+            w.tensors
+                .iter()
+                .map(|(n, (_, d))| (n.clone(), d.clone()))
+                .collect()
+        }
+
+        fn named(vars: &[(String, Var)]) -> NetWeights {
+            let tensors = vars
+                .iter()
+                .map(|(n, v)| {
+                    let t = v.as_tensor();
+                    let d = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    (n.clone(), (t.dims().to_vec(), d))
+                })
+                .collect();
+            NetWeights { tensors }
+        }
+
+        impl Candle {
+            pub fn restore(cfg: LearnerConfig, s: &LearnerState) -> Candle {
+                let (online_vars, online) = net(&s.online, cfg.mean_embedding);
+                let (target_vars, target) = net(&s.target, cfg.mean_embedding);
+                Candle {
+                    cfg,
+                    online_vars,
+                    online,
+                    target_vars,
+                    target,
+                    m: plain(&s.adam_m),
+                    v: plain(&s.adam_v),
+                    t: s.adam_t,
+                }
+            }
+
+            pub fn state(&self) -> LearnerState {
+                let shaped = |ms: &BTreeMap<String, Vec<f32>>| {
+                    let mut w = named(&self.online_vars);
+                    for (n, (_, d)) in w.tensors.iter_mut() {
+                        *d = ms[n].clone();
+                    }
+                    w
+                };
+                LearnerState {
+                    online: named(&self.online_vars),
+                    target: named(&self.target_vars),
+                    adam_m: shaped(&self.m),
+                    adam_v: shaped(&self.v),
+                    adam_t: self.t,
+                }
+            }
+
+            pub fn forward(&self, obs: &[f32], w: usize) -> (Vec<f32>, Vec<f32>) {
+                let x = Tensor::from_slice(obs, (obs.len() / w, w), &Device::Cpu).unwrap();
+                let (q, a) = self.online.forward(&x).unwrap();
+                (
+                    q.flatten_all().unwrap().to_vec1().unwrap(),
+                    a.flatten_all().unwrap().to_vec1().unwrap(),
+                )
+            }
+
+            /// One step; the report and the gradient of every parameter that has one.
+            pub fn learn(&mut self, b: &Batch) -> (StepReport, BTreeMap<String, Vec<f32>>) {
+                let r = self.learn_(b).unwrap();
+                r
+            }
+
+            fn learn_(
+                &mut self,
+                b: &Batch,
+            ) -> candle_core::Result<(StepReport, BTreeMap<String, Vec<f32>>)> {
+                let n = b.actions.len();
+                let dev = &Device::Cpu;
+                let obs = Tensor::from_slice(&b.obs, (n, b.width), dev)?;
+                let next = Tensor::from_slice(&b.next_obs, (n, b.width), dev)?;
+                let actions = Tensor::from_slice(&b.actions, (n, 1), dev)?;
+                let rewards = Tensor::from_slice(&b.rewards, n, dev)?;
+                let done = Tensor::from_slice(&b.done, n, dev)?;
+                let weights = Tensor::from_slice(&b.weights, n, dev)?;
+
+                let kl = self.cfg.kl_weight > 0.0 && !self.cfg.mean_embedding;
+                let (q_next_online, _) = self.online.forward(&next)?;
+                let best = q_next_online.argmax_keepdim(1)?;
+                let (q_target, alpha_target) = if kl {
+                    self.target.forward(&Tensor::cat(&[&next, &obs], 0)?)?
+                } else {
+                    self.target.forward(&next)?
+                };
+                let v_next = q_target.narrow(0, 0, n)?.gather(&best, 1)?.squeeze(1)?;
+                let not_done = done.affine(-1.0, 1.0)?;
+                let y = (rewards + (v_next * not_done)?.affine(self.cfg.gamma, 0.0)?)?.detach();
+
+                let (q, alpha) = self.online.forward(&obs)?;
+                let q_sa = q.gather(&actions, 1)?.squeeze(1)?;
+                let td = (q_sa - y)?;
+                let mut loss = (td.sqr()? * &weights)?.mean_all()?;
+                let kl_of = |alpha_t: &Tensor, alpha: &Tensor| -> candle_core::Result<Tensor> {
+                    let p = alpha_t.detach();
+                    let eps = 1e-8;
+                    (&p * ((p.affine(1.0, eps)?.log()? - alpha.affine(1.0, eps)?.log()?)?))?
+                        .sum(1)?
+                        .mean_all()
+                };
+                let kl_value = if kl {
+                    let kl = kl_of(&alpha_target.narrow(0, n, n)?, &alpha)?;
+                    loss = (loss + kl.affine(self.cfg.kl_weight, 0.0)?)?;
+                    kl.to_scalar()?
+                } else if self.cfg.mean_embedding {
+                    0.0
+                } else {
+                    let (_, alpha_t) = self.target.forward(&obs)?;
+                    kl_of(&alpha_t, &alpha.detach())?.to_scalar()?
+                };
+
+                let grads = loss.backward()?;
+                self.t += 1;
+                let (b1, b2, eps) = (Adam::B1, Adam::B2, Adam::EPS);
+                let bc1 = 1.0 - b1.powi(self.t as i32);
+                let bc2_sqrt = (1.0 - b2.powi(self.t as i32)).sqrt();
+                let step = self.cfg.lr as f32 / bc1;
+                let mut out = BTreeMap::new();
+                for (name, var) in &self.online_vars {
+                    let Some(g) = grads.get(var.as_tensor()) else {
+                        continue;
+                    };
+                    let g = g.flatten_all()?.to_vec1::<f32>()?;
+                    let t = var.as_tensor();
+                    let mut p = t.flatten_all()?.to_vec1::<f32>()?;
+                    let (m, v) = (self.m.get_mut(name).unwrap(), self.v.get_mut(name).unwrap());
+                    for j in 0..p.len() {
+                        m[j] = flush(b1 * m[j] + (1.0 - b1) * g[j]);
+                        v[j] = flush(b2 * v[j] + (1.0 - b2) * g[j] * g[j]);
+                        p[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + eps);
+                    }
+                    var.set(&Tensor::from_vec(p, t.dims(), t.device())?)?;
+                    out.insert(name.clone(), g);
+                }
+                let report = StepReport {
+                    loss: loss.to_scalar()?,
+                    kl: kl_value,
+                    td_abs: td.abs()?.to_vec1()?,
+                };
+                Ok((report, out))
+            }
+        }
     }
 }
