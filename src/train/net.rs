@@ -361,9 +361,13 @@ fn linear_nt(y: &mut [f32], x: &[f32], ldx: usize, w: &[f32], rows: usize, inp: 
 /// Adds the bias to every row of `y` (`out` wide) and, if `relu`, clamps at zero.
 fn bias_act(y: &mut [f32], b: &[f32], relu: bool) {
     for row in y.chunks_exact_mut(b.len()) {
-        for (v, &bb) in row.iter_mut().zip(b) {
-            let s = *v + bb;
-            *v = if relu && !(s > 0.0) { 0.0 } else { s };
+        if relu {
+            for (v, &bb) in row.iter_mut().zip(b) {
+                let s = *v + bb;
+                *v = if s > 0.0 { s } else { 0.0 };
+            }
+        } else {
+            row.iter_mut().zip(b).for_each(|(v, &bb)| *v += bb);
         }
     }
 }
@@ -381,14 +385,28 @@ fn col_sums(acc: &mut [f32], y: &[f32], rows: usize, ld: usize) {
 /// Zeroes the gradient `d` where the ReLU's output `y` is not positive.
 fn relu_back(d: &mut [f32], y: &[f32]) {
     for (g, &v) in d.iter_mut().zip(y) {
-        if !(v > 0.0) {
-            *g = 0.0;
-        }
+        *g = if v > 0.0 { *g } else { 0.0 };
     }
 }
 
+/// a·b over eight running sums (so that it vectorises), then their sum.
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// One forward pass's activations, kept for the backward pass. Rows are samples; the
@@ -743,13 +761,18 @@ fn backward(
     }
     relu_back(&mut b.de, e);
     // layer1, 2 → 128.
+    let (mut c0, mut c1) = ([0.0f32; EMBED], [0.0f32; EMBED]);
     let (gw1, gb1) = g[W1..WK].split_at_mut(2 * EMBED);
     for (de, x) in b.de.chunks_exact(EMBED).zip(x.chunks_exact(2)) {
         for o in 0..EMBED {
-            gw1[2 * o] += de[o] * x[0];
-            gw1[2 * o + 1] += de[o] * x[1];
+            c0[o] += de[o] * x[0];
+            c1[o] += de[o] * x[1];
             gb1[o] += de[o];
         }
+    }
+    for o in 0..EMBED {
+        gw1[2 * o] += c0[o];
+        gw1[2 * o + 1] += c1[o];
     }
 }
 
@@ -767,13 +790,13 @@ impl Adam {
     const B2: f32 = 0.999;
     const EPS: f32 = 1e-8;
 
-    /// One step over the parameters `ranges` of `p`, whose gradient is `g`.
-    fn step(&mut self, p: &mut [f32], g: &[f32], ranges: &[std::ops::Range<usize>]) {
+    /// One step of the parameters `p`, whose gradient is `g`, but for those in `skip`.
+    fn step(&mut self, p: &mut [f32], g: &[f32], skip: std::ops::Range<usize>) {
         self.t += 1;
         let bc1 = 1.0 - Self::B1.powi(self.t as i32);
         let bc2_sqrt = (1.0 - Self::B2.powi(self.t as i32)).sqrt();
         let step = self.lr as f32 / bc1;
-        for r in ranges {
+        for r in [0..skip.start, skip.end..p.len()] {
             let (p, g) = (&mut p[r.clone()], &g[r.clone()]);
             let (m, v) = (&mut self.m[r.clone()], &mut self.v[r.clone()]);
             for j in 0..p.len() {
@@ -878,11 +901,12 @@ impl Learner {
     /// regulariser.
     pub fn learn(&mut self, b: &Batch) -> candle_core::Result<StepReport> {
         let report = self.gradient(b)?;
-        let mut ranges = vec![0..N_PARAMS];
-        if self.cfg.mean_embedding {
-            ranges = vec![0..UNUSED_WITH_MEAN.start, UNUSED_WITH_MEAN.end..N_PARAMS];
-        }
-        self.opt.step(&mut self.online, &self.grad, &ranges);
+        let skip = if self.cfg.mean_embedding {
+            UNUSED_WITH_MEAN
+        } else {
+            0..0
+        };
+        self.opt.step(&mut self.online, &self.grad, skip);
         Ok(report)
     }
 
@@ -949,7 +973,7 @@ impl Learner {
                 }
             }
             let v_next = qt[i * ACTIONS + best];
-            let not_done = b.done[i] * -1.0 + 1.0;
+            let not_done = 1.0 - b.done[i];
             let y = b.rewards[i] + (v_next * not_done) * gamma;
             let a = b.actions[i] as usize;
             let td = qo[(n + i) * ACTIONS + a] - y;
@@ -1284,7 +1308,8 @@ mod tests {
         assert_eq!(got.len(), want.len());
         let top = want.iter().fold(scale, |m, x| m.max(x.abs()));
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            if !((g - w).abs() <= rel * top) {
+            let within = (g - w).abs() <= rel * top; // false for NaN
+            if !within {
                 return Err(format!("[{i}]: {g} against {w} (scale {top})"));
             }
         }
@@ -1574,8 +1599,7 @@ mod tests {
 
             /// One step; the report and the gradient of every parameter that has one.
             pub fn learn(&mut self, b: &Batch) -> (StepReport, BTreeMap<String, Vec<f32>>) {
-                let r = self.learn_(b).unwrap();
-                r
+                self.learn_(b).unwrap()
             }
 
             fn learn_(
