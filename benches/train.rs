@@ -5,8 +5,12 @@
 //!   throughput in environment steps.
 //! - `train/learn_step_batch_128`: one learning step as the trainer takes it — a
 //!   prioritised sample of 128 from the replay, the double-Q TD loss with the KL term,
-//!   backward, Adam, new priorities. Learning runs on one thread (`RAYON_NUM_THREADS=1`,
-//!   as `dacoop train` sets it); run `RAYON_NUM_THREADS=1 cargo bench --bench train`.
+//!   backward, Adam, new priorities. The step is the learner's hand-written forward and
+//!   backward pass (`train::net`), its matrix products on the calling thread whatever
+//!   `RAYON_NUM_THREADS` says: about 1.1 ms (900 steps/s) on the 2-core development
+//!   machine, against 4.4 to 5.6 ms for the candle-autodiff step before it (whose
+//!   products did read it). Figures to compare with earlier ones come from
+//!   `RAYON_NUM_THREADS=1 cargo bench --bench train -- learn_step`.
 
 use std::hint::black_box;
 

@@ -4,6 +4,17 @@
 //! `layer1` f_e (2→128, per neighbour), `key` (128→64), `attention` (64+128+5→1),
 //! `layer2` (5+128→128), `layer3`/`layer5` the advantage stream (128→64→24),
 //! `layer4`/`layer6` the value stream (128→64→1).
+//!
+//! A learning step ([`Learner::learn`]) runs no tensor library: it is a hand-written
+//! forward and backward pass over flat `f32` buffers, its matrix products by `gemm` on the
+//! calling thread (layer3 and layer4 as one 128×128 product), then Adam on the same
+//! buffers. Each network makes one pass over [next_obs; obs]; the target network's stops at
+//! the attention on obs, the only thing of it the KL needs. At batch 128 and K = 2 a step
+//! costs about 1.1 ms on one core of the 2-core development machine (bench
+//! `train/learn_step_batch_128`, the replay's sample and update included), against 4.4 to
+//! 5.6 ms for the step on candle's autodiff it replaced; two thirds of it are the ~35 M
+//! multiply-adds of the matrix products. [`QNet`], the candle forward, stays as the
+//! reference: the tests check the hand-written gradients against its autodiff.
 
 use candle_core::{Module, Tensor};
 use candle_nn::{linear, Linear, VarBuilder};
@@ -19,7 +30,8 @@ const KEY: usize = 64;
 const HIDDEN: usize = 128;
 const STREAM: usize = 64;
 
-/// The network's layers.
+/// The network on candle: the reference forward pass (the learning step's until the
+/// hand-written one replaced it), against whose autodiff the tests check the learner.
 pub struct QNet {
     layer1: Linear,
     key: Linear,
@@ -53,8 +65,8 @@ impl QNet {
     ///
     /// The neighbours are laid out neighbour-major, row `j·B + i` being neighbour `j` of
     /// sample `i`: every product is then one 2-D matrix product and every per-neighbour
-    /// slice a contiguous block, which keeps a learning step's many small operations
-    /// cheap on the CPU (candle's reductions over a middle axis are slow).
+    /// slice a contiguous block, which keeps its many small operations cheap on the CPU
+    /// (candle's reductions over a middle axis are slow).
     pub fn forward(&self, obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let (b, w) = obs.dims2()?;
         if w < LOCAL + 2 || !(w - LOCAL).is_multiple_of(2) {
@@ -570,8 +582,10 @@ struct Grads {
 }
 
 /// Accumulates into `g` (flat layout, zeroed by the caller) the gradient of the loss for
-/// the `n` samples whose activations start at row `at` of `a`, given ∂loss/∂Q `dq` [n, 24]
-/// and ∂loss/∂α `dalpha` [n, K] (the KL term's; unused with mean embedding).
+/// the `n` samples whose activations start at row `at` of `a`, given ∂loss/∂Q in `b.dq`
+/// [n, 24] (turned into ∂loss/∂A in place) and ∂loss/∂α `dalpha` [n, K] (the KL term's;
+/// unused with mean embedding). ReLU passes no gradient where its output is 0, PyTorch's
+/// rule (candle's autodiff passed it where the input was exactly 0).
 #[allow(clippy::too_many_arguments)]
 fn backward(
     p: &[f32],
