@@ -198,9 +198,14 @@ fn a_sweep_on_slurm_resumes_a_cancelled_task_and_matches_the_local_engine() {
         again.contains("submitted job") && again.contains("(me-s1"),
         "{again}"
     );
+    // Done by its files, and its task over (the script writes `exit` last).
     wait(Duration::from_secs(240), "every cell done", || {
         st = status(&on_slurm, &conf);
-        CELLS.iter().all(|c| cell_state(&st, c) == "done")
+        CELLS.iter().all(|c| {
+            cell_state(&st, c) == "done"
+                && std::fs::read_to_string(on_slurm.join("cells").join(c).join("exit"))
+                    .is_ok_and(|e| e.trim() == "0")
+        })
     });
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(victim.join("summary.json")).unwrap())

@@ -29,7 +29,7 @@ pub struct TrainArgs {
     /// Stop at the first checkpoint at or after this episode (resume later with --resume).
     #[arg(long)]
     stop_after: Option<usize>,
-    /// Collection threads (default: all cores). Learning always runs on one.
+    /// Collection threads (default: all cores). Learning always runs on the main thread.
     #[arg(long)]
     threads: Option<usize>,
     /// Print the summary as one JSON object.
@@ -57,12 +57,6 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         Some(t) => t,
         None => std::thread::available_parallelism().map_or(2, |n| n.get()),
     };
-    // candle's matrix products read RAYON_NUM_THREADS: one thread learns fastest here
-    // (measured: 7 ms a step at batch 128 against 11.5 ms on two), and leaves the other
-    // cores to collection.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(|i| format!("collect-{i}"))

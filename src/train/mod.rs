@@ -57,7 +57,7 @@ pub enum TrainError {
     #[error("{0}")]
     Export(#[from] crate::policy::export::ExportError),
     #[error("network: {0}")]
-    Net(#[from] candle_core::Error),
+    Net(#[from] net::NetError),
     #[error("{0}")]
     Checkpoint(String),
     #[error(transparent)]

@@ -14,9 +14,12 @@
 //! `train/learn_step_batch_128`, the replay's sample and update included), against 4.4 to
 //! 5.6 ms for the step on candle's autodiff it replaced; two thirds of it are the ~35 M
 //! multiply-adds of the matrix products. [`QNet`], the candle forward, stays as the
-//! reference: the tests check the hand-written gradients against its autodiff.
+//! reference, in the tests only (candle is a dev-dependency): they check the hand-written
+//! gradients against its autodiff.
 
+#[cfg(test)]
 use candle_core::{Module, Tensor};
+#[cfg(test)]
 use candle_nn::{linear, Linear, VarBuilder};
 
 use crate::policy::export::NetWeights;
@@ -32,6 +35,7 @@ const STREAM: usize = 64;
 
 /// The network on candle: the reference forward pass (the learning step's until the
 /// hand-written one replaced it), against whose autodiff the tests check the learner.
+#[cfg(test)]
 pub struct QNet {
     layer1: Linear,
     key: Linear,
@@ -44,6 +48,7 @@ pub struct QNet {
     mean_embedding: bool,
 }
 
+#[cfg(test)]
 impl QNet {
     /// Creates (or looks up) the parameters under `vb`; `mean_embedding` averages the
     /// neighbours instead of attending (the attention layer is then unused).
@@ -135,6 +140,7 @@ impl QNet {
 }
 
 /// The element-wise sum of equally shaped tensors (at least one).
+#[cfg(test)]
 fn sum(ts: &[Tensor]) -> candle_core::Result<Tensor> {
     let mut acc = ts[0].clone();
     for t in &ts[1..] {
@@ -142,6 +148,13 @@ fn sum(ts: &[Tensor]) -> candle_core::Result<Tensor> {
     }
     Ok(acc)
 }
+
+/// What the learner refuses: weights or observations of the wrong shape.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct NetError(pub String);
+
+type Result<T> = std::result::Result<T, NetError>;
 
 /// A batch of transitions, row-major.
 pub struct Batch {
@@ -255,16 +268,16 @@ const SLOTS: [(&str, &[usize], usize); 16] = [
 const UNUSED_WITH_MEAN: std::ops::Range<usize> = WK..W2;
 
 /// `w` in the flat layout; errors name a missing or misshapen parameter.
-fn flat_of(w: &NetWeights) -> candle_core::Result<Vec<f32>> {
+fn flat_of(w: &NetWeights) -> Result<Vec<f32>> {
     let mut p = vec![0.0; N_PARAMS];
     for (name, shape, at) in SLOTS {
         let (s, data) = w
             .tensors
             .get(name)
-            .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))?;
+            .ok_or_else(|| NetError(format!("no parameter {name}")))?;
         let len: usize = shape.iter().product();
         if s.as_slice() != shape || data.len() != len {
-            return Err(candle_core::Error::Msg(format!(
+            return Err(NetError(format!(
                 "parameter {name}: shape {s:?}, the network has {shape:?}"
             )));
         }
@@ -285,27 +298,27 @@ fn weights_of(p: &[f32]) -> NetWeights {
     NetWeights { tensors }
 }
 
-fn moment_of(w: &NetWeights, into: &mut [f32]) -> candle_core::Result<()> {
+fn moment_of(w: &NetWeights, into: &mut [f32]) -> Result<()> {
     for (name, shape, at) in SLOTS {
         let len: usize = shape.iter().product();
         match w.tensors.get(name) {
             Some((_, data)) if data.len() == len => into[at..at + len].copy_from_slice(data),
             Some((_, data)) => {
-                return Err(candle_core::Error::Msg(format!(
+                return Err(NetError(format!(
                     "Adam moment {name}: {} values, the parameter has {len}",
                     data.len()
                 )))
             }
-            None => return Err(candle_core::Error::Msg(format!("no Adam moment {name}"))),
+            None => return Err(NetError(format!("no Adam moment {name}"))),
         }
     }
     Ok(())
 }
 
 /// K for observations `w` wide, or the error the network gives for them.
-fn neighbours(w: usize) -> candle_core::Result<usize> {
+fn neighbours(w: usize) -> Result<usize> {
     if w < LOCAL + 2 || !(w - LOCAL).is_multiple_of(2) {
-        return Err(candle_core::Error::Msg(format!(
+        return Err(NetError(format!(
             "observations of width {w}: the network needs 5 + 2K, K ≥ 1"
         )));
     }
@@ -857,7 +870,7 @@ struct Work {
 
 impl Learner {
     /// Networks starting from `init` (both online and target), Adam fresh.
-    pub fn new(cfg: LearnerConfig, init: &NetWeights) -> candle_core::Result<Learner> {
+    pub fn new(cfg: LearnerConfig, init: &NetWeights) -> Result<Learner> {
         let online = flat_of(init)?;
         let opt = Adam {
             lr: cfg.lr,
@@ -882,16 +895,16 @@ impl Learner {
     }
 
     /// Copies the online parameters into the target network.
-    pub fn sync_target(&mut self) -> candle_core::Result<()> {
+    pub fn sync_target(&mut self) -> Result<()> {
         self.target.copy_from_slice(&self.online);
         Ok(())
     }
 
     /// Q values and attention of the online network for `n` observations.
-    pub fn act(&self, obs: &[f32], width: usize) -> candle_core::Result<(Vec<f32>, Vec<f32>)> {
+    pub fn act(&self, obs: &[f32], width: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let k = neighbours(width)?;
         if !obs.len().is_multiple_of(width) {
-            return Err(candle_core::Error::Msg(format!(
+            return Err(NetError(format!(
                 "{} values are no whole number of observations {width} wide",
                 obs.len()
             )));
@@ -913,7 +926,7 @@ impl Learner {
 
     /// One step of Adam on the IS-weighted squared double-Q TD error plus the KL
     /// regulariser.
-    pub fn learn(&mut self, b: &Batch) -> candle_core::Result<StepReport> {
+    pub fn learn(&mut self, b: &Batch) -> Result<StepReport> {
         let report = self.gradient(b)?;
         let skip = if self.cfg.mean_embedding {
             UNUSED_WITH_MEAN
@@ -925,7 +938,7 @@ impl Learner {
     }
 
     /// The loss of a step on `b` and its gradient (into `self.grad`), parameters untouched.
-    fn gradient(&mut self, b: &Batch) -> candle_core::Result<StepReport> {
+    fn gradient(&mut self, b: &Batch) -> Result<StepReport> {
         let n = b.actions.len();
         let w = b.width;
         let k = neighbours(w)?;
@@ -935,7 +948,7 @@ impl Learner {
             || b.done.len() != n
             || b.weights.len() != n
         {
-            return Err(candle_core::Error::Msg(format!(
+            return Err(NetError(format!(
                 "a batch of {n} actions, observations {w} wide, holds {} observations, {} \
                  next, {} rewards, {} done flags and {} weights",
                 b.obs.len(),
@@ -946,9 +959,7 @@ impl Learner {
             )));
         }
         if let Some(a) = b.actions.iter().find(|&&a| a as usize >= ACTIONS) {
-            return Err(candle_core::Error::Msg(format!(
-                "action {a}: the network has {ACTIONS}"
-            )));
+            return Err(NetError(format!("action {a}: the network has {ACTIONS}")));
         }
         let me = self.cfg.mean_embedding;
         let kl = self.cfg.kl_weight > 0.0 && !me;
@@ -1043,7 +1054,7 @@ impl Learner {
 
     /// The online network's weights in the runtime's layout. With mean embedding the
     /// attention layer is zeroed, so that its softmax is uniform: the mean.
-    pub fn weights(&self) -> candle_core::Result<NetWeights> {
+    pub fn weights(&self) -> Result<NetWeights> {
         let mut w = weights_of(&self.online);
         if self.cfg.mean_embedding {
             for (name, (_, data)) in w.tensors.iter_mut() {
@@ -1056,7 +1067,7 @@ impl Learner {
     }
 
     /// The whole learner state, for a checkpoint.
-    pub fn state(&self) -> candle_core::Result<LearnerState> {
+    pub fn state(&self) -> Result<LearnerState> {
         Ok(LearnerState {
             online: weights_of(&self.online),
             target: weights_of(&self.target),
@@ -1067,7 +1078,7 @@ impl Learner {
     }
 
     /// A learner that goes on from `state`.
-    pub fn restore(cfg: LearnerConfig, state: &LearnerState) -> candle_core::Result<Learner> {
+    pub fn restore(cfg: LearnerConfig, state: &LearnerState) -> Result<Learner> {
         let mut l = Learner::new(cfg, &state.online)?;
         l.target = flat_of(&state.target)?;
         moment_of(&state.adam_m, &mut l.opt.m)?;
@@ -1318,7 +1329,7 @@ mod tests {
     }
 
     /// Whether `got` is `want` within `rel` of the largest |want| (or of `scale`, if larger).
-    fn close(got: &[f32], want: &[f32], rel: f32, scale: f32) -> Result<(), String> {
+    fn close(got: &[f32], want: &[f32], rel: f32, scale: f32) -> std::result::Result<(), String> {
         assert_eq!(got.len(), want.len());
         let top = want.iter().fold(scale, |m, x| m.max(x.abs()));
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
