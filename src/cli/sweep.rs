@@ -249,6 +249,7 @@ fn status(a: StatusArgs) -> anyhow::Result<ExitCode> {
     } else {
         None
     };
+    let local_pid = local::running(&dir);
     let mut rows = Vec::new();
     for (i, c) in s.cells().iter().enumerate() {
         let p = dir.progress(c);
@@ -276,12 +277,15 @@ fn status(a: StatusArgs) -> anyhow::Result<ExitCode> {
         };
         println!(
             "{}",
-            serde_json::json!({"dir": a.dir, "cells": v, "queue_error": queue_error})
+            serde_json::json!({"dir": a.dir, "cells": v, "queue_error": queue_error, "local_run_pid": local_pid})
         );
         return Ok(ExitCode::SUCCESS);
     }
     if let Some(Err(e)) = &queue {
         println!("queue: {e} (states below are the run directories')");
+    }
+    if let Some(pid) = local_pid {
+        println!("a local `dacoop sweep run` (pid {pid}) is running this sweep: its partial cells are running or queued");
     }
     for (name, p, q, tail) in &rows {
         let state = match p.state {

@@ -123,6 +123,19 @@ fn lock(dir: &SweepDir) -> Result<std::fs::File, String> {
     Ok(f)
 }
 
+/// The pid of a `sweep run` that holds this directory now, if one does.
+pub fn running(dir: &SweepDir) -> Option<u32> {
+    use std::os::fd::AsRawFd;
+    let path = dir.root.join("local.lock");
+    let f = OpenOptions::new().read(true).open(&path).ok()?;
+    // SAFETY: flock on a descriptor this function owns; released when it is dropped.
+    let free = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } == 0;
+    if free {
+        return None;
+    }
+    std::fs::read_to_string(&path).ok()?.trim().parse().ok()
+}
+
 fn run_cell(dir: &SweepDir, cell: &Cell, opts: &LocalOptions) -> CellRun {
     let cdir = dir.cell(&cell.name);
     let started = Instant::now();
@@ -205,7 +218,9 @@ mod tests {
             e.contains("another") && e.contains(&std::process::id().to_string()),
             "{e}"
         );
+        assert_eq!(running(&dir), Some(std::process::id()));
         drop(held);
+        assert_eq!(running(&dir), None);
         lock(&dir).unwrap();
     }
 }
