@@ -158,24 +158,7 @@ pub fn lines(
                 Some((lo, hi)) => padded(lo, hi, 0.0),
                 None => data_range(panel.series.iter().flat_map(|s| &s.points).map(|p| p.1)),
             };
-            let mut chart = ChartBuilder::on(area)
-                .caption(&panel.title, ("sans-serif", 18))
-                .margin(8)
-                .x_label_area_size(36)
-                .y_label_area_size(56)
-                .build_cartesian_2d(x.clone(), y)
-                .map_err(|e| e.to_string())?;
-            chart
-                .configure_mesh()
-                .x_desc(x_label)
-                .y_desc(&panel.y_label)
-                .x_label_formatter(&tick_label)
-                .y_label_formatter(&tick_label)
-                .max_light_lines(2)
-                .light_line_style(RGBColor(238, 238, 238))
-                .label_style(("sans-serif", 13))
-                .draw()
-                .map_err(|e| e.to_string())?;
+            let mut chart = xy_chart(area, &panel.title, x.clone(), y, x_label, &panel.y_label)?;
             let mut labelled = false;
             for (i, s) in panel.series.iter().enumerate() {
                 let style = ShapeStyle::from(colour(i)).stroke_width(2);
@@ -239,24 +222,14 @@ pub fn bands(
         .collect();
     let x = x_range(xs.iter());
     write(path, width, height, |root| {
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, ("sans-serif", 18))
-            .margin(8)
-            .x_label_area_size(36)
-            .y_label_area_size(56)
-            .build_cartesian_2d(x.clone(), padded(0.0, 1.0, 0.0))
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc(x_label)
-            .y_desc(y_label)
-            .x_label_formatter(&tick_label)
-            .y_label_formatter(&tick_label)
-            .max_light_lines(2)
-            .light_line_style(RGBColor(238, 238, 238))
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(|e| e.to_string())?;
+        let mut chart = xy_chart(
+            root,
+            title,
+            x.clone(),
+            padded(0.0, 1.0, 0.0),
+            x_label,
+            y_label,
+        )?;
         for (i, b) in series.iter().enumerate() {
             let c = colour(i);
             let pts: Vec<_> = b
@@ -297,6 +270,46 @@ pub fn bands(
         }
         Ok(())
     })
+}
+
+/// A chart over `x` × `y` on `area` with the house style: a caption, light grid lines,
+/// axis descriptions and tick labels.
+type XyChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+fn xy_chart<'a, 'b>(
+    area: &'a Root<'b>,
+    title: &str,
+    x: Range<f64>,
+    y: Range<f64>,
+    x_label: &str,
+    y_label: &str,
+) -> Result<XyChart<'a, 'b>, String> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 18))
+        .margin(8)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(x, y)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .x_label_formatter(&tick_label)
+        .y_label_formatter(&tick_label)
+        .max_light_lines(2)
+        .light_line_style(RGBColor(238, 238, 238))
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    Ok(chart)
 }
 
 /// The outcome names along the x axis of [`outcomes`].
