@@ -6,6 +6,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+pub use super::limits::LimitsConfig;
+
 use crate::frames::{Arena3, AxisConvention, UpAxis};
 
 /// Built-in default: three pursuers and an evader drone in the training arena on the
@@ -572,54 +574,6 @@ fn default_foxglove_origins() -> Vec<String> {
 }
 fn default_header_timeout() -> f64 {
     10.0
-}
-
-/// `[limits]`: the most an operator may ask for, from the config, a takeoff or a mission
-/// (checked by [`crate::gateway::limits::check_flight`]).
-#[derive(Debug, Clone, Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct LimitsConfig {
-    /// The geofence ceiling: no flight altitude above it (m).
-    #[serde(default = "default_ceiling")]
-    pub ceiling_m: f64,
-    /// No flight altitude below it (m): ground effect, and mocap markers on the floor.
-    #[serde(default = "default_min_altitude")]
-    pub min_altitude_m: f64,
-    #[serde(default = "default_max_pursuer_speed")]
-    pub max_pursuer_speed_mps: f64,
-    #[serde(default = "default_max_evader_speed")]
-    pub max_evader_speed_mps: f64,
-    /// The longest pursuit a mission may ask for (s).
-    #[serde(default = "default_max_mission")]
-    pub max_mission_s: f64,
-}
-
-impl Default for LimitsConfig {
-    fn default() -> Self {
-        LimitsConfig {
-            ceiling_m: default_ceiling(),
-            min_altitude_m: default_min_altitude(),
-            max_pursuer_speed_mps: default_max_pursuer_speed(),
-            max_evader_speed_mps: default_max_evader_speed(),
-            max_mission_s: default_max_mission(),
-        }
-    }
-}
-
-fn default_ceiling() -> f64 {
-    2.0
-}
-fn default_min_altitude() -> f64 {
-    0.1
-}
-fn default_max_pursuer_speed() -> f64 {
-    1.0
-}
-fn default_max_evader_speed() -> f64 {
-    2.0
-}
-fn default_max_mission() -> f64 {
-    600.0
 }
 
 fn default_arena() -> String {

@@ -1,10 +1,9 @@
 //! The flight envelope an operator may ask for: one rule for the config file, manual
 //! takeoffs and missions created over the API.
 //!
-//! Owns: checking requested altitudes, speeds and durations against `[limits]`. Must not
-//! touch: what the drones do with them (the gateway's control loop and safety filter).
-
-use super::config::LimitsConfig;
+//! Owns: `[limits]` (the data, which the gateway's config holds) and checking requested
+//! altitudes, speeds and durations against it. Must not touch: what the drones do with
+//! them (the gateway's control loop and safety filter), the rest of the config.
 
 /// What a caller asks to fly; `None` is "not asked" (a takeoff names only an altitude).
 #[derive(Debug, Clone, Copy, Default)]
@@ -24,6 +23,54 @@ pub struct LimitError {
     pub value: f64,
     /// The broken limit in words, naming its `[limits]` key and value.
     pub rule: String,
+}
+
+/// `[limits]`: the most an operator may ask for, from the config, a takeoff or a mission
+/// (checked by [`check_flight`]). The config holds it; this module owns it and its rule.
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// The geofence ceiling: no flight altitude above it (m).
+    #[serde(default = "default_ceiling")]
+    pub ceiling_m: f64,
+    /// No flight altitude below it (m): ground effect, and mocap markers on the floor.
+    #[serde(default = "default_min_altitude")]
+    pub min_altitude_m: f64,
+    #[serde(default = "default_max_pursuer_speed")]
+    pub max_pursuer_speed_mps: f64,
+    #[serde(default = "default_max_evader_speed")]
+    pub max_evader_speed_mps: f64,
+    /// The longest pursuit a mission may ask for (s).
+    #[serde(default = "default_max_mission")]
+    pub max_mission_s: f64,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig {
+            ceiling_m: default_ceiling(),
+            min_altitude_m: default_min_altitude(),
+            max_pursuer_speed_mps: default_max_pursuer_speed(),
+            max_evader_speed_mps: default_max_evader_speed(),
+            max_mission_s: default_max_mission(),
+        }
+    }
+}
+
+fn default_ceiling() -> f64 {
+    2.0
+}
+fn default_min_altitude() -> f64 {
+    0.1
+}
+fn default_max_pursuer_speed() -> f64 {
+    1.0
+}
+fn default_max_evader_speed() -> f64 {
+    2.0
+}
+fn default_max_mission() -> f64 {
+    600.0
 }
 
 /// Checks every field of `f` that is set: altitudes within
