@@ -43,7 +43,8 @@ pub enum ActionSpace {
     ApfA,
     /// The 24 (λ, η) pairs with DACOOP's plain APF.
     PlainApf,
-    /// 24 headings 15° apart, in the arena frame.
+    /// 24 expected headings 15° apart, relative to the pursuer's own heading (as its
+    /// observation is).
     Headings,
 }
 

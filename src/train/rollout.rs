@@ -69,10 +69,20 @@ pub fn run(
         .collect()
 }
 
-/// The heading of action `a` in the headings action space: 15° steps from +x.
-pub fn action_heading(a: u8) -> Vec2 {
+/// The expected heading of action `a` in the headings action space, for a pursuer
+/// heading `own`: `own` turned by a·15°, counter-clockwise (the sign of the observation's
+/// angles: a heading at +90° is the one φ calls +0.5), actions 13–23 being the turns of
+/// −165° … −15°.
+///
+/// Relative to the pursuer, because its observation is: every angle in it is measured from
+/// its own heading, which it does not observe, so a heading in the arena frame would ask
+/// the network for the one thing it cannot know (in arena-frame headings, ME learned
+/// nothing in 2000 episodes: a collision in every training episode).
+pub fn action_heading(a: u8, own: Vec2) -> Vec2 {
     let th = a as f64 * std::f64::consts::TAU / NUM_ACTIONS as f64;
-    Vec2::new(th.cos(), th.sin())
+    let (s, c) = th.sin_cos();
+    let h = own / own.norm().max(1e-12);
+    Vec2::new(c * h.x - s * h.y, s * h.x + c * h.y)
 }
 
 fn episode(
@@ -114,7 +124,7 @@ fn episode(
                 greedy
             };
             params.push(decode_action(actions[i] as usize));
-            headings[i] = action_heading(actions[i]);
+            headings[i] = action_heading(actions[i], world.headings[i]);
         }
         match opts.actions {
             ActionSpace::ApfA => attention.copy_from_slice(&decisions.attention[..n * k]),
@@ -261,8 +271,28 @@ mod tests {
 
     #[test]
     fn heading_actions_turn_towards_their_direction() {
-        assert!((action_heading(0) - Vec2::new(1.0, 0.0)).norm() < 1e-12);
-        assert!((action_heading(6) - Vec2::new(0.0, 1.0)).norm() < 1e-12);
+        // Relative to the pursuer's own heading, counter-clockwise as the observation's φ.
+        let own = Vec2::new(0.0, 2.0);
+        assert!((action_heading(0, own) - Vec2::new(0.0, 1.0)).norm() < 1e-12);
+        assert!((action_heading(6, own) - Vec2::new(-1.0, 0.0)).norm() < 1e-12);
+        assert!((action_heading(18, own) - Vec2::new(1.0, 0.0)).norm() < 1e-12);
+        let h = Vec2::new(0.6, 0.8);
+        for a in 0..24u8 {
+            let v = action_heading(a, h);
+            let cross = h.x * v.y - h.y * v.x;
+            let phi = h.dot(&v).clamp(-1.0, 1.0).acos() * if cross > 0.0 { 1.0 } else { -1.0 };
+            let want = (a as f64 * 15.0).to_radians();
+            let want = if want > std::f64::consts::PI + 1e-9 {
+                want - std::f64::consts::TAU
+            } else {
+                want
+            };
+            assert!(
+                (phi - want).abs() < 1e-9
+                    || (a == 12 && (phi.abs() - std::f64::consts::PI).abs() < 1e-9),
+                "{a}: {phi}"
+            );
+        }
         let (_d, pol) = policy(13);
         let arena = Arena::load("training").unwrap();
         let env = EnvConfig::default();
