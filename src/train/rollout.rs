@@ -77,7 +77,8 @@ pub fn run(
 /// Relative to the pursuer, because its observation is: every angle in it is measured from
 /// its own heading, which it does not observe, so a heading in the arena frame would ask
 /// the network for the one thing it cannot know (in arena-frame headings, ME learned
-/// nothing in 2000 episodes: a collision in every training episode).
+/// nothing in 1900 episodes: a collision in every training episode; in its own frame,
+/// 0.52 success within 500).
 pub fn action_heading(a: u8, own: Vec2) -> Vec2 {
     let th = a as f64 * std::f64::consts::TAU / NUM_ACTIONS as f64;
     let (s, c) = th.sin_cos();
