@@ -35,7 +35,7 @@ pub struct CurveRow {
 }
 
 /// JSON has no NaN: serde_json writes one as null, and null reads back as NaN.
-fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+pub(super) fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
@@ -127,7 +127,7 @@ struct CurveRecord {
     train_collision_rate: f64,
 }
 
-fn nan() -> f64 {
+pub(super) fn nan() -> f64 {
     f64::NAN
 }
 

@@ -14,6 +14,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::curve::{nan, nan_if_null};
 use super::{write_err, TrainError};
 use crate::pursuit::Outcome;
 
@@ -35,14 +36,6 @@ pub struct EpisodeRow {
     /// D_j: mean attention KL over those steps; NaN when there were none.
     #[serde(default = "nan", deserialize_with = "nan_if_null")]
     pub kl: f64,
-}
-
-fn nan() -> f64 {
-    f64::NAN
-}
-
-fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 pub fn outcome_name(o: Outcome) -> &'static str {
