@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 
-use super::{Arena, Circle, Rect, Region, Shape, Spawn};
+use super::{Arena, Circle, Rect, Region, Shape, Spawn, START_CLEARANCE_MM};
 use crate::geom::{dist, Vec2};
 
 /// Built-in arenas, by name (the files in `configs/arenas/`, compiled in so names work from
@@ -313,7 +313,7 @@ impl ArenaFile {
                 ),
             ));
         }
-        Ok(Arena::new(
+        let arena = Arena::new(
             self.name
                 .clone()
                 .unwrap_or_else(|| default_name.to_string()),
@@ -322,7 +322,29 @@ impl ArenaFile {
             obstacles,
             os,
             spawn,
-        ))
+        );
+        for (key, region) in [
+            ("spawn.pursuers", &arena.spawn.pursuers),
+            ("spawn.evader", &arena.spawn.evader),
+        ] {
+            let (sample, d) = arena.clearance(region);
+            if d < START_CLEARANCE_MM {
+                let q = arena.samples()[sample];
+                return Err(bad(
+                    key,
+                    format!(
+                        "the region comes within {:.3} m of {} (at [{:.3}, {:.3}]); a start \
+                         region must keep {:.3} m from walls and obstacles",
+                        d / 1000.0,
+                        arena.sample_owner(sample),
+                        q.x / 1000.0,
+                        q.y / 1000.0,
+                        START_CLEARANCE_MM / 1000.0
+                    ),
+                ));
+            }
+        }
+        Ok(arena)
     }
 }
 

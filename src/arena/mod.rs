@@ -60,6 +60,69 @@ impl Default for Spawn {
     }
 }
 
+/// How close to a wall or an obstacle any start position may be (mm): outside the
+/// reference's 150 mm proximity band, where a pursuer is already penalised.
+pub const START_CLEARANCE_MM: f64 = 150.0;
+
+/// The start formation of a team: rows of up to `per_row` pursuers `spacing` apart, rows
+/// `row_pitch` apart, the whole grid inside the pursuer region wherever its base point
+/// falls. Pursuer `i` sits in row `i / per_row`, column `i % per_row`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Formation {
+    pub per_row: usize,
+    pub rows: usize,
+    /// Distance between neighbours in a row (mm): the spawn's `pursuer_spacing`.
+    pub spacing: f64,
+    /// Distance between rows (mm): the spacing, or less when that many rows at the spacing
+    /// would not fit the region's height (then the rows share the height evenly).
+    pub row_pitch: f64,
+    /// The range the base point (pursuer 0) is drawn from, per axis.
+    pub base_x: (f64, f64),
+    pub base_y: (f64, f64),
+}
+
+impl Formation {
+    /// Pursuer `i`'s offset from the base point.
+    pub fn offset(&self, i: usize) -> Vec2 {
+        Vec2::new(
+            self.spacing * (i % self.per_row) as f64,
+            self.row_pitch * (i / self.per_row) as f64,
+        )
+    }
+}
+
+impl Spawn {
+    /// The formation of `n` pursuers. As wide a row as the region allows; rows that would
+    /// overflow the region's height are brought closer together instead (the reference
+    /// never wraps: three pursuers are one row).
+    pub fn formation(&self, n: usize) -> Formation {
+        let reg = &self.pursuers;
+        let s = self.pursuer_spacing;
+        let (width, height) = (reg.max.x - reg.min.x, reg.max.y - reg.min.y);
+        let per_row = (((width / s).floor() as usize) + 1).max(1).min(n.max(1));
+        let rows = n.div_ceil(per_row).max(1);
+        let row_pitch = if rows > 1 && s * (rows - 1) as f64 > height {
+            height / (rows - 1) as f64
+        } else {
+            s
+        };
+        Formation {
+            per_row,
+            rows,
+            spacing: s,
+            row_pitch,
+            base_x: (
+                reg.min.x,
+                (reg.max.x - s * (per_row - 1) as f64).max(reg.min.x),
+            ),
+            base_y: (
+                reg.min.y,
+                (reg.max.y - row_pitch * (rows - 1) as f64).max(reg.min.y),
+            ),
+        }
+    }
+}
+
 /// A pursuit arena, ready for queries.
 #[derive(Debug, Clone)]
 pub struct Arena {
@@ -73,6 +136,10 @@ pub struct Arena {
     pub spawn: Spawn,
     /// Boundary then obstacle samples, in the reference's order.
     samples: Vec<Vec2>,
+    /// How many of `samples` are the boundary's.
+    boundary_samples: usize,
+    /// Where each obstacle's samples start in `samples`.
+    obstacle_starts: Vec<usize>,
     grid: SampleGrid,
 }
 
@@ -87,7 +154,10 @@ impl Arena {
         spawn: Spawn,
     ) -> Arena {
         let mut samples = boundary.samples(boundary_spacing);
+        let boundary_samples = samples.len();
+        let mut obstacle_starts = Vec::with_capacity(obstacles.len());
         for o in &obstacles {
+            obstacle_starts.push(samples.len());
             samples.extend(o.samples(obstacle_spacing));
         }
         let grid = SampleGrid::new(&samples, 100.0);
@@ -97,6 +167,8 @@ impl Arena {
             obstacles,
             spawn,
             samples,
+            boundary_samples,
+            obstacle_starts,
             grid,
         }
     }
@@ -133,6 +205,11 @@ impl Arena {
         &self.samples
     }
 
+    /// Whether sample `index` lies on the outer wall (else on an obstacle).
+    pub fn is_wall_sample(&self, index: usize) -> bool {
+        index < self.boundary_samples
+    }
+
     /// The nearest sample to `p`: its index and distance. Ties go to the lower index, as
     /// `numpy.argmin` does.
     pub fn nearest_sample(&self, p: Vec2) -> (usize, f64) {
@@ -142,6 +219,91 @@ impl Arena {
     /// The `K` nearest samples to `p`, nearest first (ties by lower index).
     pub fn k_nearest<const K: usize>(&self, p: Vec2) -> [(usize, f64); K] {
         self.grid.k_nearest::<K>(&self.samples, p)
+    }
+
+    /// The nearest wall or obstacle sample to any point of `rect` (or to a region wholly
+    /// inside an obstacle, distance 0): its index and distance.
+    pub fn clearance(&self, rect: &Region) -> (usize, f64) {
+        let centre = (rect.min + rect.max) / 2.0;
+        let (best, d) = self
+            .samples
+            .iter()
+            .enumerate()
+            .map(|(i, q)| {
+                let c = Vec2::new(
+                    q.x.clamp(rect.min.x, rect.max.x),
+                    q.y.clamp(rect.min.y, rect.max.y),
+                );
+                (i, crate::geom::dist(c, *q))
+            })
+            .fold(
+                (usize::MAX, f64::INFINITY),
+                |b, c| if c.1 < b.1 { c } else { b },
+            );
+        if self.obstacles.iter().any(|o| o.contains(centre)) {
+            return (best, 0.0);
+        }
+        (best, d)
+    }
+
+    /// What sample `index` belongs to, for messages: `the wall` or `obstacle 3`.
+    pub fn sample_owner(&self, index: usize) -> String {
+        if self.is_wall_sample(index) {
+            return "the wall".into();
+        }
+        let k = self
+            .obstacle_starts
+            .partition_point(|&start| start <= index);
+        format!("obstacles[{}]", k.saturating_sub(1))
+    }
+
+    /// Whether a team of `n` pursuers starts safely here wherever the draws put it:
+    /// neighbours farther apart than `teammate_collision` (mm), every pursuer at least
+    /// [`START_CLEARANCE_MM`] from walls and obstacles. The error names the pursuers and
+    /// the distance.
+    pub fn check_team(&self, n: usize, teammate_collision: f64) -> Result<(), String> {
+        let f = self.spawn.formation(n);
+        let m = |mm: f64| mm / 1000.0;
+        let what = format!("arena '{}', {n} pursuers", self.name);
+        if f.per_row > 1 && f.spacing <= teammate_collision {
+            return Err(format!(
+                "{what}: pursuers 0 and 1 start {:.3} m apart, within the teammate-collision \
+                 distance {:.3} m: use a larger spawn.pursuer_spacing",
+                m(f.spacing),
+                m(teammate_collision)
+            ));
+        }
+        if f.rows > 1 && f.row_pitch <= teammate_collision {
+            return Err(format!(
+                "{what}: {} rows of {} do not fit the {:.3} m tall pursuer region: pursuers 0 \
+                 and {} start {:.3} m apart, within the teammate-collision distance {:.3} m: \
+                 use a wider or taller spawn.pursuers region, or fewer pursuers",
+                f.rows,
+                f.per_row,
+                m(self.spawn.pursuers.max.y - self.spawn.pursuers.min.y),
+                f.per_row,
+                m(f.row_pitch),
+                m(teammate_collision)
+            ));
+        }
+        for i in 0..n {
+            let o = f.offset(i);
+            let reach = Region {
+                min: Vec2::new(f.base_x.0, f.base_y.0) + o,
+                max: Vec2::new(f.base_x.1, f.base_y.1) + o,
+            };
+            let (sample, d) = self.clearance(&reach);
+            if d < START_CLEARANCE_MM {
+                return Err(format!(
+                    "{what}: pursuer {i} can start {:.3} m from {}; a start must be at least \
+                     {:.3} m from walls and obstacles",
+                    m(d),
+                    self.sample_owner(sample),
+                    m(START_CLEARANCE_MM)
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Whether `p` is inside the boundary and outside every obstacle.

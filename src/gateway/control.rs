@@ -98,9 +98,10 @@ impl Pursuit {
         self.world.t += 1;
         self.world.positions.copy_from_slice(&pursuers[..n]);
         self.world.evader = evader;
-        let (_, _, outcome) =
-            self.world
-                .assess(&self.arena, &self.env, Mode::Validation, &last_distance);
+        let outcome = self
+            .world
+            .assess(&self.arena, &self.env, Mode::Validation, &last_distance)
+            .outcome;
 
         self.world.observe(self.env.perception, &mut self.obs64);
         for (o, v) in self.obs.iter_mut().zip(&self.obs64) {

@@ -43,6 +43,64 @@ pub enum Outcome {
     Timeout,
 }
 
+/// What a pursuer collided with. The order is the one an episode's collision is reported
+/// by when several happen in its last step (a captured pursuer first: the reference rule's
+/// failure with larger teams).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollisionKind {
+    /// Within the teammate distance of a pursuer that has captured (or captures this step).
+    CapturedPursuer,
+    /// Within the teammate distance of a pursuer still chasing.
+    ActivePursuer,
+    /// Within the collision distance of an obstacle.
+    Obstacle,
+    /// Within the collision distance of the outer wall.
+    Wall,
+}
+
+impl CollisionKind {
+    /// Every kind, in report order.
+    pub const ALL: [CollisionKind; 4] = [
+        CollisionKind::CapturedPursuer,
+        CollisionKind::ActivePursuer,
+        CollisionKind::Obstacle,
+        CollisionKind::Wall,
+    ];
+
+    /// The snake-case name used in JSON and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            CollisionKind::CapturedPursuer => "captured_pursuer",
+            CollisionKind::ActivePursuer => "active_pursuer",
+            CollisionKind::Obstacle => "obstacle",
+            CollisionKind::Wall => "wall",
+        }
+    }
+}
+
+/// One collision of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Collision {
+    /// The pursuer that collided.
+    pub pursuer: usize,
+    pub kind: CollisionKind,
+    /// The other pursuer of a teammate collision (the nearest one counted).
+    pub with: Option<usize>,
+}
+
+/// What [`World::assess`] found.
+#[derive(Debug, Clone, Default)]
+pub struct Judgement {
+    pub rewards: Vec<f64>,
+    /// Pursuers that collided.
+    pub collided: Vec<bool>,
+    /// Every collision, by pursuer (a pursuer may hit a teammate and an obstacle at once).
+    pub collisions: Vec<Collision>,
+    /// Set when the episode is over.
+    pub outcome: Option<Outcome>,
+}
+
 /// The state of one pursuit.
 #[derive(Debug, Clone)]
 pub struct World {
@@ -60,8 +118,12 @@ pub struct World {
     pub nearest: Vec<Vec2>,
     /// Per pursuer, distance to the nearest real obstacle sample.
     pub obstacle_distance: Vec<f64>,
+    /// Per pursuer, the index of that sample in [`Arena::samples`].
+    pub obstacle_sample: Vec<usize>,
     /// Per pursuer, distance to the evader.
     pub evader_distance: Vec<f64>,
+    /// The step of the episode's first capture.
+    pub first_capture: Option<u32>,
 }
 
 /// What one step did, for rewards, recording and the dashboard.
@@ -70,6 +132,8 @@ pub struct StepReport {
     pub rewards: Vec<f64>,
     /// Pursuers that collided during this step.
     pub collided: Vec<bool>,
+    /// What they collided with.
+    pub collisions: Vec<Collision>,
     pub apf: Vec<ApfOutput>,
     pub evader: EvaderDecision,
     /// Set when the episode is over.
@@ -77,9 +141,12 @@ pub struct StepReport {
 }
 
 impl World {
-    /// A fresh episode with `n` pursuers: pursuers in a row `spawn.pursuer_spacing` apart
-    /// from a uniform base point, heading (0, 1); the evader uniform in its region, heading
-    /// (0, 1). Rows wrap when the formation is wider than the pursuer region.
+    /// A fresh episode with `n` pursuers: the spawn's [`Formation`] from a uniform base
+    /// point, heading (0, 1); the evader uniform in its region, heading (0, 1). Draws, in
+    /// order: evader x, evader y, base x, base y (the reference's, for three pursuers in one
+    /// row).
+    ///
+    /// [`Formation`]: crate::arena::Formation
     pub fn reset<D: Draws + ?Sized>(arena: &Arena, n: usize, rng: &mut D) -> World {
         let sp = &arena.spawn;
         let ev = &sp.evader;
@@ -87,27 +154,12 @@ impl World {
             uniform(rng, ev.min.x, ev.max.x),
             uniform(rng, ev.min.y, ev.max.y),
         );
-        let reg = &sp.pursuers;
-        let s = sp.pursuer_spacing;
-        let per_row = ((((reg.max.x - reg.min.x) / s).floor() as usize) + 1)
-            .max(1)
-            .min(n.max(1));
-        let rows = n.div_ceil(per_row).max(1);
+        let f = sp.formation(n);
         let base = Vec2::new(
-            uniform(
-                rng,
-                reg.min.x,
-                (reg.max.x - s * (per_row - 1) as f64).max(reg.min.x),
-            ),
-            uniform(
-                rng,
-                reg.min.y,
-                (reg.max.y - s * (rows - 1) as f64).max(reg.min.y),
-            ),
+            uniform(rng, f.base_x.0, f.base_x.1),
+            uniform(rng, f.base_y.0, f.base_y.1),
         );
-        let positions: Vec<Vec2> = (0..n)
-            .map(|i| base + Vec2::new(s * (i % per_row) as f64, s * (i / per_row) as f64))
-            .collect();
+        let positions: Vec<Vec2> = (0..n).map(|i| base + f.offset(i)).collect();
         World::from_positions(arena, positions, vec![Vec2::new(0.0, 1.0); n], evader)
     }
 
@@ -129,7 +181,9 @@ impl World {
             evader_mem: EvaderMemory::new(),
             nearest: vec![Vec2::zeros(); n],
             obstacle_distance: vec![0.0; n],
+            obstacle_sample: vec![0; n],
             evader_distance: vec![0.0; n],
+            first_capture: None,
         };
         w.update_features(arena);
         w
@@ -159,6 +213,7 @@ impl World {
             let p = self.positions[i];
             let (idx, d) = arena.nearest_sample(p);
             self.obstacle_distance[i] = d;
+            self.obstacle_sample[i] = idx;
             let mut best = (arena.samples().get(idx).copied().unwrap_or(p), d);
             for &v in &virtuals {
                 let dv = dist(v, p);
@@ -306,31 +361,40 @@ impl World {
             self.evader += evader.velocity * cfg.dt;
             self.evader_mem.heading = evader.velocity;
         }
-        let (rewards, collided, outcome) = self.assess(arena, cfg, mode, last_distance);
+        let j = self.assess(arena, cfg, mode, last_distance);
         StepReport {
-            rewards,
-            collided,
+            rewards: j.rewards,
+            collided: j.collided,
+            collisions: j.collisions,
             apf,
             evader,
-            outcome,
+            outcome: j.outcome,
         }
     }
 
     /// Judges the current positions: captures (radius 200, 300 once any pursuer has
     /// captured), timeouts at `max_steps`, collisions (training puts the pursuer back at its
-    /// start), rewards against `last_distance`, and whether the episode is over.
+    /// start), rewards against `last_distance`, and whether the episode is over, all under
+    /// `cfg.rule`.
     pub fn assess(
         &mut self,
         arena: &Arena,
         cfg: &EnvConfig,
         mode: Mode,
         last_distance: &[f64],
-    ) -> (Vec<f64>, Vec<bool>, Option<Outcome>) {
+    ) -> Judgement {
         self.update_features(arena);
-        let (rewards, collided) = self.judge(cfg, mode, last_distance);
+        let (rewards, collided, collisions) = self.judge(arena, cfg, mode, last_distance);
         self.update_features(arena);
+        let captured = self
+            .status
+            .iter()
+            .filter(|s| **s == PursuerStatus::Captured)
+            .count();
         let outcome = if collided.iter().any(|&c| c) && mode == Mode::Validation {
             Some(Outcome::Collision)
+        } else if captured >= cfg.rule.needed(self.n()) && self.t < cfg.max_steps {
+            Some(Outcome::Captured)
         } else if self
             .status
             .iter()
@@ -344,16 +408,22 @@ impl World {
         } else {
             None
         };
-        (rewards, collided, outcome)
+        Judgement {
+            rewards,
+            collided,
+            collisions,
+            outcome,
+        }
     }
 
     /// Captures, timeouts, collisions and rewards after the robots moved.
     fn judge(
         &mut self,
+        arena: &Arena,
         cfg: &EnvConfig,
         mode: Mode,
         last_distance: &[f64],
-    ) -> (Vec<f64>, Vec<bool>) {
+    ) -> (Vec<f64>, Vec<bool>, Vec<Collision>) {
         let n = self.n();
         let radius = if self.any_captured() {
             cfg.capture_radius_after_first
@@ -362,11 +432,21 @@ impl World {
         };
         let mut rewards = vec![0.0; n];
         let mut collided = vec![false; n];
+        let mut collisions = Vec::new();
         let mut status = self.status.clone();
         let mut positions = self.positions.clone();
+        // Who is captured after this step (`done` is judged afresh every step).
+        let captured: Vec<bool> = self
+            .positions
+            .iter()
+            .map(|&p| norm(p - self.evader) < radius)
+            .collect();
+        if captured.contains(&true) {
+            self.first_capture.get_or_insert(self.t);
+        }
         for i in 0..n {
             let p = self.positions[i];
-            if norm(p - self.evader) < radius {
+            if captured[i] {
                 rewards[i] = 20.0;
                 status[i] = PursuerStatus::Captured;
                 continue;
@@ -382,16 +462,42 @@ impl World {
             if d_obs < cfg.obstacle_collision {
                 r -= 20.0;
                 hit = true;
+                collisions.push(Collision {
+                    pursuer: i,
+                    kind: if arena.is_wall_sample(self.obstacle_sample[i]) {
+                        CollisionKind::Wall
+                    } else {
+                        CollisionKind::Obstacle
+                    },
+                    with: None,
+                });
             } else if d_obs <= 150.0 {
                 r -= 2.0;
             }
+            let exempt = cfg.rule.exempt_captured;
             let nearest_mate = (0..n)
-                .filter(|&j| j != i)
-                .map(|j| norm(p - self.positions[j]))
-                .fold(f64::INFINITY, f64::min);
-            if nearest_mate <= cfg.teammate_collision {
+                .filter(|&j| j != i && !(exempt && captured[j]))
+                .map(|j| (j, norm(p - self.positions[j])))
+                .fold((usize::MAX, f64::INFINITY), |best, c| {
+                    if c.1 < best.1 {
+                        c
+                    } else {
+                        best
+                    }
+                });
+            if nearest_mate.1 <= cfg.teammate_collision {
                 r -= 20.0;
                 hit = true;
+                let j = nearest_mate.0;
+                collisions.push(Collision {
+                    pursuer: i,
+                    kind: if captured[j] {
+                        CollisionKind::CapturedPursuer
+                    } else {
+                        CollisionKind::ActivePursuer
+                    },
+                    with: Some(j),
+                });
             }
             if hit {
                 collided[i] = true;
@@ -404,7 +510,7 @@ impl World {
         }
         self.status = status;
         self.positions = positions;
-        (rewards, collided)
+        (rewards, collided, collisions)
     }
 }
 
@@ -460,6 +566,228 @@ mod tests {
         assert!(w.positions.iter().all(|p| p.x <= 3400.0 && p.y <= 800.0));
     }
 
+    proptest::proptest! {
+        /// Any team of up to 30 at any spacing from 0.2 m starts inside the pursuer region
+        /// wherever the base point falls (rows come closer rather than overflow it).
+        #[test]
+        fn every_formation_stays_inside_its_region(
+            n in 1usize..=30,
+            spacing in 200.0f64..2000.0,
+            w in 1.0f64..4000.0,
+            h in 1.0f64..2000.0,
+            seed in 0u64..1000,
+        ) {
+            let mut arena = Arena::training();
+            arena.spawn.pursuer_spacing = spacing;
+            arena.spawn.pursuers.max = arena.spawn.pursuers.min + Vec2::new(w, h);
+            let reg = arena.spawn.pursuers.clone();
+            let f = arena.spawn.formation(n);
+            // The corners of the draw range place the formation at its extremes.
+            for (bx, by) in [(f.base_x.0, f.base_y.0), (f.base_x.1, f.base_y.1)] {
+                for i in 0..n {
+                    let p = Vec2::new(bx, by) + f.offset(i);
+                    proptest::prop_assert!(
+                        p.x >= reg.min.x - 1e-9 && p.x <= reg.max.x + 1e-9
+                            && p.y >= reg.min.y - 1e-9 && p.y <= reg.max.y + 1e-9,
+                        "pursuer {} of {} at {:?} outside {:?}", i, n, p, reg
+                    );
+                }
+            }
+            let world = World::reset(&arena, n, &mut episode_rng(seed, 0));
+            for p in &world.positions {
+                proptest::prop_assert!(
+                    p.x >= reg.min.x - 1e-9 && p.x <= reg.max.x + 1e-9
+                        && p.y >= reg.min.y - 1e-9 && p.y <= reg.max.y + 1e-9
+                );
+            }
+            // Neighbours in a row keep the spacing; rows keep it when they fit.
+            if n > f.per_row && spacing * (f.rows - 1) as f64 <= h {
+                proptest::prop_assert_eq!(f.row_pitch, spacing);
+            }
+        }
+    }
+
+    #[test]
+    fn ten_pursuers_at_0_7_m_stay_in_the_training_start_region_or_are_refused() {
+        // The layout the old row wrap got wrong: 5 a row, the second row at y = 0.9 m.
+        let mut arena = Arena::training();
+        arena.spawn.pursuer_spacing = 700.0;
+        let f = arena.spawn.formation(10);
+        assert_eq!((f.per_row, f.rows), (5, 2));
+        assert!((f.row_pitch - 600.0).abs() < 1e-9);
+        let w = World::reset(&arena, 10, &mut episode_rng(0, 0));
+        assert!(
+            w.positions.iter().all(|p| p.y <= 800.0),
+            "{:?}",
+            w.positions
+        );
+        assert!(arena.check_team(10, 200.0).is_ok());
+        // Twenty-one at 0.7 m need five rows: 0.15 m apart, inside the collision distance.
+        let e = arena.check_team(21, 200.0).unwrap_err();
+        assert!(e.contains("pursuers 0 and 5 start 0.150 m apart"), "{e}");
+        // A start region reaching into the band around an obstacle is refused, by pursuer.
+        let mut near = Arena::training();
+        near.spawn.pursuers.max.y = 900.0;
+        let e = near.check_team(3, 200.0).unwrap_err();
+        assert!(e.contains("can start 0.100 m from obstacles["), "{e}");
+        for n in 2..=10 {
+            Arena::training().check_team(n, 200.0).unwrap();
+        }
+    }
+
+    #[test]
+    fn collisions_say_what_was_hit_and_the_exempt_rule_spares_captured_pursuers() {
+        // Pursuer 0 has captured (150 from the evader); pursuer 1 stands 150 from it; pursuer
+        // 2 is 50 mm from the wall; no pursuer is near another otherwise.
+        let place = [(1800.0, 1650.0), (1950.0, 1650.0), (3550.0, 1800.0)];
+        let evader = (1800.0, 1800.0);
+        let (arena, mut w) = open_world(&place, evader);
+        let reference = EnvConfig::default();
+        let j = w.assess(
+            &arena,
+            &reference,
+            Mode::Validation,
+            &w.evader_distance.clone(),
+        );
+        assert_eq!(j.outcome, Some(Outcome::Collision));
+        assert_eq!(
+            j.collisions,
+            vec![
+                Collision {
+                    pursuer: 1,
+                    kind: CollisionKind::CapturedPursuer,
+                    with: Some(0)
+                },
+                Collision {
+                    pursuer: 2,
+                    kind: CollisionKind::Wall,
+                    with: None
+                },
+            ]
+        );
+        let exempt = EnvConfig {
+            rule: "exempt-captured".parse().unwrap(),
+            ..EnvConfig::default()
+        };
+        let (arena, mut w) = open_world(&place, evader);
+        let j = w.assess(
+            &arena,
+            &exempt,
+            Mode::Validation,
+            &w.evader_distance.clone(),
+        );
+        assert_eq!(
+            j.collisions,
+            vec![Collision {
+                pursuer: 2,
+                kind: CollisionKind::Wall,
+                with: None
+            }]
+        );
+        assert_eq!(w.first_capture, Some(0));
+        // Two active pursuers too close collide under either rule.
+        let close = [(1000.0, 1800.0), (1150.0, 1800.0), (2800.0, 1800.0)];
+        for cfg in [&reference, &exempt] {
+            let (arena, mut w) = open_world(&close, (1800.0, 4600.0));
+            let j = w.assess(&arena, cfg, Mode::Validation, &w.evader_distance.clone());
+            assert_eq!(j.collisions.len(), 2);
+            assert!(j
+                .collisions
+                .iter()
+                .all(|c| c.kind == CollisionKind::ActivePursuer));
+            assert_eq!(j.collisions[0].with, Some(1));
+            assert_eq!(w.first_capture, None);
+        }
+        // An obstacle, not the wall: 90 mm below o3 (y 2450..2550).
+        let (arena, mut w) = open_world(
+            &[(1800.0, 2360.0), (1000.0, 1800.0), (2600.0, 1800.0)],
+            (1800.0, 4600.0),
+        );
+        let j = w.assess(
+            &arena,
+            &reference,
+            Mode::Validation,
+            &w.evader_distance.clone(),
+        );
+        assert_eq!(j.collisions[0].kind, CollisionKind::Obstacle);
+        assert_eq!(arena.sample_owner(w.obstacle_sample[0]), "obstacles[2]");
+    }
+
+    #[test]
+    fn a_variant_rule_changes_nothing_before_the_first_capture() {
+        // Episodes of the fixed-parameter field from the training start, stepped under the
+        // reference and under both variants together: identical, step for step, until the
+        // first capture.
+        let arena = Arena::training();
+        let reference = EnvConfig::default();
+        let variant = EnvConfig {
+            rule: "exempt-captured+quorum-2".parse().unwrap(),
+            ..EnvConfig::default()
+        };
+        let mut diverged_after_capture = 0;
+        for seed in 0..40 {
+            let mut a = World::reset(&arena, 5, &mut episode_rng(seed, 0));
+            let mut b = a.clone();
+            let (mut ra, mut rb) = (episode_rng(seed, 1), episode_rng(seed, 1));
+            loop {
+                let sa = a.step(
+                    &arena,
+                    &reference,
+                    Mode::Validation,
+                    &params(5),
+                    &[0.0; 20],
+                    &mut ra,
+                );
+                let sb = b.step(
+                    &arena,
+                    &variant,
+                    Mode::Validation,
+                    &params(5),
+                    &[0.0; 20],
+                    &mut rb,
+                );
+                if a.first_capture.is_none() {
+                    assert_eq!(b.first_capture, None);
+                    assert_eq!(sa.outcome, sb.outcome, "seed {seed}, step {}", a.t);
+                    assert_eq!(a.positions, b.positions);
+                    assert_eq!(a.status, b.status);
+                    assert_eq!(sa.rewards, sb.rewards);
+                } else if sa.outcome != sb.outcome || a.status != b.status {
+                    diverged_after_capture += 1;
+                }
+                if sa.outcome.is_some() || sb.outcome.is_some() {
+                    break;
+                }
+            }
+        }
+        assert!(
+            diverged_after_capture > 0,
+            "the variant never changed an outcome"
+        );
+    }
+
+    #[test]
+    fn a_quorum_ends_the_episode_at_its_kth_capture() {
+        // Two pursuers within 200 of the evader, one far: the reference goes on, a quorum
+        // of 2 succeeds.
+        let place = [(1800.0, 1650.0), (1800.0, 1950.0), (600.0, 1800.0)];
+        let (arena, mut w) = open_world(&place, (1800.0, 1800.0));
+        let j = w.assess(
+            &arena,
+            &EnvConfig::default(),
+            Mode::Validation,
+            &w.evader_distance.clone(),
+        );
+        assert_eq!(j.outcome, None);
+        let q2 = EnvConfig {
+            rule: "quorum-2".parse().unwrap(),
+            ..EnvConfig::default()
+        };
+        let (arena, mut w) = open_world(&place, (1800.0, 1800.0));
+        let j = w.assess(&arena, &q2, Mode::Validation, &w.evader_distance.clone());
+        assert_eq!(j.outcome, Some(Outcome::Captured));
+    }
+
     #[test]
     fn capture_radius_grows_to_300_after_the_first_capture() {
         // Pursuer 0 is 150 from the evader (captured at 200); pursuer 1 is 250 away: it is
@@ -469,10 +797,10 @@ mod tests {
             (1800.0, 1800.0),
         );
         let cfg = EnvConfig::default();
-        w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        w.judge(&arena, &cfg, Mode::Validation, &w.evader_distance.clone());
         assert_eq!(w.status[0], PursuerStatus::Captured);
         assert_eq!(w.status[1], PursuerStatus::Active);
-        w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        w.judge(&arena, &cfg, Mode::Validation, &w.evader_distance.clone());
         assert_eq!(w.status[1], PursuerStatus::Captured);
         assert_eq!(w.status[2], PursuerStatus::Active);
         // Once any pursuer has captured, the evader stays put.
@@ -493,18 +821,19 @@ mod tests {
     fn a_teammate_collision_ends_validation_but_resets_the_pursuer_in_training() {
         let cfg = EnvConfig::default();
         let start = [(1000.0, 1800.0), (1150.0, 1800.0), (2500.0, 1800.0)];
-        let (_, mut w) = open_world(&start, (1800.0, 4600.0));
-        let (rewards, collided) = w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        let (arena, mut w) = open_world(&start, (1800.0, 4600.0));
+        let (rewards, collided, _) =
+            w.judge(&arena, &cfg, Mode::Validation, &w.evader_distance.clone());
         assert_eq!(collided, vec![true, true, false]);
         assert_eq!(w.status[0], PursuerStatus::Collided);
         assert!((rewards[0] + 20.0).abs() < 1e-12);
 
-        let (_, mut w) = open_world(&start, (1800.0, 4600.0));
+        let (arena, mut w) = open_world(&start, (1800.0, 4600.0));
         w.positions[0] = Vec2::new(1000.0, 1700.0);
         w.positions[1] = Vec2::new(1100.0, 1750.0);
         let last = w.evader_distance.clone();
         w.update_features(&Arena::training());
-        let (rewards, collided) = w.judge(&cfg, Mode::Training, &last);
+        let (rewards, collided, _) = w.judge(&arena, &cfg, Mode::Training, &last);
         assert!(collided[0] && collided[1]);
         assert_eq!(
             w.positions[0],
@@ -526,18 +855,18 @@ mod tests {
     fn obstacle_proximity_costs_2_within_150_and_collides_within_100() {
         let cfg = EnvConfig::default();
         // o3 spans y 2450..2550; stand below it at 120 mm and at 90 mm.
-        let (_, mut w) = open_world(
+        let (arena, mut w) = open_world(
             &[(1800.0, 2330.0), (1000.0, 1800.0), (2600.0, 1800.0)],
             (1800.0, 4600.0),
         );
-        let (r, c) = w.judge(&cfg, Mode::Training, &w.evader_distance.clone());
+        let (r, c, _) = w.judge(&arena, &cfg, Mode::Training, &w.evader_distance.clone());
         assert!(!c[0] && (r[0] + 2.0).abs() < 1e-12, "{r:?}");
         let (arena, mut w) = open_world(
             &[(1800.0, 2360.0), (1000.0, 1800.0), (2600.0, 1800.0)],
             (1800.0, 4600.0),
         );
         w.update_features(&arena);
-        let (_, c) = w.judge(&cfg, Mode::Validation, &w.evader_distance.clone());
+        let (_, c, _) = w.judge(&arena, &cfg, Mode::Validation, &w.evader_distance.clone());
         assert!(c[0]);
         assert_eq!(w.status[0], PursuerStatus::Collided);
     }

@@ -12,12 +12,16 @@ pub mod draws;
 pub mod episode;
 pub mod evader;
 pub mod observation;
+pub mod rule;
 
 pub use apf::{apf_heading, decode_action, turn_limit, ApfInput, ApfOutput, ApfParams};
 pub use draws::{DrawKind, Draws, Tape, TapeFault};
-pub use episode::{Mode, Outcome, PursuerStatus, StepReport, World};
+pub use episode::{
+    Collision, CollisionKind, Judgement, Mode, Outcome, PursuerStatus, StepReport, World,
+};
 pub use evader::{evader_decision, EvaderDecision, EvaderForces, EvaderMemory};
 pub use observation::{obs_width, observe_into};
+pub use rule::CaptureRule;
 
 /// Constants of the pursuit model. `Default` is the reference environment.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,6 +45,8 @@ pub struct EnvConfig {
     pub teammate_collision: f64,
     /// Maximum heading change per step (rad).
     pub turn_limit: f64,
+    /// When captures end an episode and who counts in the teammate-collision test.
+    pub rule: CaptureRule,
 }
 
 impl Default for EnvConfig {
@@ -56,6 +62,7 @@ impl Default for EnvConfig {
             obstacle_collision: 100.0,
             teammate_collision: 200.0,
             turn_limit: 30f64.to_radians(),
+            rule: CaptureRule::REFERENCE,
         }
     }
 }
