@@ -248,19 +248,32 @@ fn every_comparison_trains_and_exports() {
                 .unwrap();
         let attention_zero = w.tensors["attention.weight"].1.iter().all(|&x| x == 0.0)
             && w.tensors["attention.bias"].1.iter().all(|&x| x == 0.0);
-        // Heading policies are tagged: the runtime refuses to fly them as APF-A.
+        // Heading policies are tagged: validation runs them with their own actions; the
+        // gateway's loader, and a flown validation, refuse to fly them as APF-A.
         let model = dir.path().join(algo).join("policy.onnx");
-        let v = dacoop(&[
-            "validate",
-            "--policy",
-            model.to_str().unwrap(),
-            "--episodes",
-            "2",
-        ]);
-        if matches!(algo, "me" | "d3qn-att") {
-            assert_one_line_error(&v, &["policy.onnx", "headings", algo_hint(algo)]);
-        } else {
-            assert!(v.status.success(), "{algo}: {}", stderr(&v));
+        let m = model.to_str().unwrap();
+        let v = dacoop(&["validate", "--policy", m, "--episodes", "2", "--json"]);
+        assert!(v.status.success(), "{algo}: {}", stderr(&v));
+        let headings = matches!(algo, "me" | "d3qn-att");
+        let want = if headings { "headings" } else { "apf-a" };
+        assert_eq!(json(&v)["actions"], want, "{algo}");
+        if headings {
+            let gateway = dacoop::policy::from_spec(m, 0.0, 0.0, false).err().unwrap();
+            let e = gateway.to_string();
+            assert!(
+                e.contains("policy.onnx") && e.contains(algo_hint(algo)),
+                "{e}"
+            );
+            let flown = dacoop(&[
+                "validate",
+                "--policy",
+                m,
+                "--episodes",
+                "2",
+                "--vehicle",
+                "ideal",
+            ]);
+            assert_one_line_error(&flown, &["policy.onnx", "picks headings", "--vehicle"]);
         }
         // Mean embedding is exported as attention with a uniform softmax.
         assert_eq!(

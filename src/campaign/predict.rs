@@ -70,7 +70,7 @@ pub fn predict_until(
             }
             let mut rng = episode_rng(seed, k);
             let world = World::reset(arena, n, &mut rng);
-            let (outcome, steps) = fly(
+            let end = fly(
                 policy,
                 arena,
                 &env,
@@ -80,6 +80,7 @@ pub fn predict_until(
                 rng,
                 timing_rng(seed, k),
             )?;
+            let (outcome, steps) = (end.outcome, end.steps);
             Ok(Some(Prediction {
                 outcome,
                 steps,

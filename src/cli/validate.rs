@@ -9,7 +9,7 @@ use clap::Args;
 
 use dacoop::arena::Arena;
 use dacoop::policy;
-use dacoop::pursuit::EnvConfig;
+use dacoop::pursuit::{CaptureRule, CollisionKind, EnvConfig};
 use dacoop::validate::{self, Summary};
 
 /// λ of the fixed-parameter `apf` baseline when none is given: action 9's (4000/7), the
@@ -49,6 +49,12 @@ pub struct ValidateArgs {
     /// Number of pursuers.
     #[arg(long, default_value_t = 3)]
     pursuers: usize,
+    /// The episode rule: `reference` (REFERENCE.md's, the default), `exempt-captured`
+    /// (captured pursuers leave the teammate-collision test), `quorum-K` (success once K
+    /// pursuers have captured), or `exempt-captured+quorum-K` (docs/experiments.md,
+    /// "Generalisation").
+    #[arg(long, default_value = "reference")]
+    capture_rule: CaptureRule,
     /// `reference` (the reference's kinematics, the paper's validation), or fly the
     /// episodes through the gateway's tick and safety filter with `ideal` vehicles, the
     /// simulated fleet's `lagged` ones, or a vehicle FILE (docs/experiments.md, "Validate a
@@ -104,7 +110,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             a.policy
         );
     }
-    let policy = policy::from_spec(
+    let policy = policy::from_spec_any(
         &a.policy,
         a.lambda.unwrap_or(DEFAULT_APF_LAMBDA),
         a.eta.unwrap_or(DEFAULT_APF_ETA),
@@ -131,7 +137,10 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         seed: a.seed,
         pursuers: a.pursuers,
         arena,
-        env: EnvConfig::default(),
+        env: EnvConfig {
+            rule: a.capture_rule,
+            ..EnvConfig::default()
+        },
         record: a.record.clone(),
         vehicle,
     };
@@ -228,6 +237,8 @@ fn print_summary(s: &Summary) {
         [] => format!("seed {}", s.seed),
     };
     println!("arena      {}, {} pursuers, {seeds}", s.arena, s.pursuers);
+    println!("rule       {}", s.rule);
+    println!("actions    {}", s.actions);
     println!("vehicles   {}", s.vehicle);
     println!(
         "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",
@@ -243,12 +254,30 @@ fn print_summary(s: &Summary) {
         s.collision_rate,
         s.collision_ci95,
     );
+    if s.collisions > 0 {
+        let parts: Vec<String> = CollisionKind::ALL
+            .iter()
+            .map(|&k| (k, s.collision_breakdown.count(k)))
+            .filter(|&(_, c)| c > 0)
+            .map(|(k, c)| format!("{} {c}", k.name().replace('_', " ")))
+            .collect();
+        println!("  with     {}", parts.join(", "));
+    }
     row("timeout", s.timeouts, s.timeout_rate, s.timeout_ci95);
+    row(
+        "1st capt.",
+        s.first_captures,
+        s.first_capture_rate,
+        s.first_capture_ci95,
+    );
     match (s.mean_capture_time_s, s.capture_time_ci95_s) {
         (Some(m), Some(ci)) => {
             println!("capture    {m:.1} s mean  ± {ci:.1} s (successful episodes)")
         }
         (Some(m), None) => println!("capture    {m:.1} s mean (one successful episode)"),
         _ => println!("capture    no successful episode"),
+    }
+    if let Some(t) = s.mean_first_capture_time_s {
+        println!("1st capt.  {t:.1} s mean (episodes with a capture)");
     }
 }

@@ -8,7 +8,9 @@ use crate::frames::Arena3;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, PolicyError, Runner};
 use crate::pursuit::apf::inter_force;
-use crate::pursuit::{obs_width, ApfOutput, EnvConfig, Mode, Outcome, PursuerStatus, World};
+use crate::pursuit::{
+    obs_width, ApfOutput, Collision, EnvConfig, Mode, Outcome, PursuerStatus, World,
+};
 
 /// What a tick decided.
 #[derive(Debug, Clone)]
@@ -32,6 +34,8 @@ pub struct TickOutput {
     pub eta: Vec<f64>,
     pub attention: Vec<Vec<f64>>,
     pub observations: Vec<Vec<f64>>,
+    /// What collided this tick, and with what.
+    pub collisions: Vec<Collision>,
 }
 
 /// The pursuit state the gateway carries from tick to tick.
@@ -98,10 +102,10 @@ impl Pursuit {
         self.world.t += 1;
         self.world.positions.copy_from_slice(&pursuers[..n]);
         self.world.evader = evader;
-        let outcome = self
+        let judged = self
             .world
-            .assess(&self.arena, &self.env, Mode::Validation, &last_distance)
-            .outcome;
+            .assess(&self.arena, &self.env, Mode::Validation, &last_distance);
+        let outcome = judged.outcome;
 
         self.world.observe(self.env.perception, &mut self.obs64);
         for (o, v) in self.obs.iter_mut().zip(&self.obs64) {
@@ -161,6 +165,7 @@ impl Pursuit {
             eta: params.iter().map(|p| p.eta).collect(),
             attention: attention.chunks(k.max(1)).map(|c| c.to_vec()).collect(),
             observations: self.obs64.chunks(w).map(|c| c.to_vec()).collect(),
+            collisions: judged.collisions,
         })
     }
 }

@@ -68,6 +68,12 @@ pub trait Policy: Send + Sync {
     fn describe(&self) -> String;
     /// A runner for swarms with `k` neighbours per pursuer (k = N − 1).
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError>;
+    /// Whether the action a runner picks is one of 24 headings (the paper's ME and
+    /// D3QN-att, [`crate::pursuit::action_heading`]) rather than a (λ, η) pair; its
+    /// `params` and attention are then meaningless to the potential field.
+    fn picks_headings(&self) -> bool {
+        false
+    }
 }
 
 /// One thread's handle on a policy.
@@ -99,6 +105,27 @@ pub fn from_spec(
     eta: f64,
     plain_apf: bool,
 ) -> Result<Arc<dyn Policy>, PolicyError> {
+    from_spec_with(spec, lambda, eta, plain_apf, false)
+}
+
+/// [`from_spec`], also accepting models that pick headings (for validation and analysis,
+/// never for flying).
+pub fn from_spec_any(
+    spec: &str,
+    lambda: f64,
+    eta: f64,
+    plain_apf: bool,
+) -> Result<Arc<dyn Policy>, PolicyError> {
+    from_spec_with(spec, lambda, eta, plain_apf, true)
+}
+
+fn from_spec_with(
+    spec: &str,
+    lambda: f64,
+    eta: f64,
+    plain_apf: bool,
+    allow_headings: bool,
+) -> Result<Arc<dyn Policy>, PolicyError> {
     if spec == "apf" {
         if plain_apf {
             return Err(PolicyError::Invalid(
@@ -116,9 +143,16 @@ pub fn from_spec(
     }
     let model = Arc::new(if spec == DEFAULT_SPEC {
         default_policy()?
+    } else if allow_headings {
+        OnnxPolicy::load_any(spec)?
     } else {
         OnnxPolicy::load(spec)?
     });
+    if plain_apf && model.picks_headings() {
+        return Err(PolicyError::Invalid(format!(
+            "--plain-apf: {spec} picks headings, not APF parameters; it has no field to make plain"
+        )));
+    }
     if plain_apf {
         Ok(Arc::new(PlainApf { inner: model }))
     } else {

@@ -39,6 +39,8 @@ pub struct OnnxPolicy {
     /// that shapes the exporter wrote inside the graph still unify.
     batch_symbol: Option<TDim>,
     plans: Mutex<HashMap<usize, (Arc<Plan>, &'static str)>>,
+    /// The model picks one of 24 headings (ME, D3QN-att), not APF-A parameters.
+    headings: bool,
 }
 
 impl std::fmt::Debug for OnnxPolicy {
@@ -56,8 +58,20 @@ fn dim_value(d: &GenericFactoid<TDim>) -> Option<usize> {
 }
 
 impl OnnxPolicy {
-    /// Reads and checks a model file. Errors name the input or output that does not fit.
+    /// Reads and checks a model file whose actions are APF-A parameters (what the gateway
+    /// flies): a heading-action model is refused. Errors name the input or output that does
+    /// not fit.
     pub fn load(path: &str) -> Result<OnnxPolicy, PolicyError> {
+        Self::load_with(path, false)
+    }
+
+    /// Reads and checks a model file of either action space (validation and analysis run
+    /// heading-action models with their own actions; see [`Policy::picks_headings`]).
+    pub fn load_any(path: &str) -> Result<OnnxPolicy, PolicyError> {
+        Self::load_with(path, true)
+    }
+
+    fn load_with(path: &str, allow_headings: bool) -> Result<OnnxPolicy, PolicyError> {
         // Opened first for a plain "cannot read" error; parsed by path so that tract finds
         // weights an exporter stored beside the model (ONNX external data).
         std::fs::File::open(path).map_err(|e| PolicyError::Read {
@@ -65,17 +79,21 @@ impl OnnxPolicy {
             message: e.to_string(),
         })?;
         let model = parse(path, || tract_onnx::onnx().model_for_path(path))?;
-        OnnxPolicy::checked(path, model)
+        OnnxPolicy::checked(path, model, allow_headings)
     }
 
     /// Reads and checks a model held in memory; `label` names it in errors and reports.
     pub fn from_bytes(label: &str, bytes: &[u8]) -> Result<OnnxPolicy, PolicyError> {
         let mut reader = std::io::Cursor::new(bytes);
         let model = parse(label, || tract_onnx::onnx().model_for_read(&mut reader))?;
-        OnnxPolicy::checked(label, model)
+        OnnxPolicy::checked(label, model, false)
     }
 
-    fn checked(path: &str, model: InferenceModel) -> Result<OnnxPolicy, PolicyError> {
+    fn checked(
+        path: &str,
+        model: InferenceModel,
+        allow_headings: bool,
+    ) -> Result<OnnxPolicy, PolicyError> {
         let shape_err = |what: &str, why: String| PolicyError::Shape {
             path: path.to_string(),
             what: what.to_string(),
@@ -85,19 +103,32 @@ impl OnnxPolicy {
             "onnx.metadata_props.{}",
             crate::policy::export::ACTION_SPACE_KEY
         );
+        let mut headings = false;
         if let Some(tag) = model.properties.get(&action_space) {
             let tag = tag
                 .to_plain_array_view::<String>()
                 .ok()
                 .and_then(|v| v.iter().next().cloned())
                 .unwrap_or_default();
-            return Err(shape_err(
-                "metadata",
-                format!(
-                    "{} = {tag:?}: the model picks headings (trained with --algo me or d3qn-att); the runtime flies models that pick APF-A parameters",
-                    crate::policy::export::ACTION_SPACE_KEY
-                ),
-            ));
+            if tag != "headings" {
+                return Err(shape_err(
+                    "metadata",
+                    format!(
+                        "{} = {tag:?}: unknown action space (this build knows \"headings\", or none for APF-A parameters)",
+                        crate::policy::export::ACTION_SPACE_KEY
+                    ),
+                ));
+            }
+            if !allow_headings {
+                return Err(shape_err(
+                    "metadata",
+                    format!(
+                        "{} = {tag:?}: the model picks headings (trained with --algo me or d3qn-att); the gateway flies models that pick APF-A parameters (dacoop validate runs it with its own actions)",
+                        crate::policy::export::ACTION_SPACE_KEY
+                    ),
+                ));
+            }
+            headings = true;
         }
         let inputs = model
             .input_outlets()
@@ -174,6 +205,7 @@ impl OnnxPolicy {
             fixed_k,
             batch_symbol,
             plans: Mutex::new(HashMap::new()),
+            headings,
         })
     }
 
@@ -325,6 +357,10 @@ fn first_line(e: &impl std::fmt::Display) -> String {
 impl Policy for OnnxPolicy {
     fn describe(&self) -> String {
         format!("ONNX model {}", self.path)
+    }
+
+    fn picks_headings(&self) -> bool {
+        self.headings
     }
 
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {

@@ -1,5 +1,6 @@
 //! Action decoding and the APF-A heading (REFERENCE.md, "Actions" and "APF-A heading").
 
+use super::NUM_ACTIONS;
 use crate::geom::{dot, norm, rotate, Vec2};
 
 /// Obstacles repel within this range (mm).
@@ -14,6 +15,23 @@ pub struct ApfParams {
     pub lambda: f64,
     /// Obstacle repulsion scale η.
     pub eta: f64,
+}
+
+/// The expected heading of action `a` in the headings action space, for a pursuer
+/// heading `own`: `own` turned by a·15°, counter-clockwise (the sign of the observation's
+/// angles: a heading at +90° is the one φ calls +0.5), actions 13–23 being the turns of
+/// −165° … −15°.
+///
+/// Relative to the pursuer, because its observation is: every angle in it is measured from
+/// its own heading, which it does not observe, so a heading in the arena frame would ask
+/// the network for the one thing it cannot know (in arena-frame headings, ME learned
+/// nothing in 1900 episodes: a collision in every training episode; in its own frame,
+/// 0.52 success within 500).
+pub fn action_heading(a: u8, own: Vec2) -> Vec2 {
+    let th = a as f64 * std::f64::consts::TAU / NUM_ACTIONS as f64;
+    let (s, c) = th.sin_cos();
+    let h = own / own.norm().max(1e-12);
+    Vec2::new(c * h.x - s * h.y, s * h.x + c * h.y)
 }
 
 /// Decodes an action index 0..23: η = 1e6, 1e7, 1e8 by thirds; λ = (4000/7)·(a mod 8).

@@ -14,7 +14,9 @@ pub mod evader;
 pub mod observation;
 pub mod rule;
 
-pub use apf::{apf_heading, decode_action, turn_limit, ApfInput, ApfOutput, ApfParams};
+pub use apf::{
+    action_heading, apf_heading, decode_action, turn_limit, ApfInput, ApfOutput, ApfParams,
+};
 pub use draws::{DrawKind, Draws, Tape, TapeFault};
 pub use episode::{
     Collision, CollisionKind, Judgement, Mode, Outcome, PursuerStatus, StepReport, World,

@@ -13,7 +13,9 @@ use super::config::ActionSpace;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{decode_action, obs_width, EnvConfig, Mode, Outcome, NUM_ACTIONS};
+use crate::pursuit::{
+    action_heading, decode_action, obs_width, EnvConfig, Mode, Outcome, NUM_ACTIONS,
+};
 use crate::validate::episode_rng;
 
 /// What a batch of episodes runs.
@@ -67,23 +69,6 @@ pub fn run(
         .par_iter()
         .map(|&(index, epsilon)| episode(policy, opts, index, epsilon))
         .collect()
-}
-
-/// The expected heading of action `a` in the headings action space, for a pursuer
-/// heading `own`: `own` turned by a·15°, counter-clockwise (the sign of the observation's
-/// angles: a heading at +90° is the one φ calls +0.5), actions 13–23 being the turns of
-/// −165° … −15°.
-///
-/// Relative to the pursuer, because its observation is: every angle in it is measured from
-/// its own heading, which it does not observe, so a heading in the arena frame would ask
-/// the network for the one thing it cannot know (in arena-frame headings, ME learned
-/// nothing in 1900 episodes: a collision in every training episode; in its own frame,
-/// 0.52 success within 500).
-pub fn action_heading(a: u8, own: Vec2) -> Vec2 {
-    let th = a as f64 * std::f64::consts::TAU / NUM_ACTIONS as f64;
-    let (s, c) = th.sin_cos();
-    let h = own / own.norm().max(1e-12);
-    Vec2::new(c * h.x - s * h.y, s * h.x + c * h.y)
 }
 
 fn episode(
@@ -189,6 +174,59 @@ mod tests {
         write_onnx(&NetWeights::random(seed), &p).unwrap();
         let pol = OnnxPolicy::load(p.to_str().unwrap()).unwrap();
         (dir, pol)
+    }
+
+    #[test]
+    fn validate_runs_a_heading_model_as_the_trainer_acts_on_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let (tagged, plain) = (dir.path().join("h.onnx"), dir.path().join("p.onnx"));
+        let w = NetWeights::random(21);
+        crate::policy::export::write_onnx_headings(&w, &tagged).unwrap();
+        write_onnx(&w, &plain).unwrap();
+        let heading = OnnxPolicy::load_any(tagged.to_str().unwrap()).unwrap();
+        assert!(heading.picks_headings());
+        assert!(OnnxPolicy::load(tagged.to_str().unwrap()).is_err());
+        let arena = Arc::new(Arena::load("training").unwrap());
+        let env = EnvConfig::default();
+        let opts = RolloutOptions {
+            arena: &arena,
+            env: &env,
+            pursuers: 4,
+            mode: Mode::Validation,
+            actions: ActionSpace::Headings,
+            seed: 9,
+            collect: false,
+        };
+        let idx: Vec<(usize, f64)> = (0..24).map(|i| (i, 0.0)).collect();
+        // The trainer acts on an untagged copy of the same network.
+        let ours = run(
+            &OnnxPolicy::load(plain.to_str().unwrap()).unwrap(),
+            &opts,
+            &idx,
+        )
+        .unwrap();
+        let vopts = validate::Options {
+            episodes: 24,
+            seed: 9,
+            pursuers: 4,
+            arena: arena.clone(),
+            env: env.clone(),
+            record: None,
+            vehicle: None,
+        };
+        let theirs = validate::run(&heading, &vopts, &|_| {}).unwrap();
+        assert_eq!(theirs.actions, "headings");
+        for (a, b) in ours.iter().zip(&theirs.results) {
+            assert_eq!((a.index, a.outcome, a.steps), (b.index, b.outcome, b.steps));
+        }
+        // The same network read as (λ, η) flies other episodes.
+        let as_apf = OnnxPolicy::load(plain.to_str().unwrap()).unwrap();
+        let apf = validate::run(&as_apf, &vopts, &|_| {}).unwrap();
+        assert_eq!(apf.actions, "apf-a");
+        assert_ne!(
+            apf.results.iter().map(|r| r.steps).collect::<Vec<_>>(),
+            theirs.results.iter().map(|r| r.steps).collect::<Vec<_>>()
+        );
     }
 
     #[test]

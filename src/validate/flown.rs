@@ -101,7 +101,7 @@ fn episode(
 ) -> Result<EpisodeResult, PolicyError> {
     let mut rng = episode_rng(opts.seed, index);
     let world = World::reset(&opts.arena, opts.pursuers, &mut rng);
-    let (outcome, steps) = fly(
+    let end = fly(
         policy,
         &opts.arena,
         &opts.env,
@@ -111,16 +111,12 @@ fn episode(
         rng,
         timing_rng(opts.seed, index),
     )?;
-    Ok(EpisodeResult {
-        index,
-        outcome,
-        steps,
-    })
+    Ok(EpisodeResult { index, ..end })
 }
 
 /// Flies one pursuit from `world`'s positions: `cfg` must list its pursuers and then an
 /// evader drone ([`Flown::gateway_for`]); `zigzag` feeds the evader's draws, `timing` the
-/// mocap noise and setpoint delays. Returns the outcome and the tick count.
+/// mocap noise and setpoint delays. Returns how it ended (with index 0).
 #[allow(clippy::too_many_arguments)]
 pub fn fly(
     policy: &dyn Policy,
@@ -131,7 +127,7 @@ pub fn fly(
     world: &World,
     zigzag: ChaCha8Rng,
     mut timing: ChaCha8Rng,
-) -> Result<(Outcome, u32), PolicyError> {
+) -> Result<EpisodeResult, PolicyError> {
     let n = world.n();
     let mut pursuit = Pursuit::new(
         arena.clone(),
@@ -205,7 +201,13 @@ pub fn fly(
             .collect();
         let out = pursuit.tick(&poses[..n], poses[n])?;
         if let Some(outcome) = out.outcome {
-            return Ok((outcome, out.t));
+            return Ok(EpisodeResult {
+                index: 0,
+                outcome,
+                steps: out.t,
+                collision: out.collisions.iter().map(|c| c.kind).min(),
+                first_capture: pursuit.world().first_capture,
+            });
         }
         let mut setpoints = out.pursuer_velocity.clone();
         lag.endgame(arena, cfg, pursuit.world(), &mut setpoints);
@@ -240,7 +242,13 @@ pub fn fly(
         // A pursuit the tick has not ended by its step limit (it judges timeouts itself)
         // cannot run on: a guard against a model that never ends.
         if out.t > env.max_steps + 1 {
-            return Ok((Outcome::Timeout, out.t));
+            return Ok(EpisodeResult {
+                index: 0,
+                outcome: Outcome::Timeout,
+                steps: out.t,
+                collision: None,
+                first_capture: pursuit.world().first_capture,
+            });
         }
     }
 }

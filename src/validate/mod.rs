@@ -25,8 +25,9 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::arena::Arena;
+use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{obs_width, EnvConfig, Mode, Outcome, World};
+use crate::pursuit::{action_heading, obs_width, CollisionKind, EnvConfig, Mode, Outcome, World};
 
 pub use flown::{fly, timing_rng, Flown};
 pub use record::Recorder;
@@ -72,6 +73,52 @@ pub struct EpisodeResult {
     pub index: usize,
     pub outcome: Outcome,
     pub steps: u32,
+    /// What the episode's last step collided with (the first in [`CollisionKind`]'s
+    /// order when several collided), for a collision.
+    pub collision: Option<CollisionKind>,
+    /// The step of the first capture, whatever the outcome.
+    pub first_capture: Option<u32>,
+}
+
+/// Collision episodes by what ended them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct CollisionBreakdown {
+    /// With a pursuer that had captured (or captured in that step).
+    pub captured_pursuer: usize,
+    /// Between two pursuers still chasing.
+    pub active_pursuer: usize,
+    pub obstacle: usize,
+    pub wall: usize,
+}
+
+impl CollisionBreakdown {
+    /// The breakdown of `results`' collisions.
+    pub fn of(results: &[EpisodeResult]) -> CollisionBreakdown {
+        let mut b = CollisionBreakdown::default();
+        for kind in results.iter().filter_map(|r| r.collision) {
+            *b.count_mut(kind) += 1;
+        }
+        b
+    }
+
+    /// The count of one kind.
+    pub fn count(&self, kind: CollisionKind) -> usize {
+        match kind {
+            CollisionKind::CapturedPursuer => self.captured_pursuer,
+            CollisionKind::ActivePursuer => self.active_pursuer,
+            CollisionKind::Obstacle => self.obstacle,
+            CollisionKind::Wall => self.wall,
+        }
+    }
+
+    fn count_mut(&mut self, kind: CollisionKind) -> &mut usize {
+        match kind {
+            CollisionKind::CapturedPursuer => &mut self.captured_pursuer,
+            CollisionKind::ActivePursuer => &mut self.active_pursuer,
+            CollisionKind::Obstacle => &mut self.obstacle,
+            CollisionKind::Wall => &mut self.wall,
+        }
+    }
 }
 
 /// A proportion with its 95% Wilson score interval.
@@ -164,6 +211,10 @@ pub struct Summary {
     pub pursuers: usize,
     /// `reference` (the reference's kinematics) or the vehicle model flown.
     pub vehicle: String,
+    /// The episode rule the outcomes were judged by ([`crate::pursuit::CaptureRule`]).
+    pub rule: String,
+    /// What the policy's actions are: `apf-a` (λ, η) or `headings`.
+    pub actions: String,
     /// The seed, or the first of `seeds`.
     pub seed: u64,
     /// Every seed whose episodes are counted here (one, unless pooled).
@@ -182,6 +233,14 @@ pub struct Summary {
     pub mean_capture_time_s: Option<f64>,
     /// Half-width of its 95% interval.
     pub capture_time_ci95_s: Option<f64>,
+    /// Collisions by what ended the episode.
+    pub collision_breakdown: CollisionBreakdown,
+    /// Episodes in which some pursuer captured, whatever the outcome.
+    pub first_captures: usize,
+    pub first_capture_rate: f64,
+    pub first_capture_ci95: [f64; 2],
+    /// Mean time of the first capture over those episodes (s).
+    pub mean_first_capture_time_s: Option<f64>,
     /// Environment steps simulated, over all episodes.
     pub steps: u64,
     pub wall_s: f64,
@@ -205,9 +264,23 @@ pub fn run(
         )));
     }
     let k = opts.pursuers - 1;
+    opts.env
+        .rule
+        .check(opts.pursuers)
+        .map_err(ValidateError::Invalid)?;
+    opts.arena
+        .check_team(opts.pursuers, opts.env.teammate_collision)
+        .map_err(ValidateError::Invalid)?;
     // Fail early, on the calling thread, if the policy cannot run this swarm.
     drop(policy.runner(k)?);
     if let Some(flown) = &opts.vehicle {
+        if policy.picks_headings() {
+            return Err(ValidateError::Invalid(format!(
+                "{} picks headings: the gateway (and so --vehicle) flies APF-A parameters only; \
+                 validate it on the reference kinematics",
+                policy.describe()
+            )));
+        }
         if opts.record.is_some() {
             return Err(ValidateError::Invalid(
                 "--record writes the reference's kinematics; it does not combine with --vehicle"
@@ -219,6 +292,7 @@ pub fn run(
         let wall_s = start.elapsed().as_secs_f64();
         return Ok(summarise(
             policy.describe(),
+            actions_name(policy),
             opts,
             vec![opts.seed],
             results,
@@ -249,6 +323,7 @@ pub fn run(
     let wall_s = start.elapsed().as_secs_f64();
     Ok(summarise(
         policy.describe(),
+        actions_name(policy),
         opts,
         vec![opts.seed],
         results,
@@ -291,12 +366,24 @@ pub fn pool(opts: &Options, runs: &[Summary]) -> Summary {
         .collect();
     let seeds = runs.iter().flat_map(|s| s.seeds.iter().copied()).collect();
     let policy = runs.first().map(|s| s.policy.clone()).unwrap_or_default();
+    let actions = runs.first().map(|s| s.actions.clone()).unwrap_or_default();
     let wall_s = runs.iter().map(|s| s.wall_s).sum();
-    summarise(policy, opts, seeds, results, wall_s)
+    summarise(policy, actions, opts, seeds, results, wall_s)
+}
+
+/// `apf-a` or `headings`: what `policy`'s actions are.
+fn actions_name(policy: &dyn Policy) -> String {
+    if policy.picks_headings() {
+        "headings"
+    } else {
+        "apf-a"
+    }
+    .into()
 }
 
 fn summarise(
     policy: String,
+    actions: String,
     opts: &Options,
     seeds: Vec<u64>,
     results: Vec<EpisodeResult>,
@@ -320,6 +407,12 @@ fn summarise(
         })
     });
     let steps: u64 = results.iter().map(|r| r.steps as u64).sum();
+    let firsts: Vec<f64> = results
+        .iter()
+        .filter_map(|r| r.first_capture)
+        .map(|t| t as f64 * opts.env.dt)
+        .collect();
+    let first = Rate::wilson(firsts.len(), results.len());
     Summary {
         policy,
         arena: opts.arena.name.clone(),
@@ -328,6 +421,8 @@ fn summarise(
             .vehicle
             .as_ref()
             .map_or("reference".into(), |f| f.model.name.clone()),
+        rule: opts.env.rule.to_string(),
+        actions,
         seed: seeds.first().copied().unwrap_or(opts.seed),
         seeds,
         episodes: rates.counted,
@@ -342,6 +437,12 @@ fn summarise(
         timeout_ci95: rates.timeout_ci95,
         mean_capture_time_s: mean,
         capture_time_ci95_s: ci,
+        collision_breakdown: CollisionBreakdown::of(&results),
+        first_captures: firsts.len(),
+        first_capture_rate: first.rate,
+        first_capture_ci95: [first.low, first.high],
+        mean_first_capture_time_s: (!firsts.is_empty())
+            .then(|| firsts.iter().sum::<f64>() / firsts.len() as f64),
         steps,
         wall_s,
         steps_per_s: if wall_s > 0.0 {
@@ -368,10 +469,13 @@ struct Running {
     recorder: Option<Recorder>,
 }
 
-fn start_episode(opts: &Options, index: usize) -> Running {
+fn start_episode(opts: &Options, index: usize, headings: bool) -> Running {
     let mut rng = episode_rng(opts.seed, index);
     let world = World::reset(&opts.arena, opts.pursuers, &mut rng);
-    let recorder = opts.record.as_ref().map(|_| Recorder::new(index, &world));
+    let recorder = opts
+        .record
+        .as_ref()
+        .map(|_| Recorder::new(index, &world, &opts.env.rule, headings));
     Running {
         index,
         world,
@@ -389,12 +493,14 @@ fn run_lane(
 ) -> Result<Vec<EpisodeResult>, ValidateError> {
     let n = opts.pursuers;
     let width = obs_width(k);
+    let headings = policy.picks_headings();
     let mut runner = policy.runner(k)?;
     let mut running: Vec<Running> = queue
         .by_ref()
         .take(SLOTS)
-        .map(|i| start_episode(opts, i))
+        .map(|i| start_episode(opts, i, headings))
         .collect();
+    let mut desired = vec![Vec2::zeros(); n];
     let mut results = Vec::new();
     let mut obs64 = vec![0.0f64; n * width];
     let mut obs = Vec::with_capacity(SLOTS * n * width);
@@ -412,14 +518,30 @@ fn run_lane(
             let rows = i * n..(i + 1) * n;
             let params = &decisions.params[rows.clone()];
             let attention = &decisions.attention[rows.start * k..rows.end * k];
-            let report = r.world.step(
-                &opts.arena,
-                &opts.env,
-                Mode::Validation,
-                params,
-                attention,
-                &mut r.rng,
-            );
+            let report = if headings {
+                // The paper's ME and D3QN-att: the action is a heading, relative to the
+                // pursuer's own, as the trainer acts on it.
+                for (j, d) in desired.iter_mut().enumerate() {
+                    let a = decisions.actions[rows.start + j].unwrap_or(0);
+                    *d = action_heading(a, r.world.headings[j]);
+                }
+                r.world.step_headings(
+                    &opts.arena,
+                    &opts.env,
+                    Mode::Validation,
+                    &desired,
+                    &mut r.rng,
+                )
+            } else {
+                r.world.step(
+                    &opts.arena,
+                    &opts.env,
+                    Mode::Validation,
+                    params,
+                    attention,
+                    &mut r.rng,
+                )
+            };
             if let Some(rec) = &mut r.recorder {
                 rec.step(
                     &r.world,
@@ -427,6 +549,7 @@ fn run_lane(
                     params,
                     attention,
                     k,
+                    &report.collisions,
                 );
             }
             if let Some(outcome) = report.outcome {
@@ -436,6 +559,8 @@ fn run_lane(
                         index: r.index,
                         outcome,
                         steps: r.world.t,
+                        collision: report.collisions.iter().map(|c| c.kind).min(),
+                        first_capture: r.world.first_capture,
                     },
                 ));
             }
@@ -443,7 +568,9 @@ fn run_lane(
         // Replace finished episodes in place (highest slot first keeps indices valid).
         for &(i, res) in finished.iter().rev() {
             let done = match queue.next() {
-                Some(next) => std::mem::replace(&mut running[i], start_episode(opts, next)),
+                Some(next) => {
+                    std::mem::replace(&mut running[i], start_episode(opts, next, headings))
+                }
                 None => running.remove(i),
             };
             if let (Some(mut rec), Some(dir)) = (done.recorder, &opts.record) {

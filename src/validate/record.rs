@@ -8,11 +8,15 @@ use serde_json::json;
 
 use super::EpisodeResult;
 use crate::geom::Vec2;
-use crate::pursuit::{ApfParams, World};
+use crate::pursuit::{ApfParams, CaptureRule, Collision, World};
 
 /// Collects one episode's lines in memory; written when the episode ends.
 pub struct Recorder {
     lines: Vec<String>,
+    /// The policy picks headings: its (λ, η) and attention mean nothing and are left out.
+    headings: bool,
+    /// The collisions of the last step recorded.
+    last_collisions: Vec<Collision>,
 }
 
 fn m(v: &Vec2) -> [f64; 2] {
@@ -20,11 +24,14 @@ fn m(v: &Vec2) -> [f64; 2] {
 }
 
 impl Recorder {
-    /// Starts a recording with the episode's initial state.
-    pub fn new(index: usize, world: &World) -> Recorder {
+    /// Starts a recording with the episode's initial state, under `rule`, of a policy that
+    /// picks APF-A parameters or (`headings`) headings.
+    pub fn new(index: usize, world: &World, rule: &CaptureRule, headings: bool) -> Recorder {
         let header = json!({
             "episode": index,
             "units": "m",
+            "rule": rule.to_string(),
+            "actions": if headings { "headings" } else { "apf-a" },
             "t": 0,
             "pursuers": world.positions.iter().map(m).collect::<Vec<_>>(),
             "headings": world.headings.iter().map(|h| [h.x, h.y]).collect::<Vec<_>>(),
@@ -32,10 +39,13 @@ impl Recorder {
         });
         Recorder {
             lines: vec![header.to_string()],
+            headings,
+            last_collisions: Vec::new(),
         }
     }
 
-    /// Records the state after a step and the decisions that led to it.
+    /// Records the state after a step, the decisions that led to it and what collided
+    /// in it (a `collisions` list, on the steps that have any).
     pub fn step(
         &mut self,
         world: &World,
@@ -43,27 +53,45 @@ impl Recorder {
         params: &[ApfParams],
         attention: &[f64],
         k: usize,
+        collisions: &[Collision],
     ) {
-        let line = json!({
+        let mut line = json!({
             "t": world.t,
             "pursuers": world.positions.iter().map(m).collect::<Vec<_>>(),
             "headings": world.headings.iter().map(|h| [h.x, h.y]).collect::<Vec<_>>(),
             "evader": m(&world.evader),
             "status": world.status,
             "actions": actions,
-            "lambda": params.iter().map(|p| p.lambda).collect::<Vec<_>>(),
-            "eta": params.iter().map(|p| p.eta).collect::<Vec<_>>(),
-            "attention": attention.chunks(k.max(1)).collect::<Vec<_>>(),
         });
+        if !self.headings {
+            line["lambda"] = json!(params.iter().map(|p| p.lambda).collect::<Vec<_>>());
+            line["eta"] = json!(params.iter().map(|p| p.eta).collect::<Vec<_>>());
+            line["attention"] = json!(attention.chunks(k.max(1)).collect::<Vec<_>>());
+        }
+        if !collisions.is_empty() {
+            line["collisions"] = json!(collisions);
+        }
+        self.last_collisions = collisions.to_vec();
         self.lines.push(line.to_string());
     }
 
     /// Appends the outcome line.
     pub fn finish(&mut self, res: EpisodeResult, dt: f64) {
+        // The collision that ended the episode: its kind and the pursuers in it (the
+        // pair, for two pursuers).
+        let collision = res.collision.map(|kind| {
+            let c = self.last_collisions.iter().find(|c| c.kind == kind);
+            let pursuers: Vec<usize> = c
+                .map(|c| std::iter::once(c.pursuer).chain(c.with).collect())
+                .unwrap_or_default();
+            json!({ "kind": kind, "pursuers": pursuers })
+        });
         let line = json!({
             "outcome": res.outcome,
             "steps": res.steps,
             "capture_time_s": (res.outcome == crate::pursuit::Outcome::Captured).then_some(res.steps as f64 * dt),
+            "first_capture_step": res.first_capture,
+            "collision": collision,
         });
         self.lines.push(line.to_string());
     }
