@@ -13,6 +13,7 @@ pub mod counterfactual;
 pub mod foxglove;
 pub mod frames;
 pub mod gateway;
+pub mod generalise;
 pub mod geom;
 pub mod link;
 pub mod mocap;

@@ -10,9 +10,9 @@ mod cli;
 use cli::shared::block_on;
 use cli::{
     analyse::AnalyseArgs, bench_api::BenchApiArgs, bench_loop::BenchLoopArgs,
-    campaign::CampaignArgs, conformance::ConformanceArgs, export::ExportArgs, load::LoadArgs,
-    mocap::MocapCommand, replay::ReplayArgs, run::RunArgs, serve::ServeArgs, sim::SimArgs,
-    train::TrainArgs, validate::ValidateArgs,
+    campaign::CampaignArgs, conformance::ConformanceArgs, export::ExportArgs,
+    generalise::GeneraliseArgs, load::LoadArgs, mocap::MocapCommand, replay::ReplayArgs,
+    run::RunArgs, serve::ServeArgs, sim::SimArgs, train::TrainArgs, validate::ValidateArgs,
 };
 
 #[derive(Parser)]
@@ -30,6 +30,9 @@ struct Cli {
 enum Command {
     /// Run validation-mode episodes of a policy and report success, collision and timeout rates.
     Validate(ValidateArgs),
+    /// The paper's generalisation study: policies' success over team sizes and arenas
+    /// relative to their training scenario, and the AHD of their embeddings.
+    Generalise(GeneraliseArgs),
     /// Check the pursuit core (and a policy) against reference vectors.
     Conformance(ConformanceArgs),
     /// Train a policy with DACOOP-A (or one of the paper's comparisons) and export it.
@@ -106,6 +109,7 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Validate(a) => cli::validate::run(a),
+        Command::Generalise(a) => cli::generalise::run(a),
         Command::Conformance(a) => cli::conformance::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Sweep { command } => cli::sweep::run(command),

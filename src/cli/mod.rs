@@ -6,6 +6,7 @@ pub mod bench_loop;
 pub mod campaign;
 pub mod conformance;
 pub mod export;
+pub mod generalise;
 pub mod load;
 pub mod mocap;
 pub mod replay;

@@ -313,7 +313,13 @@ pub fn read_onnx_weights(path: &Path) -> Result<NetWeights, ExportError> {
         path: p.clone(),
         message: e.to_string(),
     })?;
-    let model = ModelProto::decode(bytes.as_slice()).map_err(|e| ExportError::Read {
+    onnx_weights_from_bytes(&p, &bytes)
+}
+
+/// [`read_onnx_weights`] of a model held in memory; `label` names it in errors.
+pub fn onnx_weights_from_bytes(label: &str, bytes: &[u8]) -> Result<NetWeights, ExportError> {
+    let p = label.to_string();
+    let model = ModelProto::decode(bytes).map_err(|e| ExportError::Read {
         path: p.clone(),
         message: format!("not an ONNX model: {e}"),
     })?;

@@ -96,6 +96,20 @@ pub fn default_policy() -> Result<OnnxPolicy, PolicyError> {
     OnnxPolicy::from_bytes("default (fixtures/policies/default.onnx)", DEFAULT_MODEL)
 }
 
+/// The weights of the policy `spec` names (`default` or an ONNX file), for what reads the
+/// network itself rather than running it (the embeddings of `dacoop generalise --ahd`).
+pub fn weights_of_spec(spec: &str) -> Result<export::NetWeights, PolicyError> {
+    let w = if spec == DEFAULT_SPEC {
+        export::onnx_weights_from_bytes("default (fixtures/policies/default.onnx)", DEFAULT_MODEL)
+    } else {
+        export::read_onnx_weights(std::path::Path::new(spec))
+    };
+    w.map_err(|e| PolicyError::Read {
+        path: spec.to_string(),
+        message: e.to_string(),
+    })
+}
+
 /// The policy named on a command line: `default` (the project's trained policy), `apf`
 /// (the fixed-parameter baseline) or a path to an ONNX model, optionally with plain APF
 /// (attention ignored by the potential field).

@@ -328,7 +328,7 @@ fn neighbours(w: usize) -> Result<usize> {
 /// `dst` (m×n, row stride `ldd`) = `dst` if `acc` (else 0) + A·B, where A(i, l) is
 /// `a[i·ars + l·acs]` and B(l, j) is `b[l·brs + j·bcs]`: any transposition is a choice of
 /// strides. One thread, so the same inputs give the same bits.
-fn matmul(
+pub(crate) fn matmul(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     ldd: usize,
@@ -580,6 +580,33 @@ fn forward(
         q.iter_mut().for_each(|q| *q = *q - mean + val);
     }
 }
+
+/// The integrated embedding e_i = Σ_j α_ji e_ji of each of `obs`' rows (`width` wide):
+/// the attention-weighted neighbour embedding layer2 reads beside the local part (the
+/// mean embedding for a mean-embedding network, whose exported attention is zero and so
+/// uniform), 128 numbers a row, row after row. The paper's TABLE variation measures how it
+/// moves between team sizes.
+pub fn integrated_embeddings(w: &NetWeights, obs: &[f32], width: usize) -> Result<Vec<f32>> {
+    neighbours(width)?;
+    if !obs.len().is_multiple_of(width) {
+        return Err(NetError(format!(
+            "{} values are no whole number of observations {width} wide",
+            obs.len()
+        )));
+    }
+    let p = flat_of(w)?;
+    let n = obs.len() / width;
+    let mut a = Acts::default();
+    forward(&p, obs, width, n, n, false, &mut a);
+    let mut out = Vec::with_capacity(n * EMBED);
+    for u in a.u.chunks_exact(U) {
+        out.extend_from_slice(&u[LOCAL..]);
+    }
+    Ok(out)
+}
+
+/// Width of [`integrated_embeddings`]' rows.
+pub const EMBEDDING: usize = EMBED;
 
 /// Gradient buffers of the backward pass, kept between steps.
 #[derive(Default)]
@@ -1302,6 +1329,36 @@ mod tests {
             }
         }
         assert!(zeros > 0, "some moments decayed from subnormal to zero");
+    }
+
+    #[test]
+    fn integrated_embeddings_are_the_attention_weighted_neighbour_embeddings() {
+        let w = NetWeights::random(8);
+        let b = batch(5, 3, 2);
+        let e = integrated_embeddings(&w, &b.obs, b.width).unwrap();
+        assert_eq!(e.len(), 5 * EMBEDDING);
+        let l = Learner::new(LearnerConfig::default(), &w).unwrap();
+        let (_, alpha) = l.act(&b.obs, b.width).unwrap();
+        // By hand: f_e = ReLU(W1 x + b1) per neighbour, weighted by the attention.
+        let (w1, b1) = (&w.tensors["layer1.weight"].1, &w.tensors["layer1.bias"].1);
+        for r in 0..5 {
+            let o = &b.obs[r * b.width..(r + 1) * b.width];
+            for c in 0..EMBEDDING {
+                let want: f32 = (0..3)
+                    .map(|j| {
+                        let x = &o[LOCAL + 2 * j..LOCAL + 2 * j + 2];
+                        let f = (w1[2 * c] * x[0] + w1[2 * c + 1] * x[1] + b1[c]).max(0.0);
+                        alpha[r * 3 + j] * f
+                    })
+                    .sum();
+                let got = e[r * EMBEDDING + c];
+                assert!(
+                    (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                    "{r},{c}: {got} {want}"
+                );
+            }
+        }
+        assert!(integrated_embeddings(&w, &b.obs[..b.width - 1], b.width).is_err());
     }
 
     #[test]
