@@ -29,6 +29,38 @@ fn an_obstacle_outside_the_boundary_names_the_obstacle() {
 }
 
 #[test]
+fn a_start_region_touching_an_obstacle_is_refused_with_the_distance() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The pursuer region reaches 0.05 m below the obstacle at y = 1.0 m.
+    let p = write(
+        tmp.path(),
+        "tight.toml",
+        "[boundary]\nmin = [0.0, 0.0]\nmax = [3.6, 5.0]\n[[obstacles]]\nkind = \"rect\"\nmin = [0.9, 1.0]\nmax = [1.55, 1.1]\n[spawn]\npursuers = { min = [0.2, 0.2], max = [3.4, 0.95] }\nevader = { min = [0.2, 4.2], max = [3.4, 4.8] }\n",
+    );
+    let out = dacoop(&["validate", "--arena", &p, "--episodes", "1"]);
+    assert_one_line_error(
+        &out,
+        &["tight.toml", "spawn.pursuers", "0.050 m", "obstacles[0]"],
+    );
+    // And one whose rows would not fit: 21 pursuers 0.7 m apart in a 0.6 m tall region.
+    let p = write(
+        tmp.path(),
+        "rows.toml",
+        "[boundary]\nmin = [0.0, 0.0]\nmax = [3.6, 5.0]\n[spawn]\npursuer_spacing = 0.7\n",
+    );
+    let out = dacoop(&[
+        "validate",
+        "--arena",
+        &p,
+        "--episodes",
+        "1",
+        "--pursuers",
+        "21",
+    ]);
+    assert_one_line_error(&out, &["21 pursuers", "pursuers 0 and 5", "0.150 m apart"]);
+}
+
+#[test]
 fn unknown_keys_and_wrong_types_in_an_arena_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let p = write(

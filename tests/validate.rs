@@ -171,6 +171,122 @@ fn json_output_has_the_documented_fields() {
 }
 
 #[test]
+fn collisions_are_broken_down_and_the_rule_is_named() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors_anyk.onnx");
+    let run = |rule: &str| {
+        json(&dacoop(&[
+            "validate",
+            "--policy",
+            &m,
+            "--pursuers",
+            "5",
+            "--episodes",
+            "150",
+            "--capture-rule",
+            rule,
+            "--json",
+        ]))
+    };
+    let reference = run("reference");
+    let exempt = run("exempt-captured");
+    for v in [&reference, &exempt] {
+        let b = &v["collision_breakdown"];
+        let sum: u64 = ["captured_pursuer", "active_pursuer", "obstacle", "wall"]
+            .iter()
+            .map(|k| b[k].as_u64().unwrap())
+            .sum();
+        assert_eq!(sum, v["collisions"].as_u64().unwrap(), "{b}");
+        // Every success had a first capture.
+        assert!(v["first_captures"].as_u64() >= v["successes"].as_u64());
+    }
+    assert_eq!(reference["rule"], "reference");
+    assert_eq!(exempt["rule"], "exempt-captured");
+    // Five pursuers under the reference rule mostly collide with one that has captured;
+    // the exempt rule has no such collision, and first captures do not change.
+    assert!(
+        reference["collision_breakdown"]["captured_pursuer"]
+            .as_u64()
+            .unwrap()
+            > 30
+    );
+    assert_eq!(exempt["collision_breakdown"]["captured_pursuer"], 0);
+    assert_eq!(reference["first_captures"], exempt["first_captures"]);
+    assert!(exempt["successes"].as_u64() > reference["successes"].as_u64());
+    // The default rule is the reference's: unchanged results.
+    let plain = json(&dacoop(&[
+        "validate",
+        "--policy",
+        &m,
+        "--pursuers",
+        "5",
+        "--episodes",
+        "150",
+        "--json",
+    ]));
+    assert_eq!(plain["successes"], reference["successes"]);
+    assert_eq!(plain["steps"], reference["steps"]);
+}
+
+#[test]
+fn recordings_mark_the_pair_that_collided() {
+    let fx = need_fixtures!();
+    let m = model(&fx, "dacoop_a_authors_anyk.onnx");
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    let v = json(&dacoop(&[
+        "validate",
+        "--policy",
+        &m,
+        "--pursuers",
+        "5",
+        "--episodes",
+        "20",
+        "--json",
+        "--record",
+        rec.to_str().unwrap(),
+    ]));
+    let mut pairs = 0;
+    for i in 0..20 {
+        let lines = read_recording(&rec.join(format!("episode-{i:06}.jsonl")));
+        assert_eq!(lines[0]["rule"], "reference");
+        let end = lines.last().unwrap();
+        if end["outcome"] != "collision" {
+            assert!(end["collision"].is_null());
+            continue;
+        }
+        let kind = end["collision"]["kind"].as_str().unwrap();
+        let who: Vec<usize> = end["collision"]["pursuers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p.as_u64().unwrap() as usize)
+            .collect();
+        // The last step lists the same collision, and a pair stands within 0.2 m.
+        let last = &lines[lines.len() - 2];
+        assert!(last["collisions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c["kind"] == kind && c["pursuer"] == who[0]));
+        if kind.ends_with("_pursuer") {
+            assert_eq!(who.len(), 2);
+            let p = |k: usize| {
+                let q = &last["pursuers"][k];
+                (q[0].as_f64().unwrap(), q[1].as_f64().unwrap())
+            };
+            let (a, b) = (p(who[0]), p(who[1]));
+            assert!(((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt() <= 0.2 + 1e-9);
+            if kind == "captured_pursuer" {
+                assert_eq!(last["status"][who[1]], "captured");
+            }
+            pairs += 1;
+        }
+    }
+    assert!(pairs > 0, "{v}");
+}
+
+#[test]
 fn table_output_reports_rates_with_intervals() {
     let out = dacoop(&[
         "validate",
