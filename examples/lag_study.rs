@@ -110,7 +110,7 @@ fn main() -> anyhow::Result<()> {
                         episode_rng(r, 1),
                         timing_rng(r, c as usize),
                     )
-                    .unwrap_or((Outcome::Timeout, 0))
+                    .map_or((Outcome::Timeout, 0), |e| (e.outcome, e.steps))
                 })
                 .collect();
             let caps: Vec<u32> = runs

@@ -175,10 +175,10 @@ pub fn run(opts: &StudyOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Study
 /// The relative performance of every (label, rule, scenario) in `cells` against
 /// `baseline` (arena name, team size); the baseline's own rows are 1 where defined.
 pub fn relative_table(cells: &[Cell], baseline: &(String, usize)) -> Vec<Relative> {
-    // (label, rule) → policy → scenario → seed → (successes, episodes)
+    // (label, rule) → policy → scenario → its cells (one a seed).
     type Key = (String, String);
-    let mut by: BTreeMap<Key, BTreeMap<String, BTreeMap<(String, usize), Vec<&Cell>>>> =
-        BTreeMap::new();
+    type ByScenario<'a> = BTreeMap<(String, usize), Vec<&'a Cell>>;
+    let mut by: BTreeMap<Key, BTreeMap<String, ByScenario>> = BTreeMap::new();
     let mut order: Vec<(String, usize)> = Vec::new();
     let mut keys: Vec<Key> = Vec::new();
     for c in cells {

@@ -630,9 +630,13 @@ mod tests {
         near.spawn.pursuers.max.y = 900.0;
         let e = near.check_team(3, 200.0).unwrap_err();
         assert!(e.contains("can start 0.100 m from obstacles["), "{e}");
-        for n in 2..=10 {
+        // The built-in region takes up to 27 (three rows of 9, 0.3 m apart); 28 need a
+        // fourth row, 0.2 m apart: refused.
+        for n in 2..=27 {
             Arena::training().check_team(n, 200.0).unwrap();
         }
+        let e = Arena::training().check_team(28, 200.0).unwrap_err();
+        assert!(e.contains("4 rows of 9"), "{e}");
     }
 
     #[test]
