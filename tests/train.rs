@@ -304,6 +304,17 @@ fn bad_configs_and_checkpoints_get_one_clear_line() {
     assert_one_line_error(&o, &["train.toml", "episods"]);
     let o = train(dir.path(), "[train]\nlr = -1\n", "x", &[]);
     assert_one_line_error(&o, &["train.lr"]);
+    let o = train(
+        dir.path(),
+        "[train]\ncapture_rule = \"quorum-4\"\n",
+        "x",
+        &[],
+    );
+    assert_one_line_error(&o, &["train.capture_rule", "never be reached by 3"]);
+    let o = train(dir.path(), "[train]\ncapture_rule = \"all\"\n", "x", &[]);
+    assert_one_line_error(&o, &["train.toml", "capture rule 'all'"]);
+    let o = train(dir.path(), "[train]\npursuers = 28\n", "x", &[]);
+    assert_one_line_error(&o, &["train.pursuers", "4 rows of 9"]);
     let o = train(dir.path(), "[train]\narena = \"nowhere\"\n", "x", &[]);
     assert_one_line_error(&o, &["nowhere"]);
     let o = dacoop(&["train", "--algo", "dqn", "--out", "x"]);

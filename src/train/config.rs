@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use crate::pursuit::CaptureRule;
 use serde::{Deserialize, Serialize};
 
 /// The paper's algorithm and its comparisons (§ V).
@@ -117,6 +118,9 @@ pub struct TrainConfig {
     pub validation_episodes: usize,
     /// Seed of the checkpoint validations (apart from `dacoop validate`'s default, 0).
     pub validation_seed: u64,
+    /// The episode rule training and its validations are judged by (default: the
+    /// reference's; see `dacoop validate --capture-rule`).
+    pub capture_rule: CaptureRule,
 }
 
 impl Default for TrainConfig {
@@ -148,6 +152,7 @@ impl Default for TrainConfig {
             validate_every: 100,
             validation_episodes: 100,
             validation_seed: 1_000_003,
+            capture_rule: CaptureRule::REFERENCE,
         }
     }
 }
@@ -253,6 +258,9 @@ impl TrainConfig {
         if self.target_sync == 0 {
             return Err("train.target_sync must be at least 1".into());
         }
+        self.capture_rule
+            .check(self.pursuers)
+            .map_err(|e| format!("train.capture_rule: {e}"))?;
         let unit = [
             ("gamma", self.gamma),
             ("priority_alpha", self.priority_alpha),

@@ -264,6 +264,9 @@ pub fn train(
 ) -> Result<TrainSummary, TrainError> {
     cfg.check().map_err(TrainError::Config)?;
     let arena = Arc::new(Arena::load(&cfg.arena).map_err(|e| TrainError::Config(e.to_string()))?);
+    arena
+        .check_team(cfg.pursuers, EnvConfig::default().teammate_collision)
+        .map_err(|e| TrainError::Config(format!("train.pursuers: {e}")))?;
     let files = RunFiles {
         dir: out.to_path_buf(),
     };
@@ -353,7 +356,10 @@ pub fn train(
         cfg: cfg.clone(),
         files,
         arena,
-        env: EnvConfig::default(),
+        env: EnvConfig {
+            rule: cfg.capture_rule,
+            ..EnvConfig::default()
+        },
         learner,
         replay,
         run,
