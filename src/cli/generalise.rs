@@ -101,28 +101,7 @@ fn label_of(spec: &str) -> (String, String) {
 }
 
 pub fn run(a: GeneraliseArgs) -> anyhow::Result<ExitCode> {
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    if a.seeds == 0 {
-        bail!("--seeds must be at least 1");
-    }
-    let Some(last_seed) = a.seed.checked_add(a.seeds - 1) else {
-        bail!(
-            "--seed {} with --seeds {} runs past the largest seed",
-            a.seed,
-            a.seeds
-        );
-    };
-    if let Some(t) = a.threads {
-        if t == 0 {
-            bail!("--threads must be at least 1");
-        }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build_global()
-            .context("starting worker threads")?;
-    }
+    let seeds = super::shared::episode_plan(a.episodes, a.seed, a.seeds, a.threads)?;
     let pursuers = parse_sizes(&a.pursuers)?;
     let arenas: Vec<Arc<Arena>> = a
         .arenas
@@ -146,7 +125,6 @@ pub fn run(a: GeneraliseArgs) -> anyhow::Result<ExitCode> {
             policy,
         });
     }
-    let seeds: Vec<u64> = (a.seed..=last_seed).collect();
     let opts = StudyOptions {
         policies,
         arenas,

@@ -40,6 +40,36 @@ impl Signals {
 }
 
 /// Says how a shutdown's landing ended.
+/// The checks and setup every episode-running command shares: at least one episode and
+/// one seed, seeds `seed ..= seed + seeds − 1` (returned), and a global pool of `threads`
+/// workers when given.
+pub fn episode_plan(
+    episodes: usize,
+    seed: u64,
+    seeds: u64,
+    threads: Option<usize>,
+) -> anyhow::Result<Vec<u64>> {
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let Some(last_seed) = seed.checked_add(seeds - 1) else {
+        bail!("--seed {seed} with --seeds {seeds} runs past the largest seed");
+    };
+    if let Some(t) = threads {
+        if t == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("starting worker threads")?;
+    }
+    Ok((seed..=last_seed).collect())
+}
+
 pub fn report_landing(landing: &dacoop::gateway::Landing) {
     use dacoop::gateway::Landing;
     match landing {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use clap::Args;
 
 use dacoop::arena::Arena;
@@ -81,28 +81,7 @@ pub struct ValidateArgs {
 }
 
 pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    if a.seeds == 0 {
-        bail!("--seeds must be at least 1");
-    }
-    let Some(last_seed) = a.seed.checked_add(a.seeds - 1) else {
-        bail!(
-            "--seed {} with --seeds {} runs past the largest seed",
-            a.seed,
-            a.seeds
-        );
-    };
-    if let Some(t) = a.threads {
-        if t == 0 {
-            bail!("--threads must be at least 1");
-        }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build_global()
-            .context("starting worker threads")?;
-    }
+    let seeds = super::shared::episode_plan(a.episodes, a.seed, a.seeds, a.threads)?;
     let arena = Arc::new(Arena::load(&a.arena)?);
     if a.policy != "apf" && (a.lambda.is_some() || a.eta.is_some()) {
         bail!(
@@ -144,7 +123,6 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         record: a.record.clone(),
         vehicle,
     };
-    let seeds: Vec<u64> = (a.seed..=last_seed).collect();
     let bar = indicatif::ProgressBar::new(a.episodes as u64 * a.seeds);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
