@@ -496,6 +496,27 @@ fn the_shipped_default_policy_captures_in_at_least_85_percent_of_1000_episodes()
     );
 }
 
+#[test]
+fn the_shipped_comparison_policies_capture_with_their_own_actions() {
+    // ME and D3QN-att, trained by `dacoop train --algo me|d3qn-att` at the default
+    // policy's budget and picked on seed 1000003 (docs/training.md, "The comparison
+    // policies"). Measured on seed 0: ME 0.865, D3QN-att 0.841; held to 0.80.
+    for name in ["me.onnx", "d3qn-att.onnx"] {
+        let p = format!("{}/fixtures/policies/{name}", env!("CARGO_MANIFEST_DIR"));
+        let v = json(&dacoop(&[
+            "validate",
+            "--policy",
+            &p,
+            "--episodes",
+            "1000",
+            "--json",
+        ]));
+        assert_eq!(v["actions"], "headings", "{name}");
+        let s = v["success_rate"].as_f64().unwrap();
+        assert!(s >= 0.80, "{name}: success {s} over 1000 episodes: {v}");
+    }
+}
+
 /// The built-in gateway config with every safety distance at zero and speed limits above
 /// the policy's, so the safety filter never changes a setpoint, and `[control]` off (no
 /// prediction, no end-game rule, no shaping).
