@@ -94,7 +94,7 @@ fn a_recording_is_analysed_tick_by_tick_and_apf_is_refused() {
     let steps = std::fs::read_to_string(&ep)
         .unwrap()
         .lines()
-        .filter(|l| l.contains("\"actions\""))
+        .filter(|l| l.contains("\"actions\":["))
         .count() as u64;
     let out = dacoop(&["analyse", ep.to_str().unwrap(), "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
@@ -104,4 +104,7 @@ fn a_recording_is_analysed_tick_by_tick_and_apf_is_refused() {
     assert_eq!(n(&e["e1"]) + n(&e["e2"]) + n(&e["skipped"]), 3 * steps);
     let o = dacoop(&["analyse", "--policy", "apf", "--episodes", "1"]);
     common::assert_one_line_error(&o, &["apf", "value stream"]);
+    let me = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/me.onnx");
+    let o = dacoop(&["analyse", "--policy", me, "--episodes", "1"]);
+    common::assert_one_line_error(&o, &["me.onnx", "picks headings", "analyse"]);
 }

@@ -9,7 +9,7 @@ use clap::Args;
 
 use dacoop::analysis::{self, Report};
 use dacoop::arena::Arena;
-use dacoop::policy::{self, OnnxPolicy};
+use dacoop::policy::{self, OnnxPolicy, Policy};
 
 #[derive(Args)]
 pub struct AnalyseArgs {
@@ -39,7 +39,17 @@ fn onnx(spec: &str) -> anyhow::Result<OnnxPolicy> {
     Ok(match spec {
         policy::DEFAULT_SPEC => policy::default_policy()?,
         "apf" => bail!("policy apf has no value stream: analyse needs a DACOOP-A model (default or an ONNX file)"),
-        path => OnnxPolicy::load(path)?,
+        path => {
+            let p = OnnxPolicy::load_any(path)?;
+            if p.picks_headings() {
+                bail!(
+                    "{path} picks headings (trained with --algo me or d3qn-att): analyse studies \
+                     the attention and APF-A of models that pick (λ, η); validate and generalise \
+                     run heading models"
+                );
+            }
+            p
+        }
     })
 }
 
