@@ -256,7 +256,7 @@ fn every_comparison_trains_and_exports() {
         assert!(v.status.success(), "{algo}: {}", stderr(&v));
         let headings = matches!(algo, "me" | "d3qn-att");
         let want = if headings { "headings" } else { "apf-a" };
-        assert_eq!(json(&v)["actions"], want, "{algo}");
+        assert_eq!(json(&v)["action_space"], want, "{algo}");
         if headings {
             let gateway = dacoop::policy::from_spec(m, 0.0, 0.0, false).err().unwrap();
             let e = gateway.to_string();

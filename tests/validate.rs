@@ -511,7 +511,7 @@ fn the_shipped_comparison_policies_capture_with_their_own_actions() {
             "1000",
             "--json",
         ]));
-        assert_eq!(v["actions"], "headings", "{name}");
+        assert_eq!(v["action_space"], "headings", "{name}");
         let s = v["success_rate"].as_f64().unwrap();
         assert!(s >= 0.80, "{name}: success {s} over 1000 episodes: {v}");
     }

@@ -216,7 +216,7 @@ fn print_summary(s: &Summary) {
     };
     println!("arena      {}, {} pursuers, {seeds}", s.arena, s.pursuers);
     println!("rule       {}", s.rule);
-    println!("actions    {}", s.actions);
+    println!("actions    {}", s.action_space);
     println!("vehicles   {}", s.vehicle);
     println!(
         "episodes   {} in {:.2} s wall ({:.0} steps/s, {} threads)",

@@ -215,14 +215,14 @@ mod tests {
             vehicle: None,
         };
         let theirs = validate::run(&heading, &vopts, &|_| {}).unwrap();
-        assert_eq!(theirs.actions, "headings");
+        assert_eq!(theirs.action_space, "headings");
         for (a, b) in ours.iter().zip(&theirs.results) {
             assert_eq!((a.index, a.outcome, a.steps), (b.index, b.outcome, b.steps));
         }
         // The same network read as (λ, η) flies other episodes.
         let as_apf = OnnxPolicy::load(plain.to_str().unwrap()).unwrap();
         let apf = validate::run(&as_apf, &vopts, &|_| {}).unwrap();
-        assert_eq!(apf.actions, "apf-a");
+        assert_eq!(apf.action_space, "apf-a");
         assert_ne!(
             apf.results.iter().map(|r| r.steps).collect::<Vec<_>>(),
             theirs.results.iter().map(|r| r.steps).collect::<Vec<_>>()

@@ -214,7 +214,7 @@ pub struct Summary {
     /// The episode rule the outcomes were judged by ([`crate::pursuit::CaptureRule`]).
     pub rule: String,
     /// What the policy's actions are: `apf-a` (λ, η) or `headings`.
-    pub actions: String,
+    pub action_space: String,
     /// The seed, or the first of `seeds`.
     pub seed: u64,
     /// Every seed whose episodes are counted here (one, unless pooled).
@@ -366,7 +366,10 @@ pub fn pool(opts: &Options, runs: &[Summary]) -> Summary {
         .collect();
     let seeds = runs.iter().flat_map(|s| s.seeds.iter().copied()).collect();
     let policy = runs.first().map(|s| s.policy.clone()).unwrap_or_default();
-    let actions = runs.first().map(|s| s.actions.clone()).unwrap_or_default();
+    let actions = runs
+        .first()
+        .map(|s| s.action_space.clone())
+        .unwrap_or_default();
     let wall_s = runs.iter().map(|s| s.wall_s).sum();
     summarise(policy, actions, opts, seeds, results, wall_s)
 }
@@ -422,7 +425,7 @@ fn summarise(
             .as_ref()
             .map_or("reference".into(), |f| f.model.name.clone()),
         rule: opts.env.rule.to_string(),
-        actions,
+        action_space: actions,
         seed: seeds.first().copied().unwrap_or(opts.seed),
         seeds,
         episodes: rates.counted,

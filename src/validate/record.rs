@@ -31,7 +31,7 @@ impl Recorder {
             "episode": index,
             "units": "m",
             "rule": rule.to_string(),
-            "actions": if headings { "headings" } else { "apf-a" },
+            "action_space": if headings { "headings" } else { "apf-a" },
             "t": 0,
             "pursuers": world.positions.iter().map(m).collect::<Vec<_>>(),
             "headings": world.headings.iter().map(|h| [h.x, h.y]).collect::<Vec<_>>(),
