@@ -21,8 +21,8 @@ use crate::geom::Vec2;
 use crate::policy::onnx::RawRunner;
 use crate::policy::{OnnxPolicy, PolicyError};
 use crate::pursuit::apf::{apf_heading, decode_action, ApfInput, ApfParams};
+use crate::pursuit::episode_rng;
 use crate::pursuit::{obs_width, EnvConfig, Mode, World};
-use crate::validate::episode_rng;
 
 /// The paper's α0 values.
 pub const ALPHA0: [f64; 5] = [0.5, 0.6, 0.7, 0.8, 0.9];

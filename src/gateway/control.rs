@@ -74,7 +74,7 @@ impl Pursuit {
             env,
             world,
             runner,
-            rng: crate::validate::episode_rng(seed, 0),
+            rng: crate::pursuit::episode_rng(seed, 0),
             obs64: vec![0.0; n * w],
             obs: vec![0.0; n * w],
             decisions: Decisions::default(),
@@ -189,7 +189,7 @@ mod tests {
                 eta: 1e7,
             },
         };
-        let mut rng = crate::validate::episode_rng(5, 0);
+        let mut rng = crate::pursuit::episode_rng(5, 0);
         let mut sim = World::reset(&arena, 3, &mut rng);
         let mut pursuit = Pursuit::new(
             arena.clone(),
@@ -200,8 +200,8 @@ mod tests {
             99,
         );
         // Same evader random stream on both sides.
-        pursuit.rng = crate::validate::episode_rng(5, 1);
-        let mut sim_rng = crate::validate::episode_rng(5, 1);
+        pursuit.rng = crate::pursuit::episode_rng(5, 1);
+        let mut sim_rng = crate::pursuit::episode_rng(5, 1);
         let mut runner = policy.runner(2).unwrap();
         let (mut pos, mut ev) = (sim.positions.clone(), sim.evader);
         for _ in 0..200 {

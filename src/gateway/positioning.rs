@@ -237,7 +237,7 @@ pub fn reset_starts(arena: &Arena, cfg: &GatewayConfig, seed: u64, episode: u64)
         .iter()
         .filter(|d| d.role == Role::Pursuer)
         .count();
-    let mut rng = crate::validate::episode_rng(seed, episode as usize);
+    let mut rng = crate::pursuit::episode_rng(seed, episode as usize);
     let w = World::reset(arena, n, &mut rng);
     let mut k = 0;
     cfg.drones
@@ -1280,7 +1280,7 @@ mod tests {
         cfg.mission.episode = 3;
         let r = resolve_starts(&arena, &cfg).unwrap().unwrap();
         // The validator's episode 3 of this seed (REFERENCE.md's reset rule, via World::reset).
-        let w = World::reset(&arena, 3, &mut crate::validate::episode_rng(cfg.seed, 3));
+        let w = World::reset(&arena, 3, &mut crate::pursuit::episode_rng(cfg.seed, 3));
         for (got, p) in r.iter().zip(&w.positions) {
             assert_eq!(*got, Some([p.x / 1000.0, p.y / 1000.0]));
         }

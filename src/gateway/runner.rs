@@ -692,7 +692,7 @@ impl Flight {
         // after its reset: the trial is that episode, as far as the vehicles let it be.
         if self.cfg.mission.start == super::config::Start::Reset {
             let mut rng =
-                crate::validate::episode_rng(self.cfg.seed, self.cfg.mission.episode as usize);
+                crate::pursuit::episode_rng(self.cfg.seed, self.cfg.mission.episode as usize);
             crate::pursuit::World::reset(&self.arena, pursuers.len(), &mut rng);
             pursuit = pursuit.with_rng(rng);
         }

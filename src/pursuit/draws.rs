@@ -27,6 +27,16 @@ impl<R: rand::RngCore + ?Sized> Draws for R {
     }
 }
 
+/// The random stream of episode `index` under `seed`: every simulated episode's draws
+/// (validation, training, the gateway's starts and the simulated evader) come from it, so
+/// that one seed and index are one episode wherever it is played.
+pub fn episode_rng(seed: u64, index: usize) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(index as u64);
+    rng
+}
+
 /// Which of the two kinds of draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DrawKind {

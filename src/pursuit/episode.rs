@@ -522,7 +522,7 @@ fn uniform<D: Draws + ?Sized>(rng: &mut D, lo: f64, hi: f64) -> f64 {
 mod tests {
     use super::*;
     use crate::pursuit::decode_action;
-    use crate::validate::episode_rng;
+    use crate::pursuit::episode_rng;
 
     fn params(n: usize) -> Vec<ApfParams> {
         vec![decode_action(9); n]

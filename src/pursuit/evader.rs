@@ -270,7 +270,7 @@ fn two_nearest(d: &[f64]) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::validate::episode_rng;
+    use crate::pursuit::episode_rng;
 
     #[test]
     fn an_unhurried_evader_zigzags_forward_for_11_to_15_steps_at_a_time() {

@@ -17,7 +17,7 @@ pub mod rule;
 pub use apf::{
     action_heading, apf_heading, decode_action, turn_limit, ApfInput, ApfOutput, ApfParams,
 };
-pub use draws::{DrawKind, Draws, Tape, TapeFault};
+pub use draws::{episode_rng, DrawKind, Draws, Tape, TapeFault};
 pub use episode::{
     Collision, CollisionKind, Judgement, Mode, Outcome, PursuerStatus, StepReport, World,
 };

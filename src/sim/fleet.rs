@@ -105,7 +105,7 @@ impl SimFleet {
             .iter()
             .filter(|d| d.role == Role::Pursuer)
             .count();
-        let reset = World::reset(arena, n_p, &mut crate::validate::episode_rng(cfg.seed, 0));
+        let reset = World::reset(arena, n_p, &mut crate::pursuit::episode_rng(cfg.seed, 0));
         let mut next_p = 0;
         let local = |port: u16| SocketAddr::from(([127, 0, 0, 1], port));
         let dynamics = super::dynamics::DynamicsParams {
@@ -438,7 +438,7 @@ async fn walk_evader(
         ..EnvConfig::default()
     };
     let mut mem = crate::pursuit::EvaderMemory::new();
-    let mut rng = crate::validate::episode_rng(cfg.seed, 1);
+    let mut rng = crate::pursuit::episode_rng(cfg.seed, 1);
     let mut pos = start.plane_mm();
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     loop {

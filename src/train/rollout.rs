@@ -1,5 +1,5 @@
 //! Episodes for training and checkpoint validation, in parallel on the pursuit core that
-//! `validate` runs: each episode draws the environment from `validate::episode_rng(seed,
+//! `validate` runs: each episode draws the environment from `pursuit::episode_rng(seed,
 //! index)`, so a validation-mode rollout with ε = 0 is the very episode `dacoop validate`
 //! runs for that seed and index.
 //!
@@ -13,10 +13,10 @@ use super::config::ActionSpace;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
+use crate::pursuit::episode_rng;
 use crate::pursuit::{
     action_heading, decode_action, obs_width, EnvConfig, Mode, Outcome, NUM_ACTIONS,
 };
-use crate::validate::episode_rng;
 
 /// What a batch of episodes runs.
 #[derive(Debug, Clone, Copy)]

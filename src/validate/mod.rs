@@ -19,7 +19,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -458,12 +457,8 @@ fn summarise(
     }
 }
 
-/// The random stream of episode `index` under `seed`.
-pub fn episode_rng(seed: u64, index: usize) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(index as u64);
-    rng
-}
+/// The random stream of episode `index` under `seed` (the pursuit core's, re-exported).
+pub use crate::pursuit::episode_rng;
 
 struct Running {
     index: usize,
