@@ -155,16 +155,7 @@ pub fn run(a: GeneraliseArgs) -> anyhow::Result<ExitCode> {
     } else {
         Vec::new()
     };
-    let scenarios = opts.arenas.len() * opts.pursuers.len() + 1;
-    let total =
-        (opts.policies.len() * opts.rules.len() * scenarios * seeds.len() * a.episodes) as u64;
-    let bar = indicatif::ProgressBar::new(total);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = super::shared::episode_bar(opts.total_episodes());
     let started = Instant::now();
     let study = generalise::run(&opts, &|n| bar.inc(n))?;
     bar.finish_and_clear();
@@ -222,8 +213,17 @@ pub fn run(a: GeneraliseArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// A label's AHD over its policies and seeds.
+#[derive(serde::Serialize)]
+struct AhdGroup {
+    mean: f64,
+    /// Sample s.d.; None for one sample.
+    sd: Option<f64>,
+    samples: usize,
+}
+
 /// Per label: mean and sample s.d. of the AHD over its policies and seeds.
-fn ahd_groups(ahds: &[(String, String, ahd::Ahd)]) -> BTreeMap<String, serde_json::Value> {
+fn ahd_groups(ahds: &[(String, String, ahd::Ahd)]) -> BTreeMap<String, AhdGroup> {
     let mut by: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     for (label, _, r) in ahds {
         by.entry(label.clone()).or_default().push(r.ahd);
@@ -231,12 +231,12 @@ fn ahd_groups(ahds: &[(String, String, ahd::Ahd)]) -> BTreeMap<String, serde_jso
     by.into_iter()
         .map(|(l, xs)| {
             let sd = dacoop::sweep::stats::std(&xs);
-            let v = serde_json::json!({
-                "mean": dacoop::sweep::stats::mean(&xs),
-                "sd": sd.is_finite().then_some(sd),
-                "samples": xs.len(),
-            });
-            (l, v)
+            let g = AhdGroup {
+                mean: dacoop::sweep::stats::mean(&xs),
+                sd: sd.is_finite().then_some(sd),
+                samples: xs.len(),
+            };
+            (l, g)
         })
         .collect()
 }
@@ -314,15 +314,9 @@ fn print_ahd(ahds: &[(String, String, ahd::Ahd)], opts: &ahd::AhdOptions) {
             r.seed, r.ahd, r.ci95, r.points_b, r.points_a
         );
     }
-    for (label, v) in ahd_groups(ahds) {
-        let sd = v["sd"]
-            .as_f64()
-            .map_or(String::new(), |s| format!(" ± {s:.4}"));
-        println!(
-            "  {label:<16} mean {:.4}{sd} over {}",
-            v["mean"].as_f64().unwrap_or(f64::NAN),
-            v["samples"]
-        );
+    for (label, g) in ahd_groups(ahds) {
+        let sd = g.sd.map_or(String::new(), |s| format!(" ± {s:.4}"));
+        println!("  {label:<16} mean {:.4}{sd} over {}", g.mean, g.samples);
     }
 }
 

@@ -70,6 +70,18 @@ pub fn episode_plan(
     Ok((seed..=last_seed).collect())
 }
 
+/// The progress bar of a command that runs `total` episodes.
+pub fn episode_bar(total: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
 pub fn report_landing(landing: &dacoop::gateway::Landing) {
     use dacoop::gateway::Landing;
     match landing {

@@ -123,13 +123,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
         record: a.record.clone(),
         vehicle,
     };
-    let bar = indicatif::ProgressBar::new(a.episodes as u64 * a.seeds);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = super::shared::episode_bar(a.episodes as u64 * a.seeds);
     if seeds.len() == 1 {
         let summary = validate::run(policy.as_ref(), &opts, &|n| bar.inc(n))?;
         bar.finish_and_clear();

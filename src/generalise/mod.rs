@@ -95,20 +95,41 @@ pub struct Study {
     pub relative: Vec<Relative>,
 }
 
+impl StudyOptions {
+    /// The scenarios of the grid, the baseline first (and only once).
+    pub fn scenarios(&self) -> Vec<(Arc<Arena>, usize)> {
+        let mut scenarios = vec![(self.baseline_arena.clone(), self.baseline_pursuers)];
+        for arena in &self.arenas {
+            for &n in &self.pursuers {
+                if !(arena.name == self.baseline_arena.name && n == self.baseline_pursuers) {
+                    scenarios.push((arena.clone(), n));
+                }
+            }
+        }
+        scenarios
+    }
+
+    /// Validation episodes the whole grid runs.
+    pub fn total_episodes(&self) -> u64 {
+        (self.policies.len()
+            * self.rules.len()
+            * self.scenarios().len()
+            * self.seeds.len()
+            * self.episodes) as u64
+    }
+}
+
 /// Runs the grid: every policy × rule × (baseline + arenas × team sizes) × seed, each
 /// cell `episodes` validation episodes. `progress` is called with episodes done.
 pub fn run(opts: &StudyOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Study, ValidateError> {
-    let mut scenarios: Vec<(Arc<Arena>, usize)> =
-        vec![(opts.baseline_arena.clone(), opts.baseline_pursuers)];
-    for arena in &opts.arenas {
-        for &n in &opts.pursuers {
-            if !(arena.name == opts.baseline_arena.name && n == opts.baseline_pursuers) {
-                scenarios.push((arena.clone(), n));
-            }
-        }
-    }
+    let scenarios = opts.scenarios();
     // Refuse a grid that cannot run before running any of it.
     for (arena, n) in &scenarios {
+        if *n < 2 {
+            return Err(ValidateError::Invalid(format!(
+                "--pursuers {n}: a team needs at least 2 pursuers"
+            )));
+        }
         for rule in &opts.rules {
             rule.check(*n).map_err(ValidateError::Invalid)?;
         }
@@ -116,11 +137,6 @@ pub fn run(opts: &StudyOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Study
             .check_team(*n, EnvConfig::default().teammate_collision)
             .map_err(ValidateError::Invalid)?;
         for e in &opts.policies {
-            if *n < 2 {
-                return Err(ValidateError::Invalid(format!(
-                    "--pursuers {n}: a team needs at least 2 pursuers"
-                )));
-            }
             drop(e.policy.runner(n - 1)?);
         }
     }

@@ -89,6 +89,14 @@ pub struct Collision {
     pub with: Option<usize>,
 }
 
+impl Collision {
+    /// The collision an episode ending in `collisions` is reported by: the first of the
+    /// first kind in [`CollisionKind`]'s order.
+    pub fn ending(collisions: &[Collision]) -> Option<Collision> {
+        collisions.iter().min_by_key(|c| c.kind).copied()
+    }
+}
+
 /// What [`World::assess`] found.
 #[derive(Debug, Clone, Default)]
 pub struct Judgement {
@@ -436,17 +444,13 @@ impl World {
         let mut status = self.status.clone();
         let mut positions = self.positions.clone();
         // Who is captured after this step (`done` is judged afresh every step).
-        let captured: Vec<bool> = self
-            .positions
-            .iter()
-            .map(|&p| norm(p - self.evader) < radius)
-            .collect();
-        if captured.contains(&true) {
-            self.first_capture.get_or_insert(self.t);
-        }
+        let captured = |j: usize| norm(self.positions[j] - self.evader) < radius;
+        let exempt = cfg.rule.exempt_captured;
+        let mut any_capture = false;
         for i in 0..n {
             let p = self.positions[i];
-            if captured[i] {
+            if captured(i) {
+                any_capture = true;
                 rewards[i] = 20.0;
                 status[i] = PursuerStatus::Captured;
                 continue;
@@ -474,9 +478,8 @@ impl World {
             } else if d_obs <= 150.0 {
                 r -= 2.0;
             }
-            let exempt = cfg.rule.exempt_captured;
             let nearest_mate = (0..n)
-                .filter(|&j| j != i && !(exempt && captured[j]))
+                .filter(|&j| j != i && !(exempt && captured(j)))
                 .map(|j| (j, norm(p - self.positions[j])))
                 .fold((usize::MAX, f64::INFINITY), |best, c| {
                     if c.1 < best.1 {
@@ -491,7 +494,7 @@ impl World {
                 let j = nearest_mate.0;
                 collisions.push(Collision {
                     pursuer: i,
-                    kind: if captured[j] {
+                    kind: if captured(j) {
                         CollisionKind::CapturedPursuer
                     } else {
                         CollisionKind::ActivePursuer
@@ -507,6 +510,9 @@ impl World {
                 }
             }
             rewards[i] = r + (last_distance[i] - self.evader_distance[i]) / 200.0;
+        }
+        if any_capture {
+            self.first_capture.get_or_insert(self.t);
         }
         self.status = status;
         self.positions = positions;

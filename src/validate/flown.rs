@@ -22,7 +22,7 @@ use crate::gateway::control::Pursuit;
 use crate::gateway::lag::Lag;
 use crate::geom::Vec2;
 use crate::policy::{Policy, PolicyError};
-use crate::pursuit::{Draws, EnvConfig, Outcome, World};
+use crate::pursuit::{Collision, Draws, EnvConfig, Outcome, World};
 use crate::sim::dynamics::{DynamicsParams, Vehicle};
 
 /// The vehicles' physics step (s): the simulated fleet's.
@@ -205,7 +205,7 @@ pub fn fly(
                 index: 0,
                 outcome,
                 steps: out.t,
-                collision: out.collisions.iter().map(|c| c.kind).min(),
+                collision: Collision::ending(&out.collisions),
                 first_capture: pursuit.world().first_capture,
             });
         }

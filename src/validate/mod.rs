@@ -26,7 +26,9 @@ use serde::Serialize;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{action_heading, obs_width, CollisionKind, EnvConfig, Mode, Outcome, World};
+use crate::pursuit::{
+    action_heading, obs_width, Collision, CollisionKind, EnvConfig, Mode, Outcome, World,
+};
 
 pub use flown::{fly, timing_rng, Flown};
 pub use record::Recorder;
@@ -72,9 +74,8 @@ pub struct EpisodeResult {
     pub index: usize,
     pub outcome: Outcome,
     pub steps: u32,
-    /// What the episode's last step collided with (the first in [`CollisionKind`]'s
-    /// order when several collided), for a collision.
-    pub collision: Option<CollisionKind>,
+    /// The collision that ended the episode ([`Collision::ending`] of its last step's).
+    pub collision: Option<Collision>,
     /// The step of the first capture, whatever the outcome.
     pub first_capture: Option<u32>,
 }
@@ -94,20 +95,16 @@ impl CollisionBreakdown {
     /// The breakdown of `results`' collisions.
     pub fn of(results: &[EpisodeResult]) -> CollisionBreakdown {
         let mut b = CollisionBreakdown::default();
-        for kind in results.iter().filter_map(|r| r.collision) {
-            *b.count_mut(kind) += 1;
+        for c in results.iter().filter_map(|r| r.collision) {
+            *b.count_mut(c.kind) += 1;
         }
         b
     }
 
     /// The count of one kind.
     pub fn count(&self, kind: CollisionKind) -> usize {
-        match kind {
-            CollisionKind::CapturedPursuer => self.captured_pursuer,
-            CollisionKind::ActivePursuer => self.active_pursuer,
-            CollisionKind::Obstacle => self.obstacle,
-            CollisionKind::Wall => self.wall,
-        }
+        let mut copy = *self;
+        *copy.count_mut(kind)
     }
 
     fn count_mut(&mut self, kind: CollisionKind) -> &mut usize {
@@ -375,12 +372,16 @@ pub fn pool(opts: &Options, runs: &[Summary]) -> Summary {
 
 /// `apf-a` or `headings`: what `policy`'s actions are.
 fn actions_name(policy: &dyn Policy) -> String {
-    if policy.picks_headings() {
+    action_space_name(policy.picks_headings()).into()
+}
+
+/// The name of an action space in results and recordings: `headings` or `apf-a`.
+pub(crate) fn action_space_name(headings: bool) -> &'static str {
+    if headings {
         "headings"
     } else {
         "apf-a"
     }
-    .into()
 }
 
 fn summarise(
@@ -557,7 +558,7 @@ fn run_lane(
                         index: r.index,
                         outcome,
                         steps: r.world.t,
-                        collision: report.collisions.iter().map(|c| c.kind).min(),
+                        collision: Collision::ending(&report.collisions),
                         first_capture: r.world.first_capture,
                     },
                 ));

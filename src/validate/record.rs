@@ -10,13 +10,13 @@ use super::EpisodeResult;
 use crate::geom::Vec2;
 use crate::pursuit::{ApfParams, CaptureRule, Collision, World};
 
+use super::action_space_name;
+
 /// Collects one episode's lines in memory; written when the episode ends.
 pub struct Recorder {
     lines: Vec<String>,
     /// The policy picks headings: its (λ, η) and attention mean nothing and are left out.
     headings: bool,
-    /// The collisions of the last step recorded.
-    last_collisions: Vec<Collision>,
 }
 
 fn m(v: &Vec2) -> [f64; 2] {
@@ -31,7 +31,7 @@ impl Recorder {
             "episode": index,
             "units": "m",
             "rule": rule.to_string(),
-            "action_space": if headings { "headings" } else { "apf-a" },
+            "action_space": action_space_name(headings),
             "t": 0,
             "pursuers": world.positions.iter().map(m).collect::<Vec<_>>(),
             "headings": world.headings.iter().map(|h| [h.x, h.y]).collect::<Vec<_>>(),
@@ -40,7 +40,6 @@ impl Recorder {
         Recorder {
             lines: vec![header.to_string()],
             headings,
-            last_collisions: Vec::new(),
         }
     }
 
@@ -71,7 +70,6 @@ impl Recorder {
         if !collisions.is_empty() {
             line["collisions"] = json!(collisions);
         }
-        self.last_collisions = collisions.to_vec();
         self.lines.push(line.to_string());
     }
 
@@ -79,12 +77,9 @@ impl Recorder {
     pub fn finish(&mut self, res: EpisodeResult, dt: f64) {
         // The collision that ended the episode: its kind and the pursuers in it (the
         // pair, for two pursuers).
-        let collision = res.collision.map(|kind| {
-            let c = self.last_collisions.iter().find(|c| c.kind == kind);
-            let pursuers: Vec<usize> = c
-                .map(|c| std::iter::once(c.pursuer).chain(c.with).collect())
-                .unwrap_or_default();
-            json!({ "kind": kind, "pursuers": pursuers })
+        let collision = res.collision.map(|c| {
+            let pursuers: Vec<usize> = std::iter::once(c.pursuer).chain(c.with).collect();
+            json!({ "kind": c.kind, "pursuers": pursuers })
         });
         let line = json!({
             "outcome": res.outcome,
