@@ -75,12 +75,13 @@ fn main() -> anyhow::Result<()> {
     let env = EnvConfig::default();
     let policy = OnnxPolicy::load("../shared/fixtures/policies/dacoop_a_authors.onnx")?;
     let gateway = GatewayConfig::builtin();
-    let base = VehicleModel::lagged(&gateway);
+    let base = VehicleModel::lagged(&dacoop::loopback::tuning(&gateway));
     let flown = Flown {
         model: base.clone(),
-        gateway,
+        rules: gateway.rules(),
+        altitude_m: gateway.altitude_m,
     };
-    let cfg = flown.gateway_for(3);
+    let cfg = flown.rules_for(3);
     let arc = std::env::var("LAG_NEAR").as_deref() == Ok("arc");
     let taus: Vec<f64> = std::env::var("LAG_TAUS")
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
@@ -106,6 +107,7 @@ fn main() -> anyhow::Result<()> {
                         &env,
                         &model,
                         &cfg,
+                        flown.altitude_m,
                         &world,
                         episode_rng(r, 1),
                         timing_rng(r, c as usize),

@@ -49,8 +49,7 @@ async fn server_with(
     cfg.safety.setup_timeout_s = 20.0;
     edit(&mut cfg, dir.path());
     let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
-    let sim = SimFleet::start(&cfg, &arena, true).await.unwrap();
-    let cfg = sim.config.clone();
+    let (sim, cfg) = dacoop::loopback::start(&cfg, &arena, true).await.unwrap();
     let fleet = Fleet::connect(&cfg).await.unwrap();
     let app = App::new(cfg, arena, fleet, token.map(String::from));
     app.listening_on(HOST.parse().unwrap());

@@ -36,10 +36,9 @@ struct Rig {
 
 async fn rig(cfg: GatewayConfig) -> Rig {
     let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
-    let sim = SimFleet::start(&cfg, &arena, true)
+    let (sim, cfg) = dacoop::loopback::start(&cfg, &arena, true)
         .await
         .expect("simulated fleet");
-    let cfg = sim.config.clone();
     let fleet = Fleet::connect(&cfg).await.expect("fleet");
     Rig {
         sim,

@@ -89,10 +89,9 @@ struct Run {
 
 async fn start(cfg: GatewayConfig) -> Run {
     let arena = Arc::new(Arena::load(&cfg.arena).unwrap());
-    let fleet = SimFleet::start(&cfg, &arena, true)
+    let (fleet, cfg) = dacoop::loopback::start(&cfg, &arena, true)
         .await
         .expect("simulated fleet");
-    let cfg = fleet.config.clone();
     let policy: Arc<dyn Policy> =
         policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false).unwrap();
     let handle = MissionHandle::new();

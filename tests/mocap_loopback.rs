@@ -6,6 +6,7 @@ mod common;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -45,22 +46,24 @@ impl Server {
             Server::NatNet(s) => s.publish(b).await,
         }
     }
-    fn faults(&self) -> &dacoop::sim::Faults {
-        match self {
-            Server::Vrpn(s) => &s.faults,
-            Server::NatNet(s) => &s.faults,
-        }
-    }
 }
 
 /// Publishes `bodies()` at 100 Hz until aborted.
 fn publisher(s: Server) -> JoinHandle<()> {
+    feeder(s, Arc::new(AtomicBool::new(false)))
+}
+
+/// Publishes `bodies()` at 100 Hz until aborted, nothing while `dark` is set: a mocap
+/// blackout as the simulated fleet makes one (it stops feeding the server).
+fn feeder(s: Server, dark: Arc<AtomicBool>) -> JoinHandle<()> {
     tokio::spawn(async move {
         let b = bodies();
         let mut tick = tokio::time::interval(Duration::from_millis(10));
         loop {
             tick.tick().await;
-            s.publish(&b).await;
+            if !dark.load(Ordering::Relaxed) {
+                s.publish(&b).await;
+            }
         }
     })
 }
@@ -241,9 +244,10 @@ async fn natnet_multicast() {
 
 /// Frames flow, stop while the server is dead, and resume.
 async fn blackout(s: Server, mut c: MocapClient) {
-    let p = publisher(s.clone());
+    let dark = Arc::new(AtomicBool::new(false));
+    let p = feeder(s.clone(), dark.clone());
     collect(&mut c, &["cf1", "cf2"]).await;
-    s.faults().set_dead(true);
+    dark.store(true, Ordering::Relaxed);
     // Drain what was in flight, then require silence for half a second.
     tokio::time::timeout(WAIT, async {
         while tokio::time::timeout(Duration::from_millis(500), c.next_frame())
@@ -254,7 +258,7 @@ async fn blackout(s: Server, mut c: MocapClient) {
     .await
     .expect("frames stop during a blackout");
     let before = c.stats().frames;
-    s.faults().set_dead(false);
+    dark.store(false, Ordering::Relaxed);
     collect(&mut c, &["cf1", "cf2"]).await;
     assert!(c.stats().frames > before);
     p.abort();

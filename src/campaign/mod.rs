@@ -20,7 +20,7 @@ use tokio::sync::watch;
 use crate::arena::Arena;
 use crate::gateway::config::{GatewayConfig, Start};
 use crate::gateway::{
-    positioning, supervise_legs, Fleet, Landing, Legs, MissionHandle, MissionSlot, Refusal,
+    starts, supervise_legs, Fleet, Landing, Legs, MissionHandle, MissionSlot, Refusal,
 };
 use crate::policy::{Policy, PolicyError};
 use crate::validate::VehicleModel;
@@ -67,7 +67,7 @@ pub fn check(arena: &Arena, cfg: &GatewayConfig, spec: &Spec) -> Result<(), Camp
         ));
     }
     for k in 0..spec.trials {
-        positioning::resolve_starts(arena, &trial_config(cfg, spec, k))
+        starts::resolve_starts(arena, &trial_config(cfg, spec, k))
             .map_err(|e| CampaignError::Invalid(format!("trial {k} (seed {}): {e}", spec.seed)))?;
     }
     Ok(())

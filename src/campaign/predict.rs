@@ -59,9 +59,10 @@ pub fn predict_until(
     let env = cfg.env();
     let flown = Flown {
         model: model.clone(),
-        gateway: cfg.clone(),
+        rules: cfg.rules(),
+        altitude_m: cfg.altitude_m,
     };
-    let gateway = flown.gateway_for(n);
+    let rules = flown.rules_for(n);
     let all: Vec<Option<Prediction>> = (0..trials as usize)
         .into_par_iter()
         .map(|k| {
@@ -75,7 +76,8 @@ pub fn predict_until(
                 arena,
                 &env,
                 model,
-                &gateway,
+                &rules,
+                flown.altitude_m,
                 &world,
                 rng,
                 timing_rng(seed, k),

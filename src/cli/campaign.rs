@@ -62,7 +62,7 @@ pub async fn run(a: CampaignArgs) -> anyhow::Result<ExitCode> {
     let spec = Spec {
         trials: a.trials,
         seed: cfg.seed,
-        vehicle: VehicleModel::from_spec(&a.vehicle, &cfg)?,
+        vehicle: VehicleModel::from_spec(&a.vehicle, &dacoop::loopback::tuning(&cfg))?,
     };
     // Refused before anything connects or flies.
     campaign::check(&arena, &cfg, &spec)?;

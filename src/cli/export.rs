@@ -43,7 +43,7 @@ pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
         }
     }
     if let Some(path) = &a.mcap {
-        let st = dacoop::foxglove::export_mcap(&a.recording, path.as_deref(), a.arena.as_deref())?;
+        let st = dacoop::record::export_mcap(&a.recording, path.as_deref(), a.arena.as_deref())?;
         println!("{}", st.path.display());
         if st.skipped > 0 {
             eprintln!(

@@ -8,7 +8,7 @@ use clap::Args;
 
 use dacoop::arena::Arena;
 use dacoop::gateway::config::Start;
-use dacoop::gateway::{fly_mission, positioning, Fleet, MissionHandle};
+use dacoop::gateway::{fly_mission, starts, Fleet, MissionHandle};
 use dacoop::policy;
 
 use super::shared::{load_config, report_sim, start_sim, Signals};
@@ -49,7 +49,7 @@ pub async fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     }
     cfg.validate(std::path::Path::new("--start"))?;
     // A bad start is refused before anything connects or flies.
-    positioning::resolve_starts(&arena, &cfg)?;
+    starts::resolve_starts(&arena, &cfg)?;
     let policy = policy::from_spec(&cfg.policy, cfg.apf_lambda, cfg.apf_eta, false)?;
     let mut signals = Signals::install()?;
     let sim = start_sim(a.sim, &mut cfg, &arena).await?;

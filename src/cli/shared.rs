@@ -104,8 +104,8 @@ pub async fn start_sim(
     if !sim {
         return Ok(None);
     }
-    let fleet = SimFleet::start(cfg, arena, true).await?;
-    *cfg = fleet.config.clone();
+    let (fleet, pointed) = dacoop::loopback::start(cfg, arena, true).await?;
+    *cfg = pointed;
     Ok(Some(fleet))
 }
 
@@ -217,9 +217,9 @@ pub async fn fleet_thread(
             .build()
             .context("starting the simulated fleet's runtime")?;
         rt.block_on(async move {
-            match SimFleet::start(&cfg, &arena, true).await {
-                Ok(fleet) => {
-                    let _ = cfg_tx.send(Ok(fleet.config.clone()));
+            match dacoop::loopback::start(&cfg, &arena, true).await {
+                Ok((fleet, pointed)) => {
+                    let _ = cfg_tx.send(Ok(pointed));
                     let _ = stop_rx.await;
                     drop(fleet);
                 }

@@ -7,7 +7,6 @@ use anyhow::Context;
 use clap::Args;
 
 use dacoop::arena::Arena;
-use dacoop::sim::fleet::SimFleet;
 
 use super::shared::load_config;
 
@@ -21,7 +20,7 @@ pub struct SimArgs {
 pub async fn run(a: SimArgs) -> anyhow::Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let arena = Arena::load(&cfg.arena)?;
-    let fleet = SimFleet::start(&cfg, &arena, false).await?;
+    let (fleet, _) = dacoop::loopback::start(&cfg, &arena, false).await?;
     for d in &fleet.drones {
         let at = d
             .addr

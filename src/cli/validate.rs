@@ -107,8 +107,13 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
                 Some(p) => dacoop::gateway::config::GatewayConfig::load(p)?,
                 None => dacoop::gateway::config::GatewayConfig::builtin(),
             };
-            let model = validate::VehicleModel::from_spec(spec, &gateway)?;
-            Some(validate::Flown { model, gateway })
+            let model =
+                validate::VehicleModel::from_spec(spec, &dacoop::loopback::tuning(&gateway))?;
+            Some(validate::Flown {
+                model,
+                rules: gateway.rules(),
+                altitude_m: gateway.altitude_m,
+            })
         }
     };
     let opts = validate::Options {

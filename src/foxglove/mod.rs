@@ -1,5 +1,5 @@
 //! Recording lines as Foxglove channels: the translator behind the missions' MCAP files,
-//! `dacoop export --mcap` and the Foxglove live view.
+//! `dacoop export --mcap` (`record::export_mcap`) and the Foxglove live view.
 //!
 //! Owns: which channels a recording becomes and what goes on them. Must not touch: the
 //! recording format (src/record), the mission logic.
@@ -17,7 +17,6 @@
 //! - `/log` `foxglove.Log`: events (faults as warnings and errors), header and summary.
 //! - `/dacoop/tick`, `/dacoop/positioning`, `/dacoop/mission` JSON: the lines verbatim.
 
-pub mod convert;
 pub mod scene;
 mod schemas;
 
@@ -31,9 +30,7 @@ use ::foxglove::{Channel, ChannelBuilder, Context, PartialMetadata, RawChannel, 
 use serde_json::{json, Value};
 
 use crate::arena::Arena;
-use crate::gateway::config::Role;
-
-pub use convert::{export_mcap, ExportError, ExportStats};
+use crate::control::Role;
 
 /// Two receive times closer than this are the same mocap sample (the line's time and the
 /// pose's age are taken microseconds apart).

@@ -6,7 +6,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
-pub use super::limits::LimitsConfig;
+pub use crate::control::limits::LimitsConfig;
+pub use crate::control::{ControlConfig, Role};
 
 use crate::frames::{Arena3, AxisConvention, UpAxis};
 
@@ -30,18 +31,6 @@ pub enum ConfigError {
         key: String,
         message: String,
     },
-}
-
-/// A drone's part in the pursuit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Role {
-    /// Flown by the policy and APF-A.
-    Pursuer,
-    /// A drone flown by the escape policy.
-    Evader,
-    /// Tracked only (a person or robot carrying markers); never commanded.
-    EvaderTracked,
 }
 
 /// One drone (or tracked evader) of the fleet.
@@ -116,21 +105,21 @@ pub struct SafetyConfig {
     #[serde(default = "default_stale_land")]
     pub stale_land_s: f64,
     /// Setpoints never lead closer than this to the boundary (m).
-    #[serde(default = "default_geofence_margin")]
+    #[serde(default = "crate::control::safety::defaults::geofence_margin_m")]
     pub geofence_margin_m: f64,
     /// Inside this distance (m) two airborne pursuers may not close in on each other; inside
     /// half of it both hover. The core's 0.2 m teammate collision distance plus a braking
     /// distance.
-    #[serde(default = "default_min_sep")]
+    #[serde(default = "crate::control::safety::defaults::min_separation_m")]
     pub min_separation_m: f64,
     /// The same between a pursuer and the evader (m). Below the 0.2 m capture radius, or
     /// no pursuer could ever capture.
-    #[serde(default = "default_evader_sep")]
+    #[serde(default = "crate::control::safety::defaults::evader_separation_m")]
     pub evader_separation_m: f64,
     /// Inside this distance (m) of an obstacle (or wall) sample, a drone may not move
     /// towards it. The core's 0.1 m obstacle collision distance plus a braking distance;
     /// 0 turns the standoff off.
-    #[serde(default = "default_obstacle_margin")]
+    #[serde(default = "crate::control::safety::defaults::obstacle_margin_m")]
     pub obstacle_margin_m: f64,
     /// A link unheard for this long is lost (s): the mission aborts.
     #[serde(default = "default_link_loss")]
@@ -163,18 +152,6 @@ fn default_decision_deadline() -> f64 {
 fn default_stale_land() -> f64 {
     1.0
 }
-fn default_geofence_margin() -> f64 {
-    0.15
-}
-fn default_min_sep() -> f64 {
-    0.25
-}
-fn default_evader_sep() -> f64 {
-    0.12
-}
-fn default_obstacle_margin() -> f64 {
-    0.15
-}
 fn default_link_loss() -> f64 {
     2.0
 }
@@ -192,76 +169,15 @@ impl Default for SafetyConfig {
     fn default() -> Self {
         SafetyConfig {
             stale_land_s: default_stale_land(),
-            geofence_margin_m: default_geofence_margin(),
-            min_separation_m: default_min_sep(),
-            evader_separation_m: default_evader_sep(),
-            obstacle_margin_m: default_obstacle_margin(),
+            geofence_margin_m: crate::control::safety::defaults::geofence_margin_m(),
+            min_separation_m: crate::control::safety::defaults::min_separation_m(),
+            evader_separation_m: crate::control::safety::defaults::evader_separation_m(),
+            obstacle_margin_m: crate::control::safety::defaults::obstacle_margin_m(),
             link_loss_s: default_link_loss(),
             setup_timeout_s: default_setup_timeout(),
             positioning_timeout_s: default_positioning_timeout(),
             land_timeout_s: default_land_timeout(),
             decision_deadline_periods: default_decision_deadline(),
-        }
-    }
-}
-
-/// `[control]`: how the pursuit's setpoints are made to survive real vehicles, which lag
-/// their setpoints (see [`crate::gateway::lag`]). The defaults are what
-/// `dacoop validate --vehicle lagged` was tuned with (docs/operating.md, "Live pursuits and
-/// vehicle lag").
-#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct ControlConfig {
-    /// The safety filter also judges every pose predicted this far ahead (s) at its
-    /// velocity over the last control period: roughly the vehicles' velocity time constant
-    /// plus mocap latency plus tick jitter. 0 turns the prediction off.
-    #[serde(default = "default_lead")]
-    pub lead_s: f64,
-    /// Once any pursuer has captured (the evader stops), every pursuer within
-    /// `endgame_reach_m` of the evader flies to a slot of its own on a ring round it, so
-    /// that the captured ones make room for the rest.
-    #[serde(default = "default_endgame")]
-    pub endgame: bool,
-    /// Radius of the end-game ring (m): inside the 0.3 m capture radius after the first
-    /// capture, and wide enough that the slots keep `min_separation_m` apart.
-    #[serde(default = "default_ring")]
-    pub endgame_ring_m: f64,
-    /// Pursuers farther than this from the evader (m), or without a straight line to their
-    /// slot, keep chasing by the policy...
-    #[serde(default = "default_reach")]
-    pub endgame_reach_m: f64,
-    /// ...unless this is set: then they follow a path planned round the obstacles to their
-    /// slot (the positioning planner's).
-    #[serde(default = "default_endgame")]
-    pub endgame_route: bool,
-    /// Largest change of a pursuer's velocity setpoint per control period divided by the
-    /// period (m/s²); 0 leaves setpoints unshaped.
-    #[serde(default)]
-    pub max_accel_mps2: f64,
-}
-
-fn default_lead() -> f64 {
-    0.12
-}
-fn default_endgame() -> bool {
-    true
-}
-fn default_ring() -> f64 {
-    0.2
-}
-fn default_reach() -> f64 {
-    0.8
-}
-
-impl Default for ControlConfig {
-    fn default() -> Self {
-        ControlConfig {
-            lead_s: default_lead(),
-            endgame: default_endgame(),
-            endgame_ring_m: default_ring(),
-            endgame_reach_m: default_reach(),
-            endgame_route: default_endgame(),
-            max_accel_mps2: 0.0,
         }
     }
 }
@@ -372,7 +288,7 @@ fn default_true() -> bool {
     true
 }
 
-/// `[mission]`: where the pursuit starts (see [`crate::gateway::positioning`]).
+/// `[mission]`: where the pursuit starts (see [`crate::gateway::starts`] and [`crate::control::positioning`]).
 #[derive(Debug, Clone, Deserialize, serde::Serialize, Default, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct MissionConfig {
@@ -589,16 +505,16 @@ fn default_eta() -> f64 {
     1e7
 }
 fn default_rate() -> f64 {
-    10.0
+    crate::control::DEFAULT_RATE_HZ
 }
 fn default_altitude() -> f64 {
     0.5
 }
 fn default_pursuer_speed() -> f64 {
-    0.3
+    crate::control::DEFAULT_PURSUER_SPEED_MPS
 }
 fn default_evader_speed() -> f64 {
-    0.6
+    crate::control::DEFAULT_EVADER_SPEED_MPS
 }
 fn default_max_duration() -> f64 {
     100.0
@@ -956,14 +872,33 @@ impl GatewayConfig {
                 ));
             }
         }
-        let flight = super::limits::Flight {
+        let flight = crate::control::limits::Flight {
             altitude_m: Some(self.altitude_m),
             pursuer_speed_mps: Some(self.pursuer_speed_mps),
             evader_speed_mps: Some(self.evader_speed_mps),
             max_duration_s: Some(self.max_duration_s),
         };
-        super::limits::check_flight(l, &flight)
+        crate::control::limits::check_flight(l, &flight)
             .map_err(|e| bad(e.field, format!("{}: {}", e.value, e.rule)))
+    }
+
+    /// What the control law is told of this config's fleet: roles in config order, rate,
+    /// speeds, `[safety]`'s distances and `[control]`.
+    pub fn rules(&self) -> crate::control::Rules {
+        let s = &self.safety;
+        crate::control::Rules {
+            roles: self.drones.iter().map(|d| d.role).collect(),
+            rate_hz: self.rate_hz,
+            pursuer_speed_mps: self.pursuer_speed_mps,
+            evader_speed_mps: self.evader_speed_mps,
+            safety: crate::control::SafetyRules {
+                geofence_margin_m: s.geofence_margin_m,
+                min_separation_m: s.min_separation_m,
+                evader_separation_m: s.evader_separation_m,
+                obstacle_margin_m: s.obstacle_margin_m,
+            },
+            control: self.control.clone(),
+        }
     }
 
     /// The mocap-to-arena conversion.
@@ -995,5 +930,27 @@ impl GatewayConfig {
             max_steps: (self.max_duration_s * self.rate_hz).round() as u32,
             ..crate::pursuit::EnvConfig::default()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::Rules;
+
+    #[test]
+    fn the_built_in_configs_rules_are_the_control_laws_defaults() {
+        // The control law's own tests fly `Rules::team(3)`: the shipped config's fleet.
+        assert_eq!(GatewayConfig::builtin().rules(), Rules::team(3));
+        let mut cfg = GatewayConfig::builtin();
+        cfg.safety.min_separation_m = 0.4;
+        cfg.control.lead_s = 0.0;
+        cfg.drones[1].role = Role::EvaderTracked;
+        let r = cfg.rules();
+        assert_eq!(r.safety.min_separation_m, 0.4);
+        assert_eq!(r.control.lead_s, 0.0);
+        assert_eq!(r.roles[1], Role::EvaderTracked);
+        assert_eq!(r.max_speed(1), Some(cfg.evader_speed_mps));
+        assert_eq!(r.max_speed(4), None);
     }
 }

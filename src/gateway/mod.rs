@@ -3,20 +3,17 @@
 //!
 //! Owns: the fleet and the one path every command takes ([`fleet`]), the mission state
 //! machine ([`mission`]), the mission's phases (`runner`: connect, take off, position,
-//! pursue, land), the positioning planner ([`positioning`]), the supervisor that lands the fleet whatever the mission does (`supervisor`),
-//! the control tick ([`control`]), the safety filter ([`safety`]) and the mission
-//! recording. Must not touch: wire formats (the `mocap` and `link` modules), the pursuit
-//! maths (`pursuit`), HTTP (`server`).
+//! pursue, land), a mission's starts ([`starts`]), the supervisor that lands the fleet
+//! whatever the mission does (`supervisor`), the config ([`config`]) and the mission
+//! recording. Must not touch: wire formats (the `mocap` and `link` modules), the control
+//! law (`control`: the tick, the safety filter, the planner), the pursuit maths
+//! (`pursuit`), HTTP (`server`), the simulated fleet (`sim`: met only on the wire).
 
 pub mod config;
-pub mod control;
 pub mod fleet;
-pub mod lag;
-pub mod limits;
 pub mod mission;
-pub mod positioning;
 mod runner;
-pub mod safety;
+pub mod starts;
 mod supervisor;
 
 use std::path::PathBuf;
@@ -26,14 +23,14 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use crate::arena::Arena;
+use crate::control::Role;
 use crate::link::Telemetry;
 use crate::mocap::MocapStats;
 use crate::policy::Policy;
-use config::{GatewayConfig, Role};
+use config::GatewayConfig;
 pub use fleet::{Fleet, Landing, MissionSlot, PoseBoard, PoseSample, Refusal};
 pub use mission::{serde_name, MissionState, Phase};
 pub use runner::Legs;
-pub use safety::safety_filter;
 pub use supervisor::{fly_mission, supervise, supervise_legs};
 
 /// Why the fleet could not be connected, or a mission could not start at all (as opposed

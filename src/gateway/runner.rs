@@ -10,10 +10,10 @@ use serde_json::json;
 
 use super::config::{GatewayConfig, Role};
 use super::fleet::{Fleet, Landing};
-use super::positioning;
-use super::{control, lag, DroneStats, LivePursuer, LiveTick, MissionHandle};
 use super::{AttentionScore, MissionSummary, Phase};
+use super::{DroneStats, LivePursuer, LiveTick, MissionHandle};
 use crate::arena::Arena;
+use crate::control::{self, lag, positioning, Rules};
 use crate::frames::Arena3;
 use crate::link::Command;
 use crate::policy::{Policy, PolicyError, Runner};
@@ -126,6 +126,8 @@ struct Member {
 struct Flight {
     fleet: Arc<Fleet>,
     cfg: GatewayConfig,
+    /// What the control law is told of the fleet (`cfg.rules()`).
+    rules: Arc<Rules>,
     arena: Arc<Arena>,
     handle: MissionHandle,
     rec: Recorder,
@@ -221,8 +223,10 @@ impl Flight {
             })
             .collect();
         let flying = fleet.commanded().collect();
+        let rules = Arc::new(cfg.rules());
         Ok(Flight {
             fleet,
+            rules,
             cfg,
             arena,
             handle,
@@ -292,7 +296,7 @@ impl Flight {
         setpoints: &mut [Arena3],
         hover: &mut [bool],
     ) {
-        lag.filter(&self.arena, &self.cfg, positions, setpoints, hover);
+        lag.filter(&self.arena, &self.rules, positions, setpoints, hover);
         for &i in &self.flying {
             let cmd = if hover[i] {
                 Command::Hover
@@ -437,14 +441,14 @@ impl Flight {
     }
 
     /// Positioning: every commanded drone flies to its mission start (see
-    /// [`super::positioning`]): planned once from the measured poses, flown stage by stage
+    /// [`crate::control::positioning`]): planned once from the measured poses, flown stage by stage
     /// with every setpoint through the safety filter, until every pose is within
     /// [`positioning::TOLERANCE_M`] of its start for [`SETTLE`]. Skipped for `start =
     /// current`. Past `positioning_timeout_s`, or without a plan, the mission fails (the
     /// supervisor hovers and lands the fleet); an abort, an emergency stop, a lost link or
     /// stale mocap stop it as in the pursuit.
     async fn position(&mut self) -> Result<Next, MissionError> {
-        let starts = match positioning::resolve_starts(&self.arena, &self.cfg) {
+        let starts = match super::starts::resolve_starts(&self.arena, &self.cfg) {
             Ok(None) => return Ok(Next::Go),
             Ok(Some(s)) => s,
             Err(e) => return Err(MissionError::Positioning(e.to_string())),
@@ -477,8 +481,8 @@ impl Flight {
                 .get(k)
                 .map_or("?".to_string(), |&i| self.members[i].name.clone())
         };
-        let rules = positioning::Rules::from_config(&self.cfg);
-        let plan = positioning::plan(&self.arena, &rules, &from, &to).map_err(|e| {
+        let clear = positioning::Clearances::from_safety(&self.rules.safety);
+        let plan = positioning::plan(&self.arena, &clear, &from, &to).map_err(|e| {
             MissionError::Positioning(match e {
                 positioning::PlanError::Stuck(v) => format!(
                     "no conflict-free way to bring {} to their starts",
@@ -518,7 +522,7 @@ impl Flight {
             .collect();
         let mut exec = positioning::Executor::new(plan, &from, &to, &speeds);
         // Positioning flies its own planned paths: the plain filter.
-        let mut lag = lag::Lag::plain(&self.cfg);
+        let mut lag = lag::Lag::plain(&self.rules);
         let stale = Duration::from_millis(self.cfg.mocap.stale_ms);
         let period = self.cfg.period();
         let began = Instant::now();
@@ -703,9 +707,9 @@ impl Flight {
         let mut next_tick = Instant::now();
         let mut stale_since: Vec<Option<Instant>> = vec![None; n];
         let mut frames = fleet.board.frame_events();
-        let mut lag = Some(lag::Lag::new(&self.cfg));
+        let mut lag = Some(lag::Lag::new(&self.rules));
         // The end-game's path planning is CPU work too: it runs with the tick.
-        let cfg = Arc::new(self.cfg.clone());
+        let rules = self.rules.clone();
         let decider = Decider::start()?;
         let deadline = self.cfg.decision_deadline();
         loop {
@@ -754,11 +758,11 @@ impl Flight {
             let Some(mut l) = lag.take() else {
                 return Err(MissionError::Setup("the lag state is missing".into()));
             };
-            let (arena, tick_cfg) = (self.arena.clone(), cfg.clone());
+            let (arena, tick_rules) = (self.arena.clone(), rules.clone());
             let mut decision = decider.run(move || {
                 let out = p.tick(&ps, ev).map(|out| {
                     let mut v = out.pursuer_velocity.clone();
-                    l.endgame(&arena, &tick_cfg, p.world(), &mut v);
+                    l.endgame(&arena, &tick_rules, p.world(), &mut v);
                     (out, v)
                 });
                 (p, l, out)

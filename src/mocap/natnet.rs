@@ -26,7 +26,6 @@ use self::codec::{FrameBody, FrameInfo, RigidBodyDesc, ServerInfo, Version};
 use super::{
     check_pose, same_ip, MocapError, MocapFrame, MocapStats, RigidBody, SharedStats, SourceLock,
 };
-use crate::sim::Faults;
 
 /// Motive's default command port.
 pub const COMMAND_PORT: u16 = 1510;
@@ -549,8 +548,6 @@ impl ServerInner {
 pub struct NatNetServer {
     /// The command port address (clients connect here).
     pub addr: SocketAddr,
-    /// Faults `publish` honours: dead = a mocap blackout, loss, latency.
-    pub faults: Arc<Faults>,
     inner: Arc<ServerInner>,
     _shutdown: watch::Sender<()>,
 }
@@ -621,12 +618,10 @@ impl NatNetServer {
             start: Instant::now(),
         });
         let (tx, rx) = watch::channel(());
-        let faults = Faults::new();
-        tokio::spawn(command_loop(inner.clone(), faults.clone(), rx));
+        tokio::spawn(command_loop(inner.clone(), rx));
         tracing::info!(%addr, ?version, "NatNet server listening");
         Ok(NatNetServer {
             addr,
-            faults,
             inner,
             _shutdown: tx,
         })
@@ -640,9 +635,6 @@ impl NatNetServer {
     /// Sends a frame of data with these bodies to every connected client (and the
     /// multicast group, if set).
     pub async fn publish(&self, bodies: &[RigidBody]) {
-        if self.faults.is_dead() {
-            return;
-        }
         let inner = &self.inner;
         let mut fbodies = Vec::with_capacity(bodies.len());
         {
@@ -685,7 +677,6 @@ impl NatNetServer {
             );
             return;
         }
-        let latency = self.faults.latency();
         let mut targets: Vec<(bool, SocketAddr)> =
             lock(&inner.clients).iter().map(|c| (false, *c)).collect();
         if let Some((_, g)) = &inner.mcast {
@@ -693,18 +684,7 @@ impl NatNetServer {
         }
         let frame = Arc::new(out);
         for (mc, to) in targets {
-            if self.faults.drop_packet(&mut rand::rng()) {
-                continue;
-            }
-            if latency.is_zero() {
-                send_frame(inner, mc, to, &frame).await;
-            } else {
-                let (inner, frame) = (inner.clone(), frame.clone());
-                tokio::spawn(async move {
-                    tokio::time::sleep(latency).await;
-                    send_frame(&inner, mc, to, &frame).await;
-                });
-            }
+            send_frame(inner, mc, to, &frame).await;
         }
         *lock(&inner.last_frame) = frame.to_vec();
         inner.stats.frame();
@@ -726,7 +706,7 @@ async fn send_frame(inner: &ServerInner, multicast: bool, to: SocketAddr, frame:
     }
 }
 
-async fn command_loop(inner: Arc<ServerInner>, faults: Arc<Faults>, mut stop: watch::Receiver<()>) {
+async fn command_loop(inner: Arc<ServerInner>, mut stop: watch::Receiver<()>) {
     let mut buf = vec![0u8; codec::MAX_PACKET + 1];
     loop {
         let r = tokio::select! {
@@ -749,9 +729,6 @@ async fn command_loop(inner: Arc<ServerInner>, faults: Arc<Faults>, mut stop: wa
                 continue;
             }
         };
-        if faults.is_dead() {
-            continue;
-        }
         match id {
             codec::NAT_CONNECT => {
                 // Unicast streams to the advertised data port at the client's address

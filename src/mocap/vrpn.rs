@@ -28,7 +28,6 @@ use super::{
     check_pose, same_ip, MocapError, MocapFrame, MocapStats, RigidBody, SharedStats, SourceLock,
     WireError,
 };
-use crate::sim::Faults;
 
 /// Default VRPN port (TCP and UDP).
 pub const DEFAULT_PORT: u16 = 3883;
@@ -571,9 +570,8 @@ fn unspecified(a: SocketAddr) -> IpAddr {
     }
 }
 
-/// Bytes queued for one client, sent at `due` (latency injection keeps order).
+/// Bytes queued for one client, sent in order.
 struct Outgoing {
-    due: tokio::time::Instant,
     bytes: Vec<u8>,
     /// Send by UDP to this address instead of the TCP stream.
     udp: Option<SocketAddr>,
@@ -666,8 +664,6 @@ impl ServerInner {
 pub struct VrpnServer {
     /// TCP and UDP address (same port).
     pub addr: SocketAddr,
-    /// Faults `publish` honours: dead = a mocap blackout, loss, latency.
-    pub faults: Arc<Faults>,
     inner: Arc<ServerInner>,
     /// Dropping the server drops this and every task stops.
     _shutdown: watch::Sender<()>,
@@ -691,7 +687,6 @@ impl VrpnServer {
         tracing::info!(%addr, "VRPN server listening");
         Ok(VrpnServer {
             addr,
-            faults: Faults::new(),
             inner,
             _shutdown: tx,
         })
@@ -704,15 +699,11 @@ impl VrpnServer {
 
     /// Sends every connected client one Pos_Quat report per body (descriptions first).
     pub async fn publish(&self, bodies: &[RigidBody]) {
-        if self.faults.is_dead() {
-            return;
-        }
         let ids: Vec<Option<i32>> = {
             let mut names = lock(&self.inner.names);
             bodies.iter().map(|b| names.id(&b.name)).collect()
         };
         let conns: Vec<Arc<Conn>> = lock(&self.inner.conns).clone();
-        let due = tokio::time::Instant::now() + self.faults.latency();
         let (s, us) = now_wall();
         for c in conns {
             let mut desc = Vec::new();
@@ -724,9 +715,6 @@ impl VrpnServer {
             let mut reports = Vec::with_capacity(bodies.len() * 88);
             for (b, id) in bodies.iter().zip(&ids) {
                 let Some(id) = *id else { continue };
-                if self.faults.drop_packet(&mut rand::rng()) {
-                    continue;
-                }
                 let pq = PosQuat {
                     sensor: 0,
                     pos: b.position,
@@ -736,7 +724,6 @@ impl VrpnServer {
             }
             if !desc.is_empty() {
                 let _ = c.tx.try_send(Outgoing {
-                    due,
                     bytes: desc,
                     udp: None,
                 });
@@ -744,7 +731,6 @@ impl VrpnServer {
             if !reports.is_empty()
                 && c.tx
                     .try_send(Outgoing {
-                        due,
                         bytes: reports,
                         udp,
                     })
@@ -870,7 +856,6 @@ async fn serve_conn(
         let mut first = Vec::new();
         inner.pending_descriptions(&mut lock(&conn.state), &mut first);
         let _ = conn.tx.try_send(Outgoing {
-            due: tokio::time::Instant::now(),
             bytes: first,
             udp: None,
         });
@@ -884,7 +869,6 @@ async fn serve_conn(
                 _ = wstop.changed() => return,
                 o = rx.recv() => match o { Some(o) => o, None => return },
             };
-            tokio::time::sleep_until(o.due).await;
             let r = match o.udp {
                 Some(a) => udp.send_to(&o.bytes, a).await.map(|_| ()),
                 None => wr.write_all(&o.bytes).await,
@@ -947,7 +931,6 @@ async fn serve_conn(
                         let (s, us) = now_wall();
                         codec::encode_message(&mut out, s, us, id, SERVER_PONG, &[]);
                         let _ = conn.tx.try_send(Outgoing {
-                            due: tokio::time::Instant::now(),
                             bytes: out,
                             udp: None,
                         });

@@ -1,7 +1,7 @@
 //! Mission recordings: JSON lines written as the mission runs (flushed at least every
 //! second, so a `kill -9` loses at most the last second), the same as MCAP beside them
 //! (`<id>.mcap`, through [`crate::foxglove::Publisher`], flushed with the lines: a chunk
-//! at least every second), and export to CSV.
+//! at least every second), and export to CSV and, afterwards, to MCAP ([`export_mcap`]).
 //!
 //! Owns: the recording format and files. Must not touch: links, mocap, the mission logic.
 //!
@@ -15,6 +15,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+
+mod to_mcap;
+pub use to_mcap::{export_mcap, header_drones, ExportError, ExportStats};
 
 /// Why a recording could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -90,7 +93,7 @@ impl Recorder {
     pub fn with_mcap(
         mut self,
         arena: &crate::arena::Arena,
-        drones: &[(String, crate::gateway::config::Role)],
+        drones: &[(String, crate::control::Role)],
         base_ns: u64,
     ) -> Result<Recorder, RecordError> {
         let path = self.path.with_extension("mcap");

@@ -4,24 +4,22 @@
 
 use std::path::{Path as FsPath, PathBuf};
 use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
-use axum::body::Bytes;
-use axum::extract::{FromRequest, FromRequestParts, Request, State};
-use axum::http::request::Parts;
+use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::views::{drone_view, mocap_view, Body, DroneView, Id, MocapView};
 use super::{lock, ApiError, App, ErrorBody, MissionEntry};
 use crate::arena::Shape;
-use crate::gateway::config::Role;
-use crate::gateway::limits::{check_flight, Flight};
+use crate::control::limits::{check_flight, Flight};
+use crate::control::Role;
 use crate::gateway::{supervise, MissionHandle, Phase, Refusal};
 
 type AppState = State<Arc<App>>;
@@ -48,9 +46,8 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(recordings))
         .routes(routes!(recording, delete_recording))
         .routes(routes!(recording_mcap))
-        .routes(routes!(counterfactual))
-        .routes(routes!(super::live::live));
-    super::sim::routes(super::campaigns::routes(r))
+        .routes(routes!(counterfactual));
+    r
 }
 
 #[derive(utoipa::OpenApi)]
@@ -59,65 +56,9 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         title = "dacoop gateway",
         description = "Fly DACOOP-A cooperative pursuits: fleet, missions, recordings, live stream. See docs/api.md."
     ),
-    components(schemas(ErrorBody, super::LiveFrame))
+    components(schemas(ErrorBody))
 )]
 struct ApiDoc;
-
-// ---------------------------------------------------------------------------------------
-// Extractors whose rejections are JSON errors.
-
-/// A request body: empty, or JSON (the content type was checked before the handler, in
-/// `callers`).
-pub(super) struct Body(Bytes);
-
-impl<S: Send + Sync> FromRequest<S> for Body {
-    type Rejection = ApiError;
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        let bytes = Bytes::from_request(req, state)
-            .await
-            .map_err(|r| ApiError::new(r.status(), r.body_text()))?;
-        Ok(Body(bytes))
-    }
-}
-
-impl Body {
-    /// The body as `T`; an empty body is `T::default()`.
-    pub(super) fn parse<T: DeserializeOwned + Default>(&self) -> ApiResult<T> {
-        if self.0.iter().all(u8::is_ascii_whitespace) {
-            return Ok(T::default());
-        }
-        let de = &mut serde_json::Deserializer::from_slice(&self.0);
-        let v: T = serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let inner = e.into_inner();
-            if path == "." || path.is_empty() {
-                ApiError::bad_request(format!("body: {inner}"))
-            } else {
-                ApiError::bad_request(format!("body: {path}: {inner}"))
-            }
-        })?;
-        Ok(v)
-    }
-
-    /// A body the handler does not use: empty, or JSON.
-    pub(super) fn check(&self) -> ApiResult<()> {
-        self.parse::<Option<serde_json::Value>>().map(|_| ())
-    }
-}
-
-/// The last path segment's parameter (a drone name, mission or recording id).
-pub(super) struct Id(pub(super) String);
-
-impl<S: Send + Sync> FromRequestParts<S> for Id {
-    type Rejection = ApiError;
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
-        let axum::extract::Path(v) =
-            axum::extract::Path::<String>::from_request_parts(parts, state)
-                .await
-                .map_err(|r| ApiError::bad_request(r.body_text()))?;
-        Ok(Id(v))
-    }
-}
 
 // ---------------------------------------------------------------------------------------
 // Views.
@@ -158,42 +99,6 @@ pub struct PolicyView {
     spec: String,
     kind: String,
     description: String,
-}
-
-/// One drone: its link and its mocap body.
-#[derive(Serialize, ToSchema)]
-pub struct DroneView {
-    pub(super) name: String,
-    /// `pursuer`, `evader` or `evader-tracked`.
-    pub(super) role: String,
-    pub(super) link: Option<String>,
-    pub(super) body: String,
-    pub(super) connected: bool,
-    /// 1 when heard within 0.2 s, falling to 0 at the link-loss timeout.
-    pub(super) link_quality: f64,
-    pub(super) battery_v: Option<f64>,
-    pub(super) mode: Option<String>,
-    pub(super) armed: Option<bool>,
-    pub(super) airborne: Option<bool>,
-    pub(super) position: Option<[f64; 3]>,
-    pub(super) pose_age_ms: Option<f64>,
-    pub(super) pose_rate_hz: f64,
-    pub(super) packets_in: u64,
-    pub(super) packets_out: u64,
-    pub(super) packets_dropped: u64,
-    /// Well-formed packets from someone other than this drone, ignored.
-    pub(super) packets_rejected: u64,
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct MocapView {
-    pub(super) uri: String,
-    pub(super) frames: u64,
-    pub(super) rate_hz: f64,
-    /// Malformed packets and refused poses (NaN, out of range), counted and dropped.
-    pub(super) dropped: u64,
-    /// Well-formed packets from a source other than the mocap server, ignored.
-    pub(super) rejected: u64,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -356,55 +261,6 @@ async fn policy(State(app): AppState) -> Json<PolicyView> {
         kind: kind.into(),
         description,
     })
-}
-
-pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
-    let d = &app.cfg.drones[i];
-    let tel = app.fleet.link(&d.name).map(|l| l.telemetry());
-    let pose = app.fleet.pose(&d.name);
-    let now = Instant::now();
-    let loss = app.cfg.safety.link_loss_s;
-    let quality = tel
-        .as_ref()
-        .map_or(0.0, |t| match (t.connected, t.last_heard_s) {
-            (true, Some(s)) if s <= 0.2 => 1.0,
-            (true, Some(s)) => (1.0 - (s - 0.2) / (loss - 0.2).max(1e-3)).clamp(0.0, 1.0),
-            _ => 0.0,
-        });
-    let tracked = d.role == Role::EvaderTracked;
-    DroneView {
-        name: d.name.clone(),
-        role: crate::gateway::serde_name(d.role),
-        link: d.link.clone(),
-        body: d.body().to_string(),
-        connected: tel.as_ref().is_some_and(|t| t.connected) || tracked,
-        link_quality: if tracked { 1.0 } else { quality },
-        battery_v: tel.as_ref().and_then(|t| t.battery_v),
-        mode: tel
-            .as_ref()
-            .map(|t| t.mode.clone())
-            .filter(|m| !m.is_empty()),
-        armed: tel.as_ref().map(|t| t.armed),
-        airborne: tel.as_ref().map(|t| t.airborne),
-        position: pose.map(|p| [p.position.x, p.position.y, p.position.z]),
-        pose_age_ms: pose.map(|p| now.duration_since(p.received).as_secs_f64() * 1000.0),
-        pose_rate_hz: lock(&app.rates).get(&d.name).copied().unwrap_or(0.0),
-        packets_in: tel.as_ref().map_or(0, |t| t.packets_in),
-        packets_out: tel.as_ref().map_or(0, |t| t.packets_out),
-        packets_dropped: tel.as_ref().map_or(0, |t| t.packets_dropped),
-        packets_rejected: tel.as_ref().map_or(0, |t| t.packets_rejected),
-    }
-}
-
-pub(super) fn mocap_view(app: &App) -> MocapView {
-    let (frames, _, stats) = app.fleet.board.frames();
-    MocapView {
-        uri: app.cfg.mocap.uri.clone(),
-        frames,
-        rate_hz: lock(&app.rates).get("").copied().unwrap_or(0.0),
-        dropped: stats.dropped,
-        rejected: stats.rejected,
-    }
 }
 
 #[utoipa::path(get, path = "/api/v1/fleet", responses((status = 200, body = FleetView)))]
@@ -623,7 +479,7 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
     )?;
     cfg.validate(FsPath::new("mission parameters"))
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
-    crate::gateway::positioning::resolve_starts(&app.arena, &cfg)
+    crate::gateway::starts::resolve_starts(&app.arena, &cfg)
         .map_err(|e| ApiError::bad_request(e.to_string()))?;
     let k = cfg
         .drones

@@ -10,10 +10,10 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::api::{Body, Id};
+use super::views::{Body, Id};
 use super::{lock, ApiError, App};
 use crate::campaign::{self, CampaignHandle, Report, Spec, Status};
-use crate::gateway::config::Role;
+use crate::control::Role;
 use crate::validate::VehicleModel;
 
 type AppState = State<Arc<App>>;
@@ -120,7 +120,7 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
         cfg.seed = s;
     }
     let vehicle = match p.vehicle.as_deref().unwrap_or("lagged") {
-        "lagged" => VehicleModel::lagged(&cfg),
+        "lagged" => VehicleModel::lagged(&crate::loopback::tuning(&cfg)),
         "ideal" => VehicleModel::ideal(),
         other => {
             return Err(ApiError::bad_request(format!(

@@ -43,7 +43,7 @@ use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tokio_tungstenite::tungstenite::Message;
 
 use super::accept::WaitingRoom;
-use super::api::drone_view;
+use super::views::drone_view;
 use super::{constant_time_eq, lock, percent_decode, Allowed, App, ServerError};
 use crate::foxglove::unix_ns_now;
 
@@ -142,7 +142,7 @@ pub async fn start(app: Arc<App>, bind: SocketAddr) -> Result<FoxgloveLive, Serv
 /// Publishes the missions' lines as they are recorded, the fleet's poses between
 /// missions (at the control rate), and the arena now and then.
 async fn feed(app: Arc<App>, ctx: Arc<foxglove::Context>, viewers: Arc<Viewers>) {
-    let drones: Vec<(String, crate::gateway::config::Role)> = app
+    let drones: Vec<(String, crate::control::Role)> = app
         .cfg
         .drones
         .iter()

@@ -12,7 +12,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::api::{drone_view, mocap_view};
+use super::views::{drone_view, mocap_view};
 use super::{lock, ApiError, App};
 use crate::gateway::{LivePursuer, Phase};
 

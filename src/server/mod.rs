@@ -15,6 +15,7 @@ mod live;
 pub mod load;
 mod policies;
 pub mod sim;
+mod views;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -35,9 +36,10 @@ use crate::gateway::{Fleet, MissionHandle, MissionSummary};
 use crate::policy::Policy;
 
 pub use accept::{SCREENED_CONNECTIONS, SCREEN_TIMEOUT, SPARE_CONNECTIONS};
-pub use api::{DroneView, MissionParams};
+pub use api::MissionParams;
 pub use callers::Allowed;
 pub use live::LiveFrame;
+pub use views::DroneView;
 
 /// Largest request body accepted (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
@@ -265,7 +267,7 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// The whole HTTP service: API, live stream, dashboard; the OpenAPI document is served at
 /// `/api/v1/openapi.json`.
 pub fn router(app: Arc<App>) -> Router {
-    let (api, doc) = api::routes().split_for_parts();
+    let (api, doc) = routes().split_for_parts();
     let doc_json: Arc<str> = serde_json::to_string_pretty(&doc)
         .unwrap_or_else(|_| "{}".into())
         .into();
@@ -312,12 +314,19 @@ pub async fn live_producer(app: Arc<App>) {
 
 /// One drone's state as `GET /api/v1/fleet/{name}` shows it (`i` in config order).
 pub fn drone_state(app: &App, i: usize) -> DroneView {
-    api::drone_view(app, i)
+    views::drone_view(app, i)
 }
 
 /// The OpenAPI document, as served.
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    api::routes().split_for_parts().1
+    routes().split_for_parts().1
+}
+
+/// Every route of the API with its OpenAPI description: the REST API's own, the live
+/// stream, campaigns, the simulated fleet's faults.
+fn routes() -> utoipa_axum::router::OpenApiRouter<Arc<App>> {
+    let r = api::routes().routes(utoipa_axum::routes!(live::live));
+    sim::routes(campaigns::routes(r))
 }
 
 async fn fallback(req: Request) -> ApiError {

@@ -10,7 +10,7 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::api::Body;
+use super::views::Body;
 use super::{ApiError, App};
 use crate::sim::fleet::SimFleet;
 use crate::sim::stall::Stall;

@@ -1,7 +1,8 @@
-//! The whole simulated fleet for a gateway config: one simulated vehicle per drone (MAVLink
-//! or CRTP by its link URI), the simulated mocap server (VRPN or NatNet by the mocap URI)
-//! publishing the registry at the configured rate with noise, latency and dropouts, and a
-//! walker for a tracked (marker-carrying) evader.
+//! The whole simulated fleet: one simulated vehicle per drone (MAVLink or CRTP by its link
+//! URI), the simulated mocap server (VRPN or NatNet by the mocap URI) publishing the
+//! registry at the configured rate with noise, latency, dropouts and the faults the tests
+//! inject, and a walker for a tracked (marker-carrying) evader. It takes its own
+//! [`FleetConfig`]; `loopback` makes one from a gateway config.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -12,10 +13,10 @@ use rand_chacha::ChaCha8Rng;
 
 use super::crazyflie::{SimCf, SimCfOptions};
 use super::px4::{SimMav, SimMavOptions};
-use super::{BodyState, Faults, Registry};
+use super::{BodyState, Faults, Registry, SimTuning};
 use crate::arena::Arena;
-use crate::frames::Arena3;
-use crate::gateway::config::{GatewayConfig, Role};
+use crate::control::Role;
+use crate::frames::{Arena3, AxisConvention};
 use crate::mocap::natnet::{NatNetServer, NatNetServerOptions};
 use crate::mocap::vrpn::VrpnServer;
 use crate::mocap::RigidBody;
@@ -34,6 +35,39 @@ pub enum SimError {
     Config(String),
 }
 
+/// What the simulated fleet simulates.
+#[derive(Debug, Clone)]
+pub struct FleetConfig {
+    pub drones: Vec<SimDroneConfig>,
+    /// The mocap server: `vrpn://`, `vrpn+tcp://` or `natnet://`, and where it binds
+    /// (unless the fleet binds loopback ports of its own).
+    pub mocap_uri: String,
+    /// The NatNet version a NatNet server speaks: (3, 1) or (4, 1).
+    pub natnet_version: (u8, u8),
+    /// How mocap axes relate to the arena frame (what the server publishes in).
+    pub axes: AxisConvention,
+    pub tuning: SimTuning,
+    /// Seeds the start draw, the mocap noise and the tracked evader's zigzag.
+    pub seed: u64,
+    /// The tracked evader's escape speeds (m/s).
+    pub pursuer_speed_mps: f64,
+    pub evader_speed_mps: f64,
+}
+
+/// One drone of a [`FleetConfig`].
+#[derive(Debug, Clone)]
+pub struct SimDroneConfig {
+    pub name: String,
+    /// Its mocap body name.
+    pub body: String,
+    pub role: Role,
+    /// MAVLink (`udpin:`, `udpout:`, `serial:`) or CRTP (`radio://`, `udp://`) URI; `None`
+    /// for a tracked evader, which walks instead.
+    pub link: Option<String>,
+    /// Where it starts (arena m); `None` for the arena's reset rule.
+    pub start: Option<[f64; 2]>,
+}
+
 /// One simulated drone.
 pub struct SimDrone {
     pub name: String,
@@ -49,8 +83,11 @@ pub struct SimFleet {
     pub drones: Vec<SimDrone>,
     /// Mocap faults: `dead` is a blackout, loss drops whole frames.
     pub mocap_faults: Arc<Faults>,
-    /// The config with every URI pointing at the simulated fleet.
-    pub config: GatewayConfig,
+    /// Per drone of the config, in its order: the URI a gateway reaches it at (`None` for
+    /// a tracked evader).
+    pub links: Vec<Option<String>>,
+    /// The URI of the mocap server.
+    pub mocap_uri: String,
     tasks: Vec<tokio::task::JoinHandle<()>>,
     vehicles: Vec<(String, Box<dyn std::any::Any + Send + Sync>)>,
 }
@@ -86,15 +123,15 @@ fn resolve(addr: &str, default_port: u16) -> Option<SocketAddr> {
 
 impl SimFleet {
     /// Starts the fleet. With `loopback`, everything binds 127.0.0.1 on ports the OS picks
-    /// and the returned config's URIs are rewritten to them; without, each component binds
+    /// and [`SimFleet::links`] and [`SimFleet::mocap_uri`] name them; without, each component binds
     /// the address its URI names (for `dacoop sim` beside a separate `dacoop serve`).
     pub async fn start(
-        cfg: &GatewayConfig,
+        cfg: &FleetConfig,
         arena: &Arena,
         loopback: bool,
     ) -> Result<SimFleet, SimError> {
         let registry = Registry::new();
-        let mut config = cfg.clone();
+        let mut links: Vec<Option<String>> = cfg.drones.iter().map(|d| d.link.clone()).collect();
         let mut drones = Vec::new();
         let mut vehicles: Vec<(String, Box<dyn std::any::Any + Send + Sync>)> = Vec::new();
         let mut tasks = Vec::new();
@@ -109,8 +146,8 @@ impl SimFleet {
         let mut next_p = 0;
         let local = |port: u16| SocketAddr::from(([127, 0, 0, 1], port));
         let dynamics = super::dynamics::DynamicsParams {
-            tau: cfg.sim.tau_s,
-            accel_limit: cfg.sim.accel_limit_mps2,
+            tau: cfg.tuning.tau_s,
+            accel_limit: cfg.tuning.accel_limit_mps2,
             ..Default::default()
         };
         for (i, d) in cfg.drones.iter().enumerate() {
@@ -125,7 +162,7 @@ impl SimFleet {
                 .start
                 .map(|s| Arena3::new(s[0], s[1], 0.0))
                 .unwrap_or(Arena3::new(start_mm.x / 1000.0, start_mm.y / 1000.0, 0.0));
-            let body = d.body().to_string();
+            let body = d.body.clone();
             let Some(uri) = d.link.clone() else {
                 // A tracked evader: walks by the escape policy, in the simulated fleet.
                 let faults = Faults::new();
@@ -210,7 +247,7 @@ impl SimFleet {
                 out
             };
             if loopback {
-                config.drones[i].link = Some(new_uri);
+                links[i] = Some(new_uri);
             }
             drones.push(SimDrone {
                 name: d.name.clone(),
@@ -221,7 +258,8 @@ impl SimFleet {
         }
 
         let mocap_faults = Faults::new();
-        let uri = &cfg.mocap.uri;
+        let uri = &cfg.mocap_uri;
+        let mut mocap_uri = uri.clone();
         let vrpn = uri.starts_with("vrpn");
         let default_port = if vrpn { 3883 } else { 1510 };
         let bind = if loopback {
@@ -246,26 +284,21 @@ impl SimFleet {
                 } else {
                     "vrpn"
                 };
-                config.mocap.uri = format!("{scheme}://{}", s.addr);
+                mocap_uri = format!("{scheme}://{}", s.addr);
             }
             Arc::new(s)
         } else {
-            let version = if cfg.mocap.sim_natnet_version == "3.1" {
-                (3, 1)
-            } else {
-                (4, 1)
-            };
             let s = NatNetServer::bind(
                 bind,
                 NatNetServerOptions {
-                    version,
+                    version: cfg.natnet_version,
                     multicast: None,
                 },
             )
             .await
             .map_err(bind_err)?;
             if loopback {
-                config.mocap.uri = format!("natnet://{}", s.addr);
+                mocap_uri = format!("natnet://{}", s.addr);
             }
             Arc::new(s)
         };
@@ -279,7 +312,8 @@ impl SimFleet {
             registry,
             drones,
             mocap_faults,
-            config,
+            links,
+            mocap_uri,
             tasks,
             vehicles,
         })
@@ -380,14 +414,15 @@ fn gauss<R: Rng>(rng: &mut R) -> f64 {
 async fn publish_loop(
     server: Arc<dyn Publish>,
     registry: Registry,
-    cfg: GatewayConfig,
+    cfg: FleetConfig,
     faults: Arc<Faults>,
 ) {
-    let axes = cfg.axes();
+    let axes = cfg.axes;
+    let t = cfg.tuning;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x6d6f636170);
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.mocap.sim_rate_hz));
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / t.mocap_rate_hz));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let latency = Duration::from_millis(cfg.mocap.sim_latency_ms);
+    let latency = Duration::from_millis(t.mocap_latency_ms);
     loop {
         tick.tick().await;
         if faults.is_dead() || faults.drop_packet(&mut rng) {
@@ -395,10 +430,10 @@ async fn publish_loop(
         }
         let mut bodies = Vec::new();
         for (name, s) in registry.snapshot() {
-            if cfg.mocap.sim_dropout > 0.0 && rng.random::<f64>() < cfg.mocap.sim_dropout {
+            if t.mocap_dropout > 0.0 && rng.random::<f64>() < t.mocap_dropout {
                 continue;
             }
-            let n = cfg.mocap.sim_noise_m;
+            let n = t.mocap_noise_m;
             let p = Arena3::new(
                 s.position.x + n * gauss(&mut rng),
                 s.position.y + n * gauss(&mut rng),
@@ -427,7 +462,7 @@ async fn publish_loop(
 async fn walk_evader(
     registry: Registry,
     arena: Arena,
-    cfg: GatewayConfig,
+    cfg: FleetConfig,
     body: String,
     start: Arena3,
 ) {

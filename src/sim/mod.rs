@@ -2,8 +2,10 @@
 //! speaks VRPN and NatNet, all on 127.0.0.1, so the gateway's own code runs in CI.
 //!
 //! Owns: vehicle dynamics, the simulated vehicles' protocol behaviour (PX4-like MAVLink
-//! vehicles, Crazyflies), the simulated mocap server, and fault injection. Must not touch:
-//! the gateway (it only sees sockets).
+//! vehicles, Crazyflies), feeding the mocap servers (`mocap::vrpn`, `mocap::natnet`), and
+//! fault injection for all of them. Must not touch: the gateway (it only sees sockets; the
+//! fleet takes its own [`fleet::FleetConfig`], which `loopback` makes from a gateway
+//! config).
 //!
 //! Every simulated drone writes its true state into a shared [`Registry`]; the simulated
 //! mocap server reads it.
@@ -18,6 +20,38 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
 use crate::frames::Arena3;
+
+/// How the simulated vehicles and mocap behave: the vehicles' velocity lag, and the mocap
+/// server's rate, latency, noise and dropouts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimTuning {
+    /// Velocity-tracking time constant (s).
+    pub tau_s: f64,
+    /// Acceleration limit (m/s²).
+    pub accel_limit_mps2: f64,
+    /// Frames published per second.
+    pub mocap_rate_hz: f64,
+    /// Added before each frame is sent (ms).
+    pub mocap_latency_ms: u64,
+    /// Position noise, standard deviation per axis (m).
+    pub mocap_noise_m: f64,
+    /// The probability that a body is missing from a frame.
+    pub mocap_dropout: f64,
+}
+
+impl Default for SimTuning {
+    /// The gateway config's defaults (`[sim]`, `[mocap] sim_*`).
+    fn default() -> Self {
+        SimTuning {
+            tau_s: 0.1,
+            accel_limit_mps2: 4.0,
+            mocap_rate_hz: 120.0,
+            mocap_latency_ms: 0,
+            mocap_noise_m: 0.0,
+            mocap_dropout: 0.0,
+        }
+    }
+}
 
 /// The true state of one simulated body, in the arena frame.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,6 +1,6 @@
 //! Validation episodes flown the way the gateway flies them: its control tick
 //! ([`Pursuit::tick`]) decides from measured poses, its `[control]` handling (the
-//! end-game rule, and the safety filter on predicted poses too: [`crate::gateway::lag`])
+//! end-game rule, and the safety filter on predicted poses too: [`crate::control::lag`])
 //! and its safety filter shape every setpoint, and the simulated fleet's vehicle
 //! dynamics ([`Vehicle::step`], the code the loopback vehicles run) answer them, with
 //! mocap rate, latency and noise and late setpoints as the vehicle model says. No sockets and no clocks: an episode is a pure
@@ -16,10 +16,8 @@ use rayon::prelude::*;
 use super::vehicle::VehicleModel;
 use super::{episode_rng, EpisodeResult, Options, ValidateError};
 use crate::arena::Arena;
+use crate::control::{Lag, Pursuit, Rules};
 use crate::frames::Arena3;
-use crate::gateway::config::{DroneConfig, GatewayConfig, Role};
-use crate::gateway::control::Pursuit;
-use crate::gateway::lag::Lag;
 use crate::geom::Vec2;
 use crate::policy::{Policy, PolicyError};
 use crate::pursuit::{Collision, Draws, EnvConfig, Outcome, World};
@@ -32,28 +30,20 @@ const PHYSICS_DT: f64 = 0.01;
 #[derive(Debug, Clone)]
 pub struct Flown {
     pub model: VehicleModel,
-    /// The gateway configuration whose safety filter and altitude apply; its drones are
-    /// replaced by the episode's pursuers and an evader drone.
-    pub gateway: GatewayConfig,
+    /// The control law's rules (rate, speeds, safety distances, `[control]`); their roles
+    /// are replaced by the episode's pursuers and an evader drone.
+    pub rules: Rules,
+    /// The flight altitude (m).
+    pub altitude_m: f64,
 }
 
 impl Flown {
-    /// The gateway config for `n` pursuers and an evader drone, in that order (the order
-    /// the tick's setpoints and the safety filter's arrays follow).
-    pub fn gateway_for(&self, n: usize) -> GatewayConfig {
-        let drone = |name: String, role| DroneConfig {
-            name,
-            role,
-            link: None,
-            body: None,
-            start: None,
-        };
-        let mut cfg = self.gateway.clone();
-        cfg.drones = (1..=n)
-            .map(|i| drone(format!("p{i}"), Role::Pursuer))
-            .chain(std::iter::once(drone("evader".into(), Role::Evader)))
-            .collect();
-        cfg
+    /// The rules for `n` pursuers and an evader drone, in that order (the order the
+    /// tick's setpoints and the safety filter's arrays follow).
+    pub fn rules_for(&self, n: usize) -> Rules {
+        let mut rules = self.rules.clone();
+        rules.roles = Rules::team(n).roles;
+        rules
     }
 }
 
@@ -72,11 +62,11 @@ pub(super) fn run(
     flown: &Flown,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Vec<EpisodeResult>, ValidateError> {
-    let cfg = Arc::new(flown.gateway_for(opts.pursuers));
+    let rules = Arc::new(flown.rules_for(opts.pursuers));
     (0..opts.episodes)
         .into_par_iter()
         .map(|index| {
-            let r = episode(policy, opts, &flown.model, &cfg, index);
+            let r = episode(policy, opts, flown, &rules, index);
             progress(1);
             r
         })
@@ -95,8 +85,8 @@ fn gauss<D: Draws>(rng: &mut D) -> f64 {
 fn episode(
     policy: &dyn Policy,
     opts: &Options,
-    model: &VehicleModel,
-    cfg: &GatewayConfig,
+    flown: &Flown,
+    rules: &Rules,
     index: usize,
 ) -> Result<EpisodeResult, PolicyError> {
     let mut rng = episode_rng(opts.seed, index);
@@ -105,8 +95,9 @@ fn episode(
         policy,
         &opts.arena,
         &opts.env,
-        model,
-        cfg,
+        &flown.model,
+        rules,
+        flown.altitude_m,
         &world,
         rng,
         timing_rng(opts.seed, index),
@@ -114,8 +105,8 @@ fn episode(
     Ok(EpisodeResult { index, ..end })
 }
 
-/// Flies one pursuit from `world`'s positions: `cfg` must list its pursuers and then an
-/// evader drone ([`Flown::gateway_for`]); `zigzag` feeds the evader's draws, `timing` the
+/// Flies one pursuit from `world`'s positions at `altitude_m`: `rules` must list its
+/// pursuers and then an evader drone ([`Flown::rules_for`]); `zigzag` feeds the evader's draws, `timing` the
 /// mocap noise and setpoint delays. Returns how it ended (with index 0).
 #[allow(clippy::too_many_arguments)]
 pub fn fly(
@@ -123,7 +114,8 @@ pub fn fly(
     arena: &Arc<Arena>,
     env: &EnvConfig,
     model: &VehicleModel,
-    cfg: &GatewayConfig,
+    rules: &Rules,
+    altitude_m: f64,
     world: &World,
     zigzag: ChaCha8Rng,
     mut timing: ChaCha8Rng,
@@ -138,7 +130,7 @@ pub fn fly(
         0,
     )
     .with_rng(zigzag);
-    let z = cfg.altitude_m;
+    let z = altitude_m;
     let mut vehicles: Vec<Vehicle> = world
         .positions
         .iter()
@@ -173,7 +165,7 @@ pub fn fly(
     let mut history: VecDeque<Vec<Vec2>> =
         VecDeque::from([vehicles.iter().map(|v| v.position.plane_mm()).collect()]);
     let mut targets = vec![Arena3::default(); n + 1];
-    let mut lag = Lag::new(cfg);
+    let mut lag = Lag::new(rules);
     let mut step = 0usize;
     loop {
         // The latest mocap frame the gateway has: published at the mocap rate, `latency`
@@ -210,14 +202,14 @@ pub fn fly(
             });
         }
         let mut setpoints = out.pursuer_velocity.clone();
-        lag.endgame(arena, cfg, pursuit.world(), &mut setpoints);
+        lag.endgame(arena, rules, pursuit.world(), &mut setpoints);
         setpoints.push(out.evader_velocity);
         let measured: Vec<Option<Arena3>> = poses
             .iter()
             .map(|p| Some(Arena3::new(p.x / 1000.0, p.y / 1000.0, z)))
             .collect();
         let mut hover = vec![false; n + 1];
-        lag.filter(arena, cfg, &measured, &mut setpoints, &mut hover);
+        lag.filter(arena, rules, &measured, &mut setpoints, &mut hover);
         let late = if jitter_steps > 0 {
             timing.integer(0, jitter_steps) as usize
         } else {

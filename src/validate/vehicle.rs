@@ -21,8 +21,8 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use crate::gateway::config::GatewayConfig;
 use crate::sim::dynamics::DynamicsParams;
+use crate::sim::SimTuning;
 
 /// The vehicle model of a flown validation.
 #[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
@@ -98,33 +98,34 @@ impl VehicleModel {
         }
     }
 
-    /// The simulated fleet's vehicles as `cfg` configures them (`[sim]`, `[mocap]`).
-    pub fn lagged(cfg: &GatewayConfig) -> VehicleModel {
+    /// The simulated fleet's vehicles as `sim` tunes them (a gateway config's `[sim]` and
+    /// `[mocap] sim_*`, by `loopback::tuning`).
+    pub fn lagged(sim: &SimTuning) -> VehicleModel {
         VehicleModel {
             name: "lagged".into(),
-            tau_s: cfg.sim.tau_s,
-            accel_limit_mps2: cfg.sim.accel_limit_mps2,
+            tau_s: sim.tau_s,
+            accel_limit_mps2: sim.accel_limit_mps2,
             max_speed_mps: DynamicsParams::default().max_speed,
-            mocap_rate_hz: cfg.mocap.sim_rate_hz,
-            mocap_latency_ms: cfg.mocap.sim_latency_ms as f64,
-            mocap_noise_m: cfg.mocap.sim_noise_m.max(SIM_MOCAP_NOISE_M),
+            mocap_rate_hz: sim.mocap_rate_hz,
+            mocap_latency_ms: sim.mocap_latency_ms as f64,
+            mocap_noise_m: sim.mocap_noise_m.max(SIM_MOCAP_NOISE_M),
             setpoint_jitter_ms: SIM_SETPOINT_JITTER_MS,
             evader_lags: true,
         }
     }
 
     /// `ideal`, `lagged`, or a vehicle file (keys it leaves out are `lagged`'s).
-    pub fn from_spec(spec: &str, cfg: &GatewayConfig) -> Result<VehicleModel, VehicleError> {
+    pub fn from_spec(spec: &str, sim: &SimTuning) -> Result<VehicleModel, VehicleError> {
         let model = match spec {
             "ideal" => VehicleModel::ideal(),
-            "lagged" => VehicleModel::lagged(cfg),
-            path => VehicleModel::load(Path::new(path), cfg)?,
+            "lagged" => VehicleModel::lagged(sim),
+            path => VehicleModel::load(Path::new(path), sim)?,
         };
         model.check()?;
         Ok(model)
     }
 
-    fn load(path: &Path, cfg: &GatewayConfig) -> Result<VehicleModel, VehicleError> {
+    fn load(path: &Path, sim: &SimTuning) -> Result<VehicleModel, VehicleError> {
         let shown = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|source| VehicleError::Read {
             path: shown.clone(),
@@ -134,7 +135,7 @@ impl VehicleModel {
             path: shown.clone(),
             message: e.to_string().trim_end().replace('\n', " "),
         })?;
-        let d = VehicleModel::lagged(cfg);
+        let d = VehicleModel::lagged(sim);
         Ok(VehicleModel {
             name: f.name.unwrap_or(shown),
             tau_s: f.tau_s.unwrap_or(d.tau_s),
@@ -221,12 +222,14 @@ mod tests {
 
     #[test]
     fn lagged_is_the_simulated_fleets_model_and_a_file_overrides_only_what_it_names() {
-        let mut cfg = GatewayConfig::builtin();
-        cfg.sim.tau_s = 0.07;
+        let cfg = SimTuning {
+            tau_s: 0.07,
+            ..SimTuning::default()
+        };
         let lagged = VehicleModel::from_spec("lagged", &cfg).unwrap();
         assert_eq!(lagged.tau_s, 0.07);
-        assert_eq!(lagged.accel_limit_mps2, cfg.sim.accel_limit_mps2);
-        assert_eq!(lagged.mocap_rate_hz, cfg.mocap.sim_rate_hz);
+        assert_eq!(lagged.accel_limit_mps2, cfg.accel_limit_mps2);
+        assert_eq!(lagged.mocap_rate_hz, cfg.mocap_rate_hz);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("slow.toml");
         std::fs::write(&path, "tau_s = 0.3\nmocap_latency_ms = 40\n").unwrap();
@@ -239,7 +242,7 @@ mod tests {
 
     #[test]
     fn a_bad_vehicle_file_says_what_and_where() {
-        let cfg = GatewayConfig::builtin();
+        let cfg = SimTuning::default();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bad.toml");
         std::fs::write(&path, "tau_s = 0.1\nlag = 2\n").unwrap();

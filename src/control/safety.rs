@@ -1,8 +1,8 @@
 //! The safety filter: the last word on every velocity setpoint before it reaches a link.
 //!
 //! Owns: the rules a setpoint must obey near the walls, the obstacles and the other drones.
-//! Must not touch: links, mocap, clocks. It is a pure function of poses, setpoints and the
-//! config, so the mission runner, `dacoop validate --vehicle` and the property tests below run
+//! Must not touch: links, mocap, clocks. It is a pure function of poses, setpoints and its
+//! [`Rules`], so the mission runner, `dacoop validate --vehicle` and the property tests below run
 //! the same code.
 //!
 //! What it guarantees, in the order it decides. "Hovers" means `hover[i] = true` and a zero
@@ -12,8 +12,8 @@
 //! 1. **Bad input hovers.** A drone whose position is missing or not finite (NaN, ±∞)
 //!    makes *every* drone hover: it could be anywhere, next to any of them, so no
 //!    separation can be promised. A drone whose setpoint is not finite, whose role the
-//!    config does not give, that is outside the arena or inside an obstacle hovers. Slices
-//!    of different lengths, or a config whose safety distances, rate or speeds are not
+//!    rules do not give, that is outside the arena or inside an obstacle hovers. Slices
+//!    of different lengths, or rules whose safety distances, rate or speeds are not
 //!    finite and non-negative, make every drone hover.
 //! 2. **Speed.** The horizontal speed never exceeds the input's, nor the role's configured
 //!    speed (`pursuer_speed_mps`; `evader_speed_mps` for the evader): the filter only
@@ -47,7 +47,7 @@
 //! (only possible by rounding) hovers; since filtered setpoints change closing speeds,
 //! the look-ahead is judged on the outputs, adding constraints until nothing changes.
 
-use super::config::{GatewayConfig, Role};
+use super::{Role, Rules};
 use crate::arena::Arena;
 use crate::frames::Arena3;
 
@@ -67,17 +67,17 @@ type Half = (V2, f64);
 pub const SETPOINT_LIFETIME_PERIODS: f64 = 4.0;
 
 /// Filters every drone's setpoint in place (see the module header for what it guarantees).
-/// `positions`, `setpoints` and `hover` follow `cfg.drones`; a `hover` flag already set is
+/// `positions`, `setpoints` and `hover` follow `rules.drones`; a `hover` flag already set is
 /// kept. On return every hovering drone's setpoint is zero.
 pub fn safety_filter(
     arena: &Arena,
-    cfg: &GatewayConfig,
+    rules: &Rules,
     positions: &[Option<Arena3>],
     setpoints: &mut [Arena3],
     hover: &mut [bool],
 ) {
     let n = setpoints.len();
-    if positions.len() != n || hover.len() != n || !usable(cfg) {
+    if positions.len() != n || hover.len() != n || !usable(rules) {
         return hover_all(setpoints, hover);
     }
     // 1. Bad input.
@@ -88,18 +88,14 @@ pub fn safety_filter(
             _ => return hover_all(setpoints, hover),
         }
     }
-    let role = |i: usize| cfg.drones.get(i).map(|d| d.role);
+    let role = |i: usize| rules.roles.get(i).copied();
     let mut input: Vec<V2> = vec![[0.0; 2]; n];
     let mut walls: Vec<Vec<Half>> = vec![Vec::new(); n];
     for i in 0..n {
-        let max_speed = match role(i) {
-            Some(Role::Pursuer) => Some(cfg.pursuer_speed_mps),
-            Some(Role::Evader | Role::EvaderTracked) => Some(cfg.evader_speed_mps),
-            None => None,
-        };
+        let max_speed = rules.max_speed(i);
         let (Some(max_speed), Some(w), true) = (
             max_speed,
-            standoff(arena, cfg, pos[i], max_speed.unwrap_or(0.0)),
+            standoff(arena, rules, pos[i], max_speed.unwrap_or(0.0)),
             finite(&setpoints[i]),
         ) else {
             hover[i] = true;
@@ -110,8 +106,8 @@ pub fn safety_filter(
         walls[i] = w;
     }
     // 4. Separation: the pairs, and those constrained whatever the setpoints.
-    let s = &cfg.safety;
-    let horizon = 1.0 / cfg.rate_hz;
+    let s = &rules.safety;
+    let horizon = 1.0 / rules.rate_hz;
     let mut pairs = Vec::new();
     for i in 0..n {
         for j in i + 1..n {
@@ -141,7 +137,7 @@ pub fn safety_filter(
             // Teammates outside their separation share what a setpoint's lifetime allows:
             // each closes at most (d − sep) / (2 · lifetime), so that together they do not
             // reach it before the watchdog could hover them.
-            let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
+            let lifetime = SETPOINT_LIFETIME_PERIODS / rules.rate_hz;
             let budget =
                 (!chase && d >= sep && lifetime > 0.0).then(|| (d - sep) / (2.0 * lifetime));
             pairs.push(Pair {
@@ -177,7 +173,7 @@ pub fn safety_filter(
                     normals.push(([-p.u[0], -p.u[1]], c));
                 }
             }
-            match constrain(input[i], &normals, &geofence(arena, cfg, pos[i])) {
+            match constrain(input[i], &normals, &geofence(arena, rules, pos[i])) {
                 Some(v) => out[i] = v,
                 None => {
                     hover[i] = true;
@@ -234,17 +230,17 @@ fn finite(v: &Arena3) -> bool {
     v.x.is_finite() && v.y.is_finite() && v.z.is_finite()
 }
 
-/// Whether the config's numbers can be trusted by the comparisons below.
-fn usable(cfg: &GatewayConfig) -> bool {
-    let s = &cfg.safety;
-    let horizon = 1.0 / cfg.rate_hz;
+/// Whether the rules' numbers can be trusted by the comparisons below.
+fn usable(rules: &Rules) -> bool {
+    let s = &rules.safety;
+    let horizon = 1.0 / rules.rate_hz;
     [
         s.geofence_margin_m,
         s.min_separation_m,
         s.evader_separation_m,
         s.obstacle_margin_m,
-        cfg.pursuer_speed_mps,
-        cfg.evader_speed_mps,
+        rules.pursuer_speed_mps,
+        rules.evader_speed_mps,
         horizon,
     ]
     .iter()
@@ -271,8 +267,8 @@ fn cap(v: V2, max: f64) -> V2 {
 }
 
 /// The outward normals of the walls whose margin band `p` is in.
-fn geofence(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Vec<V2> {
-    let m = cfg.safety.geofence_margin_m;
+fn geofence(arena: &Arena, rules: &Rules, p: Arena3) -> Vec<V2> {
+    let m = rules.safety.geofence_margin_m;
     let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
     let mut n = Vec::new();
     if p.x < lo.x + m {
@@ -295,7 +291,7 @@ fn geofence(arena: &Arena, cfg: &GatewayConfig, p: Arena3) -> Vec<V2> {
 /// setpoint's lifetime outside it (for a drone as fast as `max_speed`, only where that can
 /// bind). `None` when the drone must hover: outside the arena, inside an obstacle, or on a
 /// sample.
-fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3, max_speed: f64) -> Option<Vec<Half>> {
+fn standoff(arena: &Arena, rules: &Rules, p: Arena3, max_speed: f64) -> Option<Vec<Half>> {
     let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
     if !((lo.x..=hi.x).contains(&p.x) && (lo.y..=hi.y).contains(&p.y)) {
         return None;
@@ -304,12 +300,12 @@ fn standoff(arena: &Arena, cfg: &GatewayConfig, p: Arena3, max_speed: f64) -> Op
     if arena.obstacles.iter().any(|o| o.contains(at)) {
         return None;
     }
-    let mut n: Vec<Half> = geofence(arena, cfg, p)
+    let mut n: Vec<Half> = geofence(arena, rules, p)
         .into_iter()
         .map(|w| (w, 0.0))
         .collect();
-    let margin = cfg.safety.obstacle_margin_m;
-    let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
+    let margin = rules.safety.obstacle_margin_m;
+    let lifetime = SETPOINT_LIFETIME_PERIODS / rules.rate_hz;
     if margin > 0.0 {
         let reach = if lifetime > 0.0 {
             max_speed * lifetime
@@ -388,6 +384,26 @@ fn constrain(v: V2, halves: &[Half], fence: &[V2]) -> Option<V2> {
     (ok(w, 4.0 * tol) && fenced && norm(w) <= speed && w.iter().all(|x| x.is_finite())).then_some(w)
 }
 
+/// `[safety]`'s defaults for the distances the filter keeps (m), which the gateway's config
+/// also defaults to.
+pub mod defaults {
+    pub fn geofence_margin_m() -> f64 {
+        0.15
+    }
+    /// The core's 0.2 m teammate collision distance plus a braking distance.
+    pub fn min_separation_m() -> f64 {
+        0.25
+    }
+    /// Below the 0.2 m capture radius, or no pursuer could ever capture.
+    pub fn evader_separation_m() -> f64 {
+        0.12
+    }
+    /// The core's 0.1 m obstacle collision distance plus a braking distance.
+    pub fn obstacle_margin_m() -> f64 {
+        0.15
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -395,7 +411,7 @@ mod tests {
     #[test]
     fn the_geofence_removes_outward_motion_and_close_drones_hover() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         let positions = [
             Some(Arena3::new(0.05, 2.0, 0.5)), // inside the margin at the west wall
             Some(Arena3::new(1.8, 2.0, 0.5)),
@@ -432,7 +448,7 @@ mod tests {
     #[test]
     fn no_setpoint_leads_towards_an_obstacle_inside_the_margin() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         // Beside an obstacle's corner sample (outside it), well inside the arena.
         let q = arena.samples()[arena.samples().len() - 1] / 1000.0;
         let p = Arena3::new(q.x - 0.06, q.y - 0.05, 0.5);
@@ -465,7 +481,7 @@ mod tests {
     #[test]
     fn regression_a_setpoint_that_runs_until_the_watchdog_stays_outside_the_margin() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         let margin = cfg.safety.obstacle_margin_m;
         let q = arena.samples()[arena.samples().len() - 1] / 1000.0;
         let lifetime = SETPOINT_LIFETIME_PERIODS / cfg.rate_hz;
@@ -509,7 +525,7 @@ mod tests {
     fn a_pursuer_may_close_to_capture_range_but_not_onto_the_evader_or_a_teammate() {
         let arena = Arena::training();
         // p1, p2, p3 pursuers; the evader last.
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         // Somewhere clear of obstacles, so that only the drones matter.
         let (ox, oy) = (0..40)
             .flat_map(|i| (0..50).map(move |j| (0.1 * i as f64, 0.1 * j as f64)))
@@ -556,7 +572,7 @@ mod tests {
     #[test]
     fn regression_a_nan_pose_hovers_every_drone_instead_of_skipping_the_checks() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
             for k in 0..3 {
                 let mut p = Arena3::new(0.05, 2.0, 0.5);
@@ -589,7 +605,7 @@ mod tests {
     #[test]
     fn a_setpoint_that_is_not_finite_hovers_that_drone_only() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         let positions = [
             Some(Arena3::new(0.5, 0.5, 0.5)),
             Some(Arena3::new(1.5, 0.5, 0.5)),
@@ -614,7 +630,7 @@ mod tests {
     #[test]
     fn regression_separation_cannot_push_a_drone_out_through_the_geofence_margin() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         // p1 in the west band, p2 0.2 m away to its north-east, p1 heading north-west.
         let p1 = Arena3::new(0.1, 2.0, 0.5);
         let p2 = Arena3::new(0.1 + 0.12, 2.0 + 0.16, 0.5);
@@ -656,7 +672,7 @@ mod tests {
             OBSTACLE_SPACING_MM,
             Spawn::default(),
         );
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         // In the west band, the post's corner sample to the north-east.
         let p = Arena3::new(0.14, 1.95, 0.5);
         let (k, d) = arena.nearest_sample(p.plane_mm());
@@ -683,7 +699,7 @@ mod tests {
     #[test]
     fn drones_inside_an_obstacle_at_one_spot_or_unknown_to_the_config_hover() {
         let arena = Arena::training();
-        let mut cfg = GatewayConfig::builtin();
+        let mut cfg = Rules::team(3);
         let inside = arena.obstacles[0];
         let crate::arena::Shape::Rect(r) = inside else {
             panic!("the training obstacles are rectangles")
@@ -700,7 +716,7 @@ mod tests {
         safety_filter(&arena, &cfg, &positions, &mut sp, &mut hover);
         assert_eq!(hover, [true, true, true, false]);
         // A drone past the end of the config's list: its role and speed are unknown.
-        cfg.drones.truncate(3);
+        cfg.roles.truncate(3);
         let mut sp = [Arena3::new(0.1, 0.1, 0.0); 4];
         let mut hover = [false; 4];
         let positions = [
@@ -716,7 +732,7 @@ mod tests {
     #[test]
     fn slices_of_different_lengths_or_an_unusable_config_hover_everyone_without_a_panic() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         let positions = [Some(Arena3::new(1.0, 3.0, 0.5)); 3];
         let mut sp = [Arena3::new(0.1, 0.0, 0.0); 4];
         let mut hover = [false; 4];
@@ -740,7 +756,7 @@ mod tests {
     #[test]
     fn setpoints_are_capped_at_the_roles_configured_speed() {
         let arena = Arena::training();
-        let cfg = GatewayConfig::builtin();
+        let cfg = Rules::team(3);
         let positions = [
             Some(Arena3::new(0.5, 3.0, 0.5)),
             Some(Arena3::new(1.5, 3.0, 0.5)),
@@ -778,7 +794,6 @@ mod properties {
     use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 
     use super::*;
-    use crate::gateway::config::DroneConfig;
 
     /// Cases per property (each takes microseconds).
     const CASES: u32 = 3000;
@@ -794,9 +809,9 @@ mod properties {
         })
     }
 
-    fn base_config() -> &'static GatewayConfig {
-        static C: OnceLock<GatewayConfig> = OnceLock::new();
-        C.get_or_init(GatewayConfig::builtin)
+    fn base_config() -> &'static Rules {
+        static C: OnceLock<Rules> = OnceLock::new();
+        C.get_or_init(|| Rules::team(3))
     }
 
     /// Where a drone is, relative to things that matter to the filter.
@@ -927,7 +942,7 @@ mod properties {
     /// One filter call: its inputs and what it returned.
     struct Case {
         arena: &'static Arena,
-        cfg: GatewayConfig,
+        cfg: Rules,
         positions: Vec<Option<Arena3>>,
         input: Vec<Arena3>,
         hover_in: Vec<bool>,
@@ -981,18 +996,7 @@ mod properties {
             })
             .collect();
         let mut cfg = base_config().clone();
-        cfg.drones = r
-            .drones
-            .iter()
-            .enumerate()
-            .map(|(i, d)| DroneConfig {
-                name: format!("d{i}"),
-                role: d.role,
-                link: Some("udp://127.0.0.1:1".into()),
-                body: None,
-                start: None,
-            })
-            .collect();
+        cfg.roles = r.drones.iter().map(|d| d.role).collect();
         if let Some([g, m, e, o]) = r.safety {
             cfg.safety.geofence_margin_m = g;
             cfg.safety.min_separation_m = m;
@@ -1025,7 +1029,7 @@ mod properties {
             self.positions.iter().map(|p| p.filter(finite)).collect()
         }
         fn max_speed(&self, i: usize) -> f64 {
-            match self.cfg.drones[i].role {
+            match self.cfg.roles[i] {
                 Role::Pursuer => self.cfg.pursuer_speed_mps,
                 _ => self.cfg.evader_speed_mps,
             }
@@ -1036,7 +1040,7 @@ mod properties {
         /// The separation, and whether the look-ahead applies, as the module header
         /// defines them.
         fn separation(&self, i: usize, j: usize) -> (f64, bool) {
-            let pursuer = |k: usize| self.cfg.drones[k].role == Role::Pursuer;
+            let pursuer = |k: usize| self.cfg.roles[k] == Role::Pursuer;
             if pursuer(i) != pursuer(j) {
                 (self.cfg.safety.evader_separation_m, true)
             } else {
@@ -1244,7 +1248,7 @@ mod properties {
             }
             if d < sep / 2.0 {
                 for k in [i, j] {
-                    let pursuer = c.cfg.drones[k].role == Role::Pursuer;
+                    let pursuer = c.cfg.roles[k] == Role::Pursuer;
                     prop_assert!(!pursuer || c.hover[k], "pursuer {k} inside half, d {d}");
                 }
             }

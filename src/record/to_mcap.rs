@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
-use super::Publisher;
+use super::RecordError;
 use crate::arena::Arena;
-use crate::gateway::config::Role;
-use crate::record::RecordError;
+use crate::control::Role;
+use crate::foxglove::Publisher;
 
 /// Why a recording was not converted.
 #[derive(Debug, thiserror::Error)]
@@ -157,7 +157,7 @@ pub fn export_mcap(
     out: Option<&Path>,
     arena: Option<&str>,
 ) -> Result<ExportStats, ExportError> {
-    let lines = crate::record::read(recording)?;
+    let lines = super::read(recording)?;
     let format_err = |message: String| ExportError::Format {
         path: recording.into(),
         message,

@@ -15,9 +15,10 @@
 //! often by a wall, and hold the last pursuer off by the teammate separation just outside
 //! the capture radius.
 
-use super::config::{ControlConfig, GatewayConfig};
-use super::positioning::{self, Rules, P2};
-use super::safety_filter;
+use serde::Deserialize;
+
+use super::positioning::{self, Clearances, P2};
+use super::{safety_filter, Rules};
 use crate::arena::Arena;
 use crate::frames::Arena3;
 use crate::geom::Vec2;
@@ -35,6 +36,67 @@ const SLOT_GAIN: f64 = 2.0;
 const REPLAN_M: f64 = 0.05;
 /// Up to this many pursuers, slots are assigned by trying every permutation.
 const EXACT_ASSIGNMENT: usize = 6;
+
+/// `[control]`: how the pursuit's setpoints are made to survive real vehicles, which lag
+/// their setpoints (this module). The defaults are what `dacoop validate --vehicle lagged`
+/// was tuned with (docs/operating.md, "Live pursuits and vehicle lag"). The gateway's
+/// config holds it; this module owns it.
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// The safety filter also judges every pose predicted this far ahead (s) at its
+    /// velocity over the last control period: roughly the vehicles' velocity time constant
+    /// plus mocap latency plus tick jitter. 0 turns the prediction off.
+    #[serde(default = "default_lead")]
+    pub lead_s: f64,
+    /// Once any pursuer has captured (the evader stops), every pursuer within
+    /// `endgame_reach_m` of the evader flies to a slot of its own on a ring round it, so
+    /// that the captured ones make room for the rest.
+    #[serde(default = "default_endgame")]
+    pub endgame: bool,
+    /// Radius of the end-game ring (m): inside the 0.3 m capture radius after the first
+    /// capture, and wide enough that the slots keep `min_separation_m` apart.
+    #[serde(default = "default_ring")]
+    pub endgame_ring_m: f64,
+    /// Pursuers farther than this from the evader (m), or without a straight line to their
+    /// slot, keep chasing by the policy...
+    #[serde(default = "default_reach")]
+    pub endgame_reach_m: f64,
+    /// ...unless this is set: then they follow a path planned round the obstacles to their
+    /// slot (the positioning planner's).
+    #[serde(default = "default_endgame")]
+    pub endgame_route: bool,
+    /// Largest change of a pursuer's velocity setpoint per control period divided by the
+    /// period (m/s²); 0 leaves setpoints unshaped.
+    #[serde(default)]
+    pub max_accel_mps2: f64,
+}
+
+fn default_lead() -> f64 {
+    0.12
+}
+fn default_endgame() -> bool {
+    true
+}
+fn default_ring() -> f64 {
+    0.2
+}
+fn default_reach() -> f64 {
+    0.8
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            lead_s: default_lead(),
+            endgame: default_endgame(),
+            endgame_ring_m: default_ring(),
+            endgame_reach_m: default_reach(),
+            endgame_route: default_endgame(),
+            max_accel_mps2: 0.0,
+        }
+    }
+}
 
 /// Poses predicted `lead_s` ahead at each drone's velocity over the last call.
 #[derive(Debug, Clone)]
@@ -101,12 +163,12 @@ pub struct Lag {
 }
 
 impl Lag {
-    /// For a config's `[control]` and control rate.
-    pub fn new(cfg: &GatewayConfig) -> Lag {
-        let period_s = 1.0 / cfg.rate_hz;
+    /// For the rules' `[control]` and control rate.
+    pub fn new(rules: &Rules) -> Lag {
+        let period_s = 1.0 / rules.rate_hz;
         Lag {
-            control: cfg.control.clone(),
-            predictor: Predictor::new(cfg.control.lead_s, period_s),
+            control: rules.control.clone(),
+            predictor: Predictor::new(rules.control.lead_s, period_s),
             sent: Vec::new(),
             period_s,
             routes: Vec::new(),
@@ -120,15 +182,15 @@ impl Lag {
     pub fn endgame(
         &mut self,
         arena: &Arena,
-        cfg: &GatewayConfig,
+        rules: &Rules,
         world: &World,
         velocity: &mut [Arena3],
     ) {
-        let Some((slots, set)) = endgame(arena, cfg, world, velocity) else {
+        let Some((slots, set)) = endgame(arena, rules, world, velocity) else {
             self.routes.clear();
             return;
         };
-        if !cfg.control.endgame_route {
+        if !rules.control.endgame_route {
             return;
         }
         self.routes.resize(slots.len(), None);
@@ -142,10 +204,10 @@ impl Lag {
                 .as_ref()
                 .is_none_or(|r| (r.slot - slot).norm() > REPLAN_M)
             {
-                self.routes[i] = route(arena, cfg, p, *slot);
+                self.routes[i] = route(arena, rules, p, *slot);
             }
             if let Some(r) = self.routes[i].as_mut() {
-                let (v, s) = positioning::follow(&r.path, r.s, [p.x, p.y], cfg.pursuer_speed_mps);
+                let (v, s) = positioning::follow(&r.path, r.s, [p.x, p.y], rules.pursuer_speed_mps);
                 r.s = s;
                 velocity[i] = Arena3::new(v[0], v[1], velocity[i].z);
             }
@@ -153,11 +215,11 @@ impl Lag {
     }
 
     /// No prediction and no shaping: the plain safety filter.
-    pub fn plain(cfg: &GatewayConfig) -> Lag {
-        let mut cfg = cfg.clone();
-        cfg.control.lead_s = 0.0;
-        cfg.control.max_accel_mps2 = 0.0;
-        Lag::new(&cfg)
+    pub fn plain(rules: &Rules) -> Lag {
+        let mut rules = rules.clone();
+        rules.control.lead_s = 0.0;
+        rules.control.max_accel_mps2 = 0.0;
+        Lag::new(&rules)
     }
 
     /// Shapes the setpoints (the acceleration limit), then the safety filter on the poses
@@ -168,7 +230,7 @@ impl Lag {
     pub fn filter(
         &mut self,
         arena: &Arena,
-        cfg: &GatewayConfig,
+        rules: &Rules,
         positions: &[Option<Arena3>],
         setpoints: &mut [Arena3],
         hover: &mut [bool],
@@ -186,9 +248,9 @@ impl Lag {
         }
         let predicted = self.predictor.predict(positions);
         if self.control.lead_s > 0.0 {
-            safety_filter(arena, cfg, &predicted, setpoints, hover);
+            safety_filter(arena, rules, &predicted, setpoints, hover);
         }
-        safety_filter(arena, cfg, positions, setpoints, hover);
+        safety_filter(arena, rules, positions, setpoints, hover);
         self.sent = setpoints.to_vec();
     }
 }
@@ -204,11 +266,11 @@ impl Lag {
 /// work.
 pub fn endgame(
     arena: &Arena,
-    cfg: &GatewayConfig,
+    rules: &Rules,
     world: &World,
     velocity: &mut [Arena3],
 ) -> Option<(Vec<Vec2>, Vec<bool>)> {
-    let c = &cfg.control;
+    let c = &rules.control;
     let n = world.n();
     if !c.endgame || !world.any_captured() || velocity.len() != n || n == 0 {
         return None;
@@ -222,13 +284,13 @@ pub fn endgame(
     {
         return None;
     }
-    let slots = ring_slots(arena, cfg, evader, n, &positions)?;
-    let speed = cfg.pursuer_speed_mps;
+    let slots = ring_slots(arena, rules, evader, n, &positions)?;
+    let speed = rules.pursuer_speed_mps;
     let mut set = vec![false; n];
     for (i, (p, slot)) in positions.iter().zip(&slots).enumerate() {
         let captured = world.status[i] == crate::pursuit::PursuerStatus::Captured;
         let near = (p - evader).norm() <= c.endgame_reach_m;
-        if !(captured || (near && clear_line(arena, cfg, *p, *slot))) {
+        if !(captured || (near && clear_line(arena, rules, *p, *slot))) {
             continue;
         }
         set[i] = true;
@@ -252,9 +314,9 @@ struct Route {
 
 /// The positioning planner's path from `from` to `to` (m), keeping the wall and obstacle
 /// margins; `None` when it finds none.
-fn route(arena: &Arena, cfg: &GatewayConfig, from: Vec2, to: Vec2) -> Option<Route> {
-    let rules = Rules::from_config(cfg);
-    let plan = positioning::plan(arena, &rules, &[[from.x, from.y]], &[[to.x, to.y]]).ok()?;
+fn route(arena: &Arena, rules: &Rules, from: Vec2, to: Vec2) -> Option<Route> {
+    let clear = Clearances::from_safety(&rules.safety);
+    let plan = positioning::plan(arena, &clear, &[[from.x, from.y]], &[[to.x, to.y]]).ok()?;
     let m = plan.stages.first()?.moves.first()?;
     (!m.parking).then(|| Route {
         slot: to,
@@ -264,8 +326,8 @@ fn route(arena: &Arena, cfg: &GatewayConfig, from: Vec2, to: Vec2) -> Option<Rou
 }
 
 /// Whether a point (m) is clear of the safety filter's margins, with room to spare.
-fn clear(arena: &Arena, cfg: &GatewayConfig, p: Vec2) -> bool {
-    let s = &cfg.safety;
+fn clear(arena: &Arena, rules: &Rules, p: Vec2) -> bool {
+    let s = &rules.safety;
     let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
     let wall = s.geofence_margin_m + SLOT_CLEARANCE_M;
     let inside = p.x > lo.x + wall && p.x < hi.x - wall && p.y > lo.y + wall && p.y < hi.y - wall;
@@ -276,9 +338,9 @@ fn clear(arena: &Arena, cfg: &GatewayConfig, p: Vec2) -> bool {
 }
 
 /// Whether the straight line from `a` to `b` (m) stays clear of the obstacle margin.
-fn clear_line(arena: &Arena, cfg: &GatewayConfig, a: Vec2, b: Vec2) -> bool {
+fn clear_line(arena: &Arena, rules: &Rules, a: Vec2, b: Vec2) -> bool {
     let steps = ((b - a).norm() / 0.05).ceil().max(1.0) as usize;
-    let margin = cfg.safety.obstacle_margin_m * 1000.0;
+    let margin = rules.safety.obstacle_margin_m * 1000.0;
     (1..=steps).all(|k| {
         let p = (a + (b - a) * (k as f64 / steps as f64)) * 1000.0;
         arena.is_free(p) && arena.nearest_sample(p).1 >= margin
@@ -290,16 +352,16 @@ fn clear_line(arena: &Arena, cfg: &GatewayConfig, a: Vec2, b: Vec2) -> bool {
 /// spread evenly over the longest clear arc. `None` when no point of the ring is clear.
 fn ring_slots(
     arena: &Arena,
-    cfg: &GatewayConfig,
+    rules: &Rules,
     evader: Vec2,
     n: usize,
     positions: &[Vec2],
 ) -> Option<Vec<Vec2>> {
-    let r = cfg.control.endgame_ring_m;
+    let r = rules.control.endgame_ring_m;
     let at = |theta: f64| evader + Vec2::new(theta.cos(), theta.sin()) * r;
     let step = std::f64::consts::TAU / SLOT_ANGLES as f64;
     let free: Vec<bool> = (0..SLOT_ANGLES)
-        .map(|k| clear(arena, cfg, at(k as f64 * step)))
+        .map(|k| clear(arena, rules, at(k as f64 * step)))
         .collect();
     let even = std::f64::consts::TAU / n as f64;
     let mut best: Option<(f64, Vec<Vec2>)> = None;
@@ -307,7 +369,7 @@ fn ring_slots(
         let slots: Vec<Vec2> = (0..n)
             .map(|j| at(k0 as f64 * step + j as f64 * even))
             .collect();
-        if slots.iter().all(|&q| clear(arena, cfg, q)) {
+        if slots.iter().all(|&q| clear(arena, rules, q)) {
             let (cost, assigned) = assign(positions, &slots);
             if best.as_ref().is_none_or(|(c, _)| cost < *c) {
                 best = Some((cost, assigned));
@@ -403,25 +465,12 @@ fn permutations(p: &mut [usize], k: usize, f: &mut dyn FnMut(&[usize])) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gateway::config::{DroneConfig, Role};
     use crate::pursuit::PursuerStatus;
     use proptest::prelude::*;
 
-    /// The built-in config flying `n` pursuers and an evader, in that order.
-    fn config(n: usize) -> GatewayConfig {
-        let mut cfg = GatewayConfig::builtin();
-        let drone = |name: String, role| DroneConfig {
-            name,
-            role,
-            link: None,
-            body: None,
-            start: None,
-        };
-        cfg.drones = (1..=n)
-            .map(|i| drone(format!("p{i}"), Role::Pursuer))
-            .chain(std::iter::once(drone("evader".into(), Role::Evader)))
-            .collect();
-        cfg
+    /// The default rules flying `n` pursuers and an evader, in that order.
+    fn config(n: usize) -> Rules {
+        Rules::team(n)
     }
 
     #[test]

@@ -1,13 +1,12 @@
 //! Positioning: bringing every commanded drone from where it is to its mission start
 //! before the pursuit, without two drones ever coming closer than the separation.
 //!
-//! Owns: resolving a mission's `start` ([`Start`]) to a point per drone and checking it
-//! ([`resolve_starts`]: inside the arena and clear of the obstacles by the safety filter's
-//! margins, every two starts at least the minimum separation apart); the plan ([`plan`]);
+//! Owns: the plan ([`plan`]) that brings drones from where they are to their starts, and
 //! following it ([`Executor`]: a velocity setpoint per drone and per tick, which the caller
 //! still passes through the safety filter). Pure: no links, no mocap, no clocks; the
-//! mission runner, its property tests and anything that simulates a mission call the same
-//! code. Must not touch: the pursuit, links, HTTP.
+//! mission runner, the end-game's routes, the property tests and anything that simulates
+//! a mission call the same code. Must not touch: the pursuit, links, HTTP, the mission's
+//! config (resolving and checking a mission's `start` is the gateway's, `gateway::starts`).
 //!
 //! ## How conflicts are avoided: stages of moves whose paths are kept apart as sets
 //!
@@ -39,10 +38,9 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use super::config::{GatewayConfig, Role, Start};
+use super::SafetyRules;
 use crate::arena::Arena;
 use crate::geom::Vec2;
-use crate::pursuit::World;
 
 /// A point or a velocity in the plane, arena metres (m/s).
 pub type P2 = [f64; 2];
@@ -67,50 +65,6 @@ const KP: f64 = 1.5;
 /// Path following aims this far ahead along the path (m).
 const LOOKAHEAD_M: f64 = 0.2;
 
-/// Why a mission's start cannot be used. `origin` says which start: `start`, or `start
-/// (reset, seed S, episode K)`.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum StartError {
-    #[error("{origin}: {name} at ({:.3}, {:.3}) m is outside the arena", at[0], at[1])]
-    Outside {
-        origin: String,
-        name: String,
-        at: P2,
-    },
-    #[error("{origin}: {name} at ({:.3}, {:.3}) m is {distance:.3} m from the arena's edge, inside the {margin} m geofence margin", at[0], at[1])]
-    NearEdge {
-        origin: String,
-        name: String,
-        at: P2,
-        distance: f64,
-        margin: f64,
-    },
-    #[error("{origin}: {name} at ({:.3}, {:.3}) m is inside an obstacle", at[0], at[1])]
-    InObstacle {
-        origin: String,
-        name: String,
-        at: P2,
-    },
-    #[error("{origin}: {name} at ({:.3}, {:.3}) m is {distance:.3} m from an obstacle, inside the {margin} m obstacle margin", at[0], at[1])]
-    NearObstacle {
-        origin: String,
-        name: String,
-        at: P2,
-        distance: f64,
-        margin: f64,
-    },
-    #[error("{origin}: {a} and {b} are {distance:.3} m apart, closer than the {min} m minimum separation")]
-    TooClose {
-        origin: String,
-        a: String,
-        b: String,
-        distance: f64,
-        min: f64,
-    },
-    #[error("{origin}: {message}")]
-    Invalid { origin: String, message: String },
-}
-
 /// Why no plan could be made.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
@@ -121,19 +75,18 @@ pub enum PlanError {
     Stuck(Vec<usize>),
 }
 
-/// The distances the plan keeps, from the gateway config.
+/// The distances the plan keeps, from the safety filter's rules.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Rules {
+pub struct Clearances {
     /// Between any two drones (m): the larger of the safety filter's separations.
     pub separation_m: f64,
     pub geofence_margin_m: f64,
     pub obstacle_margin_m: f64,
 }
 
-impl Rules {
-    pub fn from_config(cfg: &GatewayConfig) -> Rules {
-        let s = &cfg.safety;
-        Rules {
+impl Clearances {
+    pub fn from_safety(s: &SafetyRules) -> Clearances {
+        Clearances {
             separation_m: s.min_separation_m.max(s.evader_separation_m),
             geofence_margin_m: s.geofence_margin_m,
             obstacle_margin_m: s.obstacle_margin_m,
@@ -145,7 +98,7 @@ impl Rules {
 /// the geofence margin and its distance to the nearest arena sample (what the safety
 /// filter's standoff measures) minus the obstacle margin. −∞ outside the arena or inside an
 /// obstacle.
-pub fn env_clearance(arena: &Arena, rules: &Rules, p: P2) -> f64 {
+pub fn env_clearance(arena: &Arena, rules: &Clearances, p: P2) -> f64 {
     if !(p[0].is_finite() && p[1].is_finite()) {
         return f64::NEG_INFINITY;
     }
@@ -160,172 +113,6 @@ pub fn env_clearance(arena: &Arena, rules: &Rules, p: P2) -> f64 {
     }
     let (_, d_mm) = arena.nearest_sample(at);
     (wall - rules.geofence_margin_m).min(d_mm / 1000.0 - rules.obstacle_margin_m)
-}
-
-/// Checks named starts: inside the arena by the geofence margin, clear of every obstacle
-/// by the obstacle margin, every two at least `min_separation_m` apart.
-pub fn check_starts(
-    arena: &Arena,
-    cfg: &GatewayConfig,
-    origin: &str,
-    starts: &[(String, P2)],
-) -> Result<(), StartError> {
-    let s = &cfg.safety;
-    let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
-    for (name, at) in starts {
-        let (name, at, origin) = (name.clone(), *at, origin.to_string());
-        if !(at[0].is_finite() && at[1].is_finite()) {
-            return Err(StartError::Invalid {
-                origin,
-                message: format!("{name}: {at:?} is not a finite position"),
-            });
-        }
-        let wall = (at[0] - lo.x)
-            .min(hi.x - at[0])
-            .min(at[1] - lo.y)
-            .min(hi.y - at[1]);
-        if wall < 0.0 {
-            return Err(StartError::Outside { origin, name, at });
-        }
-        if wall < s.geofence_margin_m {
-            return Err(StartError::NearEdge {
-                origin,
-                name,
-                at,
-                distance: wall,
-                margin: s.geofence_margin_m,
-            });
-        }
-        let mm = Vec2::new(at[0] * 1000.0, at[1] * 1000.0);
-        if !arena.is_free(mm) {
-            return Err(StartError::InObstacle { origin, name, at });
-        }
-        let (_, d_mm) = arena.nearest_sample(mm);
-        if d_mm / 1000.0 < s.obstacle_margin_m {
-            return Err(StartError::NearObstacle {
-                origin,
-                name,
-                at,
-                distance: d_mm / 1000.0,
-                margin: s.obstacle_margin_m,
-            });
-        }
-    }
-    for (i, (a, pa)) in starts.iter().enumerate() {
-        for (b, pb) in starts.iter().skip(i + 1) {
-            let d = dist(*pa, *pb);
-            if d < s.min_separation_m {
-                return Err(StartError::TooClose {
-                    origin: origin.to_string(),
-                    a: a.clone(),
-                    b: b.clone(),
-                    distance: d,
-                    min: s.min_separation_m,
-                });
-            }
-        }
-    }
-    Ok(())
-}
-
-/// The reset start of `seed` and `episode`: the start of `dacoop validate --seed S`
-/// episode `episode` (`World::reset` on the episode's random stream), per member of
-/// `cfg.drones` in metres — pursuers in config order, then the evader.
-pub fn reset_starts(arena: &Arena, cfg: &GatewayConfig, seed: u64, episode: u64) -> Vec<P2> {
-    let n = cfg
-        .drones
-        .iter()
-        .filter(|d| d.role == Role::Pursuer)
-        .count();
-    let mut rng = crate::pursuit::episode_rng(seed, episode as usize);
-    let w = World::reset(arena, n, &mut rng);
-    let mut k = 0;
-    cfg.drones
-        .iter()
-        .map(|d| {
-            let p = if d.role == Role::Pursuer {
-                k += 1;
-                w.positions.get(k - 1).copied().unwrap_or(w.evader)
-            } else {
-                w.evader
-            };
-            [p.x / 1000.0, p.y / 1000.0]
-        })
-        .collect()
-}
-
-/// The mission's start per member of `cfg.drones`, checked: `None` for `start = current`
-/// (no positioning); otherwise a point for every commanded drone and `None` for a tracked
-/// evader (it cannot be flown; it stays wherever it is).
-pub fn resolve_starts(
-    arena: &Arena,
-    cfg: &GatewayConfig,
-) -> Result<Option<Vec<Option<P2>>>, StartError> {
-    let (targets, origin): (Vec<Option<P2>>, String) = match &cfg.mission.start {
-        Start::Current => return Ok(None),
-        Start::Reset => {
-            let r = reset_starts(arena, cfg, cfg.seed, cfg.mission.episode);
-            let t = cfg
-                .drones
-                .iter()
-                .zip(r)
-                .map(|(d, p)| (d.role != Role::EvaderTracked).then_some(p))
-                .collect();
-            (
-                t,
-                format!(
-                    "start (reset, seed {}, episode {})",
-                    cfg.seed, cfg.mission.episode
-                ),
-            )
-        }
-        Start::Positions(m) => {
-            let origin = "start".to_string();
-            for name in m.keys() {
-                if !cfg.drones.iter().any(|d| &d.name == name) {
-                    return Err(StartError::Invalid {
-                        origin,
-                        message: format!("no drone '{name}'"),
-                    });
-                }
-            }
-            let mut t = Vec::new();
-            for d in &cfg.drones {
-                match (d.role, m.get(&d.name)) {
-                    (Role::EvaderTracked, None) => t.push(None),
-                    (Role::EvaderTracked, Some(_)) => {
-                        return Err(StartError::Invalid {
-                            origin,
-                            message: format!(
-                                "'{}' is tracked only: it cannot be flown to a start",
-                                d.name
-                            ),
-                        })
-                    }
-                    (_, Some(p)) => t.push(Some(*p)),
-                    (_, None) => {
-                        return Err(StartError::Invalid {
-                            origin,
-                            message: format!(
-                                "no start for '{}': give every commanded drone one, or use \
-                                 \"current\" or \"reset\"",
-                                d.name
-                            ),
-                        })
-                    }
-                }
-            }
-            (t, origin)
-        }
-    };
-    let named: Vec<(String, P2)> = cfg
-        .drones
-        .iter()
-        .zip(&targets)
-        .filter_map(|(d, t)| Some((d.name.clone(), (*t)?)))
-        .collect();
-    check_starts(arena, cfg, &origin, &named)?;
-    Ok(Some(targets))
 }
 
 /// One drone's move in a stage: along `path`, from its first point to its last.
@@ -364,7 +151,7 @@ struct Limits<'a> {
 /// The search grid over the arena, with the clearance at every cell's centre.
 struct Grid<'a> {
     arena: &'a Arena,
-    rules: Rules,
+    rules: Clearances,
     lo: P2,
     nx: usize,
     ny: usize,
@@ -372,7 +159,7 @@ struct Grid<'a> {
 }
 
 impl<'a> Grid<'a> {
-    fn new(arena: &'a Arena, rules: Rules) -> Grid<'a> {
+    fn new(arena: &'a Arena, rules: Clearances) -> Grid<'a> {
         let (lo, hi) = (arena.boundary.min / 1000.0, arena.boundary.max / 1000.0);
         let nx = (((hi.x - lo.x) / CELL_M).ceil().max(1.0) as usize).min(4000);
         let ny = (((hi.y - lo.y) / CELL_M).ceil().max(1.0) as usize).min(4000);
@@ -615,7 +402,7 @@ pub fn path_distance(p: &[P2], q: &[P2]) -> f64 {
 /// A plan that brings every drone from `from[i]` to `to[i]` (see the module header for
 /// the rules it keeps). `from` and `to` are the drones to position, in one order; any other
 /// body (a tracked evader) is the safety filter's business.
-pub fn plan(arena: &Arena, rules: &Rules, from: &[P2], to: &[P2]) -> Result<Plan, PlanError> {
+pub fn plan(arena: &Arena, rules: &Clearances, from: &[P2], to: &[P2]) -> Result<Plan, PlanError> {
     let n = from.len();
     if to.len() != n {
         return Err(PlanError::BadInput(format!(
@@ -939,21 +726,26 @@ fn point_at(path: &[P2], s: f64) -> P2 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::{safety_filter, Rules};
     use crate::frames::Arena3;
-    use crate::gateway::safety_filter;
+    use crate::pursuit::World;
     use crate::sim::dynamics::{DynamicsParams, Vehicle};
     use rand::{Rng, SeedableRng};
 
-    fn cfg() -> GatewayConfig {
-        GatewayConfig::builtin()
+    /// Three pursuers and an evader under the gateway's defaults.
+    fn cfg() -> Rules {
+        Rules::team(3)
     }
+
+    /// The flight altitude of the flights below (m).
+    const ALTITUDE_M: f64 = 0.5;
 
     /// A random position clear of the arena's margins by `extra` and at least `apart` from
     /// every point of `others`.
     fn random_free(
         rng: &mut impl Rng,
         arena: &Arena,
-        rules: &Rules,
+        rules: &Clearances,
         others: &[P2],
         apart: f64,
     ) -> P2 {
@@ -970,7 +762,7 @@ mod tests {
     /// the drone is and end at its start (or a parking point), keep the margins on 1 cm
     /// samples, movers' paths are `sep + buffer` apart, and no path comes closer than the
     /// separation to a drone at rest (or closer than it began, when it began closer).
-    fn check_plan(arena: &Arena, rules: &Rules, from: &[P2], to: &[P2], plan: &Plan) {
+    fn check_plan(arena: &Arena, rules: &Clearances, from: &[P2], to: &[P2], plan: &Plan) {
         let sep = rules.separation_m;
         let mut pos = from.to_vec();
         for (k, st) in plan.stages.iter().enumerate() {
@@ -1039,27 +831,11 @@ mod tests {
     /// the simulated fleet's vehicle model (lag 0.1 s, 4 m/s²), control at the config's
     /// rate. Returns the smallest distance between two drones over the whole flight and
     /// whether every drone ended within 5 cm of its start.
-    fn fly(
-        arena: &Arena,
-        cfg: &GatewayConfig,
-        from: &[P2],
-        to: &[P2],
-        plan: Plan,
-    ) -> (f64, bool, f64) {
+    fn fly(arena: &Arena, cfg: &Rules, from: &[P2], to: &[P2], plan: Plan) -> (f64, bool, f64) {
         let n = from.len();
-        let speeds: Vec<f64> = cfg
-            .drones
-            .iter()
-            .map(|d| {
-                if d.role == Role::Pursuer {
-                    cfg.pursuer_speed_mps
-                } else {
-                    cfg.evader_speed_mps
-                }
-            })
-            .collect();
+        let speeds: Vec<f64> = (0..n).filter_map(|i| cfg.max_speed(i)).collect();
         let mut ex = Executor::new(plan, from, to, &speeds);
-        let alt = cfg.altitude_m;
+        let alt = ALTITUDE_M;
         let mut v: Vec<Vehicle> = from
             .iter()
             .map(|p| Vehicle::at(Arena3::new(p[0], p[1], alt)))
@@ -1102,30 +878,38 @@ mod tests {
         (min_d, false, t)
     }
 
-    fn positions(arena: &Arena, cfg: &GatewayConfig, seed: u64, episode: u64) -> Vec<P2> {
-        reset_starts(arena, cfg, seed, episode)
+    /// The reset start of `validate --seed S` episode `episode`, pursuers then the evader (m).
+    fn positions(arena: &Arena, seed: u64, episode: u64) -> Vec<P2> {
+        let w = World::reset(
+            arena,
+            3,
+            &mut crate::pursuit::episode_rng(seed, episode as usize),
+        );
+        w.positions
+            .iter()
+            .chain(std::iter::once(&w.evader))
+            .map(|p| [p.x / 1000.0, p.y / 1000.0])
+            .collect()
     }
 
     #[test]
     fn ten_reset_formations_are_reached_from_random_positions_without_a_separation_violation() {
         let arena = Arena::training();
         let cfg = cfg();
-        let rules = Rules::from_config(&cfg);
+        let rules = Clearances::from_safety(&cfg.safety);
         let sep = cfg.safety.min_separation_m;
         let mut longest: f64 = 0.0;
         for seed in 1..=10u64 {
-            let to = positions(&arena, &cfg, seed, seed * 7);
-            check_starts(
-                &arena,
-                &cfg,
-                "reset",
-                &cfg.drones
-                    .iter()
-                    .map(|d| d.name.clone())
-                    .zip(to.clone())
-                    .collect::<Vec<_>>(),
-            )
-            .expect("reset starts are valid");
+            let to = positions(&arena, seed, seed * 7);
+            for (i, t) in to.iter().enumerate() {
+                assert!(
+                    env_clearance(&arena, &rules, *t) >= 0.0,
+                    "start {i} inside a margin"
+                );
+                for u in &to[i + 1..] {
+                    assert!(dist(*t, *u) >= sep, "starts {t:?} and {u:?} too close");
+                }
+            }
             // Anywhere in the arena, at least the separation plus the buffer from each
             // other and from every start (so that nobody starts inside a limit).
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -1168,7 +952,7 @@ mod tests {
         // p1 sits on p2's start and p2 on p1's: a swap, which no single move can start.
         let arena = Arena::training();
         let cfg = cfg();
-        let rules = Rules::from_config(&cfg);
+        let rules = Clearances::from_safety(&cfg.safety);
         let from = [[1.0, 2.0], [1.3, 2.0], [3.0, 4.5], [0.5, 4.5]];
         let to = [[1.3, 2.0], [1.0, 2.0], [3.0, 4.5], [0.5, 4.5]];
         let plan = plan(&arena, &rules, &from, &to).expect("a plan");
@@ -1188,7 +972,7 @@ mod tests {
     fn paths_go_round_the_obstacles() {
         let arena = Arena::training();
         let cfg = cfg();
-        let rules = Rules::from_config(&cfg);
+        let rules = Clearances::from_safety(&cfg.safety);
         // Straight through the middle obstacle (1.4–2.2 × 2.45–2.55) otherwise.
         let from = [[1.8, 1.8], [0.3, 0.3], [3.3, 0.3], [0.3, 4.7]];
         let to = [[1.8, 3.2], [0.3, 0.3], [3.3, 0.3], [0.3, 4.7]];
@@ -1206,7 +990,7 @@ mod tests {
         fn any_valid_formation_gets_a_plan_that_keeps_its_rules(seed in 0u64..u64::MAX) {
             let arena = Arena::training();
             let cfg = cfg();
-            let rules = Rules::from_config(&cfg);
+            let rules = Clearances::from_safety(&cfg.safety);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let mut to: Vec<P2> = Vec::new();
             let mut from: Vec<P2> = Vec::new();
@@ -1221,90 +1005,6 @@ mod tests {
             let plan = plan(&arena, &rules, &from, &to).unwrap_or_else(|e| panic!("{e}"));
             check_plan(&arena, &rules, &from, &to, &plan);
         }
-    }
-
-    #[test]
-    fn bad_starts_are_refused_saying_what_and_where() {
-        let arena = Arena::training();
-        let cfg = cfg();
-        let named = |v: &[(&str, P2)]| {
-            v.iter()
-                .map(|(n, p)| (n.to_string(), *p))
-                .collect::<Vec<_>>()
-        };
-        let err = |v: &[(&str, P2)]| {
-            check_starts(&arena, &cfg, "start", &named(v))
-                .unwrap_err()
-                .to_string()
-        };
-        let e = err(&[("p1", [1.2, 1.05])]);
-        assert!(
-            e.contains("p1") && e.contains("inside an obstacle") && e.contains("(1.200, 1.050)"),
-            "{e}"
-        );
-        let e = err(&[("p1", [1.2, 0.95])]);
-        assert!(
-            e.contains("p1")
-                && e.contains("0.050 m from an obstacle")
-                && e.contains("0.15 m obstacle margin"),
-            "{e}"
-        );
-        let e = err(&[("p2", [0.1, 2.0])]);
-        assert!(e.contains("p2") && e.contains("geofence margin"), "{e}");
-        let e = err(&[("p2", [-1.0, 2.0])]);
-        assert!(e.contains("outside the arena"), "{e}");
-        let e = err(&[("p1", [0.5, 0.5]), ("p2", [0.6, 0.5])]);
-        assert!(
-            e.contains("p1 and p2 are 0.100 m apart") && e.contains("0.25 m minimum separation"),
-            "{e}"
-        );
-        assert!(check_starts(
-            &arena,
-            &cfg,
-            "start",
-            &named(&[("p1", [0.5, 0.5]), ("p2", [0.75, 0.5])])
-        )
-        .is_ok());
-    }
-
-    #[test]
-    fn resolving_a_start() {
-        let arena = Arena::training();
-        let mut cfg = cfg();
-        assert_eq!(
-            resolve_starts(&arena, &cfg).unwrap(),
-            None,
-            "current: no positioning"
-        );
-        cfg.mission.start = Start::Reset;
-        cfg.mission.episode = 3;
-        let r = resolve_starts(&arena, &cfg).unwrap().unwrap();
-        // The validator's episode 3 of this seed (REFERENCE.md's reset rule, via World::reset).
-        let w = World::reset(&arena, 3, &mut crate::pursuit::episode_rng(cfg.seed, 3));
-        for (got, p) in r.iter().zip(&w.positions) {
-            assert_eq!(*got, Some([p.x / 1000.0, p.y / 1000.0]));
-        }
-        assert_eq!(r[3], Some([w.evader.x / 1000.0, w.evader.y / 1000.0]));
-        cfg.mission.start = "p1=0.5,0.5;p2=1,0.5;p3=1.5,0.5;evader=1.8,4.5"
-            .parse()
-            .unwrap();
-        assert_eq!(
-            resolve_starts(&arena, &cfg).unwrap().unwrap()[1],
-            Some([1.0, 0.5])
-        );
-        cfg.mission.start = "p1=0.5,0.5;p2=1,0.5;p3=1.5,0.5".parse().unwrap();
-        let e = resolve_starts(&arena, &cfg).unwrap_err().to_string();
-        assert!(e.contains("no start for 'evader'"), "{e}");
-        cfg.mission.start = "p1=0.5,0.5;p2=1,0.5;p3=1.5,0.5;evader=1.2,1.05"
-            .parse()
-            .unwrap();
-        let e = resolve_starts(&arena, &cfg).unwrap_err().to_string();
-        assert!(
-            e.contains("evader") && e.contains("inside an obstacle"),
-            "{e}"
-        );
-        assert!("p1=0.5".parse::<Start>().unwrap_err().contains("NAME=X,Y"));
-        assert!("p1=a,b".parse::<Start>().is_err());
     }
 
     #[test]
