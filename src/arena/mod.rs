@@ -160,7 +160,7 @@ impl Arena {
             obstacle_starts.push(samples.len());
             samples.extend(o.samples(obstacle_spacing));
         }
-        let grid = SampleGrid::new(&samples, 100.0);
+        let grid = SampleGrid::new(&samples, 50.0);
         Arena {
             name: name.into(),
             boundary,
@@ -336,40 +336,69 @@ mod tests {
 
     #[test]
     fn nearest_matches_a_full_scan() {
-        let arena = Arena::training();
-        let mut state = 12345u64;
-        for _ in 0..2000 {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let x = (state >> 33) as f64 / (1u64 << 31) as f64 * 4000.0 - 200.0;
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let y = (state >> 33) as f64 / (1u64 << 31) as f64 * 5400.0 - 200.0;
-            let p = Vec2::new(x, y);
-            let scan = arena
-                .samples()
-                .iter()
-                .enumerate()
-                .map(|(i, s)| (i, crate::geom::dist(*s, p)))
-                .fold(
-                    (usize::MAX, f64::INFINITY),
-                    |b, c| if c.1 < b.1 { c } else { b },
-                );
-            assert_eq!(arena.nearest_sample(p), scan, "at {p:?}");
-            let mut all: Vec<(usize, f64)> = arena
-                .samples()
-                .iter()
-                .enumerate()
-                .map(|(i, s)| (i, crate::geom::dist(*s, p)))
+        // Random points in and around every built-in arena, and points on cell edges and
+        // corners of the 100 mm grid (where a point's cell is decided by rounding).
+        let mut arenas = vec![Arena::training()];
+        arenas.extend(Arena::builtin_names().map(|n| Arena::load(n).expect("built-in arena")));
+        for arena in &arenas {
+            let mut state = 12345u64;
+            let mut next = |span: f64| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (state >> 33) as f64 / (1u64 << 31) as f64 * span
+            };
+            let (lo, hi) = (arena.boundary.min, arena.boundary.max);
+            let (w, h) = (hi.x - lo.x, hi.y - lo.y);
+            let mut points: Vec<Vec2> = (0..2000)
+                .map(|_| {
+                    Vec2::new(
+                        lo.x - 200.0 + next(w + 400.0),
+                        lo.y - 200.0 + next(h + 400.0),
+                    )
+                })
                 .collect();
-            all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-            assert_eq!(
-                arena.k_nearest::<10>(p).to_vec(),
-                all[..10].to_vec(),
-                "at {p:?}"
-            );
+            for k in 0..400 {
+                let (gx, gy) = ((next(w / 100.0)).floor(), (next(h / 100.0)).floor());
+                let at = Vec2::new(lo.x + gx * 100.0, lo.y + gy * 100.0);
+                points.push(if k % 2 == 0 {
+                    at
+                } else {
+                    Vec2::new(at.x, lo.y + next(h))
+                });
+            }
+            points.extend([lo, hi, Vec2::new(lo.x, hi.y), Vec2::new(hi.x, lo.y)]);
+            for p in points {
+                let mut all: Vec<(usize, f64)> = arena
+                    .samples()
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| (i, crate::geom::dist(*s, p)))
+                    .collect();
+                let scan = all
+                    .iter()
+                    .copied()
+                    .fold(
+                        (usize::MAX, f64::INFINITY),
+                        |b, c| {
+                            if c.1 < b.1 {
+                                c
+                            } else {
+                                b
+                            }
+                        },
+                    );
+                assert_eq!(arena.nearest_sample(p), scan, "{} at {p:?}", arena.name);
+                all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                assert_eq!(
+                    arena.k_nearest::<10>(p).to_vec(),
+                    all[..10].to_vec(),
+                    "{} at {p:?}",
+                    arena.name
+                );
+                assert_eq!(arena.k_nearest::<3>(p).to_vec(), all[..3].to_vec());
+                assert_eq!(arena.k_nearest::<12>(p).to_vec(), all[..12].to_vec());
+            }
         }
     }
 }
