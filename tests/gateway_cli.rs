@@ -36,6 +36,11 @@ fn bad_configs_name_the_key_and_the_file() {
             vec!["typo.toml", "altitud_m"],
         ),
         (
+            "gzip.toml",
+            format!("{GOOD}\n[recording]\ncompression = \"gzip\"\n"),
+            vec!["gzip.toml", "gzip", "zstd", "lz4", "none"],
+        ),
+        (
             "dup.toml",
             GOOD.replace("name = \"p2\"", "name = \"p1\""),
             vec!["dup.toml", "drone[1].name"],

@@ -30,6 +30,7 @@ if mode == "seek":
     reader = make_reader(f, decoder_factories=[dec])
     s = reader.get_summary()
     out["summary_counts"] = {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}
+    out["compressions"] = sorted({ci.compression for ci in s.chunk_indexes})
 else:
     reader = NonSeekingReader(f)
 # In the file's order: a log-time order would hold everything back until the end.
@@ -182,6 +183,8 @@ fn a_simulated_mission_is_recorded_as_mcap_with_every_tick_and_mocap_sample() {
     let base_ns = header["started_unix_ms"].as_u64().expect("started_unix_ms") * 1_000_000;
     let m = read_mcap(&mcap, "seek");
     assert_eq!(m["stopped"], Value::Null, "{}", m["stopped"]);
+    // `[recording] compression` defaults to zstd: every chunk says so.
+    assert_eq!(m["compressions"], serde_json::json!(["zstd"]));
 
     // The channels, their schemas and encodings.
     for (topic, schema, enc) in TOPICS {
@@ -445,18 +448,41 @@ fn export_mcap_of_a_validate_episode_has_a_message_per_line() {
         .collect();
     files.sort();
     assert_eq!(files.len(), 2, "{files:?}");
-    for f in &files {
-        let out = dacoop(&["export", f.to_str().unwrap(), "--mcap"]);
+    // The first episode in each compression (the same messages, read back by the PyPI
+    // reader); the default (zstd) for the second.
+    for (f, compression) in files
+        .iter()
+        .take(1)
+        .flat_map(|f| ["lz4", "none", "zstd"].map(|c| (f, Some(c))))
+        .chain(files.iter().skip(1).map(|f| (f, None)))
+    {
+        let mut args = vec!["export", f.to_str().unwrap(), "--mcap"];
+        args.extend(
+            compression
+                .map(|c| ["--compression", c])
+                .into_iter()
+                .flatten(),
+        );
+        let out = dacoop(&args);
         assert!(out.status.success(), "{}", common::stderr(&out));
         let mcap = f.with_extension("mcap");
         assert_eq!(common::stdout(&out).trim(), mcap.to_str().unwrap());
+        let chunks = match compression.unwrap_or("zstd") {
+            "none" => "",
+            c => c,
+        };
+        let m = read_mcap(&mcap, "seek");
+        assert_eq!(
+            m["compressions"],
+            serde_json::json!([chunks]),
+            "{compression:?}"
+        );
         let text = std::fs::read_to_string(f).unwrap();
         let raw: Vec<Value> = text
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         let steps: Vec<&Value> = raw.iter().filter(|l| l.get("actions").is_some()).collect();
-        let m = read_mcap(&mcap, "seek");
         assert_eq!(count(&m, "/dacoop/tick"), steps.len());
         assert_eq!(count(&m, "/scene"), steps.len());
         assert_eq!(count(&m, "/dacoop/mission"), 2);
@@ -493,6 +519,10 @@ fn export_mcap_names_what_is_wrong_with_a_recording() {
     let bad = write(dir.path(), "bad.jsonl", "{\"hello\": 1}\n");
     let out = dacoop(&["export", &bad, "--mcap"]);
     common::assert_one_line_error(&out, &["bad.jsonl", "neither a mission recording"]);
+    let out = dacoop(&["export", &bad, "--mcap", "--compression", "gzip"]);
+    assert!(!out.status.success());
+    let e = common::stderr(&out);
+    assert!(e.contains("gzip") && e.contains("zstd, lz4, none"), "{e}");
     let arena = write(
         dir.path(),
         "arena.jsonl",

@@ -27,6 +27,10 @@ pub struct BenchApiArgs {
     /// Seconds per measurement.
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
+    /// The mission's MCAP copy: `zstd`, `lz4` or `none` (its chunks' compression), or
+    /// `off` (`[recording] mcap = false`).
+    #[arg(long, default_value = "zstd")]
+    mcap: String,
 }
 
 /// CPU seconds used so far by this process's threads, except the simulated fleet's.
@@ -54,7 +58,15 @@ fn gateway_cpu_s() -> f64 {
 
 pub async fn run(a: BenchApiArgs) -> anyhow::Result<ExitCode> {
     let tmp = std::env::temp_dir().join(format!("dacoop-bench-api-{}", std::process::id()));
-    let cfg = bench_config(a.drones, 3.0 * a.seconds + 30.0, 100.0, &tmp)?;
+    let mut cfg = bench_config(a.drones, 3.0 * a.seconds + 30.0, 100.0, &tmp)?;
+    if a.mcap == "off" {
+        cfg.recording.mcap = false;
+    } else {
+        cfg.recording.compression = a
+            .mcap
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--mcap: {e}, or off"))?;
+    }
     let arena = Arc::new(Arena::load(&cfg.arena)?);
     let (cfg, stop) = fleet_thread(cfg, arena.clone()).await?;
     let fleet = dacoop::gateway::Fleet::connect(&cfg).await?;

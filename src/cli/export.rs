@@ -24,6 +24,9 @@ pub struct ExportArgs {
     /// built-in one (default: the one the header names; `training` for an episode).
     #[arg(long, requires = "mcap")]
     arena: Option<String>,
+    /// How --mcap compresses its chunks: zstd, lz4 or none.
+    #[arg(long, requires = "mcap", default_value_t = dacoop::record::Compression::Zstd)]
+    compression: dacoop::record::Compression,
 }
 
 pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
@@ -43,7 +46,12 @@ pub fn run(a: ExportArgs) -> anyhow::Result<ExitCode> {
         }
     }
     if let Some(path) = &a.mcap {
-        let st = dacoop::record::export_mcap(&a.recording, path.as_deref(), a.arena.as_deref())?;
+        let st = dacoop::record::export_mcap(
+            &a.recording,
+            path.as_deref(),
+            a.arena.as_deref(),
+            a.compression,
+        )?;
         println!("{}", st.path.display());
         if st.skipped > 0 {
             eprintln!(

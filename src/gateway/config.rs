@@ -276,11 +276,17 @@ pub struct RecordingConfig {
     /// `<id>.mcap` beside `<id>.jsonl`, for Foxglove (default true).
     #[serde(default = "default_true")]
     pub mcap: bool,
+    /// How the MCAP file's chunks are compressed: `zstd` (default), `lz4` or `none`.
+    #[serde(default)]
+    pub compression: crate::record::Compression,
 }
 
 impl Default for RecordingConfig {
     fn default() -> Self {
-        RecordingConfig { mcap: true }
+        RecordingConfig {
+            mcap: true,
+            compression: crate::record::Compression::default(),
+        }
     }
 }
 

@@ -187,7 +187,12 @@ impl Flight {
                 .iter()
                 .map(|d| (d.name.clone(), d.role))
                 .collect();
-            rec = rec.with_mcap(&arena, &drones, started_unix_ms.saturating_mul(1_000_000))?;
+            rec = rec.with_mcap(
+                &arena,
+                &drones,
+                started_unix_ms.saturating_mul(1_000_000),
+                cfg.recording.compression,
+            )?;
         }
         let header = json!({"kind": "header", "t_s": 0.0, "id": id, "arena": arena.name,
             "started_unix_ms": started_unix_ms,

@@ -19,6 +19,59 @@ use serde_json::Value;
 mod to_mcap;
 pub use to_mcap::{export_mcap, header_drones, ExportError, ExportStats};
 
+/// `[recording] compression` (and `export --compression`): how MCAP chunks are compressed.
+/// Every MCAP reader of note reads all three (the PyPI `mcap`, Foxglove, `mcap` CLI).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Compression {
+    /// Zstandard (level 0, one thread: the writer's own): the smallest files.
+    #[default]
+    Zstd,
+    /// LZ4: bigger files, less CPU.
+    Lz4,
+    /// Uncompressed chunks.
+    None,
+}
+
+impl Compression {
+    pub const NAMES: [&'static str; 3] = ["zstd", "lz4", "none"];
+
+    /// The MCAP writer's options for this compression: chunked, compressed on the
+    /// writing thread (no compression threads of its own).
+    fn write_options(self) -> ::foxglove::McapWriteOptions {
+        let c = match self {
+            Compression::Zstd => Some(::foxglove::McapCompression::Zstd),
+            Compression::Lz4 => Some(::foxglove::McapCompression::Lz4),
+            Compression::None => None,
+        };
+        ::foxglove::McapWriteOptions::new()
+            .compression(c)
+            .compression_threads(0)
+    }
+}
+
+impl std::str::FromStr for Compression {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "zstd" => Ok(Compression::Zstd),
+            "lz4" => Ok(Compression::Lz4),
+            "none" => Ok(Compression::None),
+            _ => Err(format!("'{s}': one of zstd, lz4, none")),
+        }
+    }
+}
+
+impl std::fmt::Display for Compression {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Compression::Zstd => "zstd",
+            Compression::Lz4 => "lz4",
+            Compression::None => "none",
+        })
+    }
+}
+
 /// Why a recording could not be written or read.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
@@ -95,6 +148,7 @@ impl Recorder {
         arena: &crate::arena::Arena,
         drones: &[(String, crate::control::Role)],
         base_ns: u64,
+        compression: Compression,
     ) -> Result<Recorder, RecordError> {
         let path = self.path.with_extension("mcap");
         let io = |source| RecordError::Io {
@@ -104,7 +158,7 @@ impl Recorder {
         let f = File::create(&path).map_err(io)?;
         let ctx = ::foxglove::Context::new();
         let writer = ctx
-            .mcap_writer()
+            .mcap_writer_with_options(compression.write_options())
             .create(BufWriter::new(f))
             .map_err(|e| io(std::io::Error::other(e)))?;
         let publisher = crate::foxglove::Publisher::new(&ctx, arena, drones);

@@ -151,11 +151,12 @@ fn episode_lines(lines: &[Value], path: &Path) -> Result<Vec<Value>, ExportError
 
 /// Writes `out` (default: the recording with `.mcap` for `.jsonl`) from a recording, with
 /// the arena `arena` (a name or file) or else the one its header names (`training` for an
-/// episode).
+/// episode), its chunks compressed by `compression`.
 pub fn export_mcap(
     recording: &Path,
     out: Option<&Path>,
     arena: Option<&str>,
+    compression: super::Compression,
 ) -> Result<ExportStats, ExportError> {
     let lines = super::read(recording)?;
     let format_err = |message: String| ExportError::Format {
@@ -205,7 +206,7 @@ pub fn export_mcap(
     let file = File::create(&out).map_err(|e| mcap_err(e.to_string()))?;
     let ctx = ::foxglove::Context::new();
     let writer = ctx
-        .mcap_writer()
+        .mcap_writer_with_options(compression.write_options())
         .create(BufWriter::new(file))
         .map_err(|e| mcap_err(e.to_string()))?;
     let mut p = Publisher::new(&ctx, &arena, &drones);
