@@ -88,30 +88,28 @@ impl SampleGrid {
         let lo = self.origin + Vec2::new(cx as f64, cy as f64) * self.cell;
         let hi = lo + Vec2::new(self.cell, self.cell);
         let centre = (lo + hi) / 2.0;
-        let reach = if k == 1 {
-            self.ring_nearest(samples, centre).1
-        } else {
-            self.ring_k_nearest::<CANDIDATE_K>(samples, centre)[CANDIDATE_K - 1].1
-        };
+        // Two passes over the samples, not a ring search: in an open hall most cells are
+        // empty and the nearest wall metres away, where rings of cells cost far more.
+        let mut nearest = vec![f64::INFINITY; k.max(1)];
+        for q in samples {
+            let d = dist(*q, centre);
+            if d < nearest[nearest.len() - 1] {
+                let at = nearest.partition_point(|x| *x <= d);
+                nearest.insert(at, d);
+                nearest.pop();
+            }
+        }
+        let reach = nearest[nearest.len() - 1];
         // Rounding slack: generous against f64 error on millimetres, tiny against the
         // sample spacing.
         let r = (reach + self.cell * std::f64::consts::FRAC_1_SQRT_2) * (1.0 + 1e-9) + 1e-6;
-        let mut row = Vec::new();
-        if r.is_finite() {
-            let rings = (r / self.cell).ceil() as i64 + 1;
-            for ring in 0..=rings {
-                self.ring(cx as i64, cy as i64, ring, |i| {
-                    let q = samples[i];
-                    let near = Vec2::new(q.x.clamp(lo.x, hi.x), q.y.clamp(lo.y, hi.y));
-                    if dist(near, q) <= r {
-                        row.push(i as u32);
-                    }
-                });
-            }
-        } else {
-            row.extend(0..samples.len() as u32);
-        }
-        row.sort_unstable();
+        let row: Vec<u32> = (0..samples.len() as u32)
+            .filter(|&i| {
+                let q = samples[i as usize];
+                let near = Vec2::new(q.x.clamp(lo.x, hi.x), q.y.clamp(lo.y, hi.y));
+                !r.is_finite() || dist(near, q) <= r
+            })
+            .collect();
         row.into_boxed_slice()
     }
 
