@@ -25,7 +25,7 @@ pub struct ExportArgs {
     #[arg(long, requires = "mcap")]
     arena: Option<String>,
     /// How --mcap compresses its chunks: zstd, lz4 or none.
-    #[arg(long, requires = "mcap", default_value_t = dacoop::record::Compression::Zstd)]
+    #[arg(long, requires = "mcap", default_value_t = dacoop::record::Compression::default())]
     compression: dacoop::record::Compression,
 }
 

@@ -78,8 +78,11 @@ pub const DEFAULT_PURSUER_SPEED_MPS: f64 = 0.3;
 pub const DEFAULT_EVADER_SPEED_MPS: f64 = 0.6;
 
 impl Rules {
-    /// `roles` under the gateway's defaults (rate, speeds, `[safety]`, `[control]`).
-    pub fn with_roles(roles: Vec<Role>) -> Rules {
+    /// `n` pursuers and then an evader drone, under the gateway's defaults (rate, speeds,
+    /// `[safety]`, `[control]`): the fleet a flown validation and the property tests fly.
+    pub fn team(n: usize) -> Rules {
+        let mut roles = vec![Role::Pursuer; n];
+        roles.push(Role::Evader);
         Rules {
             roles,
             rate_hz: DEFAULT_RATE_HZ,
@@ -90,24 +93,11 @@ impl Rules {
         }
     }
 
-    /// `n` pursuers and then an evader drone, under the gateway's defaults: the fleet a
-    /// flown validation and the property tests fly.
-    pub fn team(n: usize) -> Rules {
-        let mut roles = vec![Role::Pursuer; n];
-        roles.push(Role::Evader);
-        Rules::with_roles(roles)
-    }
-
     /// The fastest drone `i` may fly (m/s), `None` past the end of `roles`.
     pub fn max_speed(&self, i: usize) -> Option<f64> {
         self.roles.get(i).map(|r| match r {
             Role::Pursuer => self.pursuer_speed_mps,
             Role::Evader | Role::EvaderTracked => self.evader_speed_mps,
         })
-    }
-
-    /// How many of the drones are pursuers.
-    pub fn pursuers(&self) -> usize {
-        self.roles.iter().filter(|r| **r == Role::Pursuer).count()
     }
 }

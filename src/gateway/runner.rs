@@ -518,12 +518,10 @@ impl Flight {
             json!({"start": self.cfg.mission.start.to_string(), "episode": self.cfg.mission.episode,
                    "seed": self.cfg.seed, "starts": named, "stages": stages}),
         )?;
+        // Members and the rules' roles follow the config's order.
         let speeds: Vec<f64> = movers
             .iter()
-            .map(|&i| match self.members[i].role {
-                Role::Pursuer => self.cfg.pursuer_speed_mps,
-                _ => self.cfg.evader_speed_mps,
-            })
+            .map(|&i| self.rules.max_speed(i).unwrap_or(0.0))
             .collect();
         let mut exec = positioning::Executor::new(plan, &from, &to, &speeds);
         // Positioning flies its own planned paths: the plain filter.

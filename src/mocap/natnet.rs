@@ -682,11 +682,10 @@ impl NatNetServer {
         if let Some((_, g)) = &inner.mcast {
             targets.push((true, *g));
         }
-        let frame = Arc::new(out);
         for (mc, to) in targets {
-            send_frame(inner, mc, to, &frame).await;
+            send_frame(inner, mc, to, &out).await;
         }
-        *lock(&inner.last_frame) = frame.to_vec();
+        *lock(&inner.last_frame) = out;
         inner.stats.frame();
     }
 

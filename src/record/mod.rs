@@ -34,8 +34,6 @@ pub enum Compression {
 }
 
 impl Compression {
-    pub const NAMES: [&'static str; 3] = ["zstd", "lz4", "none"];
-
     /// The MCAP writer's options for this compression: chunked, compressed on the
     /// writing thread (no compression threads of its own).
     fn write_options(self) -> ::foxglove::McapWriteOptions {
