@@ -158,3 +158,45 @@ fn torchscript_and_dynamo_exports_of_our_own_network_reproduce_torch() {
         .fold(0f32, f32::max);
     assert!(diff < 1e-4, "exports disagree by {diff}");
 }
+
+/// Observation rows spread over the range the policy sees, reproducibly.
+fn probe_rows(rows: usize, width: usize, seed: u64) -> Vec<f32> {
+    let mut x = seed;
+    (0..rows * width)
+        .map(|_| {
+            x = x
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        })
+        .collect()
+}
+
+#[test]
+fn a_row_gives_the_same_bits_whatever_batch_it_runs_in() {
+    // Large calls run plans prepared for a concrete, padded batch; small ones the symbolic
+    // plan. No row may depend on which: validation's results must not depend on how many
+    // episodes shared a call.
+    let fx = need_fixtures!();
+    for (model, k) in [
+        ("policies/dacoop_a_authors.onnx", 2),
+        ("policies/dacoop_a_authors_anyk.onnx", 4),
+    ] {
+        let policy = dacoop::policy::OnnxPolicy::load(fx.join(model).to_str().unwrap()).unwrap();
+        let width = 5 + 2 * k;
+        let obs = probe_rows(100, width, k as u64);
+        let (q_all, att_all) = policy.infer(k, &obs).unwrap();
+        assert_eq!((q_all.len(), att_all.len()), (100 * 24, 100 * k));
+        for r in 0..100 {
+            let (q, att) = policy.infer(k, &obs[r * width..(r + 1) * width]).unwrap();
+            assert_eq!(q, q_all[r * 24..(r + 1) * 24], "{model}: row {r} of 100");
+            assert_eq!(att, att_all[r * k..(r + 1) * k], "{model}: row {r} of 100");
+        }
+        // Calls padded up to another concrete batch, and one just under the threshold.
+        for rows in [33, 48, 31] {
+            let (q, att) = policy.infer(k, &obs[..rows * width]).unwrap();
+            assert_eq!(q, q_all[..rows * 24], "{model}: {rows} rows");
+            assert_eq!(att, att_all[..rows * k], "{model}: {rows} rows");
+        }
+    }
+}

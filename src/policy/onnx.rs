@@ -24,11 +24,30 @@ use super::{Decisions, Policy, PolicyError, Runner};
 use crate::pursuit::{decode_action, NUM_ACTIONS};
 
 type Plan = TypedSimplePlan;
+/// A concrete-batch plan that gives the symbolic plan's bits, or none.
+type Checked = Option<Arc<Plan>>;
 /// One way of optimising a typed model.
 type Optimisation = (&'static str, fn(TypedModel) -> TractResult<TypedModel>);
 
-/// A loaded ONNX policy; prepared plans are cached per neighbour count.
-pub struct OnnxPolicy {
+/// A loaded ONNX policy; prepared plans are cached per neighbour count (and batch size,
+/// see [`CONCRETE_MIN_ROWS`]) and shared with its runners.
+pub struct OnnxPolicy(Arc<Model>);
+
+/// Calls of at least this many rows run a plan prepared for a concrete batch (the rows
+/// padded up to a multiple of [`CONCRETE_STEP`]); smaller ones run the plan with a
+/// symbolic batch. tract plans a concrete batch ahead of time: at 96 rows of the authors'
+/// model that is 120 µs a call against 177 µs (`examples/tract_batch.rs`). Below about 31
+/// rows it also picks other kernels, whose sums differ in the last bit from the symbolic
+/// plan's; every concrete plan is checked against the symbolic one when prepared and used
+/// only if it gives the same bits (see [`Model::concrete`]), so that no result depends on
+/// how many rows shared a call.
+pub const CONCRETE_MIN_ROWS: usize = 32;
+/// Concrete batches are multiples of this, so that a shrinking batch (validation's lanes
+/// as their episodes end) needs a handful of plans, not one per size.
+pub const CONCRETE_STEP: usize = 16;
+
+/// What a policy and its runners share.
+struct Model {
     path: String,
     model: InferenceModel,
     /// The model's batch size when fixed.
@@ -38,7 +57,11 @@ pub struct OnnxPolicy {
     /// The model's own symbolic batch dimension (e.g. `batch`), reused when preparing so
     /// that shapes the exporter wrote inside the graph still unify.
     batch_symbol: Option<TDim>,
+    /// Plans by neighbour count, with a symbolic batch.
     plans: Mutex<HashMap<usize, (Arc<Plan>, &'static str)>>,
+    /// Plans by neighbour count and concrete batch; `None` where the concrete plan failed
+    /// to prepare or did not give the symbolic plan's bits.
+    concrete: Mutex<HashMap<(usize, usize), Checked>>,
     /// The model picks one of 24 headings (ME, D3QN-att), not APF-A parameters.
     headings: bool,
 }
@@ -46,7 +69,7 @@ pub struct OnnxPolicy {
 impl std::fmt::Debug for OnnxPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("OnnxPolicy")
-            .field("path", &self.path)
+            .field("path", &self.0.path)
             .finish()
     }
 }
@@ -198,29 +221,23 @@ impl OnnxPolicy {
             }
             None => (None, None),
         };
-        Ok(OnnxPolicy {
+        Ok(OnnxPolicy(Arc::new(Model {
             path: path.to_string(),
             model,
             fixed_batch,
             fixed_k,
             batch_symbol,
             plans: Mutex::new(HashMap::new()),
+            concrete: Mutex::new(HashMap::new()),
             headings,
-        })
+        })))
     }
+}
 
-    /// The neighbour count the model was exported for, if fixed.
-    pub fn fixed_k(&self) -> Option<usize> {
-        self.fixed_k
-    }
-
-    /// The model's batch size, if fixed.
-    pub fn fixed_batch(&self) -> Option<usize> {
-        self.fixed_batch
-    }
-
-    /// Prepares (or fetches) the plan for `k` neighbours, and says how it was optimised.
-    pub fn plan(&self, k: usize) -> Result<(Arc<Plan>, &'static str), PolicyError> {
+impl Model {
+    /// Prepares (or fetches) the plan for `k` neighbours (symbolic batch unless the model
+    /// fixes it), and says how it was optimised.
+    fn plan(&self, k: usize) -> Result<(Arc<Plan>, &'static str), PolicyError> {
         if let Some(fk) = self.fixed_k {
             if fk != k {
                 return Err(PolicyError::Shape {
@@ -238,19 +255,41 @@ impl OnnxPolicy {
         if let Some(p) = cache.get(&k) {
             return Ok(p.clone());
         }
-        let prepared = self.prepare(k)?;
+        let prepared = self.prepare(k, self.fixed_batch)?;
         cache.insert(k, prepared.clone());
         Ok(prepared)
     }
 
-    fn prepare(&self, k: usize) -> Result<(Arc<Plan>, &'static str), PolicyError> {
+    /// The plan for `k` neighbours and a concrete `batch`, if one prepares and gives the
+    /// same bits as the symbolic plan on probe rows (prepared once, then cached).
+    fn concrete(&self, k: usize, batch: usize) -> Checked {
+        let mut cache = self.concrete.lock().unwrap_or_else(|p| p.into_inner());
+        cache
+            .entry((k, batch))
+            .or_insert_with(|| {
+                let checked = self.prepare(k, Some(batch)).and_then(|(plan, how)| {
+                    let (symbolic, _) = self.plan(k)?;
+                    let agree = same_bits(&symbolic, &plan, k, batch, &self.path)?;
+                    tracing::debug!(path = %self.path, k, batch, how, agree, "concrete ONNX plan");
+                    Ok(agree.then_some(plan))
+                });
+                checked.ok().flatten()
+            })
+            .clone()
+    }
+
+    fn prepare(
+        &self,
+        k: usize,
+        batch: Option<usize>,
+    ) -> Result<(Arc<Plan>, &'static str), PolicyError> {
         let prep_err = |m: String| PolicyError::Prepare {
             path: self.path.clone(),
             k,
             message: m,
         };
         let mut model = self.model.clone();
-        let batch: TDim = match self.fixed_batch {
+        let batch: TDim = match batch {
             Some(b) => (b as i64).into(),
             None => self
                 .batch_symbol
@@ -356,11 +395,11 @@ fn first_line(e: &impl std::fmt::Display) -> String {
 
 impl Policy for OnnxPolicy {
     fn describe(&self) -> String {
-        format!("ONNX model {}", self.path)
+        format!("ONNX model {}", self.0.path)
     }
 
     fn picks_headings(&self) -> bool {
-        self.headings
+        self.0.headings
     }
 
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
@@ -369,10 +408,12 @@ impl Policy for OnnxPolicy {
 }
 
 struct OnnxRunner {
-    path: String,
+    model: Arc<Model>,
+    /// The state of the plan with a symbolic (or the model's fixed) batch.
     state: TypedSimpleState,
+    /// States of concrete-batch plans by batch size; `None` where there is none.
+    concrete: Vec<(usize, Option<TypedSimpleState>)>,
     k: usize,
-    batch: Option<usize>,
     /// Reused input buffer.
     buf: Vec<f32>,
 }
@@ -392,18 +433,41 @@ impl OnnxRunner {
         mut each: impl FnMut(&[f32], &[f32]),
     ) -> Result<(), PolicyError> {
         let width = 5 + 2 * self.k;
-        let path = &self.path;
+        let path = &self.model.path;
         let run_err = |m: String| PolicyError::Run {
             path: path.clone(),
             message: m,
         };
+        // A concrete plan for the padded batch when there is one that agrees (see
+        // CONCRETE_MIN_ROWS); the symbolic plan otherwise.
+        let (padded, concrete) = match self.model.fixed_batch {
+            None if rows >= CONCRETE_MIN_ROWS => {
+                let b = rows.next_multiple_of(CONCRETE_STEP);
+                let slot = match self.concrete.iter().position(|(size, _)| *size == b) {
+                    Some(i) => i,
+                    None => {
+                        let state = match self.model.concrete(self.k, b) {
+                            Some(plan) => Some(plan.spawn().map_err(|e| run_err(first_line(&e)))?),
+                            None => None,
+                        };
+                        self.concrete.push((b, state));
+                        self.concrete.len() - 1
+                    }
+                };
+                match &mut self.concrete[slot].1 {
+                    Some(state) => (b, Some(state)),
+                    None => (padded, None),
+                }
+            }
+            _ => (padded, None),
+        };
+        let state = concrete.unwrap_or(&mut self.state);
         self.buf.clear();
         self.buf.extend_from_slice(obs);
         self.buf.resize(padded * width, 0.0);
         let input =
             Tensor::from_shape(&[padded, width], &self.buf).map_err(|e| run_err(first_line(&e)))?;
-        let outputs = self
-            .state
+        let outputs = state
             .run(tvec![input.into()])
             .map_err(|e| run_err(first_line(&e)))?;
         let q = f32s(&outputs[0]).map_err(|e| run_err(first_line(&e)))?;
@@ -441,7 +505,7 @@ impl OnnxRunner {
         if rows == 0 {
             return Ok(());
         }
-        match self.batch {
+        match self.model.fixed_batch {
             None => self.forward(obs, rows, rows, each),
             Some(b) => {
                 for chunk in obs.chunks(b * width) {
@@ -454,17 +518,27 @@ impl OnnxRunner {
 }
 
 impl OnnxPolicy {
+    /// The neighbour count the model was exported for, if fixed.
+    pub fn fixed_k(&self) -> Option<usize> {
+        self.0.fixed_k
+    }
+
+    /// The model's batch size, if fixed.
+    pub fn fixed_batch(&self) -> Option<usize> {
+        self.0.fixed_batch
+    }
+
     fn onnx_runner(&self, k: usize) -> Result<OnnxRunner, PolicyError> {
-        let (plan, _) = self.plan(k)?;
+        let (plan, _) = self.0.plan(k)?;
         let state = plan.spawn().map_err(|e| PolicyError::Run {
-            path: self.path.clone(),
+            path: self.0.path.clone(),
             message: first_line(&e),
         })?;
         Ok(OnnxRunner {
-            path: self.path.clone(),
+            model: self.0.clone(),
             state,
+            concrete: Vec::new(),
             k,
-            batch: self.fixed_batch,
             buf: Vec::new(),
         })
     }
@@ -489,7 +563,7 @@ impl OnnxPolicy {
 
     /// How the plan for `k` neighbours was optimised.
     pub fn optimisation(&self, k: usize) -> Result<&'static str, PolicyError> {
-        Ok(self.plan(k)?.1)
+        Ok(self.0.plan(k)?.1)
     }
 }
 
@@ -512,6 +586,44 @@ impl RawRunner {
             att.extend_from_slice(ar);
         })
     }
+}
+
+/// Whether `concrete` (prepared for `batch` rows) gives `symbolic`'s bits, Q-values and
+/// attention, on `batch` probe rows spread over the range observations take.
+fn same_bits(
+    symbolic: &Arc<Plan>,
+    concrete: &Arc<Plan>,
+    k: usize,
+    batch: usize,
+    path: &str,
+) -> Result<bool, PolicyError> {
+    let width = 5 + 2 * k;
+    // A fixed linear congruential sequence in [-1, 1): generic values, reproducible.
+    let mut x: u32 = 0x2545_f491;
+    let probe: Vec<f32> = (0..batch * width)
+        .map(|_| {
+            x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (x >> 8) as f32 / (1 << 23) as f32 - 1.0
+        })
+        .collect();
+    let run_err = |e: TractError| PolicyError::Run {
+        path: path.to_string(),
+        message: first_line(&e),
+    };
+    let input = Tensor::from_shape(&[batch, width], &probe).map_err(run_err)?;
+    let a = symbolic
+        .spawn()
+        .and_then(|mut s| s.run(tvec![input.clone().into()]));
+    let b = concrete
+        .spawn()
+        .and_then(|mut s| s.run(tvec![input.into()]));
+    let (a, b) = (a.map_err(run_err)?, b.map_err(run_err)?);
+    for i in 0..2 {
+        if f32s(&a[i]).map_err(run_err)? != f32s(&b[i]).map_err(run_err)? {
+            return Ok(false);
+        }
+    }
+    Ok(true)
 }
 
 /// Index of the largest value; the first one on ties, as `torch.max` does on CPU.
@@ -551,4 +663,26 @@ fn parse(
             path: label.to_string(),
             message: format!("not a loadable ONNX model: {}", first_line(&e)),
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn own(name: &str) -> OnnxPolicy {
+        let path = format!("{}/fixtures/policies/{name}", env!("CARGO_MANIFEST_DIR"));
+        OnnxPolicy::load_any(&path).unwrap()
+    }
+
+    #[test]
+    fn the_bit_check_accepts_a_concrete_plan_only_when_it_agrees() {
+        let a = own("default.onnx");
+        let b = own("me.onnx");
+        let (sym, _) = a.0.plan(2).unwrap();
+        let (concrete, _) = a.0.prepare(2, Some(48)).unwrap();
+        assert!(same_bits(&sym, &concrete, 2, 48, "default").unwrap());
+        // Another network's plan of the same shape gives other numbers: refused.
+        let (other, _) = b.0.prepare(2, Some(48)).unwrap();
+        assert!(!same_bits(&sym, &other, 2, 48, "default").unwrap());
+    }
 }
