@@ -1,20 +1,36 @@
 //! A uniform grid over the sample points, for exact nearest and k-nearest queries without
 //! scanning every sample.
 //!
-//! Each cell also keeps, in index order, every sample that can be the nearest (or among
-//! the [`CANDIDATE_K`] nearest) to some point of the cell, listed on the cell's first
-//! query: a query inside the grid scans only those, with the same comparisons as a scan
-//! of every sample, so it returns what that scan returns, ties included. A query outside
-//! every cell searches rings of cells outwards instead.
+//! Each cell also keeps every sample that can be among the [`CANDIDATE_K`] nearest to some
+//! point of the cell, listed on the cell's first query and ordered by their least distance
+//! to the cell. A query inside the grid scans that list until the least distance passes
+//! the worst it keeps, with the same comparisons as a scan of every sample, so it returns
+//! what that scan returns, ties included (the answer is the least by distance, then
+//! index, whatever the order of the scan). A query outside every cell searches rings of
+//! cells outwards instead.
 
 use crate::geom::{dist, Vec2};
 
 /// The most neighbours a query may ask for and still use the per-cell candidate lists.
 pub const CANDIDATE_K: usize = 10;
 
-/// Per cell, a list of sample indices, made on the first query in the cell (a lab's arena
-/// is queried in few of its cells; a validation run in the same ones over and over).
-type Lazy = Vec<std::sync::OnceLock<Box<[u32]>>>;
+/// Per cell, its candidates, made on the first query in the cell (a lab's arena is
+/// queried in few of its cells; a validation run in the same ones over and over).
+type Lazy = Vec<std::sync::OnceLock<Box<[Candidate]>>>;
+
+/// A sample that can be among the nearest to a point of a cell: its index, and a lower
+/// bound on its distance from any point of the cell (rounded down to f32: 8 bytes an entry).
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    floor: f32,
+    index: u32,
+}
+
+/// Rounding slack on distance bounds: generous against f64 error on millimetres, tiny
+/// against the sample spacing.
+fn slack(d: f64) -> f64 {
+    d * (1.0 + 1e-9) + 1e-6
+}
 
 /// Buckets of sample indices on a regular grid (compressed rows: `starts[c]..starts[c+1]`
 /// indexes `items` for cell `c`), and per cell the candidates of its queries.
@@ -26,10 +42,8 @@ pub struct SampleGrid {
     ny: usize,
     starts: Vec<u32>,
     items: Vec<u32>,
-    /// Per cell: the samples that can be nearest to a point of it.
-    nearest1: Lazy,
     /// Per cell: the samples that can be among the `CANDIDATE_K` nearest to a point of it.
-    nearest_k: Lazy,
+    lists: Lazy,
 }
 
 impl SampleGrid {
@@ -66,7 +80,6 @@ impl SampleGrid {
             items[fill[c] as usize] = i as u32;
             fill[c] += 1;
         }
-        let lazy = || (0..nx * ny).map(|_| std::sync::OnceLock::new()).collect();
         SampleGrid {
             origin: lo,
             cell,
@@ -74,43 +87,57 @@ impl SampleGrid {
             ny,
             starts,
             items,
-            nearest1: lazy(),
-            nearest_k: lazy(),
+            lists: (0..nx * ny).map(|_| std::sync::OnceLock::new()).collect(),
         }
     }
 
-    /// Every sample within `reach + half the cell's diagonal` of some point of cell `c`, in
-    /// index order, where `reach` is the distance from the cell's centre to its k-th
-    /// nearest sample: that bounds the k-th nearest distance from any point of the cell,
-    /// so every sample a query there could return (or tie with) is listed.
-    fn candidates(&self, samples: &[Vec2], c: usize, k: usize) -> Box<[u32]> {
+    /// Every sample within `reach + half the cell's diagonal` of some point of cell `c`,
+    /// least distance first, where `reach` is the distance from the cell's centre to its
+    /// `CANDIDATE_K`-th nearest sample: that bounds the k-th nearest distance from any
+    /// point of the cell, so every sample a query there could return (or tie with) is
+    /// listed.
+    fn candidates(&self, samples: &[Vec2], c: usize) -> Box<[Candidate]> {
         let (cx, cy) = (c % self.nx, c / self.nx);
         let lo = self.origin + Vec2::new(cx as f64, cy as f64) * self.cell;
         let hi = lo + Vec2::new(self.cell, self.cell);
         let centre = (lo + hi) / 2.0;
         // Two passes over the samples, not a ring search: in an open hall most cells are
         // empty and the nearest wall metres away, where rings of cells cost far more.
-        let mut nearest = vec![f64::INFINITY; k.max(1)];
+        let mut nearest = [f64::INFINITY; CANDIDATE_K];
         for q in samples {
             let d = dist(*q, centre);
-            if d < nearest[nearest.len() - 1] {
+            if d < nearest[CANDIDATE_K - 1] {
                 let at = nearest.partition_point(|x| *x <= d);
-                nearest.insert(at, d);
-                nearest.pop();
+                nearest.copy_within(at..CANDIDATE_K - 1, at + 1);
+                nearest[at] = d;
             }
         }
-        let reach = nearest[nearest.len() - 1];
-        // Rounding slack: generous against f64 error on millimetres, tiny against the
-        // sample spacing.
-        let r = (reach + self.cell * std::f64::consts::FRAC_1_SQRT_2) * (1.0 + 1e-9) + 1e-6;
-        let row: Vec<u32> = (0..samples.len() as u32)
-            .filter(|&i| {
-                let q = samples[i as usize];
+        let r = slack(nearest[CANDIDATE_K - 1] + self.cell * std::f64::consts::FRAC_1_SQRT_2);
+        let mut row: Vec<Candidate> = samples
+            .iter()
+            .enumerate()
+            .filter_map(|(i, q)| {
                 let near = Vec2::new(q.x.clamp(lo.x, hi.x), q.y.clamp(lo.y, hi.y));
-                !r.is_finite() || dist(near, q) <= r
+                let d = dist(near, *q);
+                (!r.is_finite() || d <= r).then(|| {
+                    let mut floor = d as f32;
+                    if floor as f64 > d {
+                        floor = floor.next_down();
+                    }
+                    Candidate {
+                        floor,
+                        index: i as u32,
+                    }
+                })
             })
             .collect();
+        row.sort_by(|a, b| a.floor.total_cmp(&b.floor).then(a.index.cmp(&b.index)));
         row.into_boxed_slice()
+    }
+
+    /// The candidates of cell `c`, made on first use.
+    fn list(&self, samples: &[Vec2], c: usize) -> &[Candidate] {
+        self.lists[c].get_or_init(|| self.candidates(samples, c))
     }
 
     /// The cell whose square holds `p`, if any.
@@ -189,10 +216,12 @@ impl SampleGrid {
         let mut best = (usize::MAX, f64::INFINITY);
         // Squared distances first: one clearly beyond the best cannot have a smaller or
         // equal root, so only near-ties pay for the root and the exact comparison.
-        let mut bound = f64::INFINITY;
-        let row = self.nearest1[c].get_or_init(|| self.candidates(samples, c, 1));
-        for &i in row.iter() {
-            let i = i as usize;
+        let (mut bound, mut stop) = (f64::INFINITY, f64::INFINITY);
+        for cand in self.list(samples, c) {
+            if cand.floor as f64 > stop {
+                break;
+            }
+            let i = cand.index as usize;
             let v = samples[i] - p;
             let d2 = v.x * v.x + v.y * v.y;
             if d2 > bound {
@@ -202,6 +231,7 @@ impl SampleGrid {
             if d < best.1 || (d == best.1 && i < best.0) {
                 best = (i, d);
                 bound = d2 * (1.0 + 1e-12);
+                stop = slack(d);
             }
         }
         best
@@ -232,9 +262,12 @@ impl SampleGrid {
             return self.ring_k_nearest::<K>(samples, p);
         };
         let mut best = [(usize::MAX, f64::INFINITY); K];
-        let row = self.nearest_k[c].get_or_init(|| self.candidates(samples, c, CANDIDATE_K));
-        for &i in row.iter() {
-            insert(&mut best, (i as usize, dist(samples[i as usize], p)));
+        for cand in self.list(samples, c) {
+            if K == 0 || cand.floor as f64 > slack(best[K - 1].1) {
+                break;
+            }
+            let i = cand.index as usize;
+            insert(&mut best, (i, dist(samples[i], p)));
         }
         best
     }
