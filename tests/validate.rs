@@ -38,6 +38,10 @@ fn authors_policy_reproduces_the_reference_success_rate() {
         + v["collisions"].as_u64().unwrap()
         + v["timeouts"].as_u64().unwrap();
     assert_eq!(sum, 1000);
+    // And exactly what this seed gave before validation batched its inference across
+    // episodes and ran concrete-batch plans (issue 26): speed may not change a result.
+    let got = ["successes", "collisions", "timeouts", "steps"].map(|k| v[k].as_u64().unwrap());
+    assert_eq!(got, [883, 80, 37, 386_096]);
 }
 
 #[test]

@@ -4,12 +4,14 @@
 //! Owns: the batched episode runner and its statistics. Must not touch: terminals (the
 //! caller passes a progress callback), the policy's internals.
 //!
-//! Episodes are dealt to a fixed number of lanes (episode i to lane i mod LANES). A lane
-//! runs up to `SLOTS` episodes in lock-step, so that one policy call decides for every
-//! pursuer of every running episode, and starts its next episode as soon as one ends.
-//! Each episode draws from its own random stream (the seed, stream = episode index), and
-//! lanes are the same whatever the thread count, so the results for a seed never depend
-//! on it.
+//! Lanes (two a thread) take episodes from one queue, in index order. A lane runs up to
+//! `SLOTS` episodes in lock-step, so that one policy call decides for every pursuer of
+//! every running episode, and starts the next episode in the queue as soon as one ends.
+//! Which episodes share a call therefore depends on timing, and nothing else does: each
+//! episode draws from its own random stream (the seed, stream = episode index), and a
+//! row's inference gives the same bits whatever batch it is in (see
+//! `policy::onnx::CONCRETE_MIN_ROWS`; `tests/onnx_exports.rs` checks it). The results for
+//! a seed never depend on the thread count.
 
 mod flown;
 mod record;
@@ -34,10 +36,13 @@ pub use flown::{fly, timing_rng, Flown};
 pub use record::Recorder;
 pub use vehicle::VehicleModel;
 
-/// Lanes episodes are dealt to (rayon spreads lanes over the threads).
-pub const LANES: usize = 8;
-/// Episodes a lane runs at once.
-pub const SLOTS: usize = 32;
+/// Lanes per worker thread (two, so that a thread whose lane is in its tail still has
+/// another to run).
+pub const LANES_PER_THREAD: usize = 2;
+/// Episodes a lane runs at once: 192 rows a policy call with 3 pursuers. 1000 episodes of
+/// the authors' policy on 2 threads: 1.26-1.32 s at 4 lanes of 64, 1.30-1.32 s at 4 of
+/// 48 or 80, 1.49-1.54 s at 2 of 128, 1.44-1.48 s at 8 lanes dealt episodes in turn.
+pub const SLOTS: usize = 64;
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -302,17 +307,15 @@ pub fn run(
         })?;
     }
     let start = Instant::now();
-    let per_lane: Vec<Vec<EpisodeResult>> = (0..LANES.min(opts.episodes))
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let take = || {
+        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        (i < opts.episodes).then_some(i)
+    };
+    let lanes = (LANES_PER_THREAD * rayon::current_num_threads()).clamp(1, opts.episodes.max(1));
+    let per_lane: Vec<Vec<EpisodeResult>> = (0..lanes)
         .into_par_iter()
-        .map(|lane| {
-            run_lane(
-                policy,
-                opts,
-                k,
-                (lane..opts.episodes).step_by(LANES),
-                progress,
-            )
-        })
+        .map(|_| run_lane(policy, opts, k, std::iter::from_fn(take), progress))
         .collect::<Result<_, _>>()?;
     let mut results: Vec<EpisodeResult> = per_lane.into_iter().flatten().collect();
     results.sort_by_key(|r| r.index);
