@@ -27,7 +27,7 @@ use ::foxglove::messages::{
     Vector3,
 };
 use ::foxglove::{Channel, ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use crate::arena::Arena;
 use crate::control::Role;
@@ -96,7 +96,7 @@ fn json_channel(
         .unwrap_or_else(|_| unreachable!("a JSON channel has its encoding"))
 }
 
-fn log_json(ch: &RawChannel, v: &Value, t_ns: u64) {
+fn log_json(ch: &RawChannel, v: &impl serde::Serialize, t_ns: u64) {
     if let Ok(bytes) = serde_json::to_vec(v) {
         ch.log_with_meta(&bytes, PartialMetadata::with_log_time(t_ns));
     }
@@ -212,10 +212,32 @@ impl Publisher {
         }
     }
 
+    /// [`Publisher::line`] for a line already serialised as `text` (a recorder has just
+    /// written it): the channels that carry lines verbatim log `text` instead of
+    /// serialising the line again.
+    pub fn line_with_text(&mut self, line: &Value, text: &[u8], base_ns: u64) {
+        if let Err(e) = self.translate(line, Some(text), base_ns) {
+            tracing::debug!(error = %e, "line not shown in Foxglove");
+        }
+    }
+
     /// [`Publisher::line`], saying what was wrong with a line. What could be translated
     /// before the fault has been logged; a drone entry without a name or position is
     /// skipped alone.
     pub fn try_line(&mut self, line: &Value, base_ns: u64) -> Result<(), LineError> {
+        self.translate(line, None, base_ns)
+    }
+
+    fn translate(
+        &mut self,
+        line: &Value,
+        text: Option<&[u8]>,
+        base_ns: u64,
+    ) -> Result<(), LineError> {
+        let verbatim = |ch: &RawChannel, t_ns: u64| match text {
+            Some(bytes) => ch.log_with_meta(bytes, PartialMetadata::with_log_time(t_ns)),
+            None => log_json(ch, line, t_ns),
+        };
         let kind = line["kind"].as_str().ok_or(LineError::NoKind)?;
         // The supervisor's appended failure lines have no time: the last line's.
         let t_s = match &line["t_s"] {
@@ -235,7 +257,7 @@ impl Publisher {
         match kind {
             "header" => {
                 self.arena(t_ns);
-                log_json(&self.mission, line, t_ns);
+                verbatim(&self.mission, t_ns);
                 self.log_text(
                     t_ns,
                     Level::Info,
@@ -251,7 +273,7 @@ impl Publisher {
                 Ok(())
             }
             "summary" => {
-                log_json(&self.mission, line, t_ns);
+                verbatim(&self.mission, t_ns);
                 let s = &line["summary"];
                 let outcome = s["outcome"].as_str().unwrap_or("?");
                 let level = if !s["error"].is_null() {
@@ -291,8 +313,8 @@ impl Publisher {
             }
             "tick" | "positioning" | "idle" => {
                 match kind {
-                    "tick" => log_json(&self.tick, line, t_ns),
-                    "positioning" => log_json(&self.positioning, line, t_ns),
+                    "tick" => verbatim(&self.tick, t_ns),
+                    "positioning" => verbatim(&self.positioning, t_ns),
                     _ => {}
                 }
                 self.state(kind, line, t_s, base_ns, t_ns)
@@ -331,17 +353,21 @@ impl Publisher {
         })?;
         // (drone index, position, the entry)
         let mut here: Vec<(usize, [f64; 3], &Value)> = Vec::with_capacity(entries.len());
-        for d in entries {
-            let Some(i) = d["name"]
-                .as_str()
-                .and_then(|n| self.drones.iter().position(|x| x.name == n))
-            else {
+        // Where each drone is, by drone index.
+        let mut at_drone: Vec<Option<[f64; 3]>> = vec![None; self.drones.len()];
+        for (e, d) in entries.iter().enumerate() {
+            // Entries come in the drones' order: try that first.
+            let Some(i) = d["name"].as_str().and_then(|n| match self.drones.get(e) {
+                Some(x) if x.name == n => Some(e),
+                _ => self.drones.iter().position(|x| x.name == n),
+            }) else {
                 continue;
             };
             let Some(p) = xyz(&d["position"]) else {
                 continue;
             };
             here.push((i, p, d));
+            at_drone[i].get_or_insert(p);
         }
         let pursuers = line["pursuers"].as_array();
         // Poses: one per new mocap sample, at its receive time.
@@ -408,17 +434,20 @@ impl Publisher {
         // Setpoints.
         for &(i, _, d) in &here {
             if let Some([vx, vy]) = xy(&d["setpoint"]) {
-                let v = json!({"vx_mps": vx, "vy_mps": vy,
-                               "command": d["command"].as_str().unwrap_or("velocity")});
+                let v = Setpoint {
+                    vx_mps: vx,
+                    vy_mps: vy,
+                    command: d["command"].as_str().unwrap_or("velocity"),
+                };
                 log_json(&self.drones[i].setpoint, &v, t_ns);
             }
         }
         // Pursuers' decisions: the k-th row of `pursuers` is the k-th pursuer; its k-th
         // attention score is on the k-th of its teammates in the drones' order.
         let evader = self.drones.iter().position(|d| d.pursuer.is_none());
-        let evader_at = evader.and_then(|e| here.iter().find(|h| h.0 == e).map(|h| h.1));
+        let evader_at = evader.and_then(|e| at_drone[e]);
         let mut decisions = Vec::new();
-        let mut headings: Vec<(usize, [f64; 2])> = Vec::new();
+        let mut headings: Vec<Option<[f64; 2]>> = vec![None; self.drones.len()];
         for (k, row) in pursuers.into_iter().flatten().enumerate() {
             let Some(&i) = self.pursuers.get(k) else {
                 break;
@@ -437,21 +466,22 @@ impl Publisher {
                 .filter_map(|(s, m)| Some((m, s.as_f64()?)))
                 .collect();
             if let Some(h) = xy(&row["heading"]) {
-                headings.push((i, h));
+                headings[i].get_or_insert(h);
             }
-            let me = here.iter().find(|h| h.0 == i).map(|h| h.1);
-            let distance = match (me, evader_at) {
+            let distance = match (at_drone[i], evader_at) {
                 (Some(a), Some(b)) => Some((a[0] - b[0]).hypot(a[1] - b[1])),
                 _ => None,
             };
             if let Some(ch) = &self.drones[i].metrics {
-                let att: serde_json::Map<String, Value> = attention
-                    .iter()
-                    .map(|(m, s)| ((*m).to_string(), json!(s)))
-                    .collect();
-                let v = json!({"step": line["step"], "distance_m": distance, "attention": att,
-                               "lambda": row["lambda"], "eta": row["eta"],
-                               "action": row["action"], "status": row["status"]});
+                let v = Metrics {
+                    step: &line["step"],
+                    distance_m: distance,
+                    attention: ByName(&attention),
+                    lambda: &row["lambda"],
+                    eta: &row["eta"],
+                    action: &row["action"],
+                    status: &row["status"],
+                };
                 log_json(ch, &v, t_ns);
             }
             decisions.push(scene::Decision {
@@ -470,17 +500,47 @@ impl Publisher {
                     position: p,
                     evader: dr.pursuer.is_none(),
                     colour: scene::drone_colour(dr.pursuer),
-                    heading: headings
-                        .iter()
-                        .find(|h| h.0 == i)
-                        .map(|h| h.1)
-                        .or_else(|| xy(&d["setpoint"])),
+                    heading: headings[i].or_else(|| xy(&d["setpoint"])),
                 }
             })
             .collect();
         self.scene
             .log_with_time(&scene::scene(&bodies, &decisions, t_ns), t_ns);
         Ok(())
+    }
+}
+
+/// A `/drones/<name>/setpoint` message (schema `dacoop.Setpoint`).
+#[derive(serde::Serialize)]
+struct Setpoint<'a> {
+    vx_mps: f64,
+    vy_mps: f64,
+    command: &'a str,
+}
+
+/// A `/pursuers/<name>/metrics` message (schema `dacoop.PursuerMetrics`).
+#[derive(serde::Serialize)]
+struct Metrics<'a> {
+    step: &'a Value,
+    distance_m: Option<f64>,
+    attention: ByName<'a>,
+    lambda: &'a Value,
+    eta: &'a Value,
+    action: &'a Value,
+    status: &'a Value,
+}
+
+/// Scores by teammate name, as a JSON object in the teammates' order.
+struct ByName<'a>(&'a [(&'a str, f64)]);
+
+impl serde::Serialize for ByName<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (name, score) in self.0 {
+            m.serialize_entry(name, score)?;
+        }
+        m.end()
     }
 }
 
@@ -501,6 +561,7 @@ mod tests {
     use super::*;
     use ::foxglove::messages::SceneUpdate;
     use ::foxglove::{Decode, FoxgloveError, Metadata, Sink, SinkId};
+    use serde_json::json;
     use std::sync::Mutex;
 
     /// Keeps every message logged on its context: (topic, log time, bytes).
@@ -657,6 +718,29 @@ mod tests {
         let (_, m) = &on(&cap, "/pursuers/p3/metrics")[0];
         let m: Value = serde_json::from_slice(m).unwrap();
         assert_eq!(m["attention"], json!({"p1": 0.2, "p2": 0.8}));
+    }
+
+    #[test]
+    fn a_line_given_with_its_text_is_logged_verbatim_and_translated_alike() {
+        let line = tick(1.0, 0.0, P, [[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]]);
+        let text = serde_json::to_vec(&line).unwrap();
+        let (mut a, by_value, _c1) = setup();
+        a.try_line(&line, 0).unwrap();
+        let (mut b, by_text, _c2) = setup();
+        // A marker the line itself does not hold: the text given is what is logged.
+        let mut marked = text.clone();
+        marked.push(b' ');
+        b.line_with_text(&line, &marked, 0);
+        assert_eq!(on(&by_text, "/dacoop/tick"), vec![(1_000_000_000, marked)]);
+        assert_eq!(on(&by_value, "/dacoop/tick"), vec![(1_000_000_000, text)]);
+        // Every other channel is the same either way.
+        let others = |cap: &Capture| {
+            let mut v: Vec<(String, u64, Vec<u8>)> = cap.got.lock().unwrap().clone();
+            v.retain(|(t, _, _)| t != "/dacoop/tick");
+            v
+        };
+        assert!(!others(&by_value).is_empty());
+        assert_eq!(others(&by_value), others(&by_text));
     }
 
     #[test]

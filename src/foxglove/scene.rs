@@ -280,7 +280,12 @@ pub fn scene(bodies: &[Body], decisions: &[Decision], t_ns: u64) -> SceneUpdate 
         }
         entities.push(e);
     }
-    let at = |name: &str| bodies.iter().find(|b| b.name == name).map(|b| b.position);
+    // By name: with N pursuers a scene looks up N² attention targets.
+    let mut positions = std::collections::HashMap::with_capacity(bodies.len());
+    for b in bodies {
+        positions.entry(b.name).or_insert(b.position);
+    }
+    let at = |name: &str| positions.get(name).copied();
     for d in decisions {
         let Some(from) = at(d.name) else { continue };
         let mut e = entity(format!("decision/{}", d.name), t_ns);
@@ -307,10 +312,6 @@ pub fn scene(bodies: &[Body], decisions: &[Decision], t_ns: u64) -> SceneUpdate 
                 0.006 + 0.05 * s,
                 colour(ATTENTION, 0.35 + 0.65 * s),
             ));
-            e.metadata.push(::foxglove::messages::KeyValuePair {
-                key: format!("attention {} -> {to_name}", d.name),
-                value: format!("{score:.3}"),
-            });
         }
         for (f, hex, width) in [(d.f_inter, APFA, 0.03), (d.f_inter_plain, PLAIN, 0.014)] {
             if let Some(u) = f.and_then(unit2) {

@@ -24,7 +24,8 @@ pub use to_mcap::{export_mcap, header_drones, ExportError, ExportStats};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Compression {
-    /// Zstandard (level 0, one thread: the writer's own): the smallest files.
+    /// Zstandard (level 1 live, 3 on export; one thread, the writer's own): the smallest
+    /// files.
     #[default]
     Zstd,
     /// LZ4: bigger files, less CPU.
@@ -33,17 +34,27 @@ pub enum Compression {
     None,
 }
 
+/// The zstd level of a mission's MCAP copy (0 is zstd's default, 3).
+pub const LIVE_ZSTD_LEVEL: u32 = 1;
+
 impl Compression {
     /// The MCAP writer's options for this compression: chunked, compressed on the
-    /// writing thread (no compression threads of its own).
-    fn write_options(self) -> ::foxglove::McapWriteOptions {
+    /// writing thread (no compression threads of its own). A mission's live copy takes
+    /// zstd's level 1, `export` its default (3): at 50 drones a tick costs 2.4 ms against
+    /// 3.2 ms, for files 7 % bigger (`cargo bench --bench record`, docs/benchmarks.md).
+    fn write_options(self, live: bool) -> ::foxglove::McapWriteOptions {
         let c = match self {
             Compression::Zstd => Some(::foxglove::McapCompression::Zstd),
             Compression::Lz4 => Some(::foxglove::McapCompression::Lz4),
             Compression::None => None,
         };
+        let level = match (self, live) {
+            (Compression::Zstd, true) => LIVE_ZSTD_LEVEL,
+            _ => 0,
+        };
         ::foxglove::McapWriteOptions::new()
             .compression(c)
+            .compression_level(level)
             .compression_threads(0)
     }
 }
@@ -92,6 +103,8 @@ pub enum RecordError {
 pub struct Recorder {
     path: PathBuf,
     out: BufWriter<File>,
+    /// The line being written, serialised once for both copies.
+    text: Vec<u8>,
     last_flush: Instant,
     mcap: Option<Mcap>,
 }
@@ -132,6 +145,7 @@ impl Recorder {
         Ok(Recorder {
             path,
             out: BufWriter::new(f),
+            text: Vec::new(),
             last_flush: Instant::now(),
             mcap: None,
         })
@@ -156,7 +170,7 @@ impl Recorder {
         let f = File::create(&path).map_err(io)?;
         let ctx = ::foxglove::Context::new();
         let writer = ctx
-            .mcap_writer_with_options(compression.write_options())
+            .mcap_writer_with_options(compression.write_options(true))
             .create(BufWriter::new(f))
             .map_err(|e| io(std::io::Error::other(e)))?;
         let publisher = crate::foxglove::Publisher::new(&ctx, arena, drones);
@@ -181,11 +195,13 @@ impl Recorder {
             path: self.path.clone(),
             source,
         };
-        serde_json::to_writer(&mut self.out, line).map_err(|e| io(std::io::Error::other(e)))?;
+        self.text.clear();
+        serde_json::to_writer(&mut self.text, line).map_err(|e| io(std::io::Error::other(e)))?;
+        self.out.write_all(&self.text).map_err(io)?;
         self.out.write_all(b"\n").map_err(io)?;
         if let Some(m) = &mut self.mcap {
             if m.writer.is_some() {
-                m.publisher.line(line, m.base_ns);
+                m.publisher.line_with_text(line, &self.text, m.base_ns);
             }
         }
         if self.last_flush.elapsed() >= Duration::from_secs(1) {

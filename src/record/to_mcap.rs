@@ -206,7 +206,7 @@ pub fn export_mcap(
     let file = File::create(&out).map_err(|e| mcap_err(e.to_string()))?;
     let ctx = ::foxglove::Context::new();
     let writer = ctx
-        .mcap_writer_with_options(compression.write_options())
+        .mcap_writer_with_options(compression.write_options(false))
         .create(BufWriter::new(file))
         .map_err(|e| mcap_err(e.to_string()))?;
     let mut p = Publisher::new(&ctx, &arena, &drones);
