@@ -154,9 +154,9 @@ impl MissionHandle {
     }
     /// Sends a recording line to the listeners of [`with_lines`](Self::with_lines), if
     /// there are any (a slow listener misses lines; the mission never waits).
-    pub(crate) fn tap(&self, line: &serde_json::Value) {
+    pub(crate) fn tap(&self, line: serde_json::Value) {
         if let Some(tx) = self.lines.as_ref().filter(|tx| tx.receiver_count() > 0) {
-            let _ = tx.send(Arc::new(line.clone()));
+            let _ = tx.send(Arc::new(line));
         }
     }
     /// Whether an abort has been asked for.

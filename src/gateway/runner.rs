@@ -199,7 +199,7 @@ impl Flight {
             "policy": policy.describe(), "rate_hz": cfg.rate_hz, "altitude_m": cfg.altitude_m,
             "drones": cfg.drones.iter().map(|d| json!({"name": d.name, "role": d.role, "link": d.link, "body": d.body()})).collect::<Vec<_>>() });
         rec.write(&header)?;
-        handle.tap(&header);
+        handle.tap(header);
         let same = fleet.names().len() == cfg.drones.len()
             && fleet
                 .names()
@@ -268,12 +268,12 @@ impl Flight {
 
     fn event(&mut self, event: &str, detail: serde_json::Value) -> Result<(), MissionError> {
         let line = json!({"kind": "event", "t_s": self.ts(), "event": event, "detail": detail});
-        self.record(&line)
+        self.record(line)
     }
 
     /// Writes a line to the recording and hands it to the live listeners.
-    fn record(&mut self, line: &serde_json::Value) -> Result<(), MissionError> {
-        self.rec.write(line)?;
+    fn record(&mut self, line: serde_json::Value) -> Result<(), MissionError> {
+        self.rec.write(&line)?;
         self.handle.tap(line);
         Ok(())
     }
@@ -657,7 +657,7 @@ impl Flight {
                 .collect();
             let line = json!({"kind": "positioning", "t_s": self.since_t0(line_at), "stage": stage,
                               "stages": stages, "drones": drones});
-            self.record(&line)?;
+            self.record(line)?;
         }
     }
 
@@ -858,7 +858,7 @@ impl Flight {
                 &received,
                 &decided,
             );
-            self.record(&line)?;
+            self.record(line)?;
             if let Some(o) = out.outcome {
                 let name = match o {
                     Outcome::Captured => "captured",
@@ -998,7 +998,7 @@ impl Flight {
             error: None,
         };
         let line = json!({"kind": "summary", "t_s": self.ts(), "summary": summary});
-        self.record(&line)?;
+        self.record(line)?;
         self.rec.flush()?;
         Ok(summary)
     }
