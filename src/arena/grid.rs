@@ -262,8 +262,11 @@ impl SampleGrid {
             return self.ring_k_nearest::<K>(samples, p);
         };
         let mut best = [(usize::MAX, f64::INFINITY); K];
+        if K == 0 {
+            return best;
+        }
         for cand in self.list(samples, c) {
-            if K == 0 || cand.floor as f64 > slack(best[K - 1].1) {
+            if cand.floor as f64 > slack(best[K - 1].1) {
                 break;
             }
             let i = cand.index as usize;

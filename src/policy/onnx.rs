@@ -36,11 +36,11 @@ pub struct OnnxPolicy(Arc<Model>);
 /// Calls of at least this many rows run a plan prepared for a concrete batch (the rows
 /// padded up to a multiple of [`CONCRETE_STEP`]); smaller ones run the plan with a
 /// symbolic batch. tract plans a concrete batch ahead of time: at 96 rows of the authors'
-/// model that is 120 µs a call against 177 µs (`examples/tract_batch.rs`). Below about 31
+/// model that is 129 µs a call against 191 µs (`examples/tract_batch.rs`). Below about 31
 /// rows it also picks other kernels, whose sums differ in the last bit from the symbolic
-/// plan's; every concrete plan is checked against the symbolic one when prepared and used
-/// only if it gives the same bits (see [`Model::concrete`]), so that no result depends on
-/// how many rows shared a call.
+/// plan's; every concrete plan is checked against the symbolic one on probe rows when
+/// prepared and used only if it gives the same bits, so that no result depends on how
+/// many rows shared a call.
 pub const CONCRETE_MIN_ROWS: usize = 32;
 /// Concrete batches are multiples of this, so that a shrinking batch (validation's lanes
 /// as their episodes end) needs a handful of plans, not one per size.
@@ -57,7 +57,7 @@ struct Model {
     /// The model's own symbolic batch dimension (e.g. `batch`), reused when preparing so
     /// that shapes the exporter wrote inside the graph still unify.
     batch_symbol: Option<TDim>,
-    /// Plans by neighbour count, with a symbolic batch.
+    /// Plans by neighbour count, with a symbolic batch (or the model's fixed one).
     plans: Mutex<HashMap<usize, (Arc<Plan>, &'static str)>>,
     /// Plans by neighbour count and concrete batch; `None` where the concrete plan failed
     /// to prepare or did not give the symbolic plan's bits.
