@@ -313,7 +313,19 @@ fn a_sweep_on_slurm_resumes_a_cancelled_task_and_matches_the_local_engine() {
     assert!((auc - rep["table"][0]["auc"]["mean"].as_f64().unwrap()).abs() < 1e-4);
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     // TABLE kl: DACOOP-A's points above each threshold, from its episode logs.
-    let kl = rep["kl"].as_array().unwrap();
+    // Four thresholds under each default reading of R_j, each entry naming its window.
+    let all = rep["kl"].as_array().unwrap();
+    let windows: Vec<u64> = all.iter().map(|k| k["window"].as_u64().unwrap()).collect();
+    assert_eq!(
+        windows,
+        [1, 1, 1, 1, 10, 10, 10, 10, 50, 50, 50, 50, 100, 100, 100, 100]
+    );
+    // ∇D does not depend on the reading: the counts agree across windows.
+    let points = |k: &serde_json::Value| k["by_algo"][0]["points"].as_u64();
+    assert!(all
+        .chunks(4)
+        .all(|c| c.iter().map(points).eq(all[..4].iter().map(points))));
+    let kl: Vec<&serde_json::Value> = all.iter().filter(|k| k["window"] == 1).collect();
     assert_eq!(kl.len(), 4);
     let mut grads = Vec::new();
     for seed in [1, 2] {

@@ -239,6 +239,7 @@ fn every_comparison_trains_and_exports() {
         "dacoop-att",
         "me",
         "d3qn-att",
+        "maac",
     ] {
         let o = train(dir.path(), &cfg, algo, &["--algo", algo, "--json"]);
         ok(&o);
@@ -254,7 +255,7 @@ fn every_comparison_trains_and_exports() {
         let m = model.to_str().unwrap();
         let v = dacoop(&["validate", "--policy", m, "--episodes", "2", "--json"]);
         assert!(v.status.success(), "{algo}: {}", stderr(&v));
-        let headings = matches!(algo, "me" | "d3qn-att");
+        let headings = matches!(algo, "me" | "d3qn-att" | "maac");
         let want = if headings { "headings" } else { "apf-a" };
         assert_eq!(json(&v)["action_space"], want, "{algo}");
         if headings {
@@ -278,7 +279,7 @@ fn every_comparison_trains_and_exports() {
         // Mean embedding is exported as attention with a uniform softmax.
         assert_eq!(
             attention_zero,
-            matches!(algo, "dacoop" | "me"),
+            matches!(algo, "dacoop" | "me" | "maac"),
             "{algo}: attention zeroed = {attention_zero}"
         );
     }
@@ -287,14 +288,102 @@ fn every_comparison_trains_and_exports() {
     assert_ne!(bytes("dacoop-a"), bytes("no-kl"));
     assert_ne!(bytes("dacoop-a"), bytes("dacoop-att"));
     assert_ne!(bytes("me"), bytes("dacoop"));
+    assert_ne!(bytes("me"), bytes("maac"));
 }
 
 fn algo_hint(algo: &str) -> &str {
-    if algo == "me" {
-        "--algo me"
-    } else {
-        "d3qn-att"
+    match algo {
+        "me" => "--algo me",
+        "maac" => "maac",
+        _ => "d3qn-att",
     }
+}
+
+/// MAAC: two rounds of two episodes, two epochs of three minibatches each.
+const MAAC: &str = "[train]
+algo = \"maac\"
+episodes = 4
+parallel_episodes = 2
+validate_every = 2
+validation_episodes = 4
+
+[train.maac]
+epochs = 2
+minibatches = 3
+";
+
+#[test]
+fn maac_learns_on_policy_resumes_exactly_and_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = train(dir.path(), MAAC, "straight", &["--json"]);
+    ok(&o);
+    let s = json(&o);
+    assert_eq!(s["algo"], "maac");
+    // Every round runs epochs × minibatches steps of both networks.
+    assert_eq!(s["learning_steps"], 2 * 2 * 3);
+    let rows = curve_without_time(&dir.path().join("straight"));
+    assert_eq!(
+        rows.len(),
+        3,
+        "a header and checkpoints at 2 and 4: {rows:?}"
+    );
+    for r in &rows[1..] {
+        let loss: f64 = r.split(',').nth(7).unwrap().parse().unwrap();
+        assert!(loss.is_finite(), "{r}");
+    }
+    // No replay memory: the checkpoint holds the actor, the critic and their optimisers.
+    let ckpt = std::fs::read(dir.path().join("straight/checkpoint.safetensors")).unwrap();
+    let names = safetensors::SafeTensors::deserialize(&ckpt)
+        .unwrap()
+        .names()
+        .len();
+    assert!(names > 4, "{names} tensors");
+    assert!(safetensors::SafeTensors::deserialize(&ckpt)
+        .unwrap()
+        .tensor("extra/critic.params")
+        .is_ok());
+    // The policy moved from its initial weights.
+    let w0 = dacoop::policy::export::NetWeights::random(1);
+    let trained =
+        dacoop::policy::export::read_onnx_weights(&dir.path().join("straight/policy.onnx"))
+            .unwrap();
+    assert_ne!(
+        w0.tensors["layer5.weight"],
+        trained.tensors["layer5.weight"]
+    );
+
+    ok(&train(dir.path(), MAAC, "one-thread", &["--threads", "1"]));
+    ok(&train(dir.path(), MAAC, "cut", &["--stop-after", "2"]));
+    assert!(!dir.path().join("cut/policy.onnx").exists());
+    let o = train(dir.path(), MAAC, "cut", &["--resume", "--json"]);
+    ok(&o);
+    assert_eq!(json(&o)["resumed_from"], 2);
+    let bytes = |run: &str| std::fs::read(dir.path().join(run).join("policy.onnx")).unwrap();
+    assert_eq!(bytes("straight"), bytes("cut"));
+    assert_eq!(bytes("straight"), bytes("one-thread"));
+    let log =
+        |run: &str| std::fs::read_to_string(dir.path().join(run).join("episodes.csv")).unwrap();
+    assert_eq!(log("straight"), log("cut"));
+    assert_eq!(
+        curve_without_time(&dir.path().join("straight")),
+        curve_without_time(&dir.path().join("cut"))
+    );
+    // A D3QN checkpoint is not a MAAC one, and the other way round.
+    let o = train(
+        dir.path(),
+        &MAAC.replace("episodes = 4", "episodes = 6"),
+        "cut",
+        &["--resume", "--algo", "me"],
+    );
+    assert_one_line_error(&o, &["config differs", "algo"]);
+    // Bad hyper-parameters are named.
+    let o = train(
+        dir.path(),
+        &MAAC.replace("epochs = 2", "epochs = 0"),
+        "bad",
+        &[],
+    );
+    assert_one_line_error(&o, &["train.maac.epochs"]);
 }
 
 #[test]

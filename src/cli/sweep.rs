@@ -92,6 +92,10 @@ pub struct ReportArgs {
     /// Write TABLE AUC as CSV.
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// TABLE kl for each of these readings of R_j: the moving mean of the returns of the
+    /// last w episodes (1: each episode's own return).
+    #[arg(long, value_delimiter = ',', default_values_t = report::DEFAULT_KL_WINDOWS)]
+    kl_windows: Vec<usize>,
 }
 
 pub fn run(c: SweepCommand) -> anyhow::Result<ExitCode> {
@@ -313,7 +317,7 @@ fn status(a: StatusArgs) -> anyhow::Result<ExitCode> {
 
 fn report_cmd(a: ReportArgs) -> anyhow::Result<ExitCode> {
     let dir = SweepDir::new(&a.dir);
-    let r = report::report(&dir).map_err(anyhow::Error::msg)?;
+    let r = report::report(&dir, &a.kl_windows).map_err(anyhow::Error::msg)?;
     if let Some(p) = &a.plot {
         r.plot(p).map_err(anyhow::Error::msg)?;
     }

@@ -102,6 +102,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         s.episodes, s.env_steps, s.learning_steps, s.wall_s
     );
     println!(
+        "time       {:.0} s collecting, {:.0} s learning, {:.0} s in validation checkpoints",
+        s.collect_s, s.learn_s, s.checkpoint_s
+    );
+    println!(
         "speed      {:.0} environment steps/s collecting, {:.1} learning steps/s",
         s.env_steps_per_s, s.learning_steps_per_s
     );

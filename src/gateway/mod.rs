@@ -216,6 +216,11 @@ impl MissionHandle {
     pub(crate) fn set_phase(&self, phase: Phase, why: &str) {
         self.state.send_modify(|s| s.enter(phase, why));
     }
+    /// Publishes the mission's end (a state from [`MissionState::ended`]): its terminal
+    /// phase, outcome and summary in one update.
+    pub(crate) fn publish_end(&self, ended: MissionState) {
+        self.state.send_modify(|s| *s = ended);
+    }
     pub(crate) fn is_estopped(&self) -> bool {
         self.estopped.load(std::sync::atomic::Ordering::SeqCst)
     }
@@ -242,7 +247,7 @@ pub struct DroneStats {
 }
 
 /// What `dacoop run` prints.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Default)]
 pub struct MissionSummary {
     /// `captured`, `timeout`, `collision`, `aborted` or `failed`.
     pub outcome: String,

@@ -143,6 +143,8 @@ struct Flight {
     capture_time: Option<f64>,
     steps: u32,
     legs: Legs,
+    /// The terminal phase the flight ended in, published with the summary by `finish`.
+    ending: Option<(Phase, String)>,
 }
 
 /// Flies one mission on a fleet it has claimed: connect, take off, pursue, land.
@@ -247,6 +249,7 @@ impl Flight {
             capture_time: None,
             steps: 0,
             legs: Legs::MISSION,
+            ending: None,
         })
     }
 
@@ -914,7 +917,7 @@ impl Flight {
         }
         if !self.legs.land && self.outcome.is_some() && !self.handle.is_aborted() {
             self.fleet.hover_airborne();
-            self.handle.set_phase(Phase::Hovering, "next trial");
+            self.ending = Some((Phase::Hovering, "next trial".into()));
             self.event("hovering", json!({}))?;
             return Ok(());
         }
@@ -937,12 +940,12 @@ impl Flight {
         let handle = self.handle.clone();
         match self.fleet.land_and_wait(|| handle.is_estopped()).await {
             Landing::Landed => {
-                self.handle.set_phase(Phase::Landed, "landed");
+                self.ending = Some((Phase::Landed, "landed".into()));
                 self.event("landed", json!({}))?;
             }
             Landing::TimedOut(up) => {
                 let why = format!("not confirmed down: {}", up.join(", "));
-                self.handle.set_phase(Phase::LandingTimeout, &why);
+                self.ending = Some((Phase::LandingTimeout, why));
                 self.event("landing_timeout", json!({"drones": up}))?;
             }
             Landing::EmergencyStopped => return self.emergency_stopped().await,
@@ -952,8 +955,7 @@ impl Flight {
 
     async fn emergency_stopped(&mut self) -> Result<(), MissionError> {
         self.fleet.emergency_stop();
-        self.handle
-            .set_phase(Phase::EmergencyStopped, "emergency stop");
+        self.ending = Some((Phase::EmergencyStopped, "emergency stop".into()));
         self.reason = Some("emergency stop".into());
         self.outcome = Some("aborted".into());
         self.event("emergency_stop", json!({}))?;
@@ -963,8 +965,15 @@ impl Flight {
         Ok(())
     }
 
-    /// The summary, also written as the recording's last line.
+    /// The summary, also written as the recording's last line, then published with the
+    /// terminal phase in one update (the recording is whole by the time anyone sees the
+    /// mission over).
     fn finish(mut self) -> Result<MissionSummary, MissionError> {
+        let Some((phase, why)) = self.ending.take() else {
+            return Err(MissionError::Setup(
+                "the flight ended without landing or hovering".into(),
+            ));
+        };
         self.latencies.sort_by(|a, b| a.total_cmp(b));
         let drones = self
             .members
@@ -982,7 +991,7 @@ impl Flight {
                 final_status: m.status.clone(),
             })
             .collect();
-        let summary = MissionSummary {
+        let mut summary = MissionSummary {
             outcome: self.outcome.clone().unwrap_or_else(|| "aborted".into()),
             reason: self.reason.clone(),
             duration_s: self.started.elapsed().as_secs_f64(),
@@ -994,12 +1003,14 @@ impl Flight {
             recording: Some(self.rec.path().to_path_buf()),
             loop_latency_p50_ms: quantile(&self.latencies, 0.5),
             loop_latency_p99_ms: quantile(&self.latencies, 0.99),
-            phases: self.handle.state().history.clone(),
+            phases: Vec::new(),
             error: None,
         };
+        let ended = self.handle.state().ended(phase, &why, &mut summary);
         let line = json!({"kind": "summary", "t_s": self.ts(), "summary": summary});
         self.record(line)?;
         self.rec.flush()?;
+        self.handle.publish_end(ended);
         Ok(summary)
     }
 

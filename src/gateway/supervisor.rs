@@ -120,9 +120,10 @@ async fn fail_safe(
     let error = error.to_string();
     tracing::error!(mission = id, %error, "mission failed: the fleet hovers, then lands");
     let stopped = || handle.is_estopped() || fleet.emergency_stop_latched();
-    if stopped() {
+    // The terminal phase is published with the summary, below.
+    let (phase, why) = if stopped() {
         fleet.emergency_stop();
-        handle.set_phase(Phase::EmergencyStopped, "emergency stop");
+        (Phase::EmergencyStopped, "emergency stop".to_string())
     } else {
         handle.set_phase(Phase::Landing, &format!("failed: {error}"));
         fleet.hover_airborne();
@@ -131,19 +132,19 @@ async fn fail_safe(
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         match fleet.land_and_wait(stopped).await {
-            Landing::Landed => handle.set_phase(Phase::Failed, &error),
-            Landing::TimedOut(up) => handle.set_phase(
+            Landing::Landed => (Phase::Failed, error.clone()),
+            Landing::TimedOut(up) => (
                 Phase::LandingTimeout,
-                &format!("{error}; not confirmed down: {}", up.join(", ")),
+                format!("{error}; not confirmed down: {}", up.join(", ")),
             ),
             Landing::EmergencyStopped => {
                 fleet.emergency_stop();
-                handle.set_phase(Phase::EmergencyStopped, "emergency stop");
+                (Phase::EmergencyStopped, "emergency stop".to_string())
             }
         }
-    }
+    };
     let recording = cfg.recordings_dir.join(format!("{id}.jsonl"));
-    let summary = MissionSummary {
+    let mut summary = MissionSummary {
         outcome: "failed".into(),
         reason: Some(error.clone()),
         duration_s: started.elapsed().as_secs_f64(),
@@ -171,14 +172,16 @@ async fn fail_safe(
         recording: recording.is_file().then(|| recording.clone()),
         loop_latency_p50_ms: None,
         loop_latency_p99_ms: None,
-        phases: handle.state().history.clone(),
+        phases: Vec::new(),
         error: Some(error),
     };
+    let ended = handle.state().ended(phase, &why, &mut summary);
     // The recording may be what failed: try once to close it with the failure, and say so
     // in the log if that fails too.
     if let Err(e) = append(&recording, &summary) {
         tracing::warn!(path = %recording.display(), error = %e, "the recording is broken");
     }
+    handle.publish_end(ended);
     summary
 }
 

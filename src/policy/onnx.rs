@@ -146,7 +146,7 @@ impl OnnxPolicy {
                 return Err(shape_err(
                     "metadata",
                     format!(
-                        "{} = {tag:?}: the model picks headings (trained with --algo me or d3qn-att); the gateway flies models that pick APF-A parameters (dacoop validate runs it with its own actions)",
+                        "{} = {tag:?}: the model picks headings (trained with --algo me, d3qn-att or maac); the gateway flies models that pick APF-A parameters (dacoop validate runs it with its own actions)",
                         crate::policy::export::ACTION_SPACE_KEY
                     ),
                 ));

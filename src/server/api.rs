@@ -411,6 +411,8 @@ async fn release_landing_hold(State(app): AppState) -> ApiResult<Json<LandingHol
 }
 
 fn mission_view(e: &MissionEntry) -> MissionView {
+    // One snapshot of the mission's state: its terminal phase and its summary were set in
+    // one update (`MissionState::ended`), so a phase that says it is over comes with how.
     let st = e.handle.state();
     let phase = match (e.started, st.phase) {
         (false, _) => "created".into(),
@@ -418,15 +420,19 @@ fn mission_view(e: &MissionEntry) -> MissionView {
         (true, Phase::Idle) => "connecting".into(),
         (true, p) => crate::gateway::serde_name(p),
     };
+    let summary = st.summary.as_deref().or(e.summary.as_ref()).cloned();
     MissionView {
         id: e.id.clone(),
         params: e.params.clone(),
         phase,
         history: st.history.clone(),
-        outcome: e.summary.as_ref().map(|s| s.outcome.clone()),
-        summary: e.summary.clone(),
+        outcome: summary.as_ref().map(|s| s.outcome.clone()),
+        error: e
+            .error
+            .clone()
+            .or_else(|| summary.as_ref().and_then(|s| s.error.clone())),
+        summary,
         recording: e.started.then(|| e.id.clone()),
-        error: e.error.clone(),
     }
 }
 

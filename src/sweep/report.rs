@@ -32,6 +32,7 @@ pub fn paper_auc(a: Algo) -> [(f64, f64); 3] {
         Algo::D3qnAtt => [(0.48, 0.03), (0.87, 0.03), (0.47, 0.01)],
         Algo::DacoopAtt => [(0.54, 0.05), (0.85, 0.04), (0.33, 0.03)],
         Algo::NoKl => [(0.48, 0.04), (0.80, 0.06), (0.35, 0.01)],
+        Algo::Maac => [(0.18, 0.06), (0.52, 0.13), (0.73, 0.04)],
     }
 }
 
@@ -116,6 +117,9 @@ pub struct KlCell {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct KlRow {
+    /// The reading of R_j: the moving mean of the last `window` episodes' returns (1: the
+    /// episode's own).
+    pub window: usize,
     pub c_grad: f64,
     pub by_algo: Vec<KlCell>,
     pub paper_pearson: f64,
@@ -130,6 +134,8 @@ pub struct Report {
     pub cells: Vec<CellResult>,
     pub table: Vec<AlgoRow>,
     pub curves: BTreeMap<&'static str, Vec<CurvePoint>>,
+    /// TABLE kl for every window of [`DEFAULT_KL_WINDOWS`] (or those asked for), window
+    /// by window, threshold by threshold.
     pub kl: Vec<KlRow>,
     /// Cells not averaged in, with their state.
     pub incomplete: Vec<String>,
@@ -144,8 +150,13 @@ pub struct Claim {
     pub holds: bool,
 }
 
+/// The readings of R_j that `sweep report` gives TABLE kl for by default: R_j the moving
+/// mean of the last w episodes' returns.
+pub const DEFAULT_KL_WINDOWS: [usize; 4] = [1, 10, 50, 100];
+
 /// The paper's orderings (§ V-B) that a sweep can test: DACOOP-A's AUC above every other
-/// algorithm's, and the APF-based algorithms' CRTP below the heading-action ones'.
+/// algorithm's, the APF-based algorithms' CRTP below the heading-action ones' (ME,
+/// D3QN-att, MAAC), and MAAC's AUC below every other's.
 fn claims(table: &[AlgoRow]) -> Vec<Claim> {
     let done: Vec<&AlgoRow> = table.iter().filter(|r| r.seeds > 0).collect();
     let mut out = Vec::new();
@@ -160,7 +171,11 @@ fn claims(table: &[AlgoRow]) -> Vec<Claim> {
             });
         }
     }
-    let heading = |name: &str| name == Algo::Me.name() || name == Algo::D3qnAtt.name();
+    let heading = |name: &str| {
+        [Algo::Me, Algo::D3qnAtt, Algo::Maac]
+            .iter()
+            .any(|a| a.name() == name)
+    };
     for apf in done.iter().filter(|r| !heading(r.algo)) {
         for h in done.iter().filter(|r| heading(r.algo)) {
             out.push(Claim {
@@ -169,6 +184,17 @@ fn claims(table: &[AlgoRow]) -> Vec<Claim> {
                     apf.algo, apf.crtp.mean, h.algo, h.crtp.mean
                 ),
                 holds: apf.crtp.mean < h.crtp.mean,
+            });
+        }
+    }
+    if let Some(m) = done.iter().find(|r| r.algo == Algo::Maac.name()) {
+        for o in done.iter().filter(|r| r.algo != m.algo) {
+            out.push(Claim {
+                claim: format!(
+                    "AUC: maac ({:.3}) below {} ({:.3})",
+                    m.auc.mean, o.algo, o.auc.mean
+                ),
+                holds: m.auc.mean < o.auc.mean,
             });
         }
     }
@@ -192,22 +218,41 @@ pub fn curve_metrics(rows: &[CurveRow]) -> (f64, f64, f64) {
 }
 
 /// (∇D_j, ∇R_j) of one run's episode log: forward differences of consecutive episodes
-/// that both had learning steps.
-pub fn kl_gradients(dir: &Path) -> Result<Vec<(f64, f64)>, String> {
+/// that both had learning steps, R_j read as the moving mean of the returns of the last
+/// `window` episodes (j's own and those before it; fewer at the start of the log).
+pub fn kl_gradients(dir: &Path, window: usize) -> Result<Vec<(f64, f64)>, String> {
     let rows = read_episodes_csv(&dir.join("episodes.csv")).map_err(|e| e.to_string())?;
-    Ok(rows
-        .windows(2)
-        .filter(|w| w[1].episode == w[0].episode + 1 && w[0].kl.is_finite() && w[1].kl.is_finite())
-        .map(|w| (w[1].kl - w[0].kl, w[1].train_return - w[0].train_return))
+    let w = window.max(1);
+    let mut smooth = Vec::with_capacity(rows.len());
+    let mut sum = 0.0;
+    for (j, r) in rows.iter().enumerate() {
+        sum += r.train_return;
+        if j >= w {
+            sum -= rows[j - w].train_return;
+        }
+        smooth.push(sum / (j + 1).min(w) as f64);
+    }
+    Ok((1..rows.len())
+        .filter(|&j| {
+            let (a, b) = (&rows[j - 1], &rows[j]);
+            b.episode == a.episode + 1 && a.kl.is_finite() && b.kl.is_finite()
+        })
+        .map(|j| (rows[j].kl - rows[j - 1].kl, smooth[j] - smooth[j - 1]))
         .collect())
 }
 
-/// The report of the sweep in `dir`.
-pub fn report(dir: &SweepDir) -> Result<Report, String> {
+/// The report of the sweep in `dir`, TABLE kl for each of `kl_windows` (see
+/// [`kl_gradients`]).
+pub fn report(dir: &SweepDir, kl_windows: &[usize]) -> Result<Report, String> {
+    if let Some(w) = kl_windows.iter().find(|&&w| w == 0) {
+        return Err(format!("--kl-windows: {w}: a window is at least 1 episode"));
+    }
     let sweep = dir.load()?;
     let mut cells = Vec::new();
     let mut curves_of: BTreeMap<Algo, Vec<Vec<CurveRow>>> = BTreeMap::new();
-    let mut grads_of: BTreeMap<Algo, Vec<(f64, f64)>> = BTreeMap::new();
+    // Per window, per algorithm.
+    let mut grads_of: Vec<BTreeMap<Algo, Vec<(f64, f64)>>> =
+        vec![BTreeMap::new(); kl_windows.len()];
     let mut incomplete = Vec::new();
     for c in sweep.cells() {
         let p = dir.progress(&c);
@@ -231,9 +276,11 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
                 (r.auc, r.msr, r.crtp) = (Some(auc), Some(msr), Some(crtp));
                 curves_of.entry(c.algo).or_default().push(rows);
                 if !c.algo.mean_embedding() {
-                    // A run without the log (trained before it existed) adds no points.
-                    if let Ok(g) = kl_gradients(&cdir) {
-                        grads_of.entry(c.algo).or_default().extend(g);
+                    for (&w, by_algo) in kl_windows.iter().zip(grads_of.iter_mut()) {
+                        // A run without the log (trained before it existed) adds no points.
+                        if let Ok(g) = kl_gradients(&cdir, w) {
+                            by_algo.entry(c.algo).or_default().extend(g);
+                        }
                     }
                 }
             }
@@ -294,6 +341,23 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
         );
     }
     let mut kl = Vec::new();
+    for (&window, grads_of) in kl_windows.iter().zip(&grads_of) {
+        kl.extend(kl_rows(window, grads_of));
+    }
+    Ok(Report {
+        dir: dir.root.display().to_string(),
+        cells,
+        claims: claims(&table),
+        table,
+        curves,
+        kl,
+        incomplete,
+    })
+}
+
+/// TABLE kl's rows, one per threshold, of one reading of R_j.
+fn kl_rows(window: usize, grads_of: &BTreeMap<Algo, Vec<(f64, f64)>>) -> Vec<KlRow> {
+    let mut kl = Vec::new();
     for (i, &c) in C_GRAD.iter().enumerate() {
         let above = |g: &[(f64, f64)]| -> (Vec<f64>, Vec<f64>) {
             g.iter()
@@ -303,7 +367,7 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
         };
         let mut by_algo = Vec::new();
         let mut both = (Vec::new(), Vec::new());
-        for (algo, g) in &grads_of {
+        for (algo, g) in grads_of {
             let (d, r) = above(g);
             let pr = pearson(&d, &r);
             if matches!(algo, Algo::DacoopA | Algo::NoKl) {
@@ -328,6 +392,7 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
         }
         let p = PAPER_KL[i];
         kl.push(KlRow {
+            window,
             c_grad: c,
             by_algo,
             paper_pearson: p.0,
@@ -336,15 +401,7 @@ pub fn report(dir: &SweepDir) -> Result<Report, String> {
             paper_points_dacoop_a: p.3,
         });
     }
-    Ok(Report {
-        dir: dir.root.display().to_string(),
-        cells,
-        claims: claims(&table),
-        table,
-        curves,
-        kl,
-        incomplete,
-    })
+    kl
 }
 
 fn ms(m: MeanStd) -> String {
@@ -421,8 +478,12 @@ impl Report {
             }
         }
         if !self.kl.is_empty() && self.kl.iter().any(|k| !k.by_algo.is_empty()) {
-            s += "\nTABLE kl (points with ∇D > c_grad; Pearson(∇D, ∇R) and p over them)\n";
-            for k in &self.kl {
+            s += "\nTABLE kl (points with ∇D > c_grad; Pearson(∇D, ∇R) and p over them; R_j \
+                  the moving mean of the returns of the last w episodes)\n";
+            for (i, k) in self.kl.iter().enumerate() {
+                if i == 0 || self.kl[i - 1].window != k.window {
+                    s += &format!("  w = {}\n", k.window);
+                }
                 s += &format!(
                     "  c_grad {:.0e}: paper r {:.2} (p {:.0e}), points no-kl {} / dacoop-a {}\n",
                     k.c_grad,
@@ -560,6 +621,49 @@ mod tests {
             .collect()
     }
 
+    #[test]
+    fn r_j_is_read_as_a_moving_mean_of_the_returns() {
+        let tmp = tempfile::tempdir().unwrap();
+        let nan = f64::NAN;
+        write_episodes_csv(
+            &tmp.path().join("episodes.csv"),
+            &log(&[nan, 1e-5, 5e-5, 2e-5, 8e-5], &[0.0, 1.0, -1.0, 2.0, -3.0]),
+        )
+        .unwrap();
+        let close = |a: &[(f64, f64)], b: &[(f64, f64)]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(x, y)| (x.0 - y.0).abs() < 1e-12 && (x.1 - y.1).abs() < 1e-12)
+        };
+        // w = 1: each episode's own return.
+        let g = kl_gradients(tmp.path(), 1).unwrap();
+        assert!(
+            close(&g, &[(4e-5, -2.0), (-3e-5, 3.0), (6e-5, -5.0)]),
+            "{g:?}"
+        );
+        // w = 2: R = 0, 0.5, 0, 0.5, −0.5 (the first episode alone).
+        let g = kl_gradients(tmp.path(), 2).unwrap();
+        assert!(
+            close(&g, &[(4e-5, -0.5), (-3e-5, 0.5), (6e-5, -1.0)]),
+            "{g:?}"
+        );
+        // w = 10, longer than the log: the mean of everything so far.
+        let g = kl_gradients(tmp.path(), 10).unwrap();
+        let m = [0.0, 0.5, 0.0, 0.5, -0.2];
+        assert!(
+            close(
+                &g,
+                &[
+                    (4e-5, m[2] - m[1]),
+                    (-3e-5, m[3] - m[2]),
+                    (6e-5, m[4] - m[3])
+                ]
+            ),
+            "{g:?}"
+        );
+    }
+
     /// Finished cells with known curves and logs, one cell interrupted; the figures are
     /// worked out by hand (AUC, MSR, CRTP, t intervals) and by scipy (Pearson and p).
     #[test]
@@ -599,7 +703,7 @@ mod tests {
         )
         .unwrap();
 
-        let r = report(&dir).unwrap();
+        let r = report(&dir, &[1]).unwrap();
         let a = &r.table[0];
         assert_eq!((a.algo, a.seeds), ("dacoop-a", 2));
         let close = |x: f64, y: f64| (x - y).abs() < 1e-9;

@@ -14,6 +14,8 @@ use super::replay::Replay;
 use crate::policy::export::NetWeights;
 
 const RUN_KEY: &str = "dacoop.run";
+/// The prefix of [`save`]'s `extra` tensors.
+const EXTRA: &str = "extra";
 const NETS: [&str; 4] = ["online", "target", "adam_m", "adam_v"];
 
 /// The replay's arrays as read back.
@@ -34,8 +36,15 @@ fn f64_bytes(v: &[f64]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-/// Writes `run` (JSON), the learner and the replay to `path` atomically.
-pub fn save(path: &Path, run: &str, learner: &LearnerState, replay: &Replay) -> Result<(), String> {
+/// Writes `run` (JSON), the learner, the replay (an off-policy learner's) and `extra`
+/// flat tensors (`name`, values: MAAC's critic) to `path` atomically.
+pub fn save(
+    path: &Path,
+    run: &str,
+    learner: &LearnerState,
+    replay: Option<&Replay>,
+    extra: &[(&str, &[f32])],
+) -> Result<(), String> {
     let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     let nets = [
         &learner.online,
@@ -53,6 +62,34 @@ pub fn save(path: &Path, run: &str, learner: &LearnerState, replay: &Replay) -> 
             ));
         }
     }
+    for (name, data) in extra {
+        owned.push((
+            format!("{EXTRA}/{name}"),
+            Dtype::F32,
+            vec![data.len()],
+            f32_bytes(data),
+        ));
+    }
+    if let Some(replay) = replay {
+        push_replay(&mut owned, replay);
+    }
+    let views = owned
+        .iter()
+        .map(|(name, dt, shape, bytes)| {
+            TensorView::new(*dt, shape.clone(), bytes).map(|v| (name.clone(), v))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    let meta = HashMap::from([(RUN_KEY.to_string(), run.to_string())]);
+    let tmp = path.with_extension("safetensors.tmp");
+    safetensors::serialize_to_file(views, Some(meta), &tmp)
+        .map_err(|e| format!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
+type Owned = Vec<(String, Dtype, Vec<usize>, Vec<u8>)>;
+
+fn push_replay(owned: &mut Owned, replay: &Replay) {
     let n = replay.len();
     let w = replay.width();
     owned.push((
@@ -91,23 +128,21 @@ pub fn save(path: &Path, run: &str, learner: &LearnerState, replay: &Replay) -> 
         vec![n],
         f64_bytes(&replay.priorities()),
     ));
-    let views = owned
-        .iter()
-        .map(|(name, dt, shape, bytes)| {
-            TensorView::new(*dt, shape.clone(), bytes).map(|v| (name.clone(), v))
-        })
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| e.to_string())?;
-    let meta = HashMap::from([(RUN_KEY.to_string(), run.to_string())]);
-    let tmp = path.with_extension("safetensors.tmp");
-    safetensors::serialize_to_file(views, Some(meta), &tmp)
-        .map_err(|e| format!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
-/// Reads a checkpoint: the run JSON, the learner and the replay arrays. Errors name what
-/// is missing or malformed.
-pub fn load(path: &Path) -> Result<(String, LearnerState, ReplayArrays), String> {
+/// What [`load`] reads back.
+pub struct Loaded {
+    pub run: String,
+    pub learner: LearnerState,
+    /// The replay, when the checkpoint holds one.
+    pub replay: Option<ReplayArrays>,
+    /// The `extra` tensors, by name.
+    pub extra: HashMap<String, Vec<f32>>,
+}
+
+/// Reads a checkpoint: the run JSON, the learner, the replay arrays and the extra
+/// tensors. Errors name what is missing or malformed.
+pub fn load(path: &Path) -> Result<Loaded, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let bad = |what: String| format!("checkpoint {}: {what}", path.display());
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
@@ -163,21 +198,32 @@ pub fn load(path: &Path) -> Result<(String, LearnerState, ReplayArrays), String>
         it.next().unwrap_or_default(),
         it.next().unwrap_or_default(),
     );
-    let replay = ReplayArrays {
-        obs: f32s(&get("replay/obs", Dtype::F32)?.1),
-        next_obs: f32s(&get("replay/next_obs", Dtype::F32)?.1),
-        rewards: f32s(&get("replay/rewards", Dtype::F32)?.1),
-        actions: get("replay/actions", Dtype::U8)?.1,
-        done: get("replay/done", Dtype::U8)?.1,
-        priorities: get("replay/priorities", Dtype::F64)?
-            .1
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect(),
+    let has_replay = st.names().iter().any(|n| n.starts_with("replay/"));
+    let replay = if has_replay {
+        Some(ReplayArrays {
+            obs: f32s(&get("replay/obs", Dtype::F32)?.1),
+            next_obs: f32s(&get("replay/next_obs", Dtype::F32)?.1),
+            rewards: f32s(&get("replay/rewards", Dtype::F32)?.1),
+            actions: get("replay/actions", Dtype::U8)?.1,
+            done: get("replay/done", Dtype::U8)?.1,
+            priorities: get("replay/priorities", Dtype::F64)?
+                .1
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect(),
+        })
+    } else {
+        None
     };
-    Ok((
+    let mut extra = HashMap::new();
+    for name in st.names() {
+        if let Some(key) = name.strip_prefix(&format!("{EXTRA}/")) {
+            extra.insert(key.to_string(), f32s(&get(name, Dtype::F32)?.1));
+        }
+    }
+    Ok(Loaded {
         run,
-        LearnerState {
+        learner: LearnerState {
             online,
             target,
             adam_m,
@@ -185,5 +231,6 @@ pub fn load(path: &Path) -> Result<(String, LearnerState, ReplayArrays), String>
             adam_t,
         },
         replay,
-    ))
+        extra,
+    })
 }

@@ -35,6 +35,10 @@ pub enum Algo {
     Me,
     /// Attention, 24 headings as actions.
     D3qnAtt,
+    /// MAPPO with an attention critic (Iqbal & Sha's MAAC on the PPO backbone): a
+    /// decentralised actor on each pursuer's own observation (ME's network and its 24
+    /// headings) and a centralised critic attending over every pursuer's observation.
+    Maac,
 }
 
 /// How a pursuer's action moves it.
@@ -58,11 +62,12 @@ impl Algo {
             Algo::DacoopAtt => "dacoop-att",
             Algo::Me => "me",
             Algo::D3qnAtt => "d3qn-att",
+            Algo::Maac => "maac",
         }
     }
 
     pub fn mean_embedding(self) -> bool {
-        matches!(self, Algo::Dacoop | Algo::Me)
+        matches!(self, Algo::Dacoop | Algo::Me | Algo::Maac)
     }
 
     /// Whether the loss has the KL term (DACOOP-A only).
@@ -74,7 +79,7 @@ impl Algo {
         match self {
             Algo::DacoopA | Algo::NoKl => ActionSpace::ApfA,
             Algo::Dacoop | Algo::DacoopAtt => ActionSpace::PlainApf,
-            Algo::Me | Algo::D3qnAtt => ActionSpace::Headings,
+            Algo::Me | Algo::D3qnAtt | Algo::Maac => ActionSpace::Headings,
         }
     }
 }
@@ -121,6 +126,47 @@ pub struct TrainConfig {
     /// The episode rule training and its validations are judged by (default: the
     /// reference's; see `dacoop validate --capture-rule`).
     pub capture_rule: CaptureRule,
+    /// MAAC's own hyper-parameters (`[train.maac]`); its PPO update takes the
+    /// `parallel_episodes` episodes of each round. The D3QN keys (memory, batch, lr,
+    /// ε, β, priorities, target sync, KL) do not apply to it.
+    pub maac: MaacConfig,
+}
+
+/// MAAC's hyper-parameters ("tuned independently", § V-A; docs/training.md says how).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MaacConfig {
+    /// Adam's learning rate of the actor.
+    pub lr: f64,
+    /// Adam's learning rate of the critic.
+    pub critic_lr: f64,
+    /// Passes over each round's samples.
+    pub epochs: usize,
+    /// Minibatches a pass (the round's steps shuffled and split).
+    pub minibatches: usize,
+    /// PPO's ratio clip ε.
+    pub clip: f64,
+    /// GAE's λ.
+    pub gae_lambda: f64,
+    /// Weight of the policy's entropy in the actor's loss.
+    pub entropy: f64,
+    /// Gradients are scaled down to this L2 norm, actor and critic each.
+    pub max_grad_norm: f64,
+}
+
+impl Default for MaacConfig {
+    fn default() -> Self {
+        MaacConfig {
+            lr: 5e-4,
+            critic_lr: 5e-4,
+            epochs: 5,
+            minibatches: 4,
+            clip: 0.2,
+            gae_lambda: 0.95,
+            entropy: 0.01,
+            max_grad_norm: 10.0,
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -153,6 +199,7 @@ impl Default for TrainConfig {
             validation_episodes: 100,
             validation_seed: 1_000_003,
             capture_rule: CaptureRule::REFERENCE,
+            maac: MaacConfig::default(),
         }
     }
 }
@@ -293,6 +340,27 @@ impl TrainConfig {
         }
         if self.beta_episodes == Some(0) {
             return Err("train.beta_episodes must be at least 1".into());
+        }
+        let m = &self.maac;
+        for (k, v) in [("epochs", m.epochs), ("minibatches", m.minibatches)] {
+            if v == 0 {
+                return Err(format!("train.maac.{k} must be at least 1"));
+            }
+        }
+        for (k, v) in [
+            ("lr", m.lr),
+            ("critic_lr", m.critic_lr),
+            ("clip", m.clip),
+            ("max_grad_norm", m.max_grad_norm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("train.maac.{k} = {v}: must be positive"));
+            }
+        }
+        for (k, v) in [("gae_lambda", m.gae_lambda), ("entropy", m.entropy)] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return Err(format!("train.maac.{k} = {v}: must be within 0 and 1"));
+            }
         }
         if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
             return Err(format!(

@@ -18,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod curve;
 pub mod episodes;
+pub mod maac;
 pub mod net;
 pub mod replay;
 pub mod rollout;
@@ -143,6 +144,9 @@ struct RunState {
     wall_s: f64,
     collect_s: f64,
     learn_s: f64,
+    /// Seconds in validation checkpoints (validation, exports, the checkpoint file).
+    #[serde(default)]
+    checkpoint_s: f64,
     scale: RewardScale,
     sampler: RngState,
     replay_next: usize,
@@ -177,6 +181,11 @@ pub struct TrainSummary {
     pub env_steps: u64,
     pub learning_steps: u64,
     pub wall_s: f64,
+    /// Where the wall time went: collecting training episodes, learning steps, and
+    /// validation checkpoints (validation episodes, exports, the checkpoint file).
+    pub collect_s: f64,
+    pub learn_s: f64,
+    pub checkpoint_s: f64,
     /// Environment steps per second of collection time (all collection threads).
     pub env_steps_per_s: f64,
     /// Learning steps per second of learning time.
@@ -262,15 +271,10 @@ pub fn train(
     pool: &rayon::ThreadPool,
     progress: &dyn Fn(&Progress),
 ) -> Result<TrainSummary, TrainError> {
-    cfg.check().map_err(TrainError::Config)?;
-    let arena = Arc::new(Arena::load(&cfg.arena).map_err(|e| TrainError::Config(e.to_string()))?);
-    arena
-        .check_team(cfg.pursuers, EnvConfig::default().teammate_collision)
-        .map_err(|e| TrainError::Config(format!("train.pursuers: {e}")))?;
-    let files = RunFiles {
-        dir: out.to_path_buf(),
-    };
-    std::fs::create_dir_all(out.join("checkpoints")).map_err(write_err(out))?;
+    let (arena, files) = prepare(cfg, out)?;
+    if cfg.algo == Algo::Maac {
+        return maac::train(cfg, arena, files, opts, pool, progress);
+    }
     let width = obs_width(cfg.pursuers - 1);
     let learner_cfg = LearnerConfig {
         gamma: cfg.gamma,
@@ -279,78 +283,45 @@ pub fn train(
         mean_embedding: cfg.algo.mean_embedding(),
     };
     let mut replay = Replay::new(cfg.memory, width, cfg.priority_alpha, cfg.priority_eps);
-    let ckpt = files.checkpoint();
-    let (learner, run, sampler, resumed_from) = if ckpt.exists() {
-        if !opts.resume {
-            return Err(TrainError::Config(format!(
-                "{} holds a training run ({}); pass --resume to go on with it, or choose another --out",
-                out.display(),
-                ckpt.display()
-            )));
+    let (learner, run, sampler, resumed_from) = match resume(cfg, &files, opts)? {
+        Some((mut run, loaded)) => {
+            let ckpt = files.checkpoint();
+            let arrays = loaded.replay.ok_or_else(|| {
+                TrainError::Checkpoint(format!(
+                    "{}: no replay memory in it: not a checkpoint of a {} run",
+                    ckpt.display(),
+                    cfg.algo.name()
+                ))
+            })?;
+            replay
+                .restore(
+                    arrays.obs,
+                    arrays.next_obs,
+                    arrays.actions,
+                    arrays.rewards,
+                    arrays.done,
+                    arrays.priorities,
+                    run.replay_next,
+                    run.replay_max_priority,
+                )
+                .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
+            let learner = Learner::restore(learner_cfg, &loaded.learner)?;
+            let sampler = run
+                .sampler
+                .rng()
+                .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
+            let from = run.episode;
+            run.config = cfg.clone();
+            (learner, run, sampler, Some(from))
         }
-        let (json, state, arrays) = checkpoint::load(&ckpt).map_err(TrainError::Checkpoint)?;
-        let mut run: RunState = serde_json::from_str(&json)
-            .map_err(|e| TrainError::Checkpoint(format!("{}: run state: {e}", ckpt.display())))?;
-        // A run may go on under a config that would have done exactly what it did so
-        // far: more episodes, later learning-rate steps, a β horizon that agrees.
-        if cfg.episodes < run.episode {
-            return Err(TrainError::Config(format!(
-                "cannot resume {} with {} episodes: it has run {} already",
-                out.display(),
-                cfg.episodes,
-                run.episode
-            )));
+        None => {
+            let init = NetWeights::random(cfg.seed);
+            let learner = Learner::new(learner_cfg, &init)?;
+            let mut sampler = ChaCha8Rng::seed_from_u64(cfg.seed);
+            sampler.set_stream(1);
+            let run = RunState::fresh(cfg, &sampler);
+            (learner, run, sampler, None)
         }
-        if let Err(d) = run.config.same_history(cfg, run.episode) {
-            return Err(TrainError::Config(format!(
-                "cannot resume {}: the config differs in {d}",
-                out.display()
-            )));
-        }
-        run.config = cfg.clone();
-        replay
-            .restore(
-                arrays.obs,
-                arrays.next_obs,
-                arrays.actions,
-                arrays.rewards,
-                arrays.done,
-                arrays.priorities,
-                run.replay_next,
-                run.replay_max_priority,
-            )
-            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
-        let learner = Learner::restore(learner_cfg, &state)?;
-        let sampler = run
-            .sampler
-            .rng()
-            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ckpt.display())))?;
-        let from = run.episode;
-        (learner, run, sampler, Some(from))
-    } else {
-        let init = NetWeights::random(cfg.seed);
-        let learner = Learner::new(learner_cfg, &init)?;
-        let mut sampler = ChaCha8Rng::seed_from_u64(cfg.seed);
-        sampler.set_stream(1);
-        let run = RunState {
-            config: cfg.clone(),
-            episode: 0,
-            learning_steps: 0,
-            env_steps: 0,
-            adam_t: 0,
-            wall_s: 0.0,
-            collect_s: 0.0,
-            learn_s: 0.0,
-            scale: RewardScale::default(),
-            sampler: RngState::of(&sampler),
-            replay_next: 0,
-            replay_max_priority: 1.0,
-            window: Window::default(),
-            rows: Vec::new(),
-            best: None,
-            episodes: Vec::new(),
-        };
-        (learner, run, sampler, None)
     };
     let mut t = Trainer {
         cfg: cfg.clone(),
@@ -366,9 +337,223 @@ pub fn train(
         sampler,
         pool,
     };
-    t.write_curve()?;
+    write_curve(&t.files, &t.run)?;
     t.run(opts.stop_after, progress)?;
-    t.summary(resumed_from)
+    Ok(summary(&t.cfg, &t.files, &t.run, resumed_from))
+}
+
+/// Checks the config and the team, loads the arena and makes the run directory.
+fn prepare(cfg: &TrainConfig, out: &Path) -> Result<(Arc<Arena>, RunFiles), TrainError> {
+    cfg.check().map_err(TrainError::Config)?;
+    let arena = Arc::new(Arena::load(&cfg.arena).map_err(|e| TrainError::Config(e.to_string()))?);
+    arena
+        .check_team(cfg.pursuers, EnvConfig::default().teammate_collision)
+        .map_err(|e| TrainError::Config(format!("train.pursuers: {e}")))?;
+    let files = RunFiles {
+        dir: out.to_path_buf(),
+    };
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(write_err(out))?;
+    Ok((arena, files))
+}
+
+/// The checkpoint to go on from, if the directory holds one: refused without `--resume`,
+/// or when `cfg` would not have done exactly what the run did so far.
+fn resume(
+    cfg: &TrainConfig,
+    files: &RunFiles,
+    opts: RunOptions,
+) -> Result<Option<(RunState, checkpoint::Loaded)>, TrainError> {
+    let ckpt = files.checkpoint();
+    let out = &files.dir;
+    if !ckpt.exists() {
+        return Ok(None);
+    }
+    if !opts.resume {
+        return Err(TrainError::Config(format!(
+            "{} holds a training run ({}); pass --resume to go on with it, or choose another --out",
+            out.display(),
+            ckpt.display()
+        )));
+    }
+    let loaded = checkpoint::load(&ckpt).map_err(TrainError::Checkpoint)?;
+    let run: RunState = serde_json::from_str(&loaded.run)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: run state: {e}", ckpt.display())))?;
+    // A run may go on under a config that would have done exactly what it did so far:
+    // more episodes, later learning-rate steps, a β horizon that agrees.
+    if cfg.episodes < run.episode {
+        return Err(TrainError::Config(format!(
+            "cannot resume {} with {} episodes: it has run {} already",
+            out.display(),
+            cfg.episodes,
+            run.episode
+        )));
+    }
+    if let Err(d) = run.config.same_history(cfg, run.episode) {
+        return Err(TrainError::Config(format!(
+            "cannot resume {}: the config differs in {d}",
+            out.display()
+        )));
+    }
+    Ok(Some((run, loaded)))
+}
+
+impl RunState {
+    fn fresh(cfg: &TrainConfig, sampler: &ChaCha8Rng) -> RunState {
+        RunState {
+            config: cfg.clone(),
+            episode: 0,
+            learning_steps: 0,
+            env_steps: 0,
+            adam_t: 0,
+            wall_s: 0.0,
+            collect_s: 0.0,
+            learn_s: 0.0,
+            checkpoint_s: 0.0,
+            scale: RewardScale::default(),
+            sampler: RngState::of(sampler),
+            replay_next: 0,
+            replay_max_priority: 1.0,
+            window: Window::default(),
+            rows: Vec::new(),
+            best: None,
+            episodes: Vec::new(),
+        }
+    }
+
+    /// Counts a training episode into the window and the episode log.
+    fn count_episode(
+        &mut self,
+        index: usize,
+        outcome: Outcome,
+        steps: u32,
+        collisions: u32,
+        mean_return: f64,
+    ) {
+        let w = &mut self.window;
+        w.episodes += 1;
+        w.successes += (outcome == Outcome::Captured) as usize;
+        w.collisions += collisions as u64;
+        w.collided += (collisions > 0) as usize;
+        w.returns += mean_return;
+        self.env_steps += steps as u64;
+        self.episodes.push(EpisodeRow {
+            episode: index,
+            outcome: episodes::outcome_name(outcome).into(),
+            steps,
+            collisions,
+            train_return: mean_return,
+            learning_steps: 0,
+            kl: f64::NAN,
+        });
+    }
+
+    /// The curve row of a checkpoint at this episode, from its validation episodes and
+    /// the training window since the last row (emptied).
+    fn validation_row(&mut self, cfg: &TrainConfig, results: &[Rollout]) -> CurveRow {
+        let ep = self.episode;
+        let n = results.len().max(1) as f64;
+        let frac = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as f64 / n;
+        let w = std::mem::take(&mut self.window);
+        let we = w.episodes.max(1) as f64;
+        CurveRow {
+            episode: ep,
+            env_steps: self.env_steps,
+            learning_steps: self.learning_steps,
+            epsilon: cfg.epsilon(ep.saturating_sub(1)),
+            wall_s: self.wall_s,
+            train_success: w.successes as f64 / we,
+            train_collisions_per_episode: w.collisions as f64 / we,
+            train_collision_rate: w.collided as f64 / we,
+            train_return: w.returns / we,
+            loss: if w.losses > 0 {
+                w.loss_sum / w.losses as f64
+            } else {
+                f64::NAN
+            },
+            val_success: frac(Outcome::Captured),
+            val_collision: frac(Outcome::Collision),
+            val_timeout: frac(Outcome::Timeout),
+        }
+    }
+
+    /// Appends a checkpoint's row: keeps the best export (`snapshot`) and, at the run's
+    /// end, the final one; rewrites the curve and the episode log.
+    fn push_row(
+        &mut self,
+        files: &RunFiles,
+        snapshot: &Path,
+        row: CurveRow,
+    ) -> Result<(), TrainError> {
+        let ep = row.episode;
+        if self.best.is_none_or(|(_, s)| row.val_success >= s) {
+            let best = files.best_policy();
+            std::fs::copy(snapshot, &best).map_err(write_err(&best))?;
+            self.best = Some((ep, row.val_success));
+        }
+        self.rows.push(row);
+        write_curve(files, self)?;
+        if ep == self.config.episodes {
+            let fin = files.final_policy();
+            std::fs::copy(snapshot, &fin).map_err(write_err(&fin))?;
+        }
+        Ok(())
+    }
+}
+
+/// Rewrites the CSV and the PNG from the rows so far (a resumed run's files are the
+/// checkpoint's, never half a row more).
+fn write_curve(files: &RunFiles, run: &RunState) -> Result<(), TrainError> {
+    write_curve_csv(&files.csv(), &run.rows)?;
+    episodes::write_episodes_csv(&files.episodes(), &run.episodes)?;
+    Ok(plot_curve(&files.png(), &run.rows)?)
+}
+
+fn summary(
+    cfg: &TrainConfig,
+    files: &RunFiles,
+    r: &RunState,
+    resumed_from: Option<usize>,
+) -> TrainSummary {
+    let rate = |n: u64, s: f64| if s > 0.0 { n as f64 / s } else { 0.0 };
+    TrainSummary {
+        algo: cfg.algo.name(),
+        seed: cfg.seed,
+        episodes: r.episode,
+        env_steps: r.env_steps,
+        learning_steps: r.learning_steps,
+        wall_s: r.wall_s,
+        collect_s: r.collect_s,
+        learn_s: r.learn_s,
+        checkpoint_s: r.checkpoint_s,
+        env_steps_per_s: rate(r.env_steps, r.collect_s),
+        learning_steps_per_s: rate(r.learning_steps, r.learn_s),
+        final_policy: files.final_policy(),
+        best_policy: r.best.map(|_| files.best_policy()),
+        best_episode: r.best.map(|b| b.0),
+        best_val_success: r.best.map(|b| b.1),
+        final_val_success: r.rows.last().map(|x| x.val_success),
+        curve_csv: files.csv(),
+        curve_png: files.png(),
+        resumed_from,
+    }
+}
+
+/// Writes a heading-action or APF-A export of `w` to `path` and returns the policy the
+/// trainer acts on: heading models are tagged as such (the runtime refuses them) and
+/// acted on from an untagged copy (`acting`).
+fn export_policy(
+    w: &NetWeights,
+    actions: ActionSpace,
+    path: &Path,
+    acting: &Path,
+) -> Result<OnnxPolicy, TrainError> {
+    if actions == ActionSpace::Headings {
+        write_onnx_headings(w, path)?;
+        write_onnx(w, acting)?;
+        return Ok(OnnxPolicy::load(&acting.to_string_lossy())?);
+    }
+    write_onnx(w, path)?;
+    Ok(OnnxPolicy::load(&path.to_string_lossy())?)
 }
 
 impl Trainer<'_> {
@@ -385,18 +570,9 @@ impl Trainer<'_> {
     }
 
     /// The current online network, exported and loaded back as the runtime loads it.
-    /// Heading-action models are tagged as such (the runtime refuses them) and acted on
-    /// here from an untagged copy.
     fn export(&self, path: &Path) -> Result<OnnxPolicy, TrainError> {
         let w = self.learner.weights()?;
-        if self.cfg.algo.actions() == ActionSpace::Headings {
-            write_onnx_headings(&w, path)?;
-            let acting = self.files.acting();
-            write_onnx(&w, &acting)?;
-            return Ok(OnnxPolicy::load(&acting.to_string_lossy())?);
-        }
-        write_onnx(&w, path)?;
-        Ok(OnnxPolicy::load(&path.to_string_lossy())?)
+        export_policy(&w, self.cfg.algo.actions(), path, &self.files.acting())
     }
 
     fn run(
@@ -450,7 +626,9 @@ impl Trainer<'_> {
             if at_checkpoint {
                 let t2 = Instant::now();
                 self.checkpoint()?;
-                self.run.wall_s += t2.elapsed().as_secs_f64();
+                let dt = t2.elapsed().as_secs_f64();
+                self.run.wall_s += dt;
+                self.run.checkpoint_s += dt;
             }
             progress(&Progress {
                 episode: last,
@@ -471,22 +649,8 @@ impl Trainer<'_> {
     }
 
     fn store(&mut self, r: &Rollout) {
-        let w = &mut self.run.window;
-        w.episodes += 1;
-        w.successes += (r.outcome == Outcome::Captured) as usize;
-        w.collisions += r.collisions as u64;
-        w.collided += (r.collisions > 0) as usize;
-        w.returns += r.mean_return;
-        self.run.env_steps += r.steps as u64;
-        self.run.episodes.push(EpisodeRow {
-            episode: r.index,
-            outcome: episodes::outcome_name(r.outcome).into(),
-            steps: r.steps,
-            collisions: r.collisions,
-            train_return: r.mean_return,
-            learning_steps: 0,
-            kl: f64::NAN,
-        });
+        self.run
+            .count_episode(r.index, r.outcome, r.steps, r.collisions, r.mean_return);
         for t in &r.transitions {
             let reward = self.run.scale.normalise(t.reward, self.cfg.reward_clip);
             self.replay.push(&Transition {
@@ -529,40 +693,8 @@ impl Trainer<'_> {
         let results = self
             .pool
             .install(|| rollout::run(&policy, &opts, &indices))?;
-        let n = results.len().max(1) as f64;
-        let frac = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as f64 / n;
-        let w = std::mem::take(&mut self.run.window);
-        let we = w.episodes.max(1) as f64;
-        let row = CurveRow {
-            episode: ep,
-            env_steps: self.run.env_steps,
-            learning_steps: self.run.learning_steps,
-            epsilon: cfg.epsilon(ep.saturating_sub(1)),
-            wall_s: self.run.wall_s,
-            train_success: w.successes as f64 / we,
-            train_collisions_per_episode: w.collisions as f64 / we,
-            train_collision_rate: w.collided as f64 / we,
-            train_return: w.returns / we,
-            loss: if w.losses > 0 {
-                w.loss_sum / w.losses as f64
-            } else {
-                f64::NAN
-            },
-            val_success: frac(Outcome::Captured),
-            val_collision: frac(Outcome::Collision),
-            val_timeout: frac(Outcome::Timeout),
-        };
-        if self.run.best.is_none_or(|(_, s)| row.val_success >= s) {
-            let best = self.files.best_policy();
-            std::fs::copy(&snapshot, &best).map_err(write_err(&best))?;
-            self.run.best = Some((ep, row.val_success));
-        }
-        self.run.rows.push(row);
-        self.write_curve()?;
-        if ep == cfg.episodes {
-            let fin = self.files.final_policy();
-            std::fs::copy(&snapshot, &fin).map_err(write_err(&fin))?;
-        }
+        let row = self.run.validation_row(&cfg, &results);
+        self.run.push_row(&self.files, &snapshot, row)?;
         self.run.sampler = RngState::of(&self.sampler);
         self.run.replay_next = self.replay.next;
         self.run.replay_max_priority = self.replay.max_priority;
@@ -570,38 +702,13 @@ impl Trainer<'_> {
         self.run.adam_t = state.adam_t;
         let json = serde_json::to_string(&self.run)
             .map_err(|e| TrainError::Checkpoint(format!("run state: {e}")))?;
-        checkpoint::save(&self.files.checkpoint(), &json, &state, &self.replay)
-            .map_err(TrainError::Checkpoint)
-    }
-
-    /// Rewrites the CSV and the PNG from the rows so far (a resumed run's files are the
-    /// checkpoint's, never half a row more).
-    fn write_curve(&self) -> Result<(), TrainError> {
-        write_curve_csv(&self.files.csv(), &self.run.rows)?;
-        episodes::write_episodes_csv(&self.files.episodes(), &self.run.episodes)?;
-        Ok(plot_curve(&self.files.png(), &self.run.rows)?)
-    }
-
-    fn summary(&self, resumed_from: Option<usize>) -> Result<TrainSummary, TrainError> {
-        let r = &self.run;
-        let rate = |n: u64, s: f64| if s > 0.0 { n as f64 / s } else { 0.0 };
-        Ok(TrainSummary {
-            algo: self.cfg.algo.name(),
-            seed: self.cfg.seed,
-            episodes: r.episode,
-            env_steps: r.env_steps,
-            learning_steps: r.learning_steps,
-            wall_s: r.wall_s,
-            env_steps_per_s: rate(r.env_steps, r.collect_s),
-            learning_steps_per_s: rate(r.learning_steps, r.learn_s),
-            final_policy: self.files.final_policy(),
-            best_policy: r.best.map(|_| self.files.best_policy()),
-            best_episode: r.best.map(|b| b.0),
-            best_val_success: r.best.map(|b| b.1),
-            final_val_success: r.rows.last().map(|x| x.val_success),
-            curve_csv: self.files.csv(),
-            curve_png: self.files.png(),
-            resumed_from,
-        })
+        checkpoint::save(
+            &self.files.checkpoint(),
+            &json,
+            &state,
+            Some(&self.replay),
+            &[],
+        )
+        .map_err(TrainError::Checkpoint)
     }
 }

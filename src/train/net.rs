@@ -832,11 +832,11 @@ fn backward(
 
 /// Adam as PyTorch has it (β 0.9, 0.999, ε 1e-8, no weight decay), with its state out in
 /// the open for checkpoints: one plain loop over the flat parameters.
-struct Adam {
-    lr: f64,
-    t: u64,
-    m: Vec<f32>,
-    v: Vec<f32>,
+pub(crate) struct Adam {
+    pub(crate) lr: f64,
+    pub(crate) t: u64,
+    pub(crate) m: Vec<f32>,
+    pub(crate) v: Vec<f32>,
 }
 
 impl Adam {
@@ -844,8 +844,18 @@ impl Adam {
     const B2: f32 = 0.999;
     const EPS: f32 = 1e-8;
 
+    /// Fresh moments for `n` parameters.
+    pub(crate) fn new(n: usize, lr: f64) -> Adam {
+        Adam {
+            lr,
+            t: 0,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+        }
+    }
+
     /// One step of the parameters `p`, whose gradient is `g`, but for those in `skip`.
-    fn step(&mut self, p: &mut [f32], g: &[f32], skip: std::ops::Range<usize>) {
+    pub(crate) fn step(&mut self, p: &mut [f32], g: &[f32], skip: std::ops::Range<usize>) {
         self.t += 1;
         let bc1 = 1.0 - Self::B1.powi(self.t as i32);
         let bc2_sqrt = (1.0 - Self::B2.powi(self.t as i32)).sqrt();
@@ -1113,6 +1123,167 @@ impl Learner {
         l.opt.t = state.adam_t;
         Ok(l)
     }
+}
+
+/// The network as a policy (MAAC's actor): its 24 outputs are the logits of a
+/// categorical distribution over the actions, and the runtime's greedy pick of the export
+/// is the policy's mode. The same forward and backward passes as the Q-network's, with
+/// Adam; with mean embedding (ME's observation model) the key and attention layers are
+/// unused, as in the learner.
+pub struct PolicyNet {
+    pub mean_embedding: bool,
+    params: Vec<f32>,
+    opt: Adam,
+    grad: Vec<f32>,
+    acts: Acts,
+    back: Grads,
+    zeros: Vec<f32>,
+}
+
+impl PolicyNet {
+    pub fn new(init: &NetWeights, lr: f64, mean_embedding: bool) -> Result<PolicyNet> {
+        Ok(PolicyNet {
+            mean_embedding,
+            params: flat_of(init)?,
+            opt: Adam {
+                lr,
+                t: 0,
+                m: vec![0.0; N_PARAMS],
+                v: vec![0.0; N_PARAMS],
+            },
+            grad: vec![0.0; N_PARAMS],
+            acts: Acts::default(),
+            back: Grads::default(),
+            zeros: Vec::new(),
+        })
+    }
+
+    pub fn set_lr(&mut self, lr: f64) {
+        self.opt.lr = lr;
+    }
+
+    /// The flat parameters, for [`policy_logits`] on other threads.
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// The loss `loss` gives for the logits of `obs` (`width` wide), and its gradient with
+    /// respect to the parameters (kept for [`Self::step`]). `loss` gets the logits [n, 24]
+    /// and fills ∂loss/∂logits (zeroed) beside them.
+    pub fn gradient(
+        &mut self,
+        obs: &[f32],
+        width: usize,
+        loss: impl FnOnce(&[f32], &mut [f32]) -> f32,
+    ) -> Result<f32> {
+        let k = neighbours(width)?;
+        if !obs.len().is_multiple_of(width) {
+            return Err(NetError(format!(
+                "{} values are no whole number of observations {width} wide",
+                obs.len()
+            )));
+        }
+        let n = obs.len() / width;
+        let me = self.mean_embedding;
+        forward(&self.params, obs, width, n, n, me, &mut self.acts);
+        self.back.dq.clear();
+        self.back.dq.resize(n * ACTIONS, 0.0);
+        let l = loss(&self.acts.q, &mut self.back.dq);
+        self.zeros.clear();
+        self.zeros.resize(n * k, 0.0);
+        self.grad.fill(0.0);
+        backward(
+            &self.params,
+            &self.acts,
+            0,
+            n,
+            &self.zeros,
+            me,
+            &mut self.back,
+            &mut self.grad,
+        );
+        Ok(l)
+    }
+
+    /// The last gradient's L2 norm.
+    pub fn grad_norm(&self) -> f64 {
+        self.grad
+            .iter()
+            .map(|g| f64::from(*g) * f64::from(*g))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    /// One step of Adam on the last gradient, scaled down first to an L2 norm of at most
+    /// `max_norm` (PPO's gradient clipping).
+    pub fn step(&mut self, max_norm: f64) {
+        let norm = self.grad_norm();
+        if norm > max_norm && norm.is_finite() {
+            let c = (max_norm / norm) as f32;
+            self.grad.iter_mut().for_each(|g| *g *= c);
+        }
+        let skip = if self.mean_embedding {
+            UNUSED_WITH_MEAN
+        } else {
+            0..0
+        };
+        self.opt.step(&mut self.params, &self.grad, skip);
+    }
+
+    /// The weights in the runtime's layout (the attention layer zeroed with mean
+    /// embedding, so that the export averages, as the learner's do).
+    pub fn weights(&self) -> NetWeights {
+        let mut w = weights_of(&self.params);
+        if self.mean_embedding {
+            for (name, (_, data)) in w.tensors.iter_mut() {
+                if name.starts_with("attention.") {
+                    data.iter_mut().for_each(|x| *x = 0.0);
+                }
+            }
+        }
+        w
+    }
+
+    /// Parameters and Adam's state, as a learner's (the target is the network itself).
+    pub fn state(&self) -> LearnerState {
+        LearnerState {
+            online: weights_of(&self.params),
+            target: weights_of(&self.params),
+            adam_m: weights_of(&self.opt.m),
+            adam_v: weights_of(&self.opt.v),
+            adam_t: self.opt.t,
+        }
+    }
+
+    pub fn restore(state: &LearnerState, lr: f64, mean_embedding: bool) -> Result<PolicyNet> {
+        let mut p = PolicyNet::new(&state.online, lr, mean_embedding)?;
+        moment_of(&state.adam_m, &mut p.opt.m)?;
+        moment_of(&state.adam_v, &mut p.opt.v)?;
+        p.opt.t = state.adam_t;
+        Ok(p)
+    }
+}
+
+/// The logits [n, 24] of the policy network `params` ([`PolicyNet::params`]) for `obs`.
+pub fn policy_logits(
+    params: &[f32],
+    obs: &[f32],
+    width: usize,
+    mean_embedding: bool,
+) -> Result<Vec<f32>> {
+    neighbours(width)?;
+    if !obs.len().is_multiple_of(width) || params.len() != N_PARAMS {
+        return Err(NetError(format!(
+            "{} values are no whole number of observations {width} wide, or {} parameters \
+             are not the network's {N_PARAMS}",
+            obs.len(),
+            params.len()
+        )));
+    }
+    let n = obs.len() / width;
+    let mut a = Acts::default();
+    forward(params, obs, width, n, n, mean_embedding, &mut a);
+    Ok(a.q)
 }
 
 #[cfg(test)]

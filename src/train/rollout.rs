@@ -81,40 +81,113 @@ fn episode(
     let k = n - 1;
     let width = obs_width(k);
     let mut runner = policy.runner(k)?;
-    let mut rng = episode_rng(opts.seed, index);
     let mut explore = episode_rng(opts.seed ^ EXPLORATION_STREAM, index);
+    let mut decisions = Decisions::default();
+    let mut transitions = Vec::new();
+    let ended = play(
+        opts,
+        index,
+        |obs, actions, attention| {
+            decisions.clear();
+            runner.decide(obs, &mut decisions)?;
+            for (i, a) in actions.iter_mut().enumerate() {
+                let greedy = decisions.actions.get(i).copied().flatten().unwrap_or(0);
+                *a = if epsilon > 0.0 && explore.random::<f64>() < epsilon {
+                    explore.random_range(0..NUM_ACTIONS as u8)
+                } else {
+                    greedy
+                };
+            }
+            if opts.actions == ActionSpace::ApfA {
+                attention.copy_from_slice(&decisions.attention[..n * k]);
+            }
+            Ok(())
+        },
+        |s| {
+            if opts.collect {
+                for i in (0..n).filter(|&i| s.active[i]) {
+                    transitions.push(RawTransition {
+                        obs: s.obs[i * width..(i + 1) * width].to_vec(),
+                        action: s.actions[i],
+                        reward: s.rewards[i],
+                        next_obs: s.next_obs[i * width..(i + 1) * width].to_vec(),
+                        done: s.done[i],
+                    });
+                }
+            }
+        },
+    )?;
+    Ok(Rollout {
+        index,
+        outcome: ended.outcome,
+        steps: ended.steps,
+        collisions: ended.collisions,
+        mean_return: ended.mean_return,
+        transitions,
+    })
+}
+
+/// One step of an episode, as [`play`] hands it to its observer: every pursuer's
+/// observation before and after it (row after row, `5 + 2K` each), action and raw reward,
+/// whether it was active before the step (its transition counts) and whether its episode
+/// is over after it.
+pub struct StepView<'a> {
+    pub obs: &'a [f32],
+    pub actions: &'a [u8],
+    pub rewards: &'a [f64],
+    pub next_obs: &'a [f32],
+    pub active: &'a [bool],
+    pub done: &'a [bool],
+}
+
+/// How an episode [`play`]ed ended.
+#[derive(Debug, Clone, Copy)]
+pub struct Ended {
+    pub outcome: Outcome,
+    pub steps: u32,
+    pub collisions: u32,
+    /// Sum of raw rewards of active pursuers over the episode, divided by the pursuer count.
+    pub mean_return: f64,
+}
+
+/// Plays episode `index` of `opts.seed` to its end: `choose` picks every pursuer's action
+/// from the observations (and, for APF-A, fills the attention scores, K a pursuer; they
+/// start at zero: plain APF), `on_step` sees each step. The environment's draws are the
+/// episode's own (`pursuit::episode_rng`), whatever the choices draw.
+pub fn play(
+    opts: &RolloutOptions<'_>,
+    index: usize,
+    mut choose: impl FnMut(&[f32], &mut [u8], &mut [f64]) -> Result<(), PolicyError>,
+    mut on_step: impl FnMut(StepView<'_>),
+) -> Result<Ended, PolicyError> {
+    let n = opts.pursuers;
+    let k = n - 1;
+    let width = obs_width(k);
+    let mut rng = episode_rng(opts.seed, index);
     let mut world = crate::pursuit::World::reset(opts.arena, n, &mut rng);
     let mut obs64 = vec![0.0f64; n * width];
     let mut obs = vec![0.0f32; n * width];
     let mut next = vec![0.0f32; n * width];
-    let mut decisions = Decisions::default();
     let mut actions = vec![0u8; n];
     let mut params = Vec::with_capacity(n);
     let mut attention = vec![0.0f64; n * k];
     let mut headings = vec![Vec2::zeros(); n];
-    let mut transitions = Vec::new();
+    let mut done = vec![false; n];
     let (mut collisions, mut total) = (0u32, 0.0f64);
     world.observe(opts.env.perception, &mut obs64);
     for (o, v) in obs.iter_mut().zip(&obs64) {
         *o = *v as f32;
     }
     loop {
-        decisions.clear();
-        runner.decide(&obs, &mut decisions)?;
+        attention.fill(0.0);
+        choose(&obs, &mut actions, &mut attention)?;
+        if opts.actions != ActionSpace::ApfA {
+            attention.fill(0.0);
+        }
         params.clear();
         for i in 0..n {
-            let greedy = decisions.actions.get(i).copied().flatten().unwrap_or(0);
-            actions[i] = if epsilon > 0.0 && explore.random::<f64>() < epsilon {
-                explore.random_range(0..NUM_ACTIONS as u8)
-            } else {
-                greedy
-            };
             params.push(decode_action(actions[i] as usize));
             headings[i] = action_heading(actions[i], world.headings[i]);
-        }
-        match opts.actions {
-            ActionSpace::ApfA => attention.copy_from_slice(&decisions.attention[..n * k]),
-            ActionSpace::PlainApf | ActionSpace::Headings => attention.fill(0.0),
         }
         let active: Vec<bool> = world.status.iter().map(|s| !s.is_done()).collect();
         let report = match opts.actions {
@@ -134,26 +207,24 @@ fn episode(
         for (o, v) in next.iter_mut().zip(&obs64) {
             *o = *v as f32;
         }
-        if opts.collect {
-            for i in (0..n).filter(|&i| active[i]) {
-                transitions.push(RawTransition {
-                    obs: obs[i * width..(i + 1) * width].to_vec(),
-                    action: actions[i],
-                    reward: report.rewards[i],
-                    next_obs: next[i * width..(i + 1) * width].to_vec(),
-                    done: world.status[i].is_done(),
-                });
-            }
+        for (d, s) in done.iter_mut().zip(&world.status) {
+            *d = s.is_done();
         }
+        on_step(StepView {
+            obs: &obs,
+            actions: &actions,
+            rewards: &report.rewards,
+            next_obs: &next,
+            active: &active,
+            done: &done,
+        });
         std::mem::swap(&mut obs, &mut next);
         if let Some(outcome) = report.outcome {
-            return Ok(Rollout {
-                index,
+            return Ok(Ended {
                 outcome,
                 steps: world.t,
                 collisions,
                 mean_return: total / n as f64,
-                transitions,
             });
         }
     }
