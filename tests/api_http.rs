@@ -245,7 +245,7 @@ fn a_header_sent_halfway_is_closed_after_the_header_timeout() {
 }
 
 #[test]
-fn at_the_connection_cap_the_emergency_stop_still_answers() {
+fn at_the_connection_cap_the_operators_lane_still_answers() {
     let work = tempfile::tempdir().unwrap();
     let cfg = config(
         work.path(),
@@ -270,11 +270,23 @@ fn at_the_connection_cap_the_emergency_stop_still_answers() {
     };
     assert_eq!(code, 503, "the cap was never reached: {body}");
     assert!(
-        body.contains("\"unavailable\"") && body.contains("emergency-stop"),
+        body.contains("\"unavailable\"") && body.contains("safety commands"),
         "{body}"
     );
-    // A new connection can still emergency-stop, while others are refused.
+    // The operator's lane: land (any body, as the e-stop), one drone's land and an abort
+    // are served beyond the cap, while others are refused.
     let json = format!("{h}Content-Type: application/json\r\n");
+    let (code, body) = request(&url, "POST", "/api/v1/fleet/land", &json, "{not json");
+    assert_eq!(code, 202, "{body}");
+    assert!(body.contains("\"drones\""), "{body}");
+    let (code, body) = request(&url, "POST", "/api/v1/fleet/p1/land", &json, "");
+    assert_eq!(code, 202, "{body}");
+    // Served by the router (404: no such mission), not refused at the door.
+    let (code, body) = request(&url, "POST", "/api/v1/missions/m-none/abort", &json, "");
+    assert_eq!(code, 404, "{body}");
+    let (code, _) = request(&url, "POST", "/api/v1/fleet/takeoff", &json, "");
+    assert_eq!(code, 503);
+    // A new connection can still emergency-stop.
     let (code, body) = request(&url, "POST", "/api/v1/emergency-stop", &json, "");
     assert_eq!(code, 200, "{body}");
     assert!(body.contains("\"stopped\""), "{body}");
@@ -448,7 +460,7 @@ fn trickled_connections_cannot_starve_the_emergency_stop() {
     let trickler = Trickler::start(addr, loopback, 150);
     let body = until_unavailable(&url, loopback);
     assert!(
-        body.contains("\"unavailable\"") && body.contains("emergency-stop"),
+        body.contains("\"unavailable\"") && body.contains("safety commands"),
         "{body}"
     );
     let json = format!("{}Content-Type: application/json\r\n", host(&url));

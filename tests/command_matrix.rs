@@ -602,8 +602,16 @@ fn run(cell: Cell) -> Check {
         std::thread::sleep(Duration::from_millis(20));
     };
     let unconfirmed_ok = dead.is_some() || cell.phase == Phase::LandingTimeout;
+    // Exit 4: an emergency stop cut motors in the air (still latched at exit). It must be
+    // so where the fleet surely flew when it came; in a landing it may have been down.
+    let cut_in_air =
+        cell.stopped() && !cell.grounded() && !(cell.cmd == Cmd::ReleaseEstop && code == 200);
+    let surely_up = cut_in_air
+        && cell.fault == Fault::None
+        && !matches!(cell.phase, Phase::Landing | Phase::LandingTimeout);
     match status.code() {
-        Some(0) => {}
+        Some(0) if !surely_up => {}
+        Some(4) if cut_in_air => {}
         Some(3) if unconfirmed_ok => {}
         c => {
             return Err(format!(

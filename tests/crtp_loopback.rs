@@ -327,7 +327,10 @@ async fn a_dead_drone_shows_as_disconnected_after_the_loss_timeout() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn twenty_percent_loss_and_latency_still_fly() {
     let rig = Rig::new(LinkOptions::default(), false).await;
-    rig.sim.faults.set_loss(0.2);
+    // One packet in five each way, evenly (random loss could now and then lose the
+    // setpoints of a whole watchdog period, which the Crazyflie rightly answers by
+    // levelling: a test of its own).
+    rig.sim.faults.set_loss_every(5);
     rig.sim.faults.set_latency(Duration::from_millis(50));
     rig.take_off(1.0).await;
     let start = rig.body().position;

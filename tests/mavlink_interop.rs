@@ -131,3 +131,93 @@ async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
         "pymavlink saw bad data"
     );
 }
+
+/// A PX4 whose safety pilot switches it to POSCTL in flight (pymavlink plays it): from the
+/// heartbeat that says so, the link sends it nothing (no setpoint, no mode change, no
+/// arm, not even the Land the gateway is then told to send) within two control periods,
+/// and names the takeover; only an explicit takeoff would give it back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pymavlink_vehicle_taken_by_its_pilot_gets_nothing_more() {
+    if !require_python("pymavlink.mavutil", "pymavlink") {
+        return;
+    }
+    let vehicle = PythonPeer::spawn("mavlink_vehicle.py", &["60", "2.0"]);
+    let snapshot = || vehicle.lines();
+    let has = |name: &str| ev(&snapshot(), name).next().is_some();
+    assert!(
+        wait_until(Duration::from_secs(20), || has("listening")).await,
+        "the Python vehicle did not start"
+    );
+    let port = ev(&snapshot(), "listening")
+        .next()
+        .and_then(|e| e["port"].as_u64())
+        .expect("port");
+    let link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{port}"), &LinkOptions::default())
+        .await
+        .expect("link");
+    link.command(Command::Takeoff { altitude: 1.0 });
+    assert!(
+        wait_until(Duration::from_secs(15), || {
+            let t = link.telemetry();
+            t.armed && t.mode == "OFFBOARD" && t.airborne
+        })
+        .await,
+        "not armed, OFFBOARD and airborne: {:?}",
+        link.telemetry()
+    );
+    // The gateway keeps commanding it, as a mission would until it hears otherwise.
+    let commanding = async {
+        loop {
+            link.command(Command::Velocity {
+                velocity: Arena3::new(0.2, 0.0, 0.0),
+                altitude: 1.0,
+            });
+            if link.telemetry().takeover.is_some() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    };
+    assert!(
+        tokio::time::timeout(Duration::from_secs(10), commanding)
+            .await
+            .is_ok(),
+        "the takeover was never noticed: {:?}; the vehicle: {:?}",
+        link.telemetry(),
+        snapshot()
+            .iter()
+            .filter(|e| e["event"] != "setpoint" && e["event"] != "vision")
+            .collect::<Vec<_>>()
+    );
+    let takeover = link.telemetry().takeover.expect("takeover");
+    assert_eq!(takeover.kind, dacoop::link::TakeoverKind::PilotTakeover);
+    assert_eq!(takeover.reason, "pilot_takeover");
+    assert!(takeover.words.contains("POSCTL"), "{takeover:?}");
+    // Land is the pilot's to do now.
+    link.command(Command::Land);
+    link.command(Command::Hover);
+    assert!(
+        wait_until(Duration::from_secs(10), || has("done")).await,
+        "the vehicle did not finish"
+    );
+    link.close();
+    let events = snapshot();
+    let t = |e: &Value| f(e, "t");
+    let taken = t(ev(&events, "pilot_takeover")
+        .next()
+        .expect("pilot_takeover"));
+    let after: Vec<&Value> = events
+        .iter()
+        .filter(|e| {
+            t(e) > taken + 0.2 && matches!(e["event"].as_str(), Some("setpoint" | "command"))
+        })
+        .collect();
+    assert!(
+        after.is_empty(),
+        "the gateway still commanded the pilot's vehicle: {after:?}"
+    );
+    assert!(
+        ev(&events, "setpoint").any(|e| t(e) < taken),
+        "no setpoints before the takeover"
+    );
+}

@@ -51,12 +51,13 @@ struct Rig {
     link: MavlinkLink,
 }
 
-async fn rig(ardupilot: bool, start: Arena3, loss: f64, opts: LinkOptions) -> Rig {
+/// `loss_every`: drop every n-th packet each way (0: none); see `Faults::set_loss_every`.
+async fn rig(ardupilot: bool, start: Arena3, loss_every: u32, opts: LinkOptions) -> Rig {
     let reg = Registry::new();
     let sim = SimMav::spawn(any_port(), options(ardupilot, start), reg.clone())
         .await
         .expect("sim");
-    sim.faults.set_loss(loss);
+    sim.faults.set_loss_every(loss_every);
     let link = MavlinkLink::connect(&format!("udpout:{}", sim.addr), &opts)
         .await
         .expect("link");
@@ -124,13 +125,7 @@ async fn land(r: &Rig) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_streams_before_offboard_takes_off_flies_the_arena_frame_and_lands() {
-    let r = rig(
-        false,
-        Arena3::new(1.0, 2.0, 0.0),
-        0.0,
-        LinkOptions::default(),
-    )
-    .await;
+    let r = rig(false, Arena3::new(1.0, 2.0, 0.0), 0, LinkOptions::default()).await;
     assert_eq!(r.link.telemetry().mode, "AUTO.LOITER");
     take_off(&r).await;
     let obs = r.sim.observed();
@@ -190,13 +185,7 @@ async fn px4_streams_before_offboard_takes_off_flies_the_arena_frame_and_lands()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_guided_takeoff_velocity_and_land() {
-    let r = rig(
-        true,
-        Arena3::new(-1.0, 0.5, 0.0),
-        0.0,
-        LinkOptions::default(),
-    )
-    .await;
+    let r = rig(true, Arena3::new(-1.0, 0.5, 0.0), 0, LinkOptions::default()).await;
     assert_eq!(r.link.telemetry().mode, "STABILIZE");
     take_off(&r).await;
     let obs = r.sim.observed();
@@ -244,7 +233,7 @@ async fn udpin_link_talks_to_a_vehicle_pointed_at_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn emergency_stop_kills_the_motors_within_one_control_period() {
-    let r = rig(false, Arena3::default(), 0.0, LinkOptions::default()).await;
+    let r = rig(false, Arena3::default(), 0, LinkOptions::default()).await;
     take_off(&r).await;
     let t0 = Instant::now();
     r.link.command(Command::EmergencyStop);
@@ -276,7 +265,7 @@ async fn emergency_stop_kills_the_motors_within_one_control_period() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn offboard_loss_holds_then_lands() {
-    let r = rig(false, Arena3::default(), 0.0, LinkOptions::default()).await;
+    let r = rig(false, Arena3::default(), 0, LinkOptions::default()).await;
     take_off(&r).await;
     r.link.close();
     assert!(
@@ -317,7 +306,7 @@ async fn a_dead_vehicle_is_reported_lost_after_the_loss_timeout_and_lands_itself
         loss_timeout: Duration::from_millis(1500),
         ..Default::default()
     };
-    let r = rig(false, Arena3::default(), 0.0, opts).await;
+    let r = rig(false, Arena3::default(), 0, opts).await;
     take_off(&r).await;
     let t0 = Instant::now();
     r.sim.faults.set_dead(true);
@@ -341,7 +330,11 @@ async fn a_dead_vehicle_is_reported_lost_after_the_loss_timeout_and_lands_itself
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn twenty_percent_packet_loss_still_flies() {
-    let r = rig(false, Arena3::default(), 0.2, LinkOptions::default()).await;
+    // One packet in five lost each way, evenly: commands, acknowledgements and setpoints
+    // all lose some. (Random loss at 20 % would now and then lose the five setpoints in a
+    // row that PX4's COM_OF_LOSS_T of 0.5 s allows, and the vehicle would rightly
+    // failsafe: that case has its own test above.)
+    let r = rig(false, Arena3::default(), 5, LinkOptions::default()).await;
     take_off(&r).await;
     fly_and_check_direction(&r, Arena3::new(0.3, -0.4, 0.0)).await;
     land(&r).await;
@@ -349,7 +342,7 @@ async fn twenty_percent_packet_loss_still_flies() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hostile_datagrams_at_both_ends_are_counted_and_dropped_while_flying() {
-    let r = rig(false, Arena3::default(), 0.0, LinkOptions::default()).await;
+    let r = rig(false, Arena3::default(), 0, LinkOptions::default()).await;
     take_off(&r).await;
     let attacker = tokio::net::UdpSocket::bind(any_port()).await.expect("bind");
     let link_addr = r.link.local_addr().expect("link address");
@@ -444,7 +437,7 @@ async fn udpout_spoofed_heartbeats_are_rejected_and_a_dead_vehicle_goes_lost() {
         loss_timeout: Duration::from_millis(1500),
         ..Default::default()
     };
-    let r = rig(false, Arena3::default(), 0.0, opts).await;
+    let r = rig(false, Arena3::default(), 0, opts).await;
     let link_addr = r.link.local_addr().expect("link address");
     let spoofer = std::sync::Arc::new(tokio::net::UdpSocket::bind(any_port()).await.expect("bind"));
     let sent = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));

@@ -54,8 +54,8 @@ pub struct Trial {
     pub trial: u32,
     /// The trial's mission (its recording is `<mission>.jsonl`).
     pub mission: String,
-    /// `captured`, `timeout`, `collision`, or `aborted` / `failed` (which end the
-    /// campaign); None until flown.
+    /// `captured`, `timeout`, `collision`, or `aborted` / `failed` / `vehicle_lost` /
+    /// `gateway_stalled` (which end the campaign); None until flown.
     pub outcome: Option<String>,
     pub reason: Option<String>,
     pub capture_time_s: Option<f64>,

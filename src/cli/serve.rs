@@ -115,18 +115,30 @@ pub async fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         }
     };
     report_landing(&landing);
+    let fell = fleet.emergency_stopped_in_air();
+    if !fell.is_empty() {
+        eprintln!(
+            "the emergency stop cut the motors of {} in the air: check them",
+            fell.join(", ")
+        );
+    }
     if let Some(live) = live {
         live.stop().await;
     }
     let _ = stop_tx.send(());
     fleet.close();
     report_sim(sim.as_deref());
-    // Drones not confirmed down: the operator must look (and a supervisor sees a failure).
+    // Drones not confirmed down, or cut in the air: the operator must look (and a
+    // supervisor sees a failure). 0 only when every drone was confirmed down under command.
     Ok(match landing {
         dacoop::gateway::Landing::TimedOut(_) => ExitCode::from(LANDING_UNCONFIRMED),
+        _ if !fell.is_empty() => ExitCode::from(STOPPED_IN_AIR),
         _ => ExitCode::SUCCESS,
     })
 }
 
 /// The exit status of a shutdown whose landing was not confirmed in time.
 pub const LANDING_UNCONFIRMED: u8 = 3;
+/// The exit status when an emergency stop (latched, or the second signal) cut the motors
+/// of a drone that was not down.
+pub const STOPPED_IN_AIR: u8 = 4;

@@ -143,6 +143,34 @@ pub struct SafetyConfig {
     /// the mission as the watchdog takes over.
     #[serde(default = "default_decision_deadline")]
     pub decision_deadline_periods: f64,
+    /// A control tick that runs this many control periods later than it should (the
+    /// gateway was frozen: a suspended laptop, a stopped process) ends the mission
+    /// (`gateway_stalled`): the vehicles have very likely acted on their own meanwhile,
+    /// so nothing is sent from the state held before the gap; the links read every
+    /// vehicle afresh and what still flies lands.
+    #[serde(default = "default_stall_periods")]
+    pub stall_periods: f64,
+    /// What a mission does when one of its drones is lost to it (a failsafe, a disarm,
+    /// its safety pilot's takeover): `land_all` (the rest of the fleet lands) or
+    /// `continue` (the rest flies on without it, while a pursuer is still commanded).
+    #[serde(default)]
+    pub on_vehicle_lost: OnVehicleLost,
+}
+
+/// `[safety] on_vehicle_lost`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnVehicleLost {
+    /// The mission ends `vehicle_lost` and every drone still the gateway's lands.
+    #[default]
+    LandAll,
+    /// The mission goes on with the drones still the gateway's (the lost one stays in the
+    /// policy's view where mocap sees it); with no pursuer left it ends as `land_all`.
+    Continue,
+}
+
+fn default_stall_periods() -> f64 {
+    10.0
 }
 
 fn default_decision_deadline() -> f64 {
@@ -178,6 +206,8 @@ impl Default for SafetyConfig {
             positioning_timeout_s: default_positioning_timeout(),
             land_timeout_s: default_land_timeout(),
             decision_deadline_periods: default_decision_deadline(),
+            stall_periods: default_stall_periods(),
+            on_vehicle_lost: OnVehicleLost::default(),
         }
     }
 }
@@ -618,6 +648,13 @@ impl GatewayConfig {
             100.0,
             "control periods",
         )?;
+        within(
+            "safety.stall_periods",
+            self.safety.stall_periods,
+            2.0,
+            1000.0,
+            "control periods",
+        )?;
         if self.mocap.stale_ms > 60_000 {
             return Err(bad(
                 "mocap.stale_ms",
@@ -919,6 +956,12 @@ impl GatewayConfig {
     /// The control period.
     pub fn period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+
+    /// How late a control tick may run before the gateway counts as stalled
+    /// (`[safety] stall_periods`).
+    pub fn stall_limit(&self) -> Duration {
+        self.period().mul_f64(self.safety.stall_periods)
     }
 
     /// How long a control tick's decision may take (`[safety] decision_deadline_periods`).

@@ -16,7 +16,7 @@ use tokio::sync::watch;
 use super::config::{GatewayConfig, Role};
 use super::{GatewayError, MissionHandle};
 use crate::frames::{Arena3, AxisConvention};
-use crate::link::{self, Command, DroneLink, LinkOptions};
+use crate::link::{self, Command, DroneLink, LinkOptions, Takeover};
 use crate::mocap::{MocapClient, MocapStats};
 
 /// Below this height (m) mocap counts a drone as on the ground.
@@ -106,6 +106,11 @@ pub enum Refusal {
     NoLink(String),
     #[error("the gateway is shutting down: it lands the fleet and takes no new flight")]
     ShuttingDown,
+    #[error(
+        "lost to the mission: {0}. The gateway sends it nothing and takes off nothing with \
+         it; check it, then take it off on its own (POST /api/v1/fleet/{{name}}/takeoff)"
+    )]
+    VehicleLost(String),
 }
 
 /// One member of the fleet, in config order.
@@ -135,6 +140,15 @@ struct Control {
     landing: Vec<bool>,
     /// From the first shutdown signal on: no takeoff, no start (see [`Fleet::shutdown`]).
     shutting_down: bool,
+    /// Members lost to the mission: their vehicle's word (a failsafe, a disarm, a landing
+    /// of its own, its safety pilot's takeover) that they are no longer the gateway's.
+    /// Until an operator's takeoff of that drone alone, nothing but `EmergencyStop`
+    /// reaches them, no landing waits for them, and no takeoff of all or mission start
+    /// is taken.
+    lost: Vec<Option<Takeover>>,
+    /// The drones that were not down when a latched emergency stop cut their motors
+    /// (they fell), until the latch is released.
+    stopped_in_air: Vec<String>,
 }
 
 /// How a landing ended.
@@ -209,6 +223,7 @@ impl Fleet {
             control: Mutex::new(Control {
                 sent: vec![None; n],
                 landing: vec![false; n],
+                lost: vec![None; n],
                 ..Control::default()
             }),
             period,
@@ -260,6 +275,15 @@ impl Fleet {
     }
 
     fn send_locked(&self, c: &mut Control, i: usize, cmd: Command) -> bool {
+        if cmd != Command::EmergencyStop && self.latch_lost(c, i).is_some() {
+            return false;
+        }
+        self.send_held(c, i, cmd)
+    }
+
+    /// [`Self::send_locked`] but for the lost-to-the-mission check (an operator's takeoff
+    /// of that drone).
+    fn send_held(&self, c: &mut Control, i: usize, cmd: Command) -> bool {
         let Some(link) = self.link_at(i) else {
             return false;
         };
@@ -272,6 +296,43 @@ impl Fleet {
         }
         link.command(cmd);
         true
+    }
+
+    /// Whether member `i` is lost to the mission, and why: latched from its link's
+    /// telemetry the first time the vehicle said so.
+    fn latch_lost(&self, c: &mut Control, i: usize) -> Option<Takeover> {
+        if let Some(t) = c.lost.get(i).cloned().flatten() {
+            return Some(t);
+        }
+        let t = self.link_at(i)?.telemetry().takeover?;
+        tracing::error!(drone = %self.names[i], reason = %t.reason, words = %t.words,
+            "lost to the mission: the gateway sends it nothing more");
+        if let Some(slot) = c.lost.get_mut(i) {
+            *slot = Some(t.clone());
+        }
+        Some(t)
+    }
+
+    /// Member `i`'s loss to the mission, if it is lost (see [`Control::lost`]).
+    pub(crate) fn lost_at(&self, i: usize) -> Option<Takeover> {
+        let mut c = self.control();
+        self.latch_lost(&mut c, i)
+    }
+
+    /// A drone's loss to the mission, by name.
+    pub fn lost(&self, name: &str) -> Option<Takeover> {
+        self.lost_at(self.index(name)?)
+    }
+
+    /// The lost drones, as "p1: pilot_takeover (mode POSCTL)", for a refusal.
+    fn lost_list(&self, c: &mut Control) -> Option<String> {
+        let lost: Vec<String> = (0..self.members.len())
+            .filter_map(|i| {
+                let t = self.latch_lost(c, i)?;
+                Some(format!("{}: {} ({})", self.names[i], t.reason, t.words))
+            })
+            .collect();
+        (!lost.is_empty()).then(|| lost.join("; "))
     }
 
     /// Gives every drone with a link this command (subject to the latch, as [`Self::send`]).
@@ -289,6 +350,12 @@ impl Fleet {
             let mut c = self.control();
             c.estop_latched = true;
             for i in 0..self.members.len() {
+                if self.link_at(i).is_some()
+                    && !self.landed(i)
+                    && !c.stopped_in_air.contains(&self.names[i])
+                {
+                    c.stopped_in_air.push(self.names[i].clone());
+                }
                 self.send_locked(&mut c, i, Command::EmergencyStop);
             }
             c.mission.as_ref().map(|(_, h)| h.clone())
@@ -303,6 +370,12 @@ impl Fleet {
         self.control().estop_latched
     }
 
+    /// The drones whose motors a latched emergency stop cut while they were not down
+    /// (`serve` then exits 4).
+    pub fn emergency_stopped_in_air(&self) -> Vec<String> {
+        self.control().stopped_in_air.clone()
+    }
+
     /// Releases a latched emergency stop (the operator has checked the drones). Refused
     /// while the stopped mission is still ending.
     pub fn release_emergency_stop(&self) -> Result<(), Refusal> {
@@ -311,6 +384,7 @@ impl Fleet {
             return Err(Refusal::MissionEnding(id.clone()));
         }
         c.estop_latched = false;
+        c.stopped_in_air.clear();
         Ok(())
     }
 
@@ -360,6 +434,9 @@ impl Fleet {
     ) -> Result<MissionSlot, Refusal> {
         let mut c = self.control();
         Self::may_fly(&c)?;
+        if let Some(lost) = self.lost_list(&mut c) {
+            return Err(Refusal::VehicleLost(lost));
+        }
         c.mission = Some((id.to_string(), handle.clone()));
         c.takeoffs += 1;
         c.landing.iter_mut().for_each(|l| *l = false);
@@ -399,12 +476,32 @@ impl Fleet {
         let which = self.select(only)?;
         let mut c = self.control();
         Self::may_fly(&c)?;
+        match only {
+            // An operator's takeoff of this one drone: it is the gateway's again.
+            Some(_) => {
+                for &i in &which {
+                    if let Some(t) = self.latch_lost(&mut c, i) {
+                        tracing::warn!(drone = %self.names[i], was = %t.reason,
+                            "takeoff of a drone lost to the mission: the gateway flies it again");
+                    }
+                    if let Some(slot) = c.lost.get_mut(i) {
+                        *slot = None;
+                    }
+                }
+            }
+            None => {
+                if let Some(lost) = self.lost_list(&mut c) {
+                    return Err(Refusal::VehicleLost(lost));
+                }
+            }
+        }
         c.takeoffs += 1;
         for &i in &which {
             if let Some(l) = c.landing.get_mut(i) {
                 *l = false;
             }
-            self.send_locked(&mut c, i, Command::Takeoff { altitude });
+            // Any loss was forgiven above (one drone), or refused (all): the takeoff goes.
+            self.send_held(&mut c, i, Command::Takeoff { altitude });
         }
         Ok(which.iter().map(|&i| self.names[i].clone()).collect())
     }
@@ -481,11 +578,12 @@ impl Fleet {
         reports || seen_down && !t.armed
     }
 
-    /// Names of those of `which` that have not confirmed they are down.
+    /// Names of those of `which` that have not confirmed they are down (a drone lost to
+    /// the mission is not waited for: it is its own, or its pilot's, to land).
     fn not_landed(&self, which: &[usize]) -> Vec<String> {
         which
             .iter()
-            .filter(|&&i| !self.landed(i))
+            .filter(|&&i| self.lost_at(i).is_none() && !self.landed(i))
             .map(|&i| self.names[i].clone())
             .collect()
     }
@@ -528,6 +626,11 @@ impl Fleet {
             let now = Instant::now();
             let mut up = Vec::new();
             for &i in &which {
+                // A drone lost to the mission (before or during the landing) is its own,
+                // or its pilot's, to land: not waited for.
+                if self.lost_at(i).is_some() {
+                    continue;
+                }
                 if self.landed(i) {
                     let since = *down_since[i].get_or_insert(now);
                     if now.duration_since(since) < LAND_SETTLE {
@@ -682,6 +785,9 @@ async fn setpoint_watchdog(fleet: Weak<Fleet>, period: Duration) {
         let mut c = f.control();
         let now = Instant::now();
         for i in 0..f.members.len() {
+            // A vehicle's word that it left the gateway's hands is latched here too, for
+            // the manual flights no mission watches.
+            f.latch_lost(&mut c, i);
             let stale = matches!(c.sent.get(i), Some(Some((Command::Velocity { .. }, at)))
                 if now.duration_since(*at) > limit);
             if stale {

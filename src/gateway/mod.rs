@@ -249,7 +249,10 @@ pub struct DroneStats {
 /// What `dacoop run` prints.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct MissionSummary {
-    /// `captured`, `timeout`, `collision`, `aborted` or `failed`.
+    /// `captured`, `timeout`, `collision`, `aborted`, `failed`, `vehicle_lost` (a drone's
+    /// vehicle took itself, or its pilot took it, out of the gateway's hands: `reason`
+    /// names it, its link's `takeover` gives the vehicle's words) or `gateway_stalled`
+    /// (the gateway froze for longer than `[safety] stall_periods`).
     pub outcome: String,
     /// Why it was aborted, if it was.
     pub reason: Option<String>,

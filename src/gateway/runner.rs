@@ -20,6 +20,8 @@ use crate::policy::{Policy, PolicyError, Runner};
 use crate::pursuit::{EnvConfig, Outcome};
 use crate::record::{RecordError, Recorder};
 
+mod vigil;
+
 /// Why a mission failed in flight.
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum MissionError {
@@ -145,6 +147,8 @@ struct Flight {
     legs: Legs,
     /// The terminal phase the flight ended in, published with the summary by `finish`.
     ending: Option<(Phase, String)>,
+    /// Drones lost to the mission, as "p1: pilot_takeover (mode POSCTL)".
+    lost: Vec<String>,
 }
 
 /// Flies one mission on a fleet it has claimed: connect, take off, pursue, land.
@@ -250,6 +254,7 @@ impl Flight {
             steps: 0,
             legs: Legs::MISSION,
             ending: None,
+            lost: Vec::new(),
         })
     }
 
@@ -421,8 +426,14 @@ impl Flight {
             self.fleet.send(i, Command::Takeoff { altitude });
         }
         let deadline = self.started + Duration::from_secs_f64(self.cfg.safety.setup_timeout_s);
+        let mut due = Instant::now();
         loop {
             if self.interrupted() {
+                return Ok(Next::Stop);
+            }
+            if self.stalled(Instant::now().saturating_duration_since(due))?
+                || self.vehicles_hold(false)?
+            {
                 return Ok(Next::Stop);
             }
             let up = self.flying.iter().all(|&i| {
@@ -444,6 +455,7 @@ impl Flight {
                 self.reason = Some("takeoff timed out".into());
                 return Ok(Next::Stop);
             }
+            due = Instant::now() + Duration::from_millis(20);
             self.wait_or_signal(Duration::from_millis(20)).await;
         }
     }
@@ -537,6 +549,7 @@ impl Flight {
         let mut stale_since: Vec<Option<Instant>> = vec![None; n];
         let mut next_tick = Instant::now();
         loop {
+            let due = next_tick.max(Instant::now());
             self.wait_until_or_signal(next_tick).await;
             if self.interrupted() {
                 return Ok(Next::Stop);
@@ -546,6 +559,9 @@ impl Flight {
                 next_tick = Instant::now() + period;
             }
             let now = Instant::now();
+            if self.stalled(now.saturating_duration_since(due))? || self.vehicles_hold(false)? {
+                return Ok(Next::Stop);
+            }
             if let Some(i) = self.link_lost() {
                 self.reason = Some(format!(
                     "link to {} lost while positioning",
@@ -721,6 +737,7 @@ impl Flight {
         loop {
             // Tick on the first mocap frame after the deadline, or at the deadline plus a
             // period if mocap is silent (so that safety still runs).
+            let due = next_tick.max(Instant::now()) + period;
             self.wait_until_or_signal(next_tick).await;
             if self.interrupted() {
                 return Ok(());
@@ -739,6 +756,11 @@ impl Flight {
             }
             let (_, frame_at, _) = fleet.board.frames();
             let now = Instant::now();
+            // Nothing from before a stall is sent; the vehicles' word comes before the
+            // policy's.
+            if self.stalled(now.saturating_duration_since(due))? || self.vehicles_hold(true)? {
+                return Ok(());
+            }
             if let Some(i) = self.link_lost() {
                 self.reason = Some(format!("link to {} lost", self.members[i].name));
                 return Ok(());
@@ -776,13 +798,21 @@ impl Flight {
             // The decision has a deadline, and a stop never waits for it: either way the
             // late decision is dropped when it comes (its thread then ends).
             let handle = self.handle.clone();
+            let asked = Instant::now();
             let (p, mut l, out) = tokio::select! {
+                // A decision that is there wins over a deadline that is there too: after a
+                // freeze of the whole gateway both are, and the freeze is the fault.
+                biased;
                 r = &mut decision => match r {
                     Ok(Ok(v)) => v,
                     Ok(Err(panic)) => return Err(MissionError::Panic(panic_message(panic))),
                     Err(_) => return Err(MissionError::Setup("the decision thread ended".into())),
                 },
                 _ = tokio::time::sleep(deadline) => {
+                    // A timer that fires a stall late: the gateway froze, the decision too.
+                    if self.stalled(asked.elapsed().saturating_sub(deadline))? {
+                        return Ok(());
+                    }
                     self.fleet.hover_airborne();
                     let late = format!(
                         "no decision within {:.0} ms ({} control periods, [safety] \
@@ -808,6 +838,11 @@ impl Flight {
                 }
                 _ = handle.stop_requested() => return Ok(()),
             };
+            // Only a freeze makes a decision come this far past the deadline (whose timer
+            // was not served meanwhile): a slow decision within it is no stall.
+            if self.stalled(asked.elapsed().saturating_sub(deadline))? {
+                return Ok(());
+            }
             let (out, pursuer_velocity) = out?;
             let world = p.world().evader_distance.clone();
             // The poses the tick decided on (mm), for a replay to decide on them again.
@@ -915,7 +950,11 @@ impl Flight {
         if self.handle.is_estopped() {
             return self.emergency_stopped().await;
         }
-        if !self.legs.land && self.outcome.is_some() && !self.handle.is_aborted() {
+        let early = self
+            .outcome
+            .as_deref()
+            .is_some_and(|o| vigil::EARLY_ENDS.contains(&o));
+        if !self.legs.land && self.outcome.is_some() && !early && !self.handle.is_aborted() {
             self.fleet.hover_airborne();
             self.ending = Some((Phase::Hovering, "next trial".into()));
             self.event("hovering", json!({}))?;

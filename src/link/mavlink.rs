@@ -147,6 +147,11 @@ struct Shared {
     packets_out: AtomicU64,
     /// Whether a rejection was logged at warn level yet (later ones go to debug).
     warned_rejected: std::sync::atomic::AtomicBool,
+    /// The controller's verdict that the vehicle left the gateway's hands.
+    takeover: Mutex<Option<crate::link::Takeover>>,
+    /// Bumped by every takeoff command, which gives a lost vehicle back to the gateway
+    /// (counted apart from the latest-wins command channel, so none is missed).
+    releases: AtomicU64,
 }
 
 impl Shared {
@@ -265,6 +270,8 @@ impl MavlinkLink {
             packets_rejected: AtomicU64::new(0),
             packets_out: AtomicU64::new(0),
             warned_rejected: std::sync::atomic::AtomicBool::new(false),
+            takeover: Mutex::new(None),
+            releases: AtomicU64::new(0),
         });
         let stop_serial = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut tasks = Vec::new();
@@ -323,6 +330,16 @@ impl MavlinkLink {
 
 impl DroneLink for MavlinkLink {
     fn command(&self, cmd: Command) {
+        if matches!(cmd, Command::Takeoff { .. }) {
+            // Seen at once in the telemetry: a fleet that reads it next finds the vehicle
+            // the gateway's again.
+            self.shared.releases.fetch_add(1, Ordering::SeqCst);
+            *self
+                .shared
+                .takeover
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()) = None;
+        }
         self.cmd_tx.send_replace(Some(cmd));
     }
 
@@ -372,6 +389,12 @@ impl DroneLink for MavlinkLink {
             packets_dropped: self.shared.packets_dropped.load(Ordering::Relaxed),
             packets_rejected: self.shared.packets_rejected.load(Ordering::Relaxed),
             packets_out: self.shared.packets_out.load(Ordering::Relaxed),
+            takeover: self
+                .shared
+                .takeover
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
         }
     }
 
@@ -537,6 +560,7 @@ async fn controller(
     let mut ctl = Controller::new(Instant::now());
     let mut tick = tokio::time::interval(period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut released = 0;
     loop {
         tokio::select! {
             changed = cmd_rx.changed() => {
@@ -551,10 +575,23 @@ async fn controller(
             }
             _ = tick.tick() => {}
         }
+        let r = shared.releases.load(Ordering::SeqCst);
+        if r != released {
+            released = r;
+            ctl.release(Instant::now());
+        }
         let msgs = {
             let v = shared.vehicle();
             ctl.tick(&v, Instant::now())
         };
+        {
+            // Published unless a takeoff came since this tick read the releases: that
+            // takeoff's release is the newer word.
+            let mut t = shared.takeover.lock().unwrap_or_else(|p| p.into_inner());
+            if shared.releases.load(Ordering::SeqCst) == released && t.as_ref() != ctl.takeover() {
+                *t = ctl.takeover().cloned();
+            }
+        }
         for m in msgs {
             if out.send(m).await.is_err() {
                 return;

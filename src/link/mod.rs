@@ -33,6 +33,41 @@ pub enum Command {
     EmergencyStop,
 }
 
+/// How a drone stopped being the gateway's to fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TakeoverKind {
+    /// Its safety pilot switched its mode by RC (PX4 POSCTL, ArduPilot LOITER, ...).
+    PilotTakeover,
+    /// A failsafe of its own (offboard loss, low battery, geofence, ...): AUTO.LAND, RTL.
+    Failsafe,
+    /// It disarmed while the gateway flew it.
+    Disarmed,
+    /// It reports being on the ground while the gateway flew it.
+    Landed,
+    /// Its motors were cut (a Crazyflie's watchdog, or its supervisor locked).
+    MotorsCut,
+    /// A Crazyflie's supervisor reports a crash.
+    Crashed,
+    /// A Crazyflie's supervisor reports it tumbled.
+    Tumbled,
+}
+
+/// The vehicle's word that it is no longer the gateway's: it left the mode the link put
+/// it in, disarmed, landed, or reported a failsafe, a lock, a crash. From then on the
+/// link sends it nothing but an emergency stop (no setpoint, no mode change, no arming,
+/// no land) until an operator's explicit takeoff of it; the fleet holds the same rule.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Takeover {
+    pub kind: TakeoverKind,
+    /// As an operator reads it: `pilot_takeover`, `failsafe: offboard loss`,
+    /// `disarmed`, `motors cut`, ...
+    pub reason: String,
+    /// What the vehicle itself said: its mode and its last warning, or its supervisor's
+    /// state.
+    pub words: String,
+}
+
 /// Link health and what the drone reports.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Telemetry {
@@ -57,6 +92,8 @@ pub struct Telemetry {
     /// being heard.
     pub packets_rejected: u64,
     pub packets_out: u64,
+    /// Set once the vehicle took itself (or was taken) out of the gateway's hands.
+    pub takeover: Option<Takeover>,
 }
 
 impl Telemetry {
@@ -74,9 +111,17 @@ impl Telemetry {
             packets_dropped: 0,
             packets_rejected: 0,
             packets_out: 0,
+            takeover: None,
         }
     }
 }
+
+/// A gap this long between a link's control ticks means the gateway (or the link's own
+/// task) stalled: the vehicle has very likely acted on its own meanwhile (PX4's offboard
+/// timeout COM_OF_LOSS_T is 1 s by default; a Crazyflie levels after 0.5 s and stops its
+/// motors after 2 s). After such a gap the link sends nothing from what it held before
+/// it until the vehicle has spoken afresh, and judges what it says then.
+pub const STALL: Duration = Duration::from_secs(1);
 
 /// Why a link could not be opened or used.
 #[derive(Debug, thiserror::Error)]

@@ -3,9 +3,11 @@
 //!
 //! Owns: the connection limits (`[server] max_connections`, per client
 //! `[server] max_connections_per_client`), the header timeout, and the connections beyond
-//! the limits, which are read before they are served: only one whose request head says
-//! `POST /api/v1/emergency-stop` is served (through the same router, so the `Host`,
-//! `Origin`, content-type and token checks still apply), anything else gets 503. Must not
+//! the limits, which are read before they are served: only one whose request head is a
+//! safety command (`POST` to the emergency stop, a land of the fleet or of one drone, a
+//! mission's or a campaign's abort: the operator's lane) is served (through the same
+//! router, so the `Host`, `Origin`, content-type and token checks still apply), anything
+//! else gets 503. Must not
 //! touch: what a request does (the router's handlers).
 //!
 //! Every wait here is bounded: a served connection by the header timeout, a connection
@@ -295,17 +297,17 @@ async fn screen(
             return;
         }
     };
-    if !is_emergency_stop(&head) {
+    if !is_safety_command(&head) {
         let message = match why {
             Beyond::Server => format!(
                 "the server is at its connection limit ([server] max_connections = {}); \
-                 beyond it only POST /api/v1/emergency-stop is answered",
+                 beyond it only the safety commands (emergency stop, land, abort) are answered",
                 limits.max
             ),
             Beyond::Client => format!(
                 "this client holds its share of connections ([server] \
-                 max_connections_per_client = {}); beyond it only POST \
-                 /api/v1/emergency-stop is answered",
+                 max_connections_per_client = {}); beyond it only the safety commands \
+                 (emergency stop, land, abort) are answered",
                 limits.per_client
             ),
         };
@@ -315,7 +317,7 @@ async fn screen(
     let Ok(Ok(_permit)) = tokio::time::timeout(SCREEN_TIMEOUT, spares.acquire_owned()).await else {
         let _ = tokio::time::timeout(
             SCREEN_TIMEOUT,
-            unavailable(&mut stream, "too many emergency stops at once; try again"),
+            unavailable(&mut stream, "too many safety commands at once; try again"),
         )
         .await;
         return;
@@ -366,15 +368,39 @@ pub(super) async fn read_head<S: AsyncRead + Unpin>(
     }
 }
 
-/// Whether a request head's first line is `POST /api/v1/emergency-stop` (a query is
-/// allowed; the router checks the rest).
-fn is_emergency_stop(head: &[u8]) -> bool {
+/// Whether a request head's first line is one of the operator's safety commands, served
+/// beyond the limits like the emergency stop (a query is allowed; the router checks the
+/// rest): `POST` to `/api/v1/emergency-stop`, `/api/v1/fleet/land`,
+/// `/api/v1/fleet/{name}/land`, `/api/v1/missions/{id}/abort` or
+/// `/api/v1/campaigns/{id}/abort`.
+fn is_safety_command(head: &[u8]) -> bool {
     let line = head.split(|&b| b == b'\n').next().unwrap_or_default();
     let mut words = line.split(|&b| b == b' ');
     let method = words.next().unwrap_or_default();
     let target = words.next().unwrap_or_default();
     let path = target.split(|&b| b == b'?').next().unwrap_or_default();
-    method == b"POST" && path == b"/api/v1/emergency-stop"
+    is_safety_route(method, path)
+}
+
+/// Whether `method` on `path` (no query) is one of the operator's safety commands (see
+/// [`is_safety_command`]); the spare connections' router checks it again.
+pub(super) fn is_safety_route(method: &[u8], path: &[u8]) -> bool {
+    if method != b"POST" {
+        return false;
+    }
+    let Some(rest) = path.strip_prefix(b"/api/v1/") else {
+        return false;
+    };
+    let parts: Vec<&[u8]> = rest.split(|&b| b == b'/').collect();
+    // One path segment of a name or an id: not empty.
+    let named = |p: &[u8]| !p.is_empty();
+    match parts.as_slice() {
+        [b"emergency-stop"] => true,
+        [b"fleet", b"land"] => true,
+        [b"fleet", name, b"land"] => named(name),
+        [b"missions" | b"campaigns", id, b"abort"] => named(id),
+        _ => false,
+    }
 }
 
 /// Answers 503 `unavailable` (the API's JSON error) and closes.
@@ -506,7 +532,7 @@ mod tests {
     }
 
     #[test]
-    fn only_the_emergency_stop_is_served_beyond_the_limits() {
+    fn only_the_safety_commands_are_served_beyond_the_limits() {
         for (head, yes) in [
             (
                 &b"POST /api/v1/emergency-stop HTTP/1.1\r\nHost: x\r\n\r\n"[..],
@@ -517,10 +543,22 @@ mod tests {
             (b"POST /api/v1/emergency-stopx HTTP/1.1\r\n\r\n", false),
             (b"GET /api/v1/health HTTP/1.1\r\n\r\n", false),
             (b"post /api/v1/emergency-stop HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/fleet/land HTTP/1.1\r\n\r\n", true),
+            (b"POST /api/v1/fleet/p1/land HTTP/1.1\r\n\r\n", true),
+            (b"POST /api/v1/fleet//land HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/fleet/p1/takeoff HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/fleet/takeoff HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/missions/m-1/abort HTTP/1.1\r\n\r\n", true),
+            (b"POST /api/v1/campaigns/c-1/abort?x HTTP/1.1\r\n\r\n", true),
+            (b"POST /api/v1/missions/m-1/start HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/missions/abort HTTP/1.1\r\n\r\n", false),
+            (b"GET /api/v1/fleet/land HTTP/1.1\r\n\r\n", false),
+            (b"DELETE /api/v1/landing-timeout HTTP/1.1\r\n\r\n", false),
+            (b"POST /api/v1/fleet/p1/land/x HTTP/1.1\r\n\r\n", false),
             (b"", false),
         ] {
             assert_eq!(
-                is_emergency_stop(head),
+                is_safety_command(head),
                 yes,
                 "{}",
                 String::from_utf8_lossy(head)

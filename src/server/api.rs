@@ -320,6 +320,7 @@ impl From<Refusal> for ApiError {
             Refusal::NoDrone(_) => (StatusCode::NOT_FOUND, "not_found"),
             Refusal::NoLink(_) => (StatusCode::CONFLICT, "conflict"),
             Refusal::ShuttingDown => (StatusCode::CONFLICT, "shutting_down"),
+            Refusal::VehicleLost(_) => (StatusCode::CONFLICT, "vehicle_lost"),
         };
         ApiError {
             status,
@@ -340,8 +341,9 @@ async fn takeoff_all(State(app): AppState, body: Body) -> ApiResult<Response> {
 
 /// Every drone lands; a running mission is aborted first (it lands the fleet itself).
 #[utoipa::path(post, path = "/api/v1/fleet/land", responses((status = 202, body = Accepted)))]
-async fn land_all(State(app): AppState, body: Body) -> ApiResult<Response> {
-    body.check()?;
+async fn land_all(State(app): AppState) -> ApiResult<Response> {
+    // Any body is taken, as by the emergency stop: a body it cannot parse must not keep
+    // the fleet in the air.
     let drones = app.fleet.land(None)?;
     Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }
@@ -361,9 +363,8 @@ async fn drone_takeoff(State(app): AppState, Id(name): Id, body: Body) -> ApiRes
 #[utoipa::path(post, path = "/api/v1/fleet/{name}/land",
     params(("name" = String, Path, description = "drone name")),
     responses((status = 202, body = Accepted), (status = 404, body = ErrorBody)))]
-async fn drone_land(State(app): AppState, Id(name): Id, body: Body) -> ApiResult<Response> {
+async fn drone_land(State(app): AppState, Id(name): Id) -> ApiResult<Response> {
     drone_index(&app, &name)?;
-    body.check()?;
     let drones = app.fleet.land(Some(&name))?;
     Ok((StatusCode::ACCEPTED, Json(Accepted { drones })).into_response())
 }

@@ -82,7 +82,7 @@ pub struct ErrorBody {
 pub struct ErrorDetail {
     /// `bad_request`, `unauthorized`, `forbidden` (a foreign `Host` or `Origin`),
     /// `not_found`, `method_not_allowed`, `conflict`, `emergency_stop_latched`,
-    /// `landing_unconfirmed`, `shutting_down` (409), `payload_too_large`,
+    /// `landing_unconfirmed`, `shutting_down`, `vehicle_lost` (409), `payload_too_large`,
     /// `unsupported_media_type`, `unavailable` (503: the server is at its connection
     /// limit) or `busy` (503: heavy work is queued to its bound).
     pub code: String,
@@ -292,16 +292,20 @@ pub fn router(app: Arc<App>) -> Router {
         .with_state(app)
 }
 
-/// On a spare connection (the server at its connection limit): the emergency stop only.
+/// On a spare connection (the server at its connection limit): the operator's safety
+/// commands only (the emergency stop, land, abort).
 async fn spare_only(State(max): State<usize>, req: Request, next: Next) -> Response {
-    if req.method() == Method::POST && req.uri().path() == "/api/v1/emergency-stop" {
+    if accept::is_safety_route(
+        req.method().as_str().as_bytes(),
+        req.uri().path().as_bytes(),
+    ) {
         return next.run(req).await;
     }
     ApiError::new(
         StatusCode::SERVICE_UNAVAILABLE,
         format!(
             "the server is at its connection limit ([server] max_connections = {max}); this \
-             connection answers POST /api/v1/emergency-stop only"
+             connection answers the safety commands only (emergency stop, land, abort)"
         ),
     )
     .into_response()

@@ -12,7 +12,7 @@ use utoipa::ToSchema;
 
 use super::views::Body;
 use super::{ApiError, App};
-use crate::sim::fleet::SimFleet;
+use crate::sim::fleet::{SimFleet, VehicleFault};
 use crate::sim::stall::Stall;
 
 type AppState = State<Arc<App>>;
@@ -36,6 +36,14 @@ pub struct SimVehicle {
     /// The vehicle's own failsafes that fired (what the gateway did not command).
     failsafes: Vec<String>,
     emergency_stopped: bool,
+    /// Its own flight mode (PX4, ArduPilot) or its supervisor's state (Crazyflie).
+    mode: String,
+    /// Flight setpoints received from the gateway so far: a test sees by it that the
+    /// gateway stopped commanding a drone.
+    setpoints_rx: u64,
+    battery_v: f64,
+    /// Its (simulated) safety pilot has it.
+    pilot: bool,
 }
 
 /// The faults injected now.
@@ -49,6 +57,15 @@ pub struct SimFaults {
     /// These drones (by name) neither send nor answer: a dead radio or vehicle. Replaces
     /// the set; `[]` revives every drone.
     link_dead: Option<Vec<String>>,
+    /// These drones' safety pilots take them, once: a PX4 switches to POSCTL (ArduPilot
+    /// to LOITER) as an RC mode switch would and holds where it is; a Crazyflie, which
+    /// has no RC, locks (motors off).
+    pilot_takeover: Option<Vec<String>>,
+    /// A failsafe of these drones' own, once: PX4 and ArduPilot a low battery's
+    /// (STATUSTEXT, then land); a Crazyflie's supervisor reports it tumbled.
+    vehicle_failsafe: Option<Vec<String>>,
+    /// Sets these drones' battery voltages (V), e.g. `{"p3": 3.0}`.
+    battery_v: Option<std::collections::BTreeMap<String, f64>>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -82,6 +99,10 @@ fn view(c: &SimControl) -> SimView {
                 armed: v.armed,
                 failsafes: v.failsafes,
                 emergency_stopped: v.emergency_stopped,
+                mode: v.mode,
+                setpoints_rx: v.setpoints_rx,
+                battery_v: v.battery_v,
+                pilot: v.pilot,
             })
             .collect(),
         faults: SimFaults {
@@ -95,6 +116,9 @@ fn view(c: &SimControl) -> SimView {
                     .map(|d| d.name.clone())
                     .collect(),
             ),
+            pilot_takeover: None,
+            vehicle_failsafe: None,
+            battery_v: None,
         },
     }
 }
@@ -114,12 +138,41 @@ async fn sim(State(app): AppState) -> ApiResult<Json<SimView>> {
 async fn set_faults(State(app): AppState, body: Body) -> ApiResult<Json<SimView>> {
     let c = control(&app)?;
     let f: SimFaults = body.parse()?;
-    if let Some(names) = &f.link_dead {
+    // Every name and value is checked before any fault is set: a bad request sets none.
+    let named = [
+        (
+            "link_dead",
+            f.link_dead.iter().flatten().collect::<Vec<_>>(),
+        ),
+        (
+            "pilot_takeover",
+            f.pilot_takeover.iter().flatten().collect(),
+        ),
+        (
+            "vehicle_failsafe",
+            f.vehicle_failsafe.iter().flatten().collect(),
+        ),
+        (
+            "battery_v",
+            f.battery_v.iter().flat_map(|m| m.keys()).collect(),
+        ),
+    ];
+    for (field, names) in named {
         if let Some(n) = names.iter().find(|n| c.fleet.drone(n).is_none()) {
             return Err(ApiError::bad_request(format!(
-                "body: link_dead: no simulated drone '{n}'"
+                "body: {field}: no simulated drone '{n}'"
             )));
         }
+    }
+    if let Some((n, v)) = f
+        .battery_v
+        .iter()
+        .flatten()
+        .find(|(_, v)| !(v.is_finite() && (0.0..=60.0).contains(*v)))
+    {
+        return Err(ApiError::bad_request(format!(
+            "body: battery_v: {n}: {v} V is not a voltage in 0..60"
+        )));
     }
     if let Some(on) = f.policy_stall {
         c.stall.set(on);
@@ -134,6 +187,18 @@ async fn set_faults(State(app): AppState, body: Body) -> ApiResult<Json<SimView>
             d.faults.set_dead(names.contains(&d.name));
         }
         tracing::warn!(?names, "simulated fault: dead links");
+    }
+    for n in f.pilot_takeover.iter().flatten() {
+        tracing::warn!(drone = %n, "simulated fault: the safety pilot takes it");
+        c.fleet.vehicle_fault(n, VehicleFault::PilotTakeover);
+    }
+    for n in f.vehicle_failsafe.iter().flatten() {
+        tracing::warn!(drone = %n, "simulated fault: a failsafe of the vehicle's own");
+        c.fleet.vehicle_fault(n, VehicleFault::Failsafe);
+    }
+    for (n, v) in f.battery_v.iter().flatten() {
+        tracing::warn!(drone = %n, volts = v, "simulated fault: battery voltage");
+        c.fleet.vehicle_fault(n, VehicleFault::BatteryV(*v));
     }
     Ok(Json(view(c)))
 }

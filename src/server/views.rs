@@ -94,6 +94,22 @@ pub struct DroneView {
     pub(super) packets_dropped: u64,
     /// Well-formed packets from someone other than this drone, ignored.
     pub(super) packets_rejected: u64,
+    /// Set while the drone is lost to the mission (its vehicle failsafed, disarmed,
+    /// landed on its own, or its safety pilot took it): the gateway sends it nothing
+    /// until an operator takes it off on its own.
+    pub(super) lost: Option<LostView>,
+}
+
+/// Why a drone is lost to the mission, in its vehicle's words.
+#[derive(Serialize, ToSchema)]
+pub struct LostView {
+    /// `pilot_takeover`, `failsafe`, `disarmed`, `landed`, `motors_cut`, `crashed`,
+    /// `tumbled`.
+    pub(super) kind: String,
+    /// As an operator reads it: `pilot_takeover`, `failsafe: offboard loss`, ...
+    pub(super) reason: String,
+    /// What the vehicle itself said: its mode and last warning, or its supervisor's state.
+    pub(super) words: String,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -142,6 +158,11 @@ pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
         packets_out: tel.as_ref().map_or(0, |t| t.packets_out),
         packets_dropped: tel.as_ref().map_or(0, |t| t.packets_dropped),
         packets_rejected: tel.as_ref().map_or(0, |t| t.packets_rejected),
+        lost: app.fleet.lost(&d.name).map(|t| LostView {
+            kind: crate::gateway::serde_name(t.kind),
+            reason: t.reason,
+            words: t.words,
+        }),
     }
 }
 

@@ -27,7 +27,7 @@ use tokio::net::UdpSocket;
 use tokio::sync::watch;
 
 use super::dynamics::{DynamicsParams, Vehicle};
-use super::{BodyState, Faults, Registry};
+use super::{BodyState, Faults, Registry, Way};
 use crate::frames::Arena3;
 use crate::link::crtp::packet::{self, Incoming};
 use crate::link::crtp::supervisor::SupervisorBits;
@@ -99,6 +99,17 @@ pub struct SimCfStatus {
     /// What its supervisor reports (`supervisor.info`), and its battery (`pm.vbat`, V).
     pub supervisor_info: u16,
     pub battery_v: f64,
+    /// Its supervisor found it tumbled (cleared by the next flight command).
+    pub tumbled: bool,
+}
+
+/// A fault of the Crazyflie's supervisor, injected by a test.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SupervisorFault {
+    /// Locked, as after an emergency stop: only a restart frees it.
+    Locked,
+    /// Tumbled: motors off until the next flight command.
+    Tumbled,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -206,6 +217,9 @@ impl Cf {
         }
         if self.status.crashed {
             b |= SupervisorBits::IS_CRASHED;
+        }
+        if self.status.tumbled {
+            b |= SupervisorBits::IS_TUMBLED;
         }
         b
     }
@@ -345,6 +359,7 @@ impl Cf {
         }
         self.status.armed = true;
         self.status.crashed = false;
+        self.status.tumbled = false;
         self.ctl = Ctl::Setpoint {
             sp,
             at: t,
@@ -572,6 +587,7 @@ impl SimCf {
                 crashed: false,
                 supervisor_info: SupervisorBits::CAN_BE_ARMED | SupervisorBits::CAN_FLY,
                 battery_v: VBAT_FULL,
+                tumbled: false,
             },
             estop_wd_last: None,
             services: Services::default(),
@@ -602,6 +618,29 @@ impl SimCf {
             cf,
             stop,
         })
+    }
+
+    /// A fault its supervisor reports (motors off at once).
+    pub fn supervisor_fault(&self, fault: SupervisorFault) {
+        let mut cf = lock(&self.cf);
+        let z = cf.vehicle.position.z;
+        match fault {
+            SupervisorFault::Locked => {
+                cf.status.failsafes.push(("supervisor locked", z));
+                cf.emergency_stop("supervisor locked");
+            }
+            SupervisorFault::Tumbled => {
+                tracing::warn!(name = %cf.name, "sim Crazyflie tumbled: motors off");
+                cf.status.failsafes.push(("supervisor: tumbled", z));
+                cf.status.tumbled = true;
+                cf.motors_off();
+            }
+        }
+    }
+
+    /// Sets its battery's voltage (`pm.vbat`; it drains on from there while flying).
+    pub fn set_battery_v(&self, v: f64) {
+        lock(&self.cf).status.battery_v = v;
     }
 
     /// The firmware's state now.
@@ -677,7 +716,7 @@ async fn logger(
             continue;
         }
         for pk in packets {
-            if !faults.drop_packet(&mut rng) {
+            if !faults.drop_packet(&mut rng, Way::Out) {
                 let _ = sock.send_to(&pk, peer).await;
             }
         }
@@ -707,7 +746,7 @@ async fn radio(
                 }
             },
         };
-        if faults.is_dead() || faults.drop_packet(&mut rng) {
+        if faults.is_dead() || faults.drop_packet(&mut rng, Way::In) {
             continue;
         }
         let bytes = buf.get(..n).unwrap_or_default();
@@ -742,7 +781,7 @@ async fn radio(
             }
         };
         for reply in replies {
-            if faults.drop_packet(&mut rng) {
+            if faults.drop_packet(&mut rng, Way::Out) {
                 continue;
             }
             let latency = faults.latency();
@@ -790,6 +829,7 @@ mod tests {
                 crashed: false,
                 supervisor_info: SupervisorBits::CAN_BE_ARMED | SupervisorBits::CAN_FLY,
                 battery_v: VBAT_FULL,
+                tumbled: false,
             },
             estop_wd_last: None,
             services: Services::default(),

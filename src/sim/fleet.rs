@@ -11,7 +11,7 @@ use std::time::Duration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::crazyflie::{SimCf, SimCfOptions};
+use super::crazyflie::{SimCf, SimCfOptions, SupervisorFault};
 use super::px4::{SimMav, SimMavOptions};
 use super::{BodyState, Faults, Registry, SimTuning};
 use crate::arena::Arena;
@@ -324,6 +324,44 @@ impl SimFleet {
         self.drones.iter().find(|d| d.name == name)
     }
 
+    /// The simulated MAVLink vehicle of drone `name`, if it flies one.
+    pub fn mav(&self, name: &str) -> Option<&SimMav> {
+        let body = &self.drone(name)?.body;
+        self.vehicles
+            .iter()
+            .find(|(b, _)| b == body)?
+            .1
+            .downcast_ref::<SimMav>()
+    }
+
+    /// Injects a fault of its own into the vehicle of drone `name`; false if there is
+    /// none by that name.
+    pub fn vehicle_fault(&self, name: &str, fault: VehicleFault) -> bool {
+        let Some(body) = self.drone(name).map(|d| d.body.clone()) else {
+            return false;
+        };
+        let Some((_, v)) = self.vehicles.iter().find(|(b, _)| *b == body) else {
+            return false;
+        };
+        if let Some(m) = v.downcast_ref::<SimMav>() {
+            match fault {
+                VehicleFault::PilotTakeover => m.pilot_takeover(),
+                VehicleFault::Failsafe => m.battery_failsafe(),
+                VehicleFault::BatteryV(volts) => m.set_battery_v(volts),
+            }
+            true
+        } else if let Some(c) = v.downcast_ref::<SimCf>() {
+            match fault {
+                VehicleFault::PilotTakeover => c.supervisor_fault(SupervisorFault::Locked),
+                VehicleFault::Failsafe => c.supervisor_fault(SupervisorFault::Tumbled),
+                VehicleFault::BatteryV(volts) => c.set_battery_v(volts),
+            }
+            true
+        } else {
+            false
+        }
+    }
+
     /// How every simulated vehicle fares: where it is, whether its motors run, and which
     /// of its own failsafes fired (none, when the gateway commanded everything it did).
     pub fn report(&self) -> Vec<VehicleReport> {
@@ -337,12 +375,12 @@ impl SimFleet {
                         name: name.clone(),
                         z_m: p.z,
                         armed: o.armed,
-                        failsafes: o
-                            .failsafe_at
-                            .map(|_| "offboard or ground-station loss: hold, then land".into())
-                            .into_iter()
-                            .collect(),
+                        failsafes: o.failsafes,
                         emergency_stopped: o.kill_at.is_some(),
+                        mode: o.mode,
+                        setpoints_rx: o.setpoints,
+                        battery_v: o.battery_v,
+                        pilot: o.pilot_takeover_at.is_some(),
                     })
                 } else if let Some(c) = v.downcast_ref::<SimCf>() {
                     let s = c.status();
@@ -356,6 +394,10 @@ impl SimFleet {
                             .map(|(what, z)| format!("{what} at {z:.2} m"))
                             .collect(),
                         emergency_stopped: s.emergency_stopped,
+                        mode: s.mode.to_string(),
+                        setpoints_rx: s.setpoints,
+                        battery_v: s.battery_v,
+                        pilot: false,
                     })
                 } else {
                     None
@@ -376,6 +418,27 @@ pub struct VehicleReport {
     /// The vehicle's own failsafes that fired (what the gateway did not command).
     pub failsafes: Vec<String>,
     pub emergency_stopped: bool,
+    /// Its flight mode as its own ground station shows it (PX4, ArduPilot), or its
+    /// supervisor's state (Crazyflie).
+    pub mode: String,
+    /// Flight setpoints it has received from the gateway so far.
+    pub setpoints_rx: u64,
+    pub battery_v: f64,
+    /// Its safety pilot has it.
+    pub pilot: bool,
+}
+
+/// A fault of a simulated vehicle's own (`POST /api/v1/sim/faults`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum VehicleFault {
+    /// Its safety pilot takes it by an RC mode switch (PX4 POSCTL, ArduPilot LOITER) and
+    /// holds it where it is. A Crazyflie has no RC: its supervisor locks (motors off).
+    PilotTakeover,
+    /// A failsafe of its own: PX4 and ArduPilot a low battery's (STATUSTEXT, then land);
+    /// a Crazyflie's supervisor reports it tumbled (motors off).
+    Failsafe,
+    /// Its battery reads this voltage from now on (and drains on while it flies).
+    BatteryV(f64),
 }
 
 /// Either mocap server.
@@ -425,7 +488,7 @@ async fn publish_loop(
     let latency = Duration::from_millis(t.mocap_latency_ms);
     loop {
         tick.tick().await;
-        if faults.is_dead() || faults.drop_packet(&mut rng) {
+        if faults.is_dead() || faults.drop_packet(&mut rng, crate::sim::Way::Out) {
             continue;
         }
         let mut bodies = Vec::new();

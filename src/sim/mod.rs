@@ -115,8 +115,21 @@ pub struct Faults {
     pub latency_ms: std::sync::atomic::AtomicU32,
     /// A dead component neither sends nor answers (a drone that died, a mocap blackout).
     pub dead: std::sync::atomic::AtomicBool,
-    /// Packets dropped by `loss_ppm` so far.
+    /// Drop exactly every n-th packet in each direction (0: off): a loss rate with no
+    /// bursts, so that a test of a lossy link does not also test, by chance, a run of
+    /// losses longer than a vehicle's own timeout.
+    pub loss_every: std::sync::atomic::AtomicU32,
+    /// Packets seen in each direction, for `loss_every`.
+    seen: [std::sync::atomic::AtomicU64; 2],
+    /// Packets dropped by `loss_ppm` or `loss_every` so far.
     pub dropped: std::sync::atomic::AtomicU64,
+}
+
+/// Which way a packet goes, seen from the simulated component.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Way {
+    In = 0,
+    Out = 1,
 }
 
 impl Faults {
@@ -128,6 +141,11 @@ impl Faults {
         let ppm = (p.clamp(0.0, 1.0) * 1e6) as u32;
         self.loss_ppm
             .store(ppm, std::sync::atomic::Ordering::Relaxed);
+    }
+    /// Drops every `n`-th packet in each direction (0 turns it off), beside `set_loss`.
+    pub fn set_loss_every(&self, n: u32) {
+        self.loss_every
+            .store(n, std::sync::atomic::Ordering::Relaxed);
     }
     pub fn set_latency(&self, d: std::time::Duration) {
         self.latency_ms
@@ -144,10 +162,14 @@ impl Faults {
             self.latency_ms.load(std::sync::atomic::Ordering::Relaxed) as u64
         )
     }
-    /// Whether to drop this packet (draws from `rng`).
-    pub fn drop_packet<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> bool {
-        let ppm = self.loss_ppm.load(std::sync::atomic::Ordering::Relaxed);
-        let drop = ppm > 0 && rng.random_range(0..1_000_000u32) < ppm;
+    /// Whether to drop this packet going `way` (draws from `rng`).
+    pub fn drop_packet<R: rand::Rng + ?Sized>(&self, rng: &mut R, way: Way) -> bool {
+        use std::sync::atomic::Ordering::Relaxed;
+        let ppm = self.loss_ppm.load(Relaxed);
+        let every = u64::from(self.loss_every.load(Relaxed));
+        let nth = self.seen[way as usize].fetch_add(1, Relaxed) + 1;
+        let drop =
+            (every > 0 && nth % every == 0) || (ppm > 0 && rng.random_range(0..1_000_000u32) < ppm);
         if drop {
             self.dropped
                 .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -157,5 +179,33 @@ impl Faults {
     /// Packets dropped by the loss probability so far.
     pub fn dropped(&self) -> u64 {
         self.dropped.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn loss_every_drops_exactly_every_nth_packet_each_way() {
+        let f = Faults::new();
+        f.set_loss_every(5);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        // Interleave the two directions unevenly: each keeps its own count.
+        let mut dropped = [Vec::new(), Vec::new()];
+        for i in 1..=30u32 {
+            if f.drop_packet(&mut rng, Way::Out) {
+                dropped[1].push(i);
+            }
+            if i % 2 == 0 && f.drop_packet(&mut rng, Way::In) {
+                dropped[0].push(i / 2);
+            }
+        }
+        assert_eq!(dropped[1], vec![5, 10, 15, 20, 25, 30]);
+        assert_eq!(dropped[0], vec![5, 10, 15]);
+        assert_eq!(f.dropped(), 9);
+        f.set_loss_every(0);
+        assert!((0..100).all(|_| !f.drop_packet(&mut rng, Way::Out)));
     }
 }

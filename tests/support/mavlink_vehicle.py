@@ -7,6 +7,11 @@ and does (armed, offboard, landed). It heartbeats at 1 Hz as MAV_AUTOPILOT_PX4, 
 every COMMAND_LONG, accepts arming on the ground, OFFBOARD only after recent setpoints,
 climbs/descends with the setpoints' vz and lands on MAV_CMD_NAV_LAND. Exits after landing
 or after --timeout seconds.
+
+Usage: mavlink_vehicle.py [TIMEOUT_S] [PILOT_AFTER_S]. With PILOT_AFTER_S, the safety
+pilot takes it that long after it climbed through 0.3 m in OFFBOARD: an RC mode switch to
+POSCTL (heartbeat at once, event "pilot_takeover"); it holds its altitude and exits 4 s
+later ("done").
 """
 import json
 import os
@@ -22,6 +27,7 @@ mav = mavutil.mavlink  # the common dialect module
 PX4_OFFBOARD = 6 << 16
 PX4_LOITER = (4 << 16) | (3 << 24)
 PX4_LAND = (4 << 16) | (6 << 24)
+PX4_POSCTL = 3 << 16
 
 
 def emit(**kw):
@@ -32,6 +38,9 @@ def emit(**kw):
 
 def main():
     timeout = float(sys.argv[1]) if len(sys.argv) > 1 else 60.0
+    pilot_after = float(sys.argv[2]) if len(sys.argv) > 2 else None
+    offboard_at = None
+    pilot_at = None
     conn = mavutil.mavlink_connection(
         "udpin:127.0.0.1:0", source_system=1, source_component=1, dialect="common"
     )
@@ -58,6 +67,17 @@ def main():
                 armed = False
                 landed_at = now
                 emit(event="landed")
+        if offboard_at is None and mode == PX4_OFFBOARD and armed and z > 0.3:
+            offboard_at = now
+        if pilot_after is not None and pilot_at is None and offboard_at is not None \
+                and now - offboard_at >= pilot_after:
+            mode = PX4_POSCTL
+            pilot_at = now
+            next_hb = now  # the mode switch is told at once
+            emit(event="pilot_takeover")
+        if pilot_at is not None and now - pilot_at > 4.0:
+            emit(event="done")
+            return
         if now >= next_hb:
             next_hb = now + 1.0
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -8,9 +8,10 @@ use ::mavlink::dialects::common::*;
 
 use super::codec::{TYPE_MASK_VELOCITY_ONLY, TYPE_MASK_VELOCITY_YAW};
 use crate::frames::Arena3;
-use crate::link::Command;
+use crate::link::{Command, Takeover, TakeoverKind, STALL};
 
 /// PX4 custom main modes (`px4_custom_mode.h`).
+pub const PX4_MAIN_POSCTL: u32 = 3;
 pub const PX4_MAIN_AUTO: u32 = 4;
 pub const PX4_MAIN_OFFBOARD: u32 = 6;
 /// PX4 AUTO sub modes.
@@ -19,6 +20,7 @@ pub const PX4_SUB_AUTO_LOITER: u32 = 3;
 pub const PX4_SUB_AUTO_LAND: u32 = 6;
 /// ArduCopter flight modes.
 pub const COPTER_GUIDED: u32 = 4;
+pub const COPTER_LOITER: u32 = 5;
 pub const COPTER_LAND: u32 = 9;
 /// COMPONENT_ARM_DISARM param2 that forces a disarm in the air (motor kill).
 pub const FORCE_DISARM_MAGIC: f32 = 21196.0;
@@ -109,6 +111,8 @@ pub struct VehicleState {
     pub battery_v: Option<f64>,
     /// Latest COMMAND_ACK per command id: accepted, and when.
     pub acks: HashMap<u32, (MavResult, Instant)>,
+    /// The vehicle's last STATUSTEXT of severity WARNING or worse, and when.
+    pub warning: Option<(String, Instant)>,
 }
 
 impl Default for VehicleState {
@@ -126,6 +130,7 @@ impl Default for VehicleState {
             mocap_yaw: None,
             battery_v: None,
             acks: HashMap::new(),
+            warning: None,
         }
     }
 }
@@ -174,6 +179,13 @@ impl VehicleState {
                 self.battery_v =
                     (s.voltage_battery != u16::MAX).then(|| f64::from(s.voltage_battery) / 1000.0);
             }
+            MavMessage::STATUSTEXT(t)
+                if (t.severity as u32) <= MavSeverity::MAV_SEVERITY_WARNING as u32 =>
+            {
+                let text = t.text.to_str().unwrap_or("").trim_end_matches('\0').trim();
+                tracing::warn!(text, severity = ?t.severity, "vehicle says");
+                self.warning = Some((text.to_string(), now));
+            }
             _ => {}
         }
     }
@@ -219,6 +231,62 @@ impl VehicleState {
     }
 }
 
+/// After a stall, how long after it a heartbeat must come to be the vehicle's fresh word.
+pub const RESYNC: Duration = Duration::from_millis(1100);
+
+/// Whether `cmd` keeps the vehicle flying under the gateway (takeoff, velocity, hover).
+fn is_flight(cmd: Command) -> bool {
+    matches!(
+        cmd,
+        Command::Takeoff { .. } | Command::Velocity { .. } | Command::Hover
+    )
+}
+
+/// Why a vehicle flown in OFFBOARD or GUIDED is now in `custom_mode`: a manual mode is its
+/// safety pilot's (an RC mode switch, as QGroundControl reads it); an automatic one is a
+/// failsafe of its own. The vehicle's last warning names the failsafe, where it said one.
+pub fn classify_mode(
+    autopilot: Autopilot,
+    custom_mode: u32,
+    warning: Option<&str>,
+) -> (TakeoverKind, String) {
+    let pilot = match autopilot {
+        // MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED, RATTITUDE.
+        Autopilot::Px4 => matches!((custom_mode >> 16) & 0xFF, 1 | 2 | 3 | 5 | 7 | 8),
+        // STABILIZE, ACRO, ALT_HOLD, LOITER, DRIFT, SPORT, POSHOLD.
+        Autopilot::ArduPilot => matches!(custom_mode, 0 | 1 | 2 | 5 | 11 | 13 | 16),
+        Autopilot::Other => false,
+    };
+    if pilot {
+        return (TakeoverKind::PilotTakeover, "pilot_takeover".into());
+    }
+    let cause = warning.map(failsafe_cause).unwrap_or_else(|| {
+        format!(
+            "{} by the vehicle",
+            mode_name(autopilot, custom_mode).to_lowercase()
+        )
+    });
+    (TakeoverKind::Failsafe, format!("failsafe: {cause}"))
+}
+
+/// A failsafe's cause from the vehicle's warning, in a few words.
+fn failsafe_cause(text: &str) -> String {
+    let t = text.to_lowercase();
+    let known = [
+        ("offboard", "offboard loss"),
+        ("battery", "low battery"),
+        ("geofence", "geofence"),
+        ("gcs", "ground station link loss"),
+        ("data link", "ground station link loss"),
+        ("rc ", "rc loss"),
+        ("position", "position loss"),
+    ];
+    known
+        .iter()
+        .find(|(k, _)| t.contains(k))
+        .map_or_else(|| text.to_string(), |(_, c)| c.to_string())
+}
+
 /// Vertical speed limit of the altitude hold (m/s).
 pub const VZ_LIMIT: f64 = 0.5;
 /// Altitude hold gain (1/s).
@@ -258,6 +326,16 @@ pub struct Controller {
     streaming_since: Option<Instant>,
     last_sent: HashMap<u32, Instant>,
     epoch: Instant,
+    /// Since when the vehicle has flown in the mode the link put it in (armed, OFFBOARD
+    /// or GUIDED) under a flight command; whether it was seen in the air since.
+    engaged: Option<Instant>,
+    airborne_seen: bool,
+    /// The vehicle is no longer the gateway's: nothing but an emergency stop goes out
+    /// until the next takeoff (an operator's).
+    takeover: Option<Takeover>,
+    last_tick: Option<Instant>,
+    /// After a gap in the ticks: nothing goes out until a heartbeat at or after this.
+    resync: Option<Instant>,
 }
 
 impl Controller {
@@ -269,7 +347,22 @@ impl Controller {
             streaming_since: None,
             last_sent: HashMap::new(),
             epoch: now,
+            engaged: None,
+            airborne_seen: false,
+            takeover: None,
+            last_tick: None,
+            resync: None,
         }
+    }
+
+    /// Whether (and how) the vehicle took itself out of the gateway's hands.
+    pub fn takeover(&self) -> Option<&Takeover> {
+        self.takeover.as_ref()
+    }
+
+    /// Whether the link waits for the vehicle to speak afresh after a stall.
+    pub fn resyncing(&self) -> bool {
+        self.resync.is_some()
     }
 
     /// The command being carried out.
@@ -293,15 +386,144 @@ impl Controller {
             Command::Land | Command::EmergencyStop => self.hold_alt = None,
             Command::Hover => {}
         }
+        // The flight's engagement lasts through the gateway's own Land (a pilot can still
+        // take it then), and ends with the emergency stop or a new takeoff.
+        if cmd == Command::EmergencyStop || (!same_kind && matches!(cmd, Command::Takeoff { .. })) {
+            self.engaged = None;
+            self.airborne_seen = false;
+        }
+        if matches!(cmd, Command::Takeoff { .. }) {
+            self.release(now);
+        }
         self.cmd = Some(cmd);
+    }
+
+    /// An operator's takeoff of this drone: after a takeover it is the gateway's again.
+    pub fn release(&mut self, now: Instant) {
+        if self.takeover.take().is_some() {
+            tracing::warn!("takeoff after the vehicle's takeover: the gateway flies it again");
+            self.engaged = None;
+            self.airborne_seen = false;
+            self.since = now;
+            self.last_sent.clear();
+        }
+    }
+
+    /// Judges what the vehicle says against what it was told: once it flies in the mode
+    /// the link put it in, leaving that mode, disarming, or landing is the vehicle's (or
+    /// its pilot's) doing.
+    fn watch(&mut self, v: &VehicleState, now: Instant) -> Option<Takeover> {
+        let cmd = self.cmd?;
+        let landing = cmd == Command::Land;
+        if !is_flight(cmd) && !landing {
+            return None;
+        }
+        let hb = v.last_heartbeat?;
+        let in_mode = match v.autopilot {
+            Autopilot::Px4 => v.in_px4_mode(PX4_MAIN_OFFBOARD, None),
+            Autopilot::ArduPilot => v.custom_mode == COPTER_GUIDED,
+            Autopilot::Other => return None,
+        };
+        let Some(engaged) = self.engaged else {
+            if !landing && v.armed && in_mode && hb >= self.since {
+                self.engaged = Some(now);
+            }
+            return None;
+        };
+        if v.airborne(now) {
+            self.airborne_seen = true;
+        }
+        if hb < engaged {
+            return None;
+        }
+        let mode = v.mode();
+        let warning = v
+            .warning
+            .as_ref()
+            .filter(|(_, at)| now.saturating_duration_since(*at) < Duration::from_secs(10))
+            .map(|(t, _)| t.clone());
+        let words = match &warning {
+            Some(w) => format!("mode {mode}; \"{w}\""),
+            None => format!("mode {mode}"),
+        };
+        let (kind, reason) = if landing {
+            // Under the gateway's own Land the landing mode, the disarm and the ground are
+            // its doing; a pilot's mode, or out of its mode a failsafe the vehicle
+            // announced since it flew (as after a stall of the gateway), are not.
+            let failsafe = warning.as_deref().filter(|w| {
+                w.to_lowercase().contains("failsafe")
+                    && v.warning.as_ref().is_some_and(|(_, at)| *at >= engaged)
+            });
+            let (kind, reason) = classify_mode(v.autopilot, v.custom_mode, failsafe);
+            let ours = kind == TakeoverKind::Failsafe && failsafe.is_none();
+            if in_mode || ours {
+                return None;
+            }
+            (kind, reason)
+        } else if !in_mode {
+            classify_mode(v.autopilot, v.custom_mode, warning.as_deref())
+        } else if !v.armed {
+            (TakeoverKind::Disarmed, "disarmed".to_string())
+        } else if self.airborne_seen && v.landed_state == MavLandedState::MAV_LANDED_STATE_ON_GROUND
+        {
+            (TakeoverKind::Landed, "landed".to_string())
+        } else {
+            return None;
+        };
+        let reason = if !v.armed && kind == TakeoverKind::Failsafe {
+            format!("{reason} (disarmed)")
+        } else {
+            reason
+        };
+        Some(Takeover {
+            kind,
+            reason,
+            words,
+        })
     }
 
     /// The messages to send now.
     pub fn tick(&mut self, v: &VehicleState, now: Instant) -> Vec<MavMessage> {
         let mut out = Vec::new();
+        // A gap in the ticks: the gateway (or this task) stalled, and the vehicle may have
+        // acted on its own meanwhile. Nothing goes out from the state held before the gap
+        // until a heartbeat that surely came after it (one heartbeat period later: the
+        // socket's backlog is read first) says where the vehicle is.
+        if self
+            .last_tick
+            .is_some_and(|t| now.saturating_duration_since(t) > STALL)
+        {
+            tracing::warn!(
+                gap_s = now
+                    .saturating_duration_since(self.last_tick.unwrap_or(now))
+                    .as_secs_f64(),
+                "the link's ticks stalled: waiting for the vehicle's word before sending"
+            );
+            self.resync = Some(now + RESYNC);
+        }
+        self.last_tick = Some(now);
         let Some(cmd) = self.cmd else {
             return out;
         };
+        let kill = cmd == Command::EmergencyStop;
+        if let Some(t) = self.resync {
+            if v.heartbeat_since(t) {
+                self.resync = None;
+            } else if !kill {
+                self.streaming_since = None;
+                return out;
+            }
+        }
+        if self.takeover.is_none() {
+            if let Some(t) = self.watch(v, now) {
+                tracing::warn!(reason = %t.reason, words = %t.words, "the vehicle left the gateway's hands: sending it nothing more");
+                self.takeover = Some(t);
+            }
+        }
+        if self.takeover.is_some() && !kill {
+            self.streaming_since = None;
+            return out;
+        }
         let (ts, tc) = v.target.unwrap_or((1, 1));
         let mut stream = None;
         match cmd {
@@ -719,6 +941,237 @@ mod tests {
             "{sp:?}"
         );
         assert_eq!((sp.vx, sp.vy, sp.vz), (0.2, 0.0, 0.0));
+    }
+
+    fn said(v: &mut VehicleState, text: &str, now: Instant) {
+        v.apply(
+            1,
+            1,
+            &MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                severity: MavSeverity::MAV_SEVERITY_WARNING,
+                text: text.into(),
+                ..Default::default()
+            }),
+            now,
+        );
+    }
+
+    fn setpoints(out: &[MavMessage]) -> usize {
+        out.iter()
+            .filter(|m| matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_)))
+            .count()
+    }
+
+    /// A controller flying a velocity, engaged by an armed OFFBOARD heartbeat; the time
+    /// after its last tick.
+    fn engaged_px4(t0: Instant) -> (Controller, Instant) {
+        let mut c = Controller::new(t0);
+        c.set_command(
+            Command::Velocity {
+                velocity: Arena3::new(0.3, 0.0, 0.0),
+                altitude: 1.0,
+            },
+            t0,
+        );
+        for k in 0..3 {
+            let now = t0 + Duration::from_millis(100 * k);
+            let v = px4_vehicle(now, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+            assert_eq!(setpoints(&c.tick(&v, now)), 1, "tick {k}");
+        }
+        assert!(c.takeover().is_none());
+        (c, t0 + Duration::from_millis(300))
+    }
+
+    #[test]
+    fn a_safety_pilots_mode_switch_gets_nothing_more_not_even_land() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        // The pilot flips the RC mode switch to POSCTL.
+        let v = px4_vehicle(t1, px4_custom_mode(3, 0), true);
+        assert!(c.tick(&v, t1).is_empty());
+        let t = c.takeover().expect("taken over").clone();
+        assert_eq!(t.kind, TakeoverKind::PilotTakeover);
+        assert_eq!(t.reason, "pilot_takeover");
+        assert!(t.words.contains("POSCTL"), "{t:?}");
+        for (k, cmd) in [Command::Hover, Command::Land].into_iter().enumerate() {
+            let now = t1 + Duration::from_millis(100 * (k as u64 + 1));
+            c.set_command(cmd, now);
+            assert!(c.tick(&v, now).is_empty(), "{cmd:?}");
+        }
+        // The emergency stop still goes out.
+        let now = t1 + Duration::from_millis(400);
+        c.set_command(Command::EmergencyStop, now);
+        assert!(matches!(&c.tick(&v, now)[..], [MavMessage::COMMAND_LONG(k)]
+            if k.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM));
+    }
+
+    #[test]
+    fn under_the_gateways_land_only_a_pilot_or_a_failsafe_of_its_own_takes_it() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        c.set_command(Command::Land, t1);
+        // Its own landing mode, then disarmed on the ground: the gateway's doing.
+        let landing = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND), true);
+        c.tick(&landing, t1);
+        let down = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND), false);
+        c.tick(&down, t1 + Duration::from_millis(100));
+        assert!(c.takeover().is_none());
+        // The pilot switches to POSCTL during the landing: nothing more, not the Land.
+        let t2 = t1 + Duration::from_millis(200);
+        let pilot = px4_vehicle(t2, px4_custom_mode(3, 0), true);
+        assert!(c.tick(&pilot, t2).is_empty());
+        assert_eq!(
+            c.takeover().map(|t| t.kind),
+            Some(TakeoverKind::PilotTakeover)
+        );
+        // A failsafe announced since it flew (the gateway froze, then sent Land): named.
+        let (mut c, t1) = engaged_px4(t0);
+        c.set_command(Command::Land, t1);
+        let mut held = px4_vehicle(
+            t1,
+            px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+            true,
+        );
+        said(
+            &mut held,
+            "Failsafe activated: offboard signal lost, holding",
+            t1,
+        );
+        assert!(c.tick(&held, t1).is_empty());
+        assert_eq!(
+            c.takeover().expect("taken over").reason,
+            "failsafe: offboard loss"
+        );
+    }
+
+    #[test]
+    fn a_failsafe_is_named_from_the_vehicles_own_warning() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        let mut v = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND), true);
+        said(&mut v, "Failsafe activated: low battery, landing", t1);
+        assert_eq!(setpoints(&c.tick(&v, t1)), 0);
+        let t = c.takeover().expect("taken over");
+        assert_eq!(t.kind, TakeoverKind::Failsafe);
+        assert_eq!(t.reason, "failsafe: low battery");
+        assert!(
+            t.words.contains("AUTO.LAND") && t.words.contains("low battery, landing"),
+            "{t:?}"
+        );
+        // Without a warning, the mode names it.
+        let (mut c, t1) = engaged_px4(t0);
+        let v = px4_vehicle(
+            t1,
+            px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+            true,
+        );
+        c.tick(&v, t1);
+        assert_eq!(
+            c.takeover().expect("taken over").reason,
+            "failsafe: auto.loiter by the vehicle"
+        );
+    }
+
+    #[test]
+    fn disarming_in_offboard_takes_it_out_and_only_a_takeoff_gives_it_back() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        let v = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), false);
+        assert!(c.tick(&v, t1).is_empty());
+        assert_eq!(c.takeover().map(|t| t.kind), Some(TakeoverKind::Disarmed));
+        // Still nothing on the next ticks (no re-arm, no OFFBOARD request).
+        for k in 1..5 {
+            let now = t1 + Duration::from_millis(100 * k);
+            assert!(c.tick(&v, now).is_empty());
+        }
+        // An operator's takeoff: the gateway flies it again.
+        let t2 = t1 + Duration::from_millis(600);
+        c.set_command(Command::Takeoff { altitude: 1.0 }, t2);
+        assert!(c.takeover().is_none());
+        assert_eq!(setpoints(&c.tick(&v, t2)), 1);
+    }
+
+    #[test]
+    fn before_it_flies_in_offboard_nothing_is_the_vehicles_doing() {
+        // A takeoff from AUTO.LOITER, disarmed: the mode and the disarm are expected.
+        let t0 = Instant::now();
+        let mut c = Controller::new(t0);
+        c.set_command(Command::Takeoff { altitude: 1.0 }, t0);
+        for k in 0..15 {
+            let now = t0 + Duration::from_millis(100 * k);
+            let v = px4_vehicle(
+                now,
+                px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+                false,
+            );
+            assert_eq!(setpoints(&c.tick(&v, now)), 1);
+        }
+        assert!(c.takeover().is_none());
+    }
+
+    #[test]
+    fn after_a_stall_nothing_goes_out_until_the_vehicle_speaks_afresh() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        // The process was stopped for 1.5 s; the vehicle's last words are from before.
+        let resumed = t1 + Duration::from_millis(1500);
+        let old = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        assert!(c.tick(&old, resumed).is_empty());
+        assert!(c.resyncing());
+        // A heartbeat soon after the resume may be the socket's backlog: still nothing.
+        let soon = resumed + Duration::from_millis(200);
+        let backlog = px4_vehicle(soon, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        assert!(c.tick(&backlog, soon).is_empty());
+        // The fresh word: it failsafed meanwhile. Judged, and nothing is sent.
+        let fresh_at = resumed + RESYNC + Duration::from_millis(50);
+        let mut fresh = px4_vehicle(
+            fresh_at,
+            px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
+            false,
+        );
+        said(&mut fresh, "Failsafe: offboard lost", fresh_at);
+        assert!(c.tick(&fresh, fresh_at).is_empty());
+        assert!(!c.resyncing());
+        let t = c.takeover().expect("taken over");
+        assert_eq!(t.reason, "failsafe: offboard loss (disarmed)");
+    }
+
+    #[test]
+    fn after_a_stall_a_vehicle_that_held_on_is_flown_on() {
+        let t0 = Instant::now();
+        let (mut c, t1) = engaged_px4(t0);
+        let resumed = t1 + Duration::from_millis(1200);
+        let old = px4_vehicle(t1, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        assert!(c.tick(&old, resumed).is_empty());
+        // The link ticks on meanwhile; its vehicle's words are still the old ones.
+        let mut now = resumed;
+        while now + Duration::from_millis(100) < resumed + RESYNC {
+            now += Duration::from_millis(100);
+            assert!(c.tick(&old, now).is_empty());
+        }
+        let fresh_at = resumed + RESYNC;
+        let fresh = px4_vehicle(fresh_at, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        assert_eq!(setpoints(&c.tick(&fresh, fresh_at)), 1);
+        assert!(c.takeover().is_none());
+    }
+
+    #[test]
+    fn modes_are_read_as_a_pilots_or_the_vehicles() {
+        use TakeoverKind::*;
+        let px4 = |main, sub| classify_mode(Autopilot::Px4, px4_custom_mode(main, sub), None).0;
+        assert_eq!(px4(3, 0), PilotTakeover); // POSCTL
+        assert_eq!(px4(2, 0), PilotTakeover); // ALTCTL
+        assert_eq!(px4(1, 0), PilotTakeover); // MANUAL
+        assert_eq!(px4(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND), Failsafe);
+        let ardu = |m| classify_mode(Autopilot::ArduPilot, m, None).0;
+        assert_eq!(ardu(5), PilotTakeover); // LOITER
+        assert_eq!(ardu(0), PilotTakeover); // STABILIZE
+        assert_eq!(ardu(6), Failsafe); // RTL
+        assert_eq!(ardu(9), Failsafe); // LAND
+        assert_eq!(
+            classify_mode(Autopilot::ArduPilot, 9, Some("GCS Failsafe")).1,
+            "failsafe: ground station link loss"
+        );
     }
 
     #[test]

@@ -27,12 +27,13 @@ use tokio::net::UdpSocket;
 use tokio::task::JoinHandle;
 
 use super::dynamics::{DynamicsParams, Vehicle};
-use super::{BodyState, Faults, Registry};
+use super::{BodyState, Faults, Registry, Way};
 use crate::frames::{Arena3, Ned};
 use crate::link::mavlink::codec::{self, TYPE_MASK_IGNORE_VELOCITY};
 use crate::link::mavlink::control::{
-    px4_custom_mode, COPTER_GUIDED, COPTER_LAND, FORCE_DISARM_MAGIC, PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_TAKEOFF,
+    px4_custom_mode, COPTER_GUIDED, COPTER_LAND, COPTER_LOITER, FORCE_DISARM_MAGIC, PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_TAKEOFF,
 };
 use params::Params;
 
@@ -105,6 +106,7 @@ pub struct SetpointSeen {
 #[derive(Debug, Clone, Default)]
 pub struct SimObserved {
     pub first_setpoint_at: Option<Instant>,
+    pub last_setpoint_at: Option<Instant>,
     pub setpoints: u64,
     pub last_setpoint: Option<SetpointSeen>,
     /// Distinct type_masks seen.
@@ -130,6 +132,13 @@ pub struct SimObserved {
     pub packets_out: u64,
     pub armed: bool,
     pub mode: String,
+    /// The vehicle's own failsafes, in the words of its STATUSTEXT.
+    pub failsafes: Vec<String>,
+    /// When its safety pilot took it (an RC mode switch), if they did.
+    pub pilot_takeover_at: Option<Instant>,
+    /// The mode its heartbeats say, and when the first heartbeat saying it went out.
+    pub mode_told: Option<(String, Instant)>,
+    pub battery_v: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -156,10 +165,20 @@ struct State {
     takeoff_alt: Option<f64>,
     last_gcs_heartbeat: Option<Instant>,
     battery_v: f64,
+    /// STATUSTEXTs to send (severity, text).
+    texts: Vec<(MavSeverity, String)>,
     obs: SimObserved,
 }
 
 impl State {
+    /// A failsafe of the vehicle's own: it says so (STATUSTEXT, as PX4 and ArduPilot do)
+    /// and is recorded for the tests.
+    fn failsafe(&mut self, text: &str, now: Instant) {
+        self.obs.failsafe_at = Some(now);
+        self.obs.failsafes.push(text.to_string());
+        self.texts
+            .push((MavSeverity::MAV_SEVERITY_CRITICAL, text.to_string()));
+    }
     fn custom_mode(&self) -> u32 {
         let Mode::Custom(m) = self.mode;
         m
@@ -228,7 +247,7 @@ impl Tx {
         if self.faults.is_dead() {
             return;
         }
-        if self.faults.drop_packet(&mut *lock(&self.rng)) {
+        if self.faults.drop_packet(&mut *lock(&self.rng), Way::Out) {
             return;
         }
         let Some(to) = *lock(&self.peer) else {
@@ -314,6 +333,7 @@ impl SimMav {
             takeoff_alt: None,
             last_gcs_heartbeat: None,
             battery_v: tuning.battery_v,
+            texts: Vec::new(),
             obs: SimObserved::default(),
         };
         st.set_mode(initial_mode);
@@ -366,6 +386,35 @@ impl SimMav {
         lock(&self.state).vehicle.position
     }
 
+    /// Its safety pilot flips the RC mode switch: PX4 to POSCTL, ArduPilot to LOITER, and
+    /// with centred sticks it holds where it is (off the ground; on it, nothing changes).
+    pub fn pilot_takeover(&self) {
+        let mut st = lock(&self.state);
+        let m = if st.ardupilot {
+            COPTER_LOITER
+        } else {
+            px4_custom_mode(PX4_MAIN_POSCTL, 0)
+        };
+        st.set_mode(m);
+        st.obs.pilot_takeover_at = Some(Instant::now());
+        tracing::warn!(mode = %st.mode_name(), "sim vehicle: the safety pilot takes it");
+    }
+
+    /// A failsafe of its own that lands it (a low battery's), with its STATUSTEXT.
+    pub fn battery_failsafe(&self) {
+        let mut st = lock(&self.state);
+        let now = Instant::now();
+        st.failsafe("Failsafe activated: low battery level, landing", now);
+        if st.armed {
+            st.start_landing(now);
+        }
+    }
+
+    /// Sets its battery's voltage (it drains on from there while armed).
+    pub fn set_battery_v(&self, v: f64) {
+        lock(&self.state).battery_v = v;
+    }
+
     /// Stops the vehicle's tasks (it vanishes: no more packets, no more physics).
     pub fn shutdown(&self) {
         for t in &self.tasks {
@@ -391,7 +440,7 @@ async fn receive(
                 continue;
             }
         };
-        if tx.faults.is_dead() || tx.faults.drop_packet(&mut *lock(&tx.rng)) {
+        if tx.faults.is_dead() || tx.faults.drop_packet(&mut *lock(&tx.rng), Way::In) {
             continue;
         }
         let d = codec::decode_datagram(buf.get(..n).unwrap_or(&[]));
@@ -445,6 +494,7 @@ fn handle(
             let mask = sp.type_mask.bits();
             st.obs.setpoints += 1;
             st.obs.first_setpoint_at.get_or_insert(now);
+            st.obs.last_setpoint_at = Some(now);
             if !st.obs.type_masks.contains(&mask) {
                 st.obs.type_masks.push(mask);
             }
@@ -861,7 +911,7 @@ fn flight_target(st: &mut State, tuning: &SimMavTuning, now: Instant) -> Arena3 
     // PX4 offboard loss: hold, then land.
     if st.is_px4(PX4_MAIN_OFFBOARD, None) && setpoint_age.is_none_or(|a| a > offboard_loss) {
         tracing::info!("sim vehicle: offboard lost, holding");
-        st.obs.failsafe_at = Some(now);
+        st.failsafe("Failsafe activated: offboard signal lost, holding", now);
         st.set_mode(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER));
     }
     if let Some(t) = st.obs.failsafe_at {
@@ -882,7 +932,7 @@ fn flight_target(st: &mut State, tuning: &SimMavTuning, now: Instant) -> Arena3 
             .last_gcs_heartbeat
             .is_none_or(|t| now.saturating_duration_since(t) > gcs_loss)
     {
-        st.obs.failsafe_at = Some(now);
+        st.failsafe("GCS Failsafe: landing", now);
         st.start_landing(now);
     }
     let z = st.vehicle.position.z;
@@ -947,6 +997,7 @@ async fn physics(
             }
         }
         st.obs.armed = st.armed;
+        st.obs.battery_v = st.battery_v;
         registry.set(
             &name,
             BodyState {
@@ -969,8 +1020,8 @@ async fn telemetry(tx: Arc<Tx>, state: Arc<Mutex<State>>, tuning: Arc<SimMavTuni
         tick.tick().await;
         let now = Instant::now();
         let msgs: Vec<MavMessage> = {
-            let st = lock(&state);
-            STREAMED
+            let mut st = lock(&state);
+            let msgs: Vec<MavMessage> = STREAMED
                 .iter()
                 .filter(|id| {
                     let Some(every) = st.interval(**id, &tuning) else {
@@ -986,8 +1037,31 @@ async fn telemetry(tx: Arc<Tx>, state: Arc<Mutex<State>>, tuning: Arc<SimMavTuni
                     due
                 })
                 .filter_map(|id| st.message(*id))
-                .collect()
+                .collect();
+            let told = st.obs.mode_told.as_ref().map(|(m, _)| m.clone());
+            if msgs.iter().any(|m| matches!(m, MavMessage::HEARTBEAT(_)))
+                && told.as_ref() != Some(&st.obs.mode)
+            {
+                st.obs.mode_told = Some((st.obs.mode.clone(), now));
+            }
+            msgs
         };
+        let texts: Vec<MavMessage> = lock(&state)
+            .texts
+            .drain(..)
+            .map(|(severity, text)| {
+                MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                    severity,
+                    text: text.as_str().into(),
+                    ..Default::default()
+                })
+            })
+            .collect();
+        // A warning goes out three times: STATUSTEXT has no acknowledgement and the
+        // link may lose one.
+        for m in texts.iter().chain(&texts).chain(&texts) {
+            tx.send(m.clone());
+        }
         for m in msgs {
             tx.send(m);
         }
@@ -1019,6 +1093,7 @@ mod tests {
             takeoff_alt: None,
             last_gcs_heartbeat: None,
             battery_v: 16.0,
+            texts: Vec::new(),
             obs: SimObserved::default(),
         }
     }
