@@ -121,7 +121,17 @@ fn a_second_signal_is_the_emergency_stop() {
     });
     serve.signal("TERM");
     let status = serve.wait_exit(Duration::from_secs(20));
-    assert!(status.success(), "{status:?}");
+    // 4: the emergency stop cut motors in the air (0 is "landed under command" only).
+    assert_eq!(status.code(), Some(4), "{status:?}");
+    assert!(
+        serve
+            .err
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains("cut the motors of") && l.contains("p1")),
+        "stderr does not name the drones"
+    );
     for v in serve.sim_report() {
         assert_eq!(v["emergency_stopped"], true, "{v}");
         assert_eq!(v["armed"], false, "{v}");

@@ -400,3 +400,43 @@ async fn a_gateway_frozen_mid_pursuit_ends_the_mission_and_retakes_no_vehicle() 
     .await;
     landed_under_command(&r.sim, &["p3"]).await;
 }
+
+/// The Crazyflie's supervisor is its word: locked in flight (the watchdog or a stop cut
+/// its motors; a Crazyflie has no RC for a pilot to take it), it is lost to the mission
+/// and the gateway sends it nothing more, not even the landing the rest get.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_crazyflie_whose_supervisor_locked_is_lost_and_sent_nothing_more() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig(config(tmp.path(), ""), false).await;
+    let (mission, _) = pursuing(&r).await;
+    let p3 = || {
+        r.sim
+            .report()
+            .into_iter()
+            .find(|v| v.name == "p3")
+            .expect("p3")
+    };
+    assert!(r.sim.vehicle_fault("p3", VehicleFault::PilotTakeover));
+    let s = mission.await.unwrap();
+    assert_eq!(s.outcome, "vehicle_lost", "{s:#?}");
+    let reason = s.reason.clone().unwrap_or_default();
+    assert!(
+        reason.contains("p3: motors cut") && reason.contains("locked"),
+        "{reason}"
+    );
+    landed_under_command(&r.sim, &["p1", "p2", "evader"]).await;
+    assert_eq!(
+        r.fleet.lost("p3").map(|t| t.kind),
+        Some(TakeoverKind::MotorsCut)
+    );
+    // Over the next second, not one setpoint: neither the mission's nor the watchdog's.
+    let before = p3().setpoints_rx;
+    let t = Instant::now();
+    until(Duration::from_secs(3), "a second", || {
+        t.elapsed() > Duration::from_secs(1)
+    })
+    .await;
+    assert_eq!(p3().setpoints_rx, before, "{:?}", p3());
+    assert!(matches!(r.fleet.takeoff(None, 1.0), Err(Refusal::VehicleLost(m)) if m.contains("p3")));
+}

@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
 use tokio::sync::{mpsc, watch};
 
-use super::{Command, DroneLink, LinkError, LinkOptions, Telemetry};
+use super::{Command, DroneLink, LinkError, LinkOptions, Takeover, Telemetry};
 use crate::frames::Arena3;
 use packet::PackedPosition;
 use supervisor::{Evidence, Report, SupervisorBits};
@@ -126,6 +126,12 @@ struct State {
     report: Option<Report>,
     /// When a flight command (takeoff, velocity, hover) was last given.
     last_flight_command: Option<Instant>,
+    /// When the current run of flight commands began (None: not flying under the gateway).
+    flight_since: Option<Instant>,
+    /// The vehicle's word that it is no longer the gateway's (see
+    /// [`supervisor::takeover`]): latched; nothing but the emergency stop is sent until an
+    /// operator's takeoff.
+    takeover: Option<Takeover>,
 }
 
 struct Shared {
@@ -237,6 +243,8 @@ impl CrtpLink {
                 warned_no_pose: false,
                 report: None,
                 last_flight_command: None,
+                flight_since: None,
+                takeover: None,
             }),
             outbox,
             shutdown,
@@ -550,11 +558,22 @@ async fn log_session(shared: Arc<Shared>) -> Result<(), String> {
             .map(|v| v.to_f64_lossy())
             .filter(|v| v.is_finite());
         if let Some(bits) = bits {
-            shared.lock().report = Some(Report {
+            let r = Report {
                 bits,
                 vbat,
                 at: Instant::now(),
-            });
+            };
+            let mut s = shared.lock();
+            s.report = Some(r);
+            if s.takeover.is_none() {
+                if let Some(t) = supervisor::takeover(&r, s.flight_since) {
+                    tracing::error!(uri = %shared.uri, reason = %t.reason, words = %t.words,
+                        "the Crazyflie left the gateway's hands: sending it nothing more");
+                    s.takeover = Some(t);
+                    s.flight_since = None;
+                    s.cmd = None;
+                }
+            }
         }
     }
 }
@@ -562,8 +581,22 @@ async fn log_session(shared: Arc<Shared>) -> Result<(), String> {
 impl DroneLink for CrtpLink {
     fn command(&self, cmd: Command) {
         let mut s = self.shared.lock();
+        let now = Instant::now();
+        if matches!(cmd, Command::Takeoff { .. }) && s.takeover.take().is_some() {
+            tracing::warn!(uri = %self.shared.uri,
+                "takeoff after the vehicle's takeover: the gateway flies it again");
+        }
+        if s.takeover.is_some() && cmd != Command::EmergencyStop {
+            // The vehicle's word stands: nothing but the emergency stop until a takeoff.
+            return;
+        }
         if is_flight(Some(cmd)) {
-            s.last_flight_command = Some(Instant::now());
+            s.last_flight_command = Some(now);
+            if !is_flight(s.cmd) {
+                s.flight_since = Some(now);
+            }
+        } else {
+            s.flight_since = None;
         }
         match cmd {
             Command::Takeoff { altitude } | Command::Velocity { altitude, .. } => {
@@ -626,6 +659,7 @@ impl DroneLink for CrtpLink {
         };
         (t.armed, t.airborne) = supervisor::confirm(&evidence, now);
         t.battery_v = s.report.and_then(|r| r.vbat);
+        t.takeover = s.takeover.clone();
         t.packets_in = s.packets_in;
         t.packets_out = s.packets_out;
         t.packets_dropped = s.packets_dropped;
@@ -681,6 +715,8 @@ mod tests {
             warned_no_pose: false,
             report: None,
             last_flight_command: None,
+            flight_since: None,
+            takeover: None,
         };
         assert!((alt_hold(Some(0.8), Some(1.0), &mut s, "t") - 0.2).abs() < 1e-12);
         assert_eq!(alt_hold(Some(0.0), Some(3.0), &mut s, "t"), ALT_VZ_MAX);

@@ -26,6 +26,8 @@
 
 use std::time::{Duration, Instant};
 
+use crate::link::{Takeover, TakeoverKind};
+
 /// A supervisor report older than this is not believed (the link logs it every 100 ms).
 pub const REPORT_STALE: Duration = Duration::from_millis(500);
 /// Height above which mocap counts a Crazyflie as in the air (m); the fleet's own
@@ -132,6 +134,36 @@ pub fn confirm(e: &Evidence, now: Instant) -> (bool, bool) {
             }
         },
     }
+}
+
+/// The vehicle's word that it is no longer the gateway's: a report sent since the flight
+/// began (`flight_since`, when the current run of flight commands started) that says its
+/// supervisor locked (the watchdog or an emergency stop cut the motors; a restart is
+/// needed), it crashed, or it tumbled. Before any flight, or on a report older than the
+/// flight, nothing is judged.
+pub fn takeover(r: &Report, flight_since: Option<Instant>) -> Option<Takeover> {
+    let since = flight_since?;
+    if r.at < since {
+        return None;
+    }
+    let (kind, reason) = if r.bits.is_locked() {
+        (TakeoverKind::MotorsCut, "motors cut")
+    } else if r.bits.is_crashed() {
+        (TakeoverKind::Crashed, "crashed")
+    } else if r.bits.is_tumbled() {
+        (TakeoverKind::Failsafe, "failsafe: tumbled")
+    } else {
+        return None;
+    };
+    Some(Takeover {
+        kind,
+        reason: reason.into(),
+        words: format!(
+            "supervisor {} (supervisor.info 0x{:04x})",
+            r.bits.mode().unwrap_or("?"),
+            r.bits.0
+        ),
+    })
 }
 
 #[cfg(test)]
@@ -246,6 +278,40 @@ mod tests {
         assert_eq!(
             confirm(&ev(None, Some(0.01), true, true), now),
             (true, false)
+        );
+    }
+
+    #[test]
+    fn a_lock_a_crash_or_a_tumble_in_flight_is_the_vehicles_word() {
+        let t0 = Instant::now();
+        let flight = Some(t0);
+        let at = t0 + Duration::from_millis(100);
+        let judge = |bits: u16, at: Instant, since: Option<Instant>| {
+            takeover(&rep(bits, at).unwrap(), since).map(|t| (t.kind, t.reason))
+        };
+        use TakeoverKind::*;
+        assert_eq!(
+            judge(B::IS_LOCKED, at, flight),
+            Some((MotorsCut, "motors cut".into()))
+        );
+        assert_eq!(
+            judge(B::IS_CRASHED, at, flight),
+            Some((Crashed, "crashed".into()))
+        );
+        assert_eq!(
+            judge(B::IS_TUMBLED | B::IS_FLYING, at, flight),
+            Some((Failsafe, "failsafe: tumbled".into()))
+        );
+        // Flying normally; before any flight; a report from before the flight began.
+        assert_eq!(judge(0x1B, at, flight), None);
+        assert_eq!(judge(B::IS_LOCKED, at, None), None);
+        assert_eq!(judge(B::IS_LOCKED, t0, Some(at)), None);
+        let words = takeover(&rep(B::IS_LOCKED, at).unwrap(), flight)
+            .unwrap()
+            .words;
+        assert!(
+            words.contains("locked") && words.contains("0x0040"),
+            "{words}"
         );
     }
 }
