@@ -10,12 +10,13 @@ mod common;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use common::{apf, until};
 use dacoop::arena::Arena;
 use dacoop::gateway::config::GatewayConfig;
 use dacoop::gateway::{fly_mission, Fleet, GatewayError, MissionHandle, Phase, Refusal};
-use dacoop::policy::{self, Decisions, Policy, PolicyError, Runner};
+use dacoop::policy::{Decisions, Policy, PolicyError, Runner};
 use dacoop::sim::fleet::SimFleet;
 
 fn config(dir: &Path, extra_safety: &str) -> GatewayConfig {
@@ -45,19 +46,6 @@ async fn rig(cfg: GatewayConfig) -> Rig {
         fleet,
         cfg,
         arena,
-    }
-}
-
-fn apf() -> Arc<dyn Policy> {
-    policy::from_spec("apf", 4000.0 / 7.0, 1e7, false).unwrap()
-}
-
-/// Polls `cond` every 20 ms until it holds, or fails after `within`.
-async fn until(within: Duration, what: &str, mut cond: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !cond() {
-        assert!(t.elapsed() < within, "{what}: not within {within:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
 

@@ -21,26 +21,38 @@ fn f(v: &Value, k: &str) -> f64 {
     v[k].as_f64().unwrap_or(f64::NAN)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
-    if !require_python("pymavlink.mavutil", "pymavlink") {
-        return;
-    }
-    let vehicle = PythonPeer::spawn("mavlink_vehicle.py", &["60"]);
-    let snapshot = || vehicle.lines();
-    let has = |name: &str| ev(&snapshot(), name).next().is_some();
-
+/// Starts the pymavlink vehicle (`tests/support/mavlink_vehicle.py` with `args`) and
+/// connects a link to the port it says it listens on.
+async fn vehicle_and_link(args: &[&str]) -> (PythonPeer, MavlinkLink) {
+    let vehicle = PythonPeer::spawn("mavlink_vehicle.py", args);
     assert!(
-        wait_until(Duration::from_secs(20), || has("listening")).await,
+        wait_until(Duration::from_secs(20), || ev(
+            &vehicle.lines(),
+            "listening"
+        )
+        .next()
+        .is_some())
+        .await,
         "the Python vehicle did not start"
     );
-    let port = ev(&snapshot(), "listening")
+    let port = ev(&vehicle.lines(), "listening")
         .next()
         .and_then(|e| e["port"].as_u64())
         .expect("port");
     let link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{port}"), &LinkOptions::default())
         .await
         .expect("link");
+    (vehicle, link)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pymavlink_vehicle_is_armed_flown_offboard_and_landed() {
+    if !require_python("pymavlink.mavutil", "pymavlink") {
+        return;
+    }
+    let (vehicle, link) = vehicle_and_link(&["60"]).await;
+    let snapshot = || vehicle.lines();
+    let has = |name: &str| ev(&snapshot(), name).next().is_some();
     assert!(
         wait_until(Duration::from_secs(5), || link.telemetry().connected).await,
         "never heard the pymavlink vehicle"
@@ -141,20 +153,9 @@ async fn a_pymavlink_vehicle_taken_by_its_pilot_gets_nothing_more() {
     if !require_python("pymavlink.mavutil", "pymavlink") {
         return;
     }
-    let vehicle = PythonPeer::spawn("mavlink_vehicle.py", &["60", "2.0"]);
+    let (vehicle, link) = vehicle_and_link(&["60", "2.0"]).await;
     let snapshot = || vehicle.lines();
     let has = |name: &str| ev(&snapshot(), name).next().is_some();
-    assert!(
-        wait_until(Duration::from_secs(20), || has("listening")).await,
-        "the Python vehicle did not start"
-    );
-    let port = ev(&snapshot(), "listening")
-        .next()
-        .and_then(|e| e["port"].as_u64())
-        .expect("port");
-    let link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{port}"), &LinkOptions::default())
-        .await
-        .expect("link");
     link.command(Command::Takeoff { altitude: 1.0 });
     assert!(
         wait_until(Duration::from_secs(15), || {

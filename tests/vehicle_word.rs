@@ -11,11 +11,11 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::{apf, until};
 use dacoop::arena::Arena;
 use dacoop::gateway::config::GatewayConfig;
 use dacoop::gateway::{fly_mission, Fleet, GatewayError, MissionHandle, Phase, Refusal};
 use dacoop::link::TakeoverKind;
-use dacoop::policy::{self, Policy};
 use dacoop::sim::fleet::{SimFleet, VehicleFault};
 
 /// Missions run one at a time: each is a real-time flight of seven simulated components.
@@ -30,19 +30,6 @@ const NAV_TAKEOFF: u32 = 22;
 fn config(dir: &Path, safety: &str) -> GatewayConfig {
     let text = common::four_drone_config(dir, safety);
     GatewayConfig::parse(&text, Path::new("test.toml")).expect("test config")
-}
-
-fn apf() -> Arc<dyn Policy> {
-    policy::from_spec("apf", 4000.0 / 7.0, 1e7, false).unwrap()
-}
-
-/// Polls `cond` every 20 ms until it holds, or fails after `within`.
-async fn until(within: Duration, what: &str, mut cond: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !cond() {
-        assert!(t.elapsed() < within, "{what}: not within {within:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 struct Rig {

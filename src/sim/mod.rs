@@ -168,8 +168,8 @@ impl Faults {
         let ppm = self.loss_ppm.load(Relaxed);
         let every = u64::from(self.loss_every.load(Relaxed));
         let nth = self.seen[way as usize].fetch_add(1, Relaxed) + 1;
-        let drop =
-            (every > 0 && nth % every == 0) || (ppm > 0 && rng.random_range(0..1_000_000u32) < ppm);
+        let drop = (every > 0 && nth.is_multiple_of(every))
+            || (ppm > 0 && rng.random_range(0..1_000_000u32) < ppm);
         if drop {
             self.dropped
                 .fetch_add(1, std::sync::atomic::Ordering::Relaxed);

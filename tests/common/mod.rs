@@ -274,6 +274,22 @@ impl Drop for PythonPeer {
     }
 }
 
+/// The fixed-parameter APF policy (the paper's λ, η), for flights that test the gateway
+/// rather than a learned policy.
+pub fn apf() -> std::sync::Arc<dyn dacoop::policy::Policy> {
+    dacoop::policy::from_spec("apf", 4000.0 / 7.0, 1e7, false).unwrap()
+}
+
+/// Polls `cond` every 20 ms until it holds, or fails the test naming `what` after
+/// `within`.
+pub async fn until(within: std::time::Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let t = std::time::Instant::now();
+    while !cond() {
+        assert!(t.elapsed() < within, "{what}: not within {within:?}");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
 /// Polls `cond` every 10 ms until it holds (true) or `timeout` passes (false).
 pub async fn wait_until(timeout: std::time::Duration, mut cond: impl FnMut() -> bool) -> bool {
     let end = std::time::Instant::now() + timeout;

@@ -950,7 +950,6 @@ mod tests {
             &MavMessage::STATUSTEXT(STATUSTEXT_DATA {
                 severity: MavSeverity::MAV_SEVERITY_WARNING,
                 text: text.into(),
-                ..Default::default()
             }),
             now,
         );

@@ -1053,7 +1053,6 @@ async fn telemetry(tx: Arc<Tx>, state: Arc<Mutex<State>>, tuning: Arc<SimMavTuni
                 MavMessage::STATUSTEXT(STATUSTEXT_DATA {
                     severity,
                     text: text.as_str().into(),
-                    ..Default::default()
                 })
             })
             .collect();
