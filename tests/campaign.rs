@@ -369,6 +369,12 @@ fn over_the_api_a_campaign_holds_the_fleet_and_an_abort_ends_it_on_the_ground() 
         None,
     );
     assert_eq!(status, 409, "{v}");
+    // The refusal names the campaign that holds the fleet, not a trial that may not exist.
+    let message = v["error"]["message"].as_str().unwrap_or("");
+    assert!(
+        message.contains(&format!("campaign '{id}'")) && message.contains("/abort"),
+        "{v}"
+    );
     let (status, _) = http(&serve, "POST", "/api/v1/fleet/takeoff", None);
     assert_eq!(status, 409);
     // Wait for trial 0 to be positioning or pursuing (it has taken off), then abort.

@@ -96,7 +96,7 @@ pub enum Refusal {
          (DELETE /api/v1/landing-timeout)"
     )]
     LandingUnconfirmed(String),
-    #[error("mission '{0}' is flying; abort it first")]
+    #[error("{}", running(.0))]
     MissionRunning(String),
     #[error("mission '{0}' is still ending; try again when it has")]
     MissionEnding(String),
@@ -111,6 +111,18 @@ pub enum Refusal {
          it; check it, then take it off on its own (POST /api/v1/fleet/{{name}}/takeoff)"
     )]
     VehicleLost(String),
+}
+
+/// Who holds the fleet, as a refusal says it: a campaign's claim (its trials' ids are
+/// `<campaign>-trial-NNN`) is the campaign's, also while it predicts and no trial flies.
+fn running(id: &str) -> String {
+    match id.rsplit_once("-trial-") {
+        Some((campaign, _)) if campaign.starts_with("campaign-") => format!(
+            "campaign '{campaign}' holds the fleet (predicting, or flying its trial '{id}'); \
+             abort the campaign first (POST /api/v1/campaigns/{campaign}/abort)"
+        ),
+        _ => format!("mission '{id}' is flying; abort it first"),
+    }
 }
 
 /// One member of the fleet, in config order.
@@ -872,6 +884,21 @@ fn sane(s: &PoseSample) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_refusal_names_the_campaign_that_holds_the_fleet() {
+        let c = Refusal::MissionRunning("campaign-17-042-3-trial-000".into()).to_string();
+        assert!(
+            c.starts_with("campaign 'campaign-17-042-3' holds the fleet"),
+            "{c}"
+        );
+        assert!(
+            c.contains("/api/v1/campaigns/campaign-17-042-3/abort"),
+            "{c}"
+        );
+        let m = Refusal::MissionRunning("m-12".into()).to_string();
+        assert_eq!(m, "mission 'm-12' is flying; abort it first");
+    }
 
     #[test]
     fn poses_that_are_not_finite_or_out_of_range_are_not_sane() {
