@@ -49,8 +49,6 @@ pub enum TakeoverKind {
     MotorsCut,
     /// A Crazyflie's supervisor reports a crash.
     Crashed,
-    /// A Crazyflie's supervisor reports it tumbled.
-    Tumbled,
 }
 
 /// The vehicle's word that it is no longer the gateway's: it left the mode the link put

@@ -103,8 +103,8 @@ pub struct DroneView {
 /// Why a drone is lost to the mission, in its vehicle's words.
 #[derive(Serialize, ToSchema)]
 pub struct LostView {
-    /// `pilot_takeover`, `failsafe`, `disarmed`, `landed`, `motors_cut`, `crashed`,
-    /// `tumbled`.
+    /// `pilot_takeover`, `failsafe` (a Crazyflie's tumble too), `disarmed`, `landed`,
+    /// `motors_cut`, `crashed`.
     pub(super) kind: String,
     /// As an operator reads it: `pilot_takeover`, `failsafe: offboard loss`, ...
     pub(super) reason: String,

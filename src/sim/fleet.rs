@@ -324,23 +324,22 @@ impl SimFleet {
         self.drones.iter().find(|d| d.name == name)
     }
 
+    /// The simulated vehicle (a `SimMav` or a `SimCf`) of drone `name`.
+    fn vehicle(&self, name: &str) -> Option<&(dyn std::any::Any + Send + Sync)> {
+        let body = &self.drone(name)?.body;
+        let (_, v) = self.vehicles.iter().find(|(b, _)| b == body)?;
+        Some(v.as_ref())
+    }
+
     /// The simulated MAVLink vehicle of drone `name`, if it flies one.
     pub fn mav(&self, name: &str) -> Option<&SimMav> {
-        let body = &self.drone(name)?.body;
-        self.vehicles
-            .iter()
-            .find(|(b, _)| b == body)?
-            .1
-            .downcast_ref::<SimMav>()
+        self.vehicle(name)?.downcast_ref::<SimMav>()
     }
 
     /// Injects a fault of its own into the vehicle of drone `name`; false if there is
     /// none by that name.
     pub fn vehicle_fault(&self, name: &str, fault: VehicleFault) -> bool {
-        let Some(body) = self.drone(name).map(|d| d.body.clone()) else {
-            return false;
-        };
-        let Some((_, v)) = self.vehicles.iter().find(|(b, _)| *b == body) else {
+        let Some(v) = self.vehicle(name) else {
             return false;
         };
         if let Some(m) = v.downcast_ref::<SimMav>() {
