@@ -716,11 +716,17 @@ async fn logger(
             continue;
         }
         for pk in packets {
-            if !faults.drop_packet(&mut rng, Way::Out) {
+            if !faults.drop_packet(&mut rng, Way::Out, crtp_kind(&pk)) {
                 let _ = sock.send_to(&pk, peer).await;
             }
         }
     }
+}
+
+/// A CRTP packet's port and channel (its header without the link bits), for the loss
+/// faults' count per kind.
+fn crtp_kind(packet: &[u8]) -> u32 {
+    packet.first().map_or(0x100, |h| u32::from(h & 0xF3))
 }
 
 async fn radio(
@@ -746,7 +752,8 @@ async fn radio(
                 }
             },
         };
-        if faults.is_dead() || faults.drop_packet(&mut rng, Way::In) {
+        let kind = crtp_kind(buf.get(..n).unwrap_or_default());
+        if faults.is_dead() || faults.drop_packet(&mut rng, Way::In, kind) {
             continue;
         }
         let bytes = buf.get(..n).unwrap_or_default();
@@ -781,7 +788,7 @@ async fn radio(
             }
         };
         for reply in replies {
-            if faults.drop_packet(&mut rng, Way::Out) {
+            if faults.drop_packet(&mut rng, Way::Out, crtp_kind(&reply)) {
                 continue;
             }
             let latency = faults.latency();

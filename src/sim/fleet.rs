@@ -487,7 +487,7 @@ async fn publish_loop(
     let latency = Duration::from_millis(t.mocap_latency_ms);
     loop {
         tick.tick().await;
-        if faults.is_dead() || faults.drop_packet(&mut rng, crate::sim::Way::Out) {
+        if faults.is_dead() || faults.drop_packet(&mut rng, crate::sim::Way::Out, 0) {
             continue;
         }
         let mut bodies = Vec::new();

@@ -115,18 +115,21 @@ pub struct Faults {
     pub latency_ms: std::sync::atomic::AtomicU32,
     /// A dead component neither sends nor answers (a drone that died, a mocap blackout).
     pub dead: std::sync::atomic::AtomicBool,
-    /// Drop exactly every n-th packet in each direction (0: off): a loss rate with no
-    /// bursts, so that a test of a lossy link does not also test, by chance, a run of
-    /// losses longer than a vehicle's own timeout.
+    /// Drop exactly every n-th packet of each kind in each direction (0: off): a loss
+    /// rate with no bursts, so that a test of a lossy link does not also test, by chance,
+    /// a run of losses longer than a vehicle's own timeout. Counted per kind (a MAVLink
+    /// message id, a CRTP port): counted over all packets, a stream interleaved with
+    /// others (setpoints between mocap poses, ten to one) can fall in step with the count
+    /// and lose every one of its packets.
     pub loss_every: std::sync::atomic::AtomicU32,
-    /// Packets seen in each direction, for `loss_every`.
-    seen: [std::sync::atomic::AtomicU64; 2],
+    /// Packets seen in each direction of each kind, for `loss_every`.
+    seen: Mutex<std::collections::HashMap<(Way, u32), u64>>,
     /// Packets dropped by `loss_ppm` or `loss_every` so far.
     pub dropped: std::sync::atomic::AtomicU64,
 }
 
 /// Which way a packet goes, seen from the simulated component.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Way {
     In = 0,
     Out = 1,
@@ -142,7 +145,8 @@ impl Faults {
         self.loss_ppm
             .store(ppm, std::sync::atomic::Ordering::Relaxed);
     }
-    /// Drops every `n`-th packet in each direction (0 turns it off), beside `set_loss`.
+    /// Drops every `n`-th packet of each kind in each direction (0 turns it off), beside
+    /// `set_loss`.
     pub fn set_loss_every(&self, n: u32) {
         self.loss_every
             .store(n, std::sync::atomic::Ordering::Relaxed);
@@ -162,12 +166,18 @@ impl Faults {
             self.latency_ms.load(std::sync::atomic::Ordering::Relaxed) as u64
         )
     }
-    /// Whether to drop this packet going `way` (draws from `rng`).
-    pub fn drop_packet<R: rand::Rng + ?Sized>(&self, rng: &mut R, way: Way) -> bool {
+    /// Whether to drop this packet of `kind` (the component's own: a message id, a port)
+    /// going `way` (draws from `rng`).
+    pub fn drop_packet<R: rand::Rng + ?Sized>(&self, rng: &mut R, way: Way, kind: u32) -> bool {
         use std::sync::atomic::Ordering::Relaxed;
         let ppm = self.loss_ppm.load(Relaxed);
         let every = u64::from(self.loss_every.load(Relaxed));
-        let nth = self.seen[way as usize].fetch_add(1, Relaxed) + 1;
+        let nth = {
+            let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+            let n = seen.entry((way, kind)).or_insert(0);
+            *n += 1;
+            *n
+        };
         let drop = (every > 0 && nth.is_multiple_of(every))
             || (ppm > 0 && rng.random_range(0..1_000_000u32) < ppm);
         if drop {
@@ -195,10 +205,10 @@ mod tests {
         // Interleave the two directions unevenly: each keeps its own count.
         let mut dropped = [Vec::new(), Vec::new()];
         for i in 1..=30u32 {
-            if f.drop_packet(&mut rng, Way::Out) {
+            if f.drop_packet(&mut rng, Way::Out, 0) {
                 dropped[1].push(i);
             }
-            if i % 2 == 0 && f.drop_packet(&mut rng, Way::In) {
+            if i % 2 == 0 && f.drop_packet(&mut rng, Way::In, 0) {
                 dropped[0].push(i / 2);
             }
         }
@@ -206,6 +216,27 @@ mod tests {
         assert_eq!(dropped[0], vec![5, 10, 15]);
         assert_eq!(f.dropped(), 9);
         f.set_loss_every(0);
-        assert!((0..100).all(|_| !f.drop_packet(&mut rng, Way::Out)));
+        assert!((0..100).all(|_| !f.drop_packet(&mut rng, Way::Out, 0)));
+    }
+
+    #[test]
+    fn loss_every_never_falls_in_step_with_an_interleaved_stream() {
+        // Four poses to each setpoint: counted over all packets, every fifth packet is
+        // the setpoint, and every setpoint would be lost. Counted per kind, one in five.
+        let f = Faults::new();
+        f.set_loss_every(5);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let (pose, setpoint) = (102, 84);
+        let mut lost = Vec::new();
+        for i in 1..=20u32 {
+            for _ in 0..4 {
+                f.drop_packet(&mut rng, Way::In, pose);
+            }
+            if f.drop_packet(&mut rng, Way::In, setpoint) {
+                lost.push(i);
+            }
+        }
+        assert_eq!(lost, vec![5, 10, 15, 20]);
+        assert_eq!(f.dropped(), 16 + 4);
     }
 }

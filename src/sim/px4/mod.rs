@@ -224,6 +224,20 @@ impl State {
         crate::link::mavlink::control::mode_name(ap, self.custom_mode())
     }
     /// COM_OF_LOSS_T.
+    /// Time the simulation did not run does not count toward the vehicle's link timeouts
+    /// (offboard loss, GCS loss, GUID_TIMEOUT): a real autopilot keeps its own time, and a
+    /// gap that was the simulator's (starved of CPU beside the gateway) is no lost link.
+    fn forgive(&mut self, starved: Duration) {
+        if starved.is_zero() {
+            return;
+        }
+        if let Some((_, t)) = &mut self.setpoint {
+            *t += starved;
+        }
+        if let Some(t) = &mut self.last_gcs_heartbeat {
+            *t += starved;
+        }
+    }
     fn offboard_loss(&self, tuning: &SimMavTuning) -> Duration {
         self.params.seconds("COM_OF_LOSS_T", tuning.offboard_loss)
     }
@@ -247,7 +261,11 @@ impl Tx {
         if self.faults.is_dead() {
             return;
         }
-        if self.faults.drop_packet(&mut *lock(&self.rng), Way::Out) {
+        if self.faults.drop_packet(
+            &mut *lock(&self.rng),
+            Way::Out,
+            mavlink::Message::message_id(&msg),
+        ) {
             return;
         }
         let Some(to) = *lock(&self.peer) else {
@@ -423,6 +441,16 @@ impl SimMav {
     }
 }
 
+/// The message id of a datagram's first MAVLink frame (v2 or v1), for the loss faults'
+/// count per kind; 0 for anything else.
+fn message_id(datagram: &[u8]) -> u32 {
+    match datagram {
+        [0xFD, _, _, _, _, _, _, a, b, c, ..] => u32::from_le_bytes([*a, *b, *c, 0]),
+        [0xFE, _, _, _, _, id, ..] => u32::from(*id),
+        _ => 0,
+    }
+}
+
 async fn receive(
     sock: Arc<UdpSocket>,
     tx: Arc<Tx>,
@@ -440,7 +468,8 @@ async fn receive(
                 continue;
             }
         };
-        if tx.faults.is_dead() || tx.faults.drop_packet(&mut *lock(&tx.rng), Way::In) {
+        let kind = message_id(buf.get(..n).unwrap_or(&[]));
+        if tx.faults.is_dead() || tx.faults.drop_packet(&mut *lock(&tx.rng), Way::In, kind) {
             continue;
         }
         let d = codec::decode_datagram(buf.get(..n).unwrap_or(&[]));
@@ -961,6 +990,10 @@ fn flight_target(st: &mut State, tuning: &SimMavTuning, now: Instant) -> Arena3 
     }
 }
 
+/// A physics tick later than this was the simulator's own stall (a loaded machine that runs
+/// it beside the gateway), not the vehicle's.
+const STARVED: Duration = Duration::from_millis(50);
+
 async fn physics(
     state: Arc<Mutex<State>>,
     registry: Registry,
@@ -976,9 +1009,11 @@ async fn physics(
         let now = Instant::now();
         // Integrate the real elapsed time (in 10 ms steps) so a late tick does not slow
         // the simulated world down.
-        let elapsed = now.saturating_duration_since(last).as_secs_f64().min(0.1);
+        let gap = now.saturating_duration_since(last);
+        let elapsed = gap.as_secs_f64().min(0.1);
         last = now;
         let mut st = lock(&state);
+        st.forgive(gap.saturating_sub(STARVED));
         let steps = ((elapsed / dt).round() as usize).max(1);
         for _ in 0..steps {
             if st.armed {
@@ -1071,6 +1106,22 @@ async fn telemetry(tx: Arc<Tx>, state: Arc<Mutex<State>>, tuning: Arc<SimMavTuni
 mod tests {
     use super::*;
 
+    #[test]
+    fn a_datagrams_kind_is_its_first_frames_message_id() {
+        let h = MavHeader::default();
+        let hb = codec::encode(h, &MavMessage::HEARTBEAT(Default::default()));
+        let sp = codec::encode(
+            h,
+            &MavMessage::SET_POSITION_TARGET_LOCAL_NED(Default::default()),
+        );
+        let vision = codec::encode(h, &MavMessage::VISION_POSITION_ESTIMATE(Default::default()));
+        assert_eq!(message_id(&hb), 0);
+        assert_eq!(message_id(&sp), 84);
+        assert_eq!(message_id(&vision), 102);
+        assert_eq!(message_id(&[0xFE, 9, 0, 1, 1, 76, 0]), 76, "MAVLink 1");
+        assert_eq!(message_id(b"junk"), 0);
+    }
+
     fn state(ardupilot: bool) -> State {
         let t = SimMavTuning::default();
         State {
@@ -1132,6 +1183,26 @@ mod tests {
         let later = lost + Duration::from_millis(1000);
         assert!(flight_target(&mut st, &t, later).z < 0.0);
         assert_eq!(st.mode_name(), "AUTO.LAND");
+    }
+
+    #[test]
+    fn the_simulators_own_stall_is_no_offboard_loss() {
+        let t = SimMavTuning::default();
+        let t0 = Instant::now();
+        let mut st = state(false);
+        st.armed = true;
+        st.vehicle.position.z = 1.0;
+        st.setpoint = Some((Arena3::new(0.5, 0.0, 0.0), t0));
+        st.set_mode(px4_custom_mode(PX4_MAIN_OFFBOARD, 0));
+        // Starved for 550 ms of the 600: the vehicle's own time saw 50 ms pass.
+        st.forgive(Duration::from_millis(550));
+        let woke = t0 + Duration::from_millis(600);
+        assert_eq!(flight_target(&mut st, &t, woke).x, 0.5);
+        assert_eq!(st.mode_name(), "OFFBOARD");
+        // Its own time then runs on: 600 ms more with no setpoint is offboard loss.
+        let lost = woke + Duration::from_millis(600);
+        assert_eq!(flight_target(&mut st, &t, lost), Arena3::default());
+        assert_eq!(st.mode_name(), "AUTO.LOITER");
     }
 
     /// The offboard root cause: MAVSDK takes off, then starts OFFBOARD while still
