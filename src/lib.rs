@@ -23,6 +23,7 @@ pub mod loopback;
 pub mod mocap;
 pub mod plot;
 pub mod policy;
+pub mod priority;
 pub mod pursuit;
 pub mod record;
 pub mod server;

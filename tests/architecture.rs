@@ -16,6 +16,8 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("geom", &[]),
     ("frames", &["geom"]),
     ("plot", &[]),
+    // Background threads' OS priority.
+    ("priority", &[]),
     // The pursuit core: the paper's environment, the policies.
     ("arena", &["geom"]),
     ("pursuit", &["arena", "geom"]),
@@ -68,7 +70,9 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ),
     (
         "campaign",
-        &["arena", "gateway", "policy", "pursuit", "validate"],
+        &[
+            "arena", "gateway", "policy", "priority", "pursuit", "validate",
+        ],
     ),
     // Wiring: the loopback fleet for a gateway config, the web server.
     ("loopback", &["arena", "gateway", "sim"]),
@@ -84,6 +88,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "geom",
             "loopback",
             "policy",
+            "priority",
             "record",
             "sim",
             "validate",

@@ -13,7 +13,7 @@ pub mod report;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
@@ -90,6 +90,9 @@ pub struct CampaignHandle {
     root: MissionHandle,
     report: Arc<watch::Sender<Report>>,
     current: Arc<Mutex<MissionHandle>>,
+    /// Every trial started so far, in order: their states (and summaries) stay readable
+    /// after the next trial has begun.
+    started: Arc<Mutex<Vec<MissionHandle>>>,
 }
 
 impl CampaignHandle {
@@ -101,6 +104,7 @@ impl CampaignHandle {
     ) -> CampaignHandle {
         self.root = self.root.with_lines(tx);
         self.current = Arc::new(Mutex::new(self.root.clone()));
+        self.started = Arc::default();
         self
     }
 
@@ -110,6 +114,7 @@ impl CampaignHandle {
         CampaignHandle {
             id: id.to_string(),
             current: Arc::new(Mutex::new(root.clone())),
+            started: Arc::default(),
             root,
             report: Arc::new(
                 watch::channel(Report::new(
@@ -134,6 +139,13 @@ impl CampaignHandle {
     /// The trial flying now (or the last one flown).
     pub fn current_trial(&self) -> MissionHandle {
         self.current
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+    /// Every trial started so far (flown, or flying), in trial order.
+    pub fn started_trials(&self) -> Vec<MissionHandle> {
+        self.started
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .clone()
@@ -165,6 +177,17 @@ impl CampaignHandle {
     }
 }
 
+/// A pool of its own for one campaign's predictions: a thread per core, each at the
+/// background priority, ending when the pool is dropped (with the predictions' job).
+fn predictions_pool() -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("predict-{i}"))
+        .start_handler(|_| {
+            crate::priority::lower(crate::priority::BACKGROUND_NICE, "a prediction thread")
+        })
+        .build()
+}
+
 /// Flies a campaign on the fleet `slot` claims (with `handle.first_trial()`), after
 /// [`check`]. Returns the final report; it never leaves a drone flying: an aborted,
 /// failed or emergency-stopped trial ends the campaign, and the fleet lands after the
@@ -187,10 +210,13 @@ pub async fn run(
             tracing::warn!(path = %path.display(), error = %e, "cannot write the campaign report");
         }
     };
-    // The predictions: CPU work, on a thread of their own (a std thread: the runtime's
-    // shutdown does not wait for it). An abort, a land or an emergency stop cancels them
-    // and never waits for them.
+    // The predictions: CPU work, on threads of their own at a low OS priority (a std
+    // thread and a pool of its own, not the runtime's: the control loop's inference runs
+    // on those, and the runtime's shutdown does not wait for these). An abort, a land, an
+    // emergency stop or `[campaign] predict_timeout_s` cancels them (each trial asks
+    // before it flies) and never waits for them; the pool's threads end with the job.
     let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let timeout = Duration::from_secs_f64(cfg.campaign.predict_timeout_s);
     let (tx, predicted) = tokio::sync::oneshot::channel();
     {
         let (policy, arena, cfg, spec) = (policy.clone(), arena.clone(), cfg.clone(), spec.clone());
@@ -217,6 +243,14 @@ pub async fn run(
             });
             let _ = tx.send(both);
         };
+        let job = move || match predictions_pool() {
+            Ok(pool) => pool.install(job),
+            Err(e) => {
+                tracing::warn!(error = %e, "no pool of its own for the predictions: they run on the shared one");
+                crate::priority::lower(crate::priority::BACKGROUND_NICE, "the predictions' thread");
+                job()
+            }
+        };
         if let Err(e) = std::thread::Builder::new()
             .name("predictions".into())
             .spawn(job)
@@ -238,6 +272,23 @@ pub async fn run(
         _ = root.stop_requested() => {
             cancel.store(true, std::sync::atomic::Ordering::Relaxed);
             Ok(Ok(None))
+        }
+        _ = tokio::time::sleep(timeout) => {
+            cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+            return finish(
+                &handle,
+                &fleet,
+                started,
+                Status::Failed,
+                format!(
+                    "the predictions took longer than [campaign] predict_timeout_s = {} s \
+                     (cancelled; nothing flew): a policy that stalls, or too many trials \
+                     for this machine",
+                    cfg.campaign.predict_timeout_s
+                ),
+                &save,
+            )
+            .await;
         }
     };
     match predicted {
@@ -333,6 +384,11 @@ pub async fn run(
             }
         }
         *handle.current.lock().unwrap_or_else(|e| e.into_inner()) = trial.clone();
+        handle
+            .started
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(trial.clone());
         flew = true;
         let legs = Legs {
             take_off: !airborne,

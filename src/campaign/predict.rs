@@ -14,8 +14,10 @@ use crate::pursuit::{Outcome, World};
 use crate::validate::{episode_rng, fly, timing_rng, Flown, VehicleModel};
 
 /// One trial as the validator flies it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Prediction {
+    /// `captured`, `timeout` or `collision`.
+    #[schema(value_type = String)]
     pub outcome: Outcome,
     pub steps: u32,
     /// Pursuit time to capture (s), when captured.

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use serde::Serialize;
+use utoipa::ToSchema;
 
 use super::predict::Prediction;
 use crate::pursuit::Outcome;
@@ -12,7 +13,7 @@ pub use crate::validate::Rates;
 use crate::validate::VehicleModel;
 
 /// Where a campaign is, or how it ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Status {
     /// The validator flies the trials' starts first (ideal and modelled vehicles).
@@ -39,7 +40,7 @@ impl Status {
 }
 
 /// The two predictions of one trial.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 pub struct Predicted {
     /// Ideal vehicles: the gateway's tick and safety filter, nothing else.
     pub ideal: Prediction,
@@ -48,7 +49,7 @@ pub struct Predicted {
 }
 
 /// One trial: trial k flies from the start of `dacoop validate --seed S` episode k.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Trial {
     /// k, from 0: the validation episode whose start it flies.
     pub trial: u32,
@@ -62,6 +63,8 @@ pub struct Trial {
     pub pursuit_steps: Option<u32>,
     /// Time spent flying to the start (s).
     pub positioning_s: Option<f64>,
+    /// The trial's recording file, once flown.
+    #[schema(value_type = Option<String>)]
     pub recording: Option<PathBuf>,
     /// None until the predictions are made.
     pub predicted: Option<Predicted>,
@@ -80,7 +83,7 @@ impl Trial {
 }
 
 /// A prediction over the same trials as the flown rates, and how often it was right.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct PredictionRates {
     #[serde(flatten)]
     pub rates: Rates,
@@ -89,14 +92,14 @@ pub struct PredictionRates {
 }
 
 /// Both predictions.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct Predictions {
     pub ideal: PredictionRates,
     pub lagged: PredictionRates,
 }
 
 /// Which trial ended the campaign early, and why.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct EndedBy {
     pub trial: u32,
     pub outcome: String,
@@ -105,13 +108,15 @@ pub struct EndedBy {
 
 /// What `dacoop campaign --json` prints, `GET /api/v1/campaigns/{id}` answers, and the
 /// campaign writes to `<recordings_dir>/<id>.json` after every trial.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
+#[schema(as = CampaignReport)]
 pub struct Report {
     pub id: String,
     pub status: Status,
     pub policy: String,
     pub seed: u64,
     /// The vehicle model of the `lagged` prediction.
+    #[schema(value_type = Object)]
     pub vehicle: VehicleModel,
     pub trials_planned: u32,
     /// Every planned trial, flown or not.
@@ -126,6 +131,7 @@ pub struct Report {
     pub landing: Option<String>,
     pub duration_s: f64,
     /// This report's file.
+    #[schema(value_type = Option<String>)]
     pub report_path: Option<PathBuf>,
 }
 

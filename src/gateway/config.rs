@@ -295,8 +295,35 @@ pub struct GatewayConfig {
     /// What a mission is recorded as, besides its JSON lines.
     #[serde(default)]
     pub recording: RecordingConfig,
+    /// How a campaign's predictions are bounded.
+    #[serde(default)]
+    pub campaign: CampaignConfig,
     #[serde(rename = "drone")]
     pub drones: Vec<DroneConfig>,
+}
+
+/// `[campaign]`: the bound on a campaign's predictions (the validator flies every trial's
+/// start twice before anything takes off).
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignConfig {
+    /// The predictions must be done within this long (s); past it they are cancelled and
+    /// the campaign fails, nothing having flown (a policy that stalls, a huge campaign on
+    /// a slow machine).
+    #[serde(default = "default_predict_timeout")]
+    pub predict_timeout_s: f64,
+}
+
+impl Default for CampaignConfig {
+    fn default() -> Self {
+        CampaignConfig {
+            predict_timeout_s: default_predict_timeout(),
+        }
+    }
+}
+
+fn default_predict_timeout() -> f64 {
+    120.0
 }
 
 /// `[recording]`: the files a mission writes to `recordings_dir`.
@@ -647,6 +674,13 @@ impl GatewayConfig {
             1.0,
             100.0,
             "control periods",
+        )?;
+        within(
+            "campaign.predict_timeout_s",
+            self.campaign.predict_timeout_s,
+            0.1,
+            86_400.0,
+            "s",
         )?;
         within(
             "safety.stall_periods",

@@ -173,6 +173,8 @@ pub struct MissionView {
     recording: Option<String>,
     /// Why it could not fly, if it could not.
     error: Option<String>,
+    /// The campaign it is a trial of (see /campaigns), if it is one.
+    campaign: Option<String>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -412,37 +414,91 @@ async fn release_landing_hold(State(app): AppState) -> ApiResult<Json<LandingHol
 }
 
 fn mission_view(e: &MissionEntry) -> MissionView {
-    // One snapshot of the mission's state: its terminal phase and its summary were set in
-    // one update (`MissionState::ended`), so a phase that says it is over comes with how.
-    let st = e.handle.state();
-    let phase = match (e.started, st.phase) {
+    view_of(
+        &e.id,
+        &e.params,
+        &e.handle,
+        e.started,
+        e.summary.as_ref(),
+        e.error.as_ref(),
+        None,
+    )
+}
+
+/// A mission's view from one snapshot of its state: its terminal phase and its summary
+/// were set in one update (`MissionState::ended`), so a phase that says it is over comes
+/// with how.
+fn view_of(
+    id: &str,
+    params: &MissionParams,
+    handle: &MissionHandle,
+    started: bool,
+    stored: Option<&crate::gateway::MissionSummary>,
+    error: Option<&String>,
+    campaign: Option<&str>,
+) -> MissionView {
+    let st = handle.state();
+    let phase = match (started, st.phase) {
         (false, _) => "created".into(),
         // Started, and its task about to enter the first phase.
         (true, Phase::Idle) => "connecting".into(),
         (true, p) => crate::gateway::serde_name(p),
     };
-    let summary = st.summary.as_deref().or(e.summary.as_ref()).cloned();
+    let summary = st.summary.as_deref().or(stored).cloned();
     MissionView {
-        id: e.id.clone(),
-        params: e.params.clone(),
+        id: id.to_string(),
+        params: params.clone(),
         phase,
         history: st.history.clone(),
         outcome: summary.as_ref().map(|s| s.outcome.clone()),
-        error: e
-            .error
-            .clone()
+        error: error
+            .cloned()
             .or_else(|| summary.as_ref().and_then(|s| s.error.clone())),
         summary,
-        recording: e.started.then(|| e.id.clone()),
+        recording: started.then(|| id.to_string()),
+        campaign: campaign.map(str::to_string),
     }
 }
 
+/// The trials every campaign has started, as missions, oldest first.
+fn trial_views(app: &App) -> Vec<MissionView> {
+    let campaigns: Vec<_> = lock(&app.campaigns).iter().cloned().collect();
+    let mut out = Vec::new();
+    for c in campaigns {
+        for (k, h) in c.handle.started_trials().iter().enumerate() {
+            let Some(id) = h.id() else { continue };
+            let params = MissionParams {
+                episode: Some(k as u64),
+                ..c.trial_params.clone()
+            };
+            out.push(view_of(
+                id,
+                &params,
+                h,
+                true,
+                None,
+                None,
+                Some(c.handle.id()),
+            ));
+        }
+    }
+    out
+}
+
+/// A mission id's numbers (`mission-<unix s>-<ms>-<n>`, `campaign-<unix s>-<ms>-<n>-trial-<k>`),
+/// which order missions and trials by when they were made.
+fn made_at(id: &str) -> Vec<u64> {
+    id.split('-').filter_map(|p| p.parse().ok()).collect()
+}
+
+/// Every mission, newest first: those created over the API and every campaign's trials
+/// (as they fly, with their campaign's id).
 #[utoipa::path(get, path = "/api/v1/missions", responses((status = 200, body = MissionList)))]
 async fn missions(State(app): AppState) -> Json<MissionList> {
-    let m = lock(&app.missions);
-    Json(MissionList {
-        missions: m.iter().rev().map(mission_view).collect(),
-    })
+    let mut all: Vec<MissionView> = lock(&app.missions).iter().map(mission_view).collect();
+    all.extend(trial_views(&app));
+    all.sort_by_cached_key(|v| std::cmp::Reverse(made_at(&v.id)));
+    Json(MissionList { missions: all })
 }
 
 static MISSION_COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -571,7 +627,13 @@ fn find_mission<T>(
     params(("id" = String, Path, description = "mission id")),
     responses((status = 200, body = MissionView), (status = 404, body = ErrorBody)))]
 async fn mission(State(app): AppState, Id(id): Id) -> ApiResult<Json<MissionView>> {
-    find_mission(&app, &id, |e| Ok(Json(mission_view(e))))
+    find_mission(&app, &id, |e| Ok(Json(mission_view(e)))).or_else(|e| {
+        trial_views(&app)
+            .into_iter()
+            .find(|v| v.id == id)
+            .map(Json)
+            .ok_or(e)
+    })
 }
 
 /// Starts flying a created mission: connect, take off, pursue, land.

@@ -55,11 +55,20 @@ pub struct CampaignList {
     campaigns: Vec<CampaignBrief>,
 }
 
+/// A campaign the server started: its handle, and the parameters its trials fly with
+/// (each its own episode).
+#[derive(Clone)]
+pub(crate) struct CampaignEntry {
+    pub handle: CampaignHandle,
+    pub trial_params: super::api::MissionParams,
+}
+
 /// The campaign not yet over, if any (at most one flies: it holds the fleet).
 pub(super) fn flying(app: &App) -> Option<CampaignBrief> {
     lock(&app.campaigns)
         .iter()
         .rev()
+        .map(|c| &c.handle)
         .find(|h| !h.status().is_final())
         .map(brief)
 }
@@ -95,7 +104,7 @@ pub(super) fn routes(
 async fn campaigns(State(app): AppState) -> Json<CampaignList> {
     let c = lock(&app.campaigns);
     Json(CampaignList {
-        campaigns: c.iter().rev().map(brief).collect(),
+        campaigns: c.iter().rev().map(|c| brief(&c.handle)).collect(),
     })
 }
 
@@ -105,7 +114,7 @@ static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new
 /// then the fleet flies them back to back (position, pursue, hover, next) and lands.
 /// Refused while a mission or another campaign flies, or a hold is latched.
 #[utoipa::path(post, path = "/api/v1/campaigns", request_body(content = CampaignParams),
-    responses((status = 202, description = "the report so far (see GET /campaigns/{id})", body = Object),
+    responses((status = 202, description = "the report so far (see GET /campaigns/{id})", body = Report),
         (status = 400, body = super::ErrorBody), (status = 409, body = super::ErrorBody)))]
 async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response> {
     let p: CampaignParams = body.parse()?;
@@ -156,12 +165,26 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
     let slot = app
         .fleet
         .begin_mission(&campaign::report::trial_id(&id, 0), handle.first_trial())?;
+    let trial_params = super::api::MissionParams {
+        policy: Some(cfg.policy.clone()),
+        max_duration_s: Some(cfg.max_duration_s),
+        seed: Some(cfg.seed),
+        pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
+        evader_speed_mps: Some(cfg.evader_speed_mps),
+        altitude_m: Some(cfg.altitude_m),
+        rate_hz: Some(cfg.rate_hz),
+        start: Some(crate::gateway::config::Start::Reset),
+        episode: None,
+    };
     {
         let mut c = lock(&app.campaigns);
-        c.push(handle.clone());
+        c.push(CampaignEntry {
+            handle: handle.clone(),
+            trial_params,
+        });
         let keep = app.cfg.server.max_missions_kept;
         while c.len() > keep {
-            match c.iter().position(|h| h.status().is_final()) {
+            match c.iter().position(|c| c.handle.status().is_final()) {
                 Some(i) => {
                     c.remove(i);
                 }
@@ -186,8 +209,8 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
 fn find(app: &App, id: &str) -> ApiResult<CampaignHandle> {
     lock(&app.campaigns)
         .iter()
-        .find(|h| h.id() == id)
-        .cloned()
+        .find(|c| c.handle.id() == id)
+        .map(|c| c.handle.clone())
         .ok_or_else(|| ApiError::not_found(format!("no campaign '{id}'")))
 }
 
@@ -196,7 +219,7 @@ fn find(app: &App, id: &str) -> ApiResult<CampaignHandle> {
 /// same trials.
 #[utoipa::path(get, path = "/api/v1/campaigns/{id}",
     params(("id" = String, Path, description = "campaign id")),
-    responses((status = 200, body = Object), (status = 404, body = super::ErrorBody)))]
+    responses((status = 200, body = Report), (status = 404, body = super::ErrorBody)))]
 async fn campaign(State(app): AppState, Id(id): Id) -> ApiResult<Json<Report>> {
     Ok(Json(find(&app, &id)?.report()))
 }

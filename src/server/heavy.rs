@@ -15,7 +15,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 pub const QUEUE: usize = 2;
 
 /// The worker thread's nice value (the control loop runs at the process's own, 0 usually).
-pub const NICE: i32 = 10;
+pub const NICE: i32 = crate::priority::BACKGROUND_NICE;
 
 type Job = Box<dyn FnOnce() + Send>;
 
@@ -65,37 +65,6 @@ impl From<HeavyError> for super::ApiError {
     }
 }
 
-/// The calling thread's nice value (Linux: per thread).
-fn thread_nice() -> i32 {
-    // SAFETY: plain system calls on the calling thread, with no pointers; errno is
-    // cleared first, as getpriority(2) asks (-1 is a valid answer).
-    unsafe {
-        *libc::__errno_location() = 0;
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::getpriority(libc::PRIO_PROCESS, tid)
-    }
-}
-
-/// Lowers the calling thread's scheduling priority to `nice` at least (Linux: per
-/// thread; a process already nicer keeps its own).
-fn lower_priority(nice: i32) {
-    if thread_nice() >= nice {
-        return;
-    }
-    // SAFETY: plain system calls on the calling thread, with no pointers.
-    let r = unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
-    };
-    if r != 0 {
-        tracing::warn!(
-            error = %std::io::Error::last_os_error(),
-            nice,
-            "the heavy-work thread keeps its priority"
-        );
-    }
-}
-
 impl Pool {
     /// Starts the worker thread, serving one request and `queue` waiting ones.
     pub fn new(queue: usize) -> Pool {
@@ -106,7 +75,7 @@ impl Pool {
         let spawned = std::thread::Builder::new()
             .name("dacoop-heavy".into())
             .spawn(move || {
-                lower_priority(NICE);
+                crate::priority::lower(NICE, "the heavy-work thread");
                 // Ends when the pool (the sender) is dropped.
                 for job in rx {
                     job();
@@ -232,10 +201,10 @@ mod tests {
     async fn the_worker_runs_at_a_low_priority_and_survives_a_panic() {
         let pool = Pool::new(1);
         let t = pool.ticket().unwrap();
-        let nice = t.run(thread_nice).unwrap().await.unwrap();
+        let nice = t.run(crate::priority::thread_nice).unwrap().await.unwrap();
         assert!(nice >= NICE, "the worker runs at nice {nice}");
         assert!(
-            thread_nice() < NICE || nice == thread_nice(),
+            crate::priority::thread_nice() < NICE || nice == crate::priority::thread_nice(),
             "only the worker is lowered"
         );
         let boom = t.run(|| panic!("a bad recording")).unwrap().await;

@@ -201,8 +201,13 @@ pub(super) async fn produce(app: Arc<App>) {
     }
 }
 
+/// How soon a client whose live stream dropped should reconnect (the first frame's
+/// `retry`).
+pub const LIVE_RETRY: std::time::Duration = std::time::Duration::from_millis(1000);
+
 /// The live stream as Server-Sent Events: `event: frame`, data a `LiveFrame`, at 20 Hz
-/// (`?hz=N` sends every k-th frame for a lower rate, 1–20).
+/// (`?hz=N` sends every k-th frame for a lower rate, 1–20). The first frame carries
+/// `retry: 1000`, the reconnection delay.
 #[utoipa::path(get, path = "/api/v1/live",
     params(("hz" = Option<u32>, Query, description = "frames per second, 1–20 (default 20)"),
            ("token" = Option<String>, Query, description = "the server's token, when it has one")),
@@ -230,7 +235,14 @@ pub(super) async fn live(State(app): State<Arc<App>>, req: Request) -> Result<Re
                 Ok(json) => {
                     n += 1;
                     if n % every == 0 {
-                        let ev = Event::default().event("frame").data(&*json);
+                        // The first frame says first how soon to reconnect (EventSource
+                        // and the Python client honour it).
+                        let ev = if n == every {
+                            Event::default().retry(LIVE_RETRY)
+                        } else {
+                            Event::default()
+                        };
+                        let ev = ev.event("frame").data(&*json);
                         return Some((Ok::<_, Infallible>(ev), (rx, n)));
                     }
                 }

@@ -173,7 +173,7 @@ pub struct App {
     /// Policies loaded for missions, shared by every mission that names the same model.
     pub(crate) policies: policies::Cache,
     /// Campaigns started over the API, oldest first.
-    pub(crate) campaigns: Mutex<Vec<crate::campaign::CampaignHandle>>,
+    pub(crate) campaigns: Mutex<Vec<campaigns::CampaignEntry>>,
     /// Every mission's recording lines as they are written (for the Foxglove live view).
     pub(crate) lines: tokio::sync::broadcast::Sender<Arc<serde_json::Value>>,
     /// `serve --sim`'s simulated fleet and fault switches (see [`sim`]).

@@ -154,7 +154,7 @@ impl Rate {
 }
 
 /// Outcome counts and rates over some episodes or trials, with 95 % Wilson intervals.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Rates {
     /// How many outcomes are counted.
     pub counted: usize,
