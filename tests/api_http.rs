@@ -1,5 +1,5 @@
 //! `dacoop serve --sim` over real sockets: docs/api.md's scripting example
-//! (`examples/mission.py`, Python's standard library as the HTTP client) flies a mission
+//! (`examples/mission.py`, on the Python client `clients/python`) flies a mission
 //! and downloads its recording; the dashboard's files are served; callers from other
 //! sites are refused; the header timeout, the connection cap (with the emergency stop
 //! still answered, even against connections that trickle their requests), the
@@ -88,6 +88,12 @@ fn config(dir: &Path, edits: &[(&str, &str)]) -> String {
 
 #[test]
 fn the_scripting_example_flies_a_mission_and_downloads_its_recording() {
+    if !common::python_has("dacoop_client") {
+        return common::skip(
+            "the_scripting_example_flies_a_mission_and_downloads_its_recording",
+            "the Python client is not installed (pip install ./clients/python)",
+        );
+    }
     let work = tempfile::tempdir().unwrap();
     let serve = Serve::start(work.path(), &[]);
     let url = serve.url.clone();

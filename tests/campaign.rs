@@ -274,6 +274,46 @@ fn a_campaign_that_cannot_be_flown_is_refused_before_anything_connects() {
     );
 }
 
+/// Predictions past `[campaign] predict_timeout_s` are cancelled and the campaign fails
+/// before anything takes off, saying which bound it met.
+#[test]
+fn predictions_past_their_deadline_fail_the_campaign_before_anything_flies() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let text = std::fs::read_to_string(&cfg).unwrap() + "\n[campaign]\npredict_timeout_s = 0.1\n";
+    std::fs::write(&cfg, text).unwrap();
+    // A thousand trials, each predicted twice: far more than a tenth of a second's work.
+    let out = dacoop(&[
+        "campaign",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--trials",
+        "1000",
+        "--json",
+    ]);
+    assert!(!out.status.success(), "{}", stderr(&out));
+    let r: Value = serde_json::from_slice(&out.stdout).expect("the report, as JSON");
+    assert_eq!(r["status"], "failed", "{r:#}");
+    let why = r["ended_by"]["reason"].as_str().unwrap_or_default();
+    assert!(
+        why.contains("predict_timeout_s = 0.1") && why.contains("nothing flew"),
+        "{why}"
+    );
+    let trials = r["trials"].as_array().unwrap();
+    assert!(trials
+        .iter()
+        .all(|t| t["outcome"].is_null() && t["predicted"].is_null()));
+    let flown = std::fs::read_dir(dir.path().join("rec"))
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter(|e| e.path().extension().is_some_and(|x| x == "jsonl"))
+                .count()
+        })
+        .unwrap_or(0);
+    assert_eq!(flown, 0, "no trial was recorded, so none flew");
+}
+
 #[test]
 fn a_dry_run_predicts_without_flying() {
     let dir = tempfile::tempdir().unwrap();
@@ -443,4 +483,91 @@ fn over_the_api_a_campaign_holds_the_fleet_and_an_abort_ends_it_on_the_ground() 
     assert_eq!(status, 409, "an ended campaign: {v}");
     let (status, _) = http(&serve, "GET", "/api/v1/campaigns/campaign-nope", None);
     assert_eq!(status, 404);
+}
+
+/// The threads of `pid` whose name starts `predict-` (a campaign's prediction pool), with
+/// their nice values.
+fn prediction_threads(pid: u32) -> Vec<i64> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    tasks
+        .filter_map(Result::ok)
+        .filter(|t| {
+            std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.starts_with("predict-"))
+        })
+        .filter_map(|t| {
+            // Field 19 of stat, the nice value: the 17th after the name's closing paren.
+            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            let rest = &stat[stat.rfind(')')? + 1..];
+            rest.split_whitespace().nth(16)?.parse().ok()
+        })
+        .collect()
+}
+
+/// A campaign aborted while it predicts: its prediction threads (at a low OS priority
+/// beside the control loop) end, and it ends `aborted` with nothing flown.
+#[test]
+#[cfg(target_os = "linux")]
+fn an_abort_while_predicting_ends_the_prediction_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let serve = serve(dir.path());
+    let (status, c) = http(
+        &serve,
+        "POST",
+        "/api/v1/campaigns",
+        Some(r#"{"trials": 1000}"#),
+    );
+    assert_eq!(status, 202, "{c}");
+    let id = c["id"].as_str().unwrap().to_string();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let nice = loop {
+        let threads = prediction_threads(serve.pid());
+        if !threads.is_empty() {
+            break threads;
+        }
+        let (_, r) = http(&serve, "GET", &format!("/api/v1/campaigns/{id}"), None);
+        assert_eq!(
+            r["status"], "predicting",
+            "it never predicted on threads of its own"
+        );
+        assert!(Instant::now() < deadline, "no prediction threads");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(nice.iter().all(|n| *n >= 10), "nice values {nice:?}");
+    let (status, v) = http(
+        &serve,
+        "POST",
+        &format!("/api/v1/campaigns/{id}/abort"),
+        None,
+    );
+    assert_eq!(status, 202, "{v}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !prediction_threads(serve.pid()).is_empty() {
+        assert!(Instant::now() < deadline, "the prediction threads ran on");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (_, r) = http(&serve, "GET", &format!("/api/v1/campaigns/{id}"), None);
+    assert_eq!(r["status"], "aborted", "{r:#}");
+    assert!(r["trials"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|t| t["outcome"].is_null()));
+    // The fleet is free again: a new campaign may start.
+    let (status, v) = http(
+        &serve,
+        "POST",
+        "/api/v1/campaigns",
+        Some(r#"{"trials": 1}"#),
+    );
+    assert_eq!(status, 202, "{v}");
+    let id2 = v["id"].as_str().unwrap().to_string();
+    let (status, _) = http(
+        &serve,
+        "POST",
+        &format!("/api/v1/campaigns/{id2}/abort"),
+        None,
+    );
+    assert_eq!(status, 202);
 }

@@ -159,8 +159,10 @@ pub struct MissionView {
     /// The parameters in effect (defaults filled in).
     params: MissionParams,
     /// `created`, then the mission's phases: `connecting`, `ready`, `taking_off`,
-    /// `positioning` (when `start` is not `current`), `pursuing`, `captured` | `timeout` | `collision` | `aborted`, `landing`, `landed`,
-    /// or `emergency_stopped`.
+    /// `positioning` (when `start` is not `current`), `pursuing`, `captured` | `timeout` |
+    /// `collision` | `aborted`, `landing`, then one it ends in: `landed`, `hovering` (a
+    /// campaign's trial, the fleet up for the next), `failed`, `landing_timeout` or
+    /// `emergency_stopped` (its `outcome` and `summary` come with it).
     phase: String,
     /// Phases entered, with seconds since the start.
     history: Vec<(String, f64)>,
