@@ -678,3 +678,132 @@ fn counterfactual_replays_need_the_token_and_beyond_their_queue_get_busy() {
     let (code, body) = request(&url, "GET", &path, &authed, "");
     assert_eq!(code, 200, "{body}");
 }
+
+/// Polls `GET path` until `ok` holds of its JSON, within `within`.
+fn poll(
+    url: &str,
+    path: &str,
+    within: Duration,
+    what: &str,
+    ok: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let deadline = Instant::now() + within;
+    loop {
+        let (_, v) = common::http(url, "GET", path, None);
+        if ok(&v) {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "{what}: {v:#}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The pre-flight check of `name`'s `check`, from the table.
+fn preflight_check(v: &serde_json::Value, name: &str, check: &str) -> serde_json::Value {
+    v["drones"]
+        .as_array()
+        .and_then(|d| d.iter().find(|d| d["name"] == name))
+        .and_then(|d| {
+            d["checks"]
+                .as_array()?
+                .iter()
+                .find(|c| c["check"] == check)
+                .cloned()
+        })
+        .unwrap_or_default()
+}
+
+/// Pre-flight: a Crazyflie whose battery is flat, or whose supervisor locked after an
+/// emergency stop, keeps the whole fleet on the ground: a takeoff, a mission start and a
+/// campaign are 409 `preflight_failed` naming the drone and the check, and no vehicle
+/// gets a flight setpoint.
+#[test]
+fn a_drone_that_fails_preflight_keeps_the_fleet_on_the_ground() {
+    let work = tempfile::tempdir().unwrap();
+    let serve = Serve::start(work.path(), &[]);
+    let url = serve.url.as_str();
+    let v = poll(
+        url,
+        "/api/v1/preflight",
+        Duration::from_secs(30),
+        "every check passes",
+        |v| v["ok"] == true,
+    );
+    assert_eq!(v["drones"].as_array().unwrap().len(), 4, "{v:#}");
+    let (status, _) = common::http(
+        url,
+        "POST",
+        "/api/v1/sim/faults",
+        Some(r#"{"battery_v": {"p3": 3.0}}"#),
+    );
+    assert_eq!(status, 200);
+    let v = poll(
+        url,
+        "/api/v1/preflight",
+        Duration::from_secs(10),
+        "p3's flat battery seen",
+        |v| preflight_check(v, "p3", "battery")["ok"] == false,
+    );
+    assert_eq!(v["ok"], false);
+    assert!(preflight_check(&v, "p1", "battery")["ok"] == true, "{v:#}");
+    let refused = |method: &str, path: &str, body: Option<&str>, needle: &str| {
+        let (status, e) = common::http(url, method, path, body);
+        assert_eq!(status, 409, "{path}: {e}");
+        assert_eq!(e["error"]["code"], "preflight_failed", "{path}: {e}");
+        let msg = e["error"]["message"].as_str().unwrap_or_default();
+        assert!(
+            msg.contains(needle) && !msg.contains("p1:"),
+            "{path}: {msg}"
+        );
+    };
+    let needle = "p3: battery (3.00 V below min_battery_v.crazyflie 3.50 V)";
+    refused("POST", "/api/v1/fleet/takeoff", None, needle);
+    refused("POST", "/api/v1/fleet/p3/takeoff", None, needle);
+    let (_, m) = common::http(url, "POST", "/api/v1/missions", Some("{}"));
+    let start = format!("/api/v1/missions/{}/start", m["id"].as_str().unwrap());
+    refused("POST", &start, None, needle);
+    refused(
+        "POST",
+        "/api/v1/campaigns",
+        Some(r#"{"trials": 1}"#),
+        needle,
+    );
+    // Charged again, then an emergency stop: the Crazyflie's supervisor locks, and only a
+    // restart frees it.
+    let (status, _) = common::http(
+        url,
+        "POST",
+        "/api/v1/sim/faults",
+        Some(r#"{"battery_v": {"p3": 4.1}}"#),
+    );
+    assert_eq!(status, 200);
+    poll(
+        url,
+        "/api/v1/preflight",
+        Duration::from_secs(10),
+        "p3 charged",
+        |v| preflight_check(v, "p3", "battery")["ok"] == true,
+    );
+    assert_eq!(
+        common::http(url, "POST", "/api/v1/emergency-stop", None).0,
+        200
+    );
+    assert_eq!(
+        common::http(url, "DELETE", "/api/v1/emergency-stop", None).0,
+        200
+    );
+    poll(
+        url,
+        "/api/v1/preflight",
+        Duration::from_secs(10),
+        "p3's supervisor locked",
+        |v| preflight_check(v, "p3", "ready")["ok"] == false,
+    );
+    refused("POST", &start, None, "p3: ready (supervisor locked");
+    // Nothing was ever asked to fly.
+    let (_, sim) = common::http(url, "GET", "/api/v1/sim", None);
+    for v in sim["vehicles"].as_array().unwrap() {
+        assert_eq!(v["setpoints_rx"], 0, "{v}");
+        assert_eq!(v["armed"], false, "{v}");
+    }
+}

@@ -155,6 +155,45 @@ pub struct SafetyConfig {
     /// `continue` (the rest flies on without it, while a pursuer is still commanded).
     #[serde(default)]
     pub on_vehicle_lost: OnVehicleLost,
+    /// Pre-flight: the least link quality (0 to 1, as the dashboard shows it) a drone may
+    /// take off with.
+    #[serde(default = "default_min_link_quality")]
+    pub min_link_quality: f64,
+    /// Pre-flight: the least battery voltage a drone may take off with, per kind of
+    /// vehicle (0: not checked). A Crazyflie has one cell; a PX4's or ArduPilot's pack
+    /// depends on the vehicle (and its own battery failsafe watches it in flight), so it
+    /// is off unless set.
+    #[serde(default)]
+    pub min_battery_v: BatteryVolts,
+}
+
+/// `[safety] min_battery_v = { crazyflie = 3.5, mavlink = 14.0 }`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatteryVolts {
+    #[serde(default = "default_crazyflie_min_v")]
+    pub crazyflie: f64,
+    #[serde(default)]
+    pub mavlink: f64,
+}
+
+impl Default for BatteryVolts {
+    fn default() -> Self {
+        BatteryVolts {
+            crazyflie: default_crazyflie_min_v(),
+            mavlink: 0.0,
+        }
+    }
+}
+
+/// A Crazyflie 2.x's single cell, charged enough to fly a trial (Bitcraze's client warns
+/// at 3.2 V under load; at rest 3.5 V leaves a few minutes).
+fn default_crazyflie_min_v() -> f64 {
+    3.5
+}
+
+fn default_min_link_quality() -> f64 {
+    0.5
 }
 
 /// `[safety] on_vehicle_lost`.
@@ -208,6 +247,8 @@ impl Default for SafetyConfig {
             decision_deadline_periods: default_decision_deadline(),
             stall_periods: default_stall_periods(),
             on_vehicle_lost: OnVehicleLost::default(),
+            min_link_quality: default_min_link_quality(),
+            min_battery_v: BatteryVolts::default(),
         }
     }
 }
@@ -675,6 +716,25 @@ impl GatewayConfig {
             100.0,
             "control periods",
         )?;
+        within(
+            "safety.min_link_quality",
+            self.safety.min_link_quality,
+            0.0,
+            1.0,
+            "",
+        )?;
+        for (key, v) in [
+            (
+                "safety.min_battery_v.crazyflie",
+                self.safety.min_battery_v.crazyflie,
+            ),
+            (
+                "safety.min_battery_v.mavlink",
+                self.safety.min_battery_v.mavlink,
+            ),
+        ] {
+            within(key, v, 0.0, 100.0, "V")?;
+        }
         within(
             "campaign.predict_timeout_s",
             self.campaign.predict_timeout_s,

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 
 use super::config::{GatewayConfig, Role};
-use super::{GatewayError, MissionHandle};
+use super::{preflight, GatewayError, MissionHandle};
 use crate::frames::{Arena3, AxisConvention};
 use crate::link::{self, Command, DroneLink, LinkOptions, Takeover};
 use crate::mocap::{MocapClient, MocapStats};
@@ -111,6 +111,8 @@ pub enum Refusal {
          it; check it, then take it off on its own (POST /api/v1/fleet/{{name}}/takeoff)"
     )]
     VehicleLost(String),
+    #[error("pre-flight check failed: {0} (GET /api/v1/preflight has every check)")]
+    PreflightFailed(String),
 }
 
 /// Who holds the fleet, as a refusal says it: a campaign's claim (its trials' ids are
@@ -131,6 +133,7 @@ struct Member {
     body: String,
     role: Role,
     link: Option<Arc<dyn DroneLink>>,
+    kind: preflight::Kind,
 }
 
 /// What the one lock guards.
@@ -184,6 +187,10 @@ pub struct Fleet {
     period: Duration,
     land_timeout: Duration,
     tasks: Vec<tokio::task::JoinHandle<()>>,
+    /// What the pre-flight checks hold drones to.
+    limits: preflight::Limits,
+    /// The link-loss timeout (s), for link quality.
+    loss_s: f64,
 }
 
 impl Fleet {
@@ -205,11 +212,18 @@ impl Fleet {
                 )),
                 _ => None,
             };
+            let kind = match d.link.as_deref() {
+                Some(u) if u.starts_with("radio://") || u.starts_with("udp://") => {
+                    preflight::Kind::Crazyflie
+                }
+                _ => preflight::Kind::Mavlink,
+            };
             members.push(Member {
                 name: d.name.clone(),
                 body: d.body().to_string(),
                 role: d.role,
                 link,
+                kind,
             });
         }
         let forward: Vec<(String, Arc<dyn DroneLink>)> = members
@@ -219,6 +233,18 @@ impl Fleet {
         let board = PoseBoard::default();
         let n = members.len();
         let period = cfg.period();
+        let arena = crate::arena::Arena::load(&cfg.arena)
+            .map_err(|e| GatewayError::Setup(format!("arena {}: {e}", cfg.arena)))?;
+        let b = &arena.boundary;
+        let limits = preflight::Limits {
+            stale: Duration::from_millis(cfg.mocap.stale_ms),
+            min: [b.min.x, b.min.y],
+            max: [b.max.x, b.max.y],
+            min_link_quality: cfg.safety.min_link_quality,
+            min_battery_v_crazyflie: cfg.safety.min_battery_v.crazyflie,
+            min_battery_v_mavlink: cfg.safety.min_battery_v.mavlink,
+        };
+        let loss_s = cfg.safety.link_loss_s;
         Ok(Arc::new_cyclic(|weak: &Weak<Fleet>| Fleet {
             tasks: vec![
                 tokio::spawn(mocap_loop(
@@ -240,7 +266,55 @@ impl Fleet {
             }),
             period,
             land_timeout: Duration::from_secs_f64(cfg.safety.land_timeout_s),
+            limits,
+            loss_s,
         }))
+    }
+
+    /// The pre-flight checks of drones `which` (indices), as they stand now.
+    pub(crate) fn preflight_of(&self, which: &[usize]) -> Vec<preflight::DroneChecks> {
+        let now = Instant::now();
+        which
+            .iter()
+            .filter_map(|&i| {
+                let m = self.members.get(i)?;
+                let link = m.link.as_ref()?;
+                let telemetry = link.telemetry();
+                let input = preflight::Input {
+                    name: m.name.clone(),
+                    kind: m.kind,
+                    pose: self
+                        .board
+                        .get(&m.body)
+                        .map(|p| (p.position, now.saturating_duration_since(p.received))),
+                    link_quality: telemetry.quality(self.loss_s),
+                    telemetry,
+                };
+                Some(preflight::check(&input, &self.limits))
+            })
+            .collect()
+    }
+
+    /// The pre-flight checks of every drone with a link (`GET /api/v1/preflight`).
+    pub fn preflight(&self) -> Vec<preflight::DroneChecks> {
+        let all: Vec<usize> = self.commanded().collect();
+        self.preflight_of(&all)
+    }
+
+    /// Refuses a mission's or campaign's start while a check of any drone fails
+    /// definitely (a flat battery, a locked supervisor, a drone outside the arena); the
+    /// runner checks everything again before its takeoff.
+    pub fn check_preflight(&self) -> Result<(), Refusal> {
+        let all: Vec<usize> = self.commanded().collect();
+        self.preflight_ok(&all)
+    }
+
+    /// Refuses a takeoff of `which` while a check fails definitely.
+    fn preflight_ok(&self, which: &[usize]) -> Result<(), Refusal> {
+        match preflight::failures(&self.preflight_of(which), true) {
+            Some(why) => Err(Refusal::PreflightFailed(why)),
+            None => Ok(()),
+        }
     }
 
     /// Drone names, in config order.
@@ -488,6 +562,7 @@ impl Fleet {
         let which = self.select(only)?;
         let mut c = self.control();
         Self::may_fly(&c)?;
+        self.preflight_ok(&which)?;
         match only {
             // An operator's takeoff of this one drone: it is the gateway's again.
             Some(_) => {

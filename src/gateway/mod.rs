@@ -12,6 +12,7 @@
 pub mod config;
 pub mod fleet;
 pub mod mission;
+pub mod preflight;
 mod runner;
 pub mod starts;
 mod supervisor;

@@ -389,6 +389,27 @@ impl Flight {
         }
     }
 
+    /// The pre-flight checks of the drones about to take off. A failure that may pass by
+    /// itself (a battery not yet reported, a link just up) is waited for, within the setup
+    /// timeout; a definite one, or the timeout, fails the mission before anything takes
+    /// off.
+    async fn preflight(&mut self) -> Result<(), MissionError> {
+        let deadline = self.started + Duration::from_secs_f64(self.cfg.safety.setup_timeout_s);
+        loop {
+            let checks = self.fleet.preflight_of(&self.flying);
+            let Some(why) = super::preflight::failures(&checks, false) else {
+                return Ok(());
+            };
+            let definite = super::preflight::failures(&checks, true).is_some();
+            if definite || Instant::now() > deadline || self.interrupted() {
+                return Err(MissionError::Setup(format!(
+                    "pre-flight check failed: {why}"
+                )));
+            }
+            self.wait_or_signal(Duration::from_millis(20)).await;
+        }
+    }
+
     /// Taking off: every drone with a link climbs to the flight altitude. A flight that
     /// starts in the air (a campaign's next trial) checks instead that every drone is up.
     async fn take_off(&mut self) -> Result<Next, MissionError> {
@@ -420,6 +441,7 @@ impl Flight {
             self.event("airborne", json!({"altitude_m": altitude}))?;
             return Ok(Next::Go);
         }
+        self.preflight().await?;
         self.handle.set_phase(Phase::TakingOff, "takeoff");
         self.event("takeoff", json!({"altitude_m": altitude}))?;
         for &i in &self.flying {

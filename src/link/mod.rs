@@ -95,6 +95,16 @@ pub struct Telemetry {
 }
 
 impl Telemetry {
+    /// The link's quality, 0 to 1: 1 when heard within 0.2 s, falling to 0 at the
+    /// link-loss timeout `loss_s`; 0 when not connected.
+    pub fn quality(&self, loss_s: f64) -> f64 {
+        match (self.connected, self.last_heard_s) {
+            (true, Some(s)) if s <= 0.2 => 1.0,
+            (true, Some(s)) => (1.0 - (s - 0.2) / (loss_s - 0.2).max(1e-3)).clamp(0.0, 1.0),
+            _ => 0.0,
+        }
+    }
+
     /// Telemetry of a link that has heard nothing yet.
     pub fn new(uri: &str) -> Telemetry {
         Telemetry {

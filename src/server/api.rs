@@ -33,6 +33,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<App>> {
         .routes(routes!(policy))
         .routes(routes!(fleet))
         .routes(routes!(drone))
+        .routes(routes!(preflight))
         .routes(routes!(takeoff_all))
         .routes(routes!(land_all))
         .routes(routes!(drone_takeoff))
@@ -267,6 +268,61 @@ async fn policy(State(app): AppState) -> Json<PolicyView> {
     })
 }
 
+/// One pre-flight check of one drone.
+#[derive(Serialize, ToSchema)]
+pub struct PreflightCheck {
+    /// `tracked` (a fresh mocap pose inside the arena), `link` (heard, quality at least
+    /// `[safety] min_link_quality`), `battery` (at least `[safety] min_battery_v` for its
+    /// kind) or `ready` (a Crazyflie's supervisor can fly).
+    check: String,
+    ok: bool,
+    /// What was found, against what limit.
+    detail: String,
+}
+
+/// Every pre-flight check of one drone.
+#[derive(Serialize, ToSchema)]
+pub struct PreflightDrone {
+    name: String,
+    ok: bool,
+    checks: Vec<PreflightCheck>,
+}
+
+/// The pre-flight table: a takeoff, a mission start or a campaign is refused (409
+/// `preflight_failed`) while any drone's check fails.
+#[derive(Serialize, ToSchema)]
+pub struct PreflightView {
+    ok: bool,
+    drones: Vec<PreflightDrone>,
+}
+
+/// The pre-flight checks of every drone with a link, as they stand now.
+#[utoipa::path(get, path = "/api/v1/preflight", responses((status = 200, body = PreflightView)))]
+async fn preflight(State(app): AppState) -> Json<PreflightView> {
+    let drones: Vec<PreflightDrone> = app
+        .fleet
+        .preflight()
+        .into_iter()
+        .map(|d| PreflightDrone {
+            name: d.name,
+            ok: d.ok,
+            checks: d
+                .checks
+                .into_iter()
+                .map(|c| PreflightCheck {
+                    check: c.check.to_string(),
+                    ok: c.ok,
+                    detail: c.detail,
+                })
+                .collect(),
+        })
+        .collect();
+    Json(PreflightView {
+        ok: drones.iter().all(|d| d.ok),
+        drones,
+    })
+}
+
 #[utoipa::path(get, path = "/api/v1/fleet", responses((status = 200, body = FleetView)))]
 async fn fleet(State(app): AppState) -> Json<FleetView> {
     Json(FleetView {
@@ -325,6 +381,7 @@ impl From<Refusal> for ApiError {
             Refusal::NoLink(_) => (StatusCode::CONFLICT, "conflict"),
             Refusal::ShuttingDown => (StatusCode::CONFLICT, "shutting_down"),
             Refusal::VehicleLost(_) => (StatusCode::CONFLICT, "vehicle_lost"),
+            Refusal::PreflightFailed(_) => (StatusCode::CONFLICT, "preflight_failed"),
         };
         ApiError {
             status,
@@ -657,6 +714,7 @@ async fn start_mission(State(app): AppState, Id(id): Id, body: Body) -> ApiResul
                 "mission '{id}' was already started"
             )));
         }
+        app.fleet.check_preflight()?;
         let slot = app.fleet.begin_mission(&id, &e.handle)?;
         e.started = true;
         (slot, e.cfg.clone(), e.policy.clone())

@@ -162,6 +162,7 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
     let id = format!("campaign-{}-{:03}-{n}", now.as_secs(), now.subsec_millis());
     let handle = CampaignHandle::new(&id, &policy.describe(), &spec).with_lines(app.lines.clone());
     // The claim is made here, so that a busy fleet is a 409 now, not a failed campaign.
+    app.fleet.check_preflight()?;
     let slot = app
         .fleet
         .begin_mission(&campaign::report::trial_id(&id, 0), handle.first_trial())?;

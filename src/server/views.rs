@@ -129,13 +129,7 @@ pub(super) fn drone_view(app: &App, i: usize) -> DroneView {
     let pose = app.fleet.pose(&d.name);
     let now = Instant::now();
     let loss = app.cfg.safety.link_loss_s;
-    let quality = tel
-        .as_ref()
-        .map_or(0.0, |t| match (t.connected, t.last_heard_s) {
-            (true, Some(s)) if s <= 0.2 => 1.0,
-            (true, Some(s)) => (1.0 - (s - 0.2) / (loss - 0.2).max(1e-3)).clamp(0.0, 1.0),
-            _ => 0.0,
-        });
+    let quality = tel.as_ref().map_or(0.0, |t| t.quality(loss));
     let tracked = d.role == Role::EvaderTracked;
     DroneView {
         name: d.name.clone(),
