@@ -91,3 +91,16 @@ def test_the_emergency_stop_latches_until_released(own_server):
         assert e.value.code == "emergency_stop_latched"
         assert gw.release_emergency_stop() is False
         assert not gw.fleet().emergency_stop_latched
+
+
+def test_the_preflight_table_passes_for_a_ready_fleet(server):
+    import time
+
+    with Client(server.url) as gw:
+        deadline = time.monotonic() + 30
+        while not (p := gw.preflight()).ok:
+            assert time.monotonic() < deadline, p
+            time.sleep(0.1)
+        assert {d.name for d in p.drones} == {"p1", "p2", "p3", "evader"}
+        assert all(c.ok for d in p.drones for c in d.checks)
+        assert "tracked" in {c.check for c in p.drones[0].checks}

@@ -17,6 +17,7 @@ ROUTES: Dict[str, Tuple[str, str, str]] = {
     "policy": ("GET", "/api/v1/policy", "policy"),
     "fleet": ("GET", "/api/v1/fleet", "fleet"),
     "drone": ("GET", "/api/v1/fleet/{name}", "drone"),
+    "preflight": ("GET", "/api/v1/preflight", "preflight"),
     "takeoff_all": ("POST", "/api/v1/fleet/takeoff", "takeoff_all"),
     "drone_takeoff": ("POST", "/api/v1/fleet/{name}/takeoff", "drone_takeoff"),
     "land_all": ("POST", "/api/v1/fleet/land", "land_all"),
@@ -52,7 +53,8 @@ class ApiError(Exception):
     """The server answered 4xx or 5xx.
 
     ``status`` is the HTTP status, ``code`` the API's ``error.code`` (``bad_request``,
-    ``conflict``, ``emergency_stop_latched``, ``vehicle_lost``, ``unauthorized``, ...),
+    ``conflict``, ``emergency_stop_latched``, ``preflight_failed``, ``vehicle_lost``,
+    ``unauthorized``, ...),
     ``message`` what the server said is wrong.
     """
 

@@ -24,6 +24,7 @@ from .models import (
     LiveFrame,
     MissionData,
     Policy,
+    Preflight,
     Recording,
     parse,
 )
@@ -80,6 +81,9 @@ class AsyncClient:
 
     async def drone(self, name: str) -> Drone:
         return parse(Drone, await self._json(call("drone", name=name)))
+
+    async def preflight(self) -> Preflight:
+        return parse(Preflight, await self._json(call("preflight")))
 
     async def takeoff(self, drone: Optional[str] = None,
                       altitude_m: Optional[float] = None) -> List[str]:

@@ -23,6 +23,7 @@ from .models import (
     MissionData,
     MissionParams,
     Policy,
+    Preflight,
     Recording,
     parse,
 )
@@ -95,6 +96,10 @@ class Client:
 
     def drone(self, name: str) -> Drone:
         return parse(Drone, self._json(call("drone", name=name)))
+
+    def preflight(self) -> Preflight:
+        """The pre-flight checks of every drone, as they stand now."""
+        return parse(Preflight, self._json(call("preflight")))
 
     def takeoff(self, drone: Optional[str] = None, altitude_m: Optional[float] = None) -> List[str]:
         """Takes off the whole fleet, or one drone (the operator's word that gives back a

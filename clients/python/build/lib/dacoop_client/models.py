@@ -141,6 +141,32 @@ class Fleet:
 
 
 @dataclass
+class PreflightCheck:
+    SCHEMA: ClassVar[str] = "PreflightCheck"
+    check: str
+    ok: bool
+    detail: str
+
+
+@dataclass
+class PreflightDrone:
+    SCHEMA: ClassVar[str] = "PreflightDrone"
+    name: str
+    ok: bool
+    checks: List[PreflightCheck]
+
+
+@dataclass
+class Preflight:
+    """The pre-flight table: a takeoff or start is refused (``preflight_failed``) while a
+    drone fails a check."""
+
+    SCHEMA: ClassVar[str] = "PreflightView"
+    ok: bool
+    drones: List[PreflightDrone]
+
+
+@dataclass
 class MissionParams:
     """A mission's parameters; ``None`` takes the server's configured value."""
 
@@ -360,6 +386,9 @@ MODELS: Tuple[type, ...] = (
     Drone,
     Mocap,
     Fleet,
+    PreflightCheck,
+    PreflightDrone,
+    Preflight,
     MissionParams,
     MissionData,
     CampaignBrief,
