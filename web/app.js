@@ -588,7 +588,16 @@
       set('link_quality', isNum(d.link_quality) ? `${Math.round(d.link_quality * 100)} %` : '—',
         isNum(d.link_quality) && d.link_quality < 0.8 ? 'warn' : '');
       set('battery_v', isNum(d.battery_v) ? `${d.battery_v.toFixed(2)} V` : '—');
-      set('mode', d.mode || '—');
+      // A drone lost to the mission is its vehicle's (a failsafe, a disarm, its pilot):
+      // say so where the operator reads its mode, with the vehicle's own words.
+      if (d.lost) {
+        set('mode', `LOST: ${d.lost.reason}`, 'bad lost');
+        row.cells.mode.title = `${d.lost.words} (the gateway sends it nothing until it is taken off on its own)`;
+      } else {
+        set('mode', d.mode || '—');
+        row.cells.mode.title = '';
+      }
+      row.tr.classList.toggle('lost', !!d.lost);
       set('armed', d.armed == null ? '—' : d.armed ? 'ARMED' : 'no', d.armed ? 'armed' : '');
       const p = d.position;
       set('position', p && isNum(p[0]) ? `${fmt(p[0])}, ${fmt(p[1])}, ${fmt(p[2])}` : '—', 'num');
@@ -609,7 +618,7 @@
     try {
       const data = await api('GET', '/api/v1/missions');
       S.missions = data.missions || [];
-      const key = JSON.stringify(S.missions.map((m) => [m.id, m.phase, m.outcome, m.summary && m.summary.capture_time_s, m.summary && m.summary.reason, m.error, m.recording]));
+      const key = JSON.stringify(S.missions.map((m) => [m.id, m.phase, m.outcome, m.summary && m.summary.capture_time_s, m.summary && m.summary.reason, m.error, m.recording, m.campaign]));
       if (key !== S.missionsKey) {
         S.missionsKey = key;
         renderMissions();
@@ -635,8 +644,15 @@
     for (const m of S.missions.slice(0, 30)) {
       const tr = el('tr', { 'data-mission': m.id });
       const s = m.summary || {};
+      const name = el('td', { class: 'name', title: m.campaign ? `${m.id}: a trial of campaign ${m.campaign}` : m.id });
+      if (m.recording) {
+        name.append(el('a', { href: '/api/v1/recordings/' + encodeURIComponent(m.recording), download: m.recording + '.jsonl', 'data-testid': 'mission-recording-' + m.id }, m.id));
+      } else {
+        name.append(document.createTextNode(m.id));
+      }
+      if (m.campaign) name.append(el('span', { class: 'tag', 'data-testid': 'mission-campaign' }, 'campaign ' + m.campaign));
       tr.append(
-        el('td', { class: 'name', title: m.id }, m.id),
+        name,
         el('td', { 'data-col': 'phase' }, m.phase),
         el('td', { 'data-col': 'outcome', class: m.outcome ? 'outcome-' + m.outcome : 'muted', title: s.reason || m.error || '' },
           (m.outcome || '—') + (s.reason ? ` (${s.reason})` : '') + (m.error ? ` — ${typeof m.error === 'string' ? m.error : JSON.stringify(m.error)}` : '')),

@@ -305,6 +305,8 @@ impl Fleet {
     /// definitely (a flat battery, a locked supervisor, a drone outside the arena); the
     /// runner checks everything again before its takeoff.
     pub fn check_preflight(&self) -> Result<(), Refusal> {
+        // A latch, a hold or a flying mission is the refusal that names what to do first.
+        Self::may_fly(&self.control())?;
         let all: Vec<usize> = self.commanded().collect();
         self.preflight_ok(&all)
     }

@@ -171,6 +171,14 @@ async function main() {
         value: list[0], detail: `status ${status}, ${rows} rows, ideal ${ideal.join('/')}` };
     }, 20000, 200);
     log(`campaign ${camp.id} flying`);
+    // Its trial is in the Missions list as it flies, with the campaign's name.
+    const trial0 = `${camp.id}-trial-000`;
+    await poll('the flying trial is listed among the missions with its campaign', async () => {
+      const tag = page.locator(`[data-testid="missions-table"] tr[data-mission="${trial0}"] [data-testid="mission-campaign"]`);
+      const text = (await tag.count()) ? await tag.textContent() : '';
+      return { ok: text.includes(camp.id), detail: text || 'no row' };
+    }, 20000, 200);
+    log(`trial ${trial0} listed with its campaign`);
     // The predictions shown are the report's.
     const rep = await getJson(`/api/v1/campaigns/${encodeURIComponent(camp.id)}`);
     const shownLagged = await page.locator('[data-testid="campaign-trials-table"] tbody tr td[data-col="lagged"]').allTextContents();
@@ -390,6 +398,16 @@ async function main() {
     // ---------------------------------------------------------------- 6. release the latch
     console.log('6. release the emergency stop');
     await page.getByTestId('replay-close').click();
+    // At a laptop's width, with recordings listed, nothing scrolls sideways.
+    await page.setViewportSize(LAPTOP);
+    await poll('the page fits 1366 px with the recordings listed', async () => {
+      const sw = await page.evaluate(() => document.documentElement.scrollWidth);
+      const t = await page.getByTestId('recordings-table').boundingBox();
+      const rows = await page.locator('[data-testid="recordings-table"] tbody tr[data-recording]').count();
+      return { ok: rows > 0 && sw <= LAPTOP.width && t && t.x + t.width <= LAPTOP.width,
+        detail: `scrollWidth ${sw}, recordings table ${JSON.stringify(t)}, ${rows} rows` };
+    }, 10000, 200);
+    log('the page fits 1366 px: no sideways scroll');
     const latchedNow = await getJson('/api/v1/fleet');
     if (latchedNow.emergency_stop_latched !== true) fail(`GET /api/v1/fleet: emergency_stop_latched ${latchedNow.emergency_stop_latched} after the emergency stop`);
     await poll("'Release emergency stop' shown while latched", async () => ({
@@ -418,16 +436,19 @@ async function main() {
       return { ok: f.emergency_stop_latched === false && !shown, detail: `latched ${f.emergency_stop_latched}, control shown ${shown}` };
     }, 5000, 100);
     log('released with the confirmation accepted');
-    const ids1 = new Set(((await getJson('/api/v1/missions')).missions || []).map((m) => m.id));
+    // The Crazyflie's supervisor stays locked until it is restarted: the pre-flight check
+    // refuses the next start, and the page says why.
     await page.getByTestId('mission-start').click();
-    const again = await poll('a mission starts again', async () => {
-      const ms = (await getJson('/api/v1/missions')).missions || [];
-      const m = ms.find((x) => !ids1.has(x.id) && !ids0.has(x.id) && x.phase !== 'created');
-      return { ok: !!m, value: m, detail: ms.slice(0, 2).map((x) => `${x.id} ${x.phase}`).join(', ') };
+    await poll('the 409 preflight_failed of a start is shown, naming the locked Crazyflie', async () => {
+      const errs = await uiErrors();
+      return { ok: /409 preflight_failed/.test(errs) && /p3: ready/.test(errs) && /restart the Crazyflie/.test(errs), detail: errs || 'no error shown' };
     }, 10000, 100);
-    log(`mission ${again.id} started: ${again.phase}`);
+    log(`start refused: ${(await uiErrors()).split(' | ').find((e) => /preflight_failed/.test(e))}`);
+    const pf = await getJson('/api/v1/preflight');
+    if (pf.ok !== false) fail(`GET /api/v1/preflight: ok ${pf.ok} with p3 locked`);
+    const ms = (await getJson('/api/v1/missions')).missions || [];
+    if (ms.some((x) => !ids0.has(x.id) && x.phase !== 'created')) fail('a mission started though the pre-flight check failed');
     await shot('06-released.png');
-    await page.getByTestId('mission-abort').click();
 
 
     if (pageErrors.length) fail(`uncaught errors in the page: ${pageErrors.join(' | ')}`);
