@@ -250,7 +250,7 @@
     const title = sv('title', null, name);
     g.append(label, title);
     gDrones.append(g);
-    m = { g, role, title };
+    m = { g, role, title, label };
     markers.set(name, m);
     return m;
   }
@@ -287,6 +287,16 @@
         m.g.dataset.y = p[1].toFixed(3);
         m.g.dataset.z = isNum(p[2]) ? p[2].toFixed(3) : '';
         m.g.classList.remove('no-pose');
+        // The name stays inside the drawing: to the left of a drone near the east wall,
+        // below one near the north wall.
+        const b = S.arena.boundary;
+        if (b && b.max) {
+          const east = p[0] > b.max[0] - 0.45;
+          const north = p[1] > b.max[1] - 0.25;
+          m.label.setAttribute('x', east ? -0.11 : 0.11);
+          m.label.setAttribute('text-anchor', east ? 'end' : 'start');
+          m.label.setAttribute('y', north ? 0.2 : -0.1);
+        }
         m.title.textContent = `${d.name} (${d.role || '?'}) x ${fmt(p[0])} y ${fmt(p[1])} z ${fmt(p[2])}`;
       } else {
         m.g.classList.add('no-pose');

@@ -268,6 +268,15 @@ async function main() {
     await poll('attention layer hidden by its toggle', async () => ({ ok: !(await page.locator('[data-testid="arena"] .attention-arrow').first().isVisible()) }), 5000, 100);
     await page.getByTestId('layer-attention').check();
     await poll('attention layer shown again by its toggle', async () => ({ ok: await page.locator('[data-testid="arena"] .attention-arrow').first().isVisible() }), 5000, 100);
+    // Every drone's name is drawn inside the arena's drawing, wherever the drone is.
+    const outside = await page.evaluate(() => {
+      const svg = document.querySelector('svg[data-testid="arena"]') || document.querySelector('svg');
+      const box = svg.getBoundingClientRect();
+      return [...svg.querySelectorAll('g.drone text.label')].map((t) => [t.textContent, t.getBoundingClientRect()])
+        .filter(([, r]) => r.left < box.left - 0.5 || r.right > box.right + 0.5 || r.top < box.top - 0.5 || r.bottom > box.bottom + 0.5)
+        .map(([n, r]) => `${n} at ${Math.round(r.left)}..${Math.round(r.right)} (drawing ${Math.round(box.left)}..${Math.round(box.right)})`);
+    });
+    if (outside.length) fail(`drone names outside the arena drawing: ${outside.join(', ')}`);
     await shot('02-pursuit.png');
 
     await page.setViewportSize(TABLET);
