@@ -148,6 +148,12 @@ fn the_scripting_example_flies_a_mission_and_downloads_its_recording() {
 
 #[test]
 fn with_a_token_the_script_needs_it() {
+    if !common::python_has("dacoop_client") {
+        return common::skip(
+            "with_a_token_the_script_needs_it",
+            "the Python client is not installed (pip install ./clients/python)",
+        );
+    }
     let work = tempfile::tempdir().unwrap();
     let serve = Serve::start(work.path(), &["--token", "t0ken"]);
     let url = serve.url.clone();

@@ -564,6 +564,12 @@ impl Fleet {
         let which = self.select(only)?;
         let mut c = self.control();
         Self::may_fly(&c)?;
+        if only.is_none() {
+            // A drone lost to the mission is the refusal that says what to do.
+            if let Some(lost) = self.lost_list(&mut c) {
+                return Err(Refusal::VehicleLost(lost));
+            }
+        }
         self.preflight_ok(&which)?;
         match only {
             // An operator's takeoff of this one drone: it is the gateway's again.

@@ -57,7 +57,7 @@ pub struct Check {
     pub ok: bool,
     /// What was found, against what limit.
     pub detail: String,
-    /// A failure that may pass by itself soon (no pose or battery report yet, a stale
+    /// A failure that may pass by itself soon (no pose yet, a stale
     /// pose, a link not yet heard or briefly weak): a start waits for it (within the setup
     /// timeout); a definite one (a flat battery, a locked supervisor, a drone outside the
     /// arena) is refused at once.
@@ -160,7 +160,9 @@ fn battery(d: &Input, l: &Limits) -> Check {
                 format!("{v:.2} V (not checked: min_battery_v.{key} = 0)")
             }),
         ),
-        None => (false, "no battery report yet".to_string()),
+        // A vehicle that reports no battery (or not yet: a Crazyflie's log block over a
+        // lossy radio) is flown as before the check existed, and the table says so.
+        None => (true, "not reported: not checked".to_string()),
         Some(v) if v < min => (
             false,
             format!("{v:.2} V below min_battery_v.{key} {min:.2} V"),
@@ -171,7 +173,7 @@ fn battery(d: &Input, l: &Limits) -> Check {
         check: "battery",
         ok,
         detail,
-        transient: d.telemetry.battery_v.is_none(),
+        transient: false,
     }
 }
 
@@ -299,15 +301,6 @@ mod tests {
                 "3.00 V below min_battery_v.crazyflie 3.50 V",
             ),
             (
-                "battery",
-                {
-                    let mut d = input(Kind::Crazyflie);
-                    d.telemetry.battery_v = None;
-                    d
-                },
-                "no battery report",
-            ),
-            (
                 "ready",
                 {
                     let mut d = input(Kind::Crazyflie);
@@ -347,6 +340,16 @@ mod tests {
                 "{which}: {needle}"
             );
         }
+    }
+
+    #[test]
+    fn a_battery_not_reported_is_not_checked_and_says_so() {
+        let mut d = input(Kind::Crazyflie);
+        d.telemetry.battery_v = None;
+        let c = check(&d, &limits());
+        assert!(c.ok, "{c:?}");
+        let b = c.checks.iter().find(|x| x.check == "battery").unwrap();
+        assert!(b.ok && b.detail.contains("not reported"), "{b:?}");
     }
 
     #[test]

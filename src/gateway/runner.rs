@@ -390,7 +390,7 @@ impl Flight {
     }
 
     /// The pre-flight checks of the drones about to take off. A failure that may pass by
-    /// itself (a battery not yet reported, a link just up) is waited for, within the setup
+    /// itself (a pose not yet fresh, a link just up) is waited for, within the setup
     /// timeout; a definite one, or the timeout, fails the mission before anything takes
     /// off.
     async fn preflight(&mut self) -> Result<(), MissionError> {

@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parents[3]
 
 def dacoop_bin() -> Path:
     env = os.environ.get("DACOOP_BIN")
-    path = Path(env) if env else REPO / "target" / "release" / "dacoop"
+    # Absolute: the server runs in a directory of its own.
+    path = (Path(env) if env else REPO / "target" / "release" / "dacoop").resolve()
     if not path.exists():
         pytest.exit(f"no dacoop binary at {path}: run `cargo build --release` or set DACOOP_BIN", 2)
     return path
