@@ -30,9 +30,9 @@ def test_a_mission_flies_to_its_outcome_and_leaves_its_recording(server, tmp_pat
         assert m.id in [x.id for x in gw.missions()]
         path = m.download_recording(tmp_path)
         assert path.name == f"{m.recording}.jsonl" and not list(tmp_path.glob("*.part"))
-        lines = path.read_text().splitlines()
-        assert len(lines) > 20
-        json.loads(lines[0])
+        lines = [json.loads(x) for x in path.read_text().splitlines()]
+        assert lines[0]["kind"] == "header" and lines[-1]["kind"] == "summary", lines[-1]
+        assert lines[-1]["summary"]["outcome"] == m.outcome
         assert any(r.id == m.recording for r in gw.recordings())
         # Nothing left in the air.
         fleet = gw.fleet()
