@@ -564,29 +564,24 @@ impl Fleet {
         let which = self.select(only)?;
         let mut c = self.control();
         Self::may_fly(&c)?;
+        // A takeoff of all is refused while a drone is lost to the mission (the refusal
+        // that says what to do), before the pre-flight checks; a takeoff of one drone
+        // passes its checks before it forgives the drone's loss.
         if only.is_none() {
-            // A drone lost to the mission is the refusal that says what to do.
             if let Some(lost) = self.lost_list(&mut c) {
                 return Err(Refusal::VehicleLost(lost));
             }
         }
         self.preflight_ok(&which)?;
-        match only {
+        if only.is_some() {
             // An operator's takeoff of this one drone: it is the gateway's again.
-            Some(_) => {
-                for &i in &which {
-                    if let Some(t) = self.latch_lost(&mut c, i) {
-                        tracing::warn!(drone = %self.names[i], was = %t.reason,
+            for &i in &which {
+                if let Some(t) = self.latch_lost(&mut c, i) {
+                    tracing::warn!(drone = %self.names[i], was = %t.reason,
                             "takeoff of a drone lost to the mission: the gateway flies it again");
-                    }
-                    if let Some(slot) = c.lost.get_mut(i) {
-                        *slot = None;
-                    }
                 }
-            }
-            None => {
-                if let Some(lost) = self.lost_list(&mut c) {
-                    return Err(Refusal::VehicleLost(lost));
+                if let Some(slot) = c.lost.get_mut(i) {
+                    *slot = None;
                 }
             }
         }

@@ -154,6 +154,23 @@ pub struct MissionParams {
     pub episode: Option<u64>,
 }
 
+impl MissionParams {
+    /// The parameters `cfg` flies with, every field filled in.
+    pub(super) fn resolved(cfg: &crate::gateway::config::GatewayConfig) -> MissionParams {
+        MissionParams {
+            policy: Some(cfg.policy.clone()),
+            max_duration_s: Some(cfg.max_duration_s),
+            seed: Some(cfg.seed),
+            pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
+            evader_speed_mps: Some(cfg.evader_speed_mps),
+            altitude_m: Some(cfg.altitude_m),
+            rate_hz: Some(cfg.rate_hz),
+            start: Some(cfg.mission.start.clone()),
+            episode: Some(cfg.mission.episode),
+        }
+    }
+}
+
 #[derive(Serialize, ToSchema)]
 pub struct MissionView {
     id: String,
@@ -620,17 +637,7 @@ async fn create_mission(State(app): AppState, body: Body) -> ApiResult<Response>
         .unwrap_or_default();
     let n = MISSION_COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let id = format!("mission-{}-{:03}-{n}", now.as_secs(), now.subsec_millis());
-    let resolved = MissionParams {
-        policy: Some(cfg.policy.clone()),
-        max_duration_s: Some(cfg.max_duration_s),
-        seed: Some(cfg.seed),
-        pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
-        evader_speed_mps: Some(cfg.evader_speed_mps),
-        altitude_m: Some(cfg.altitude_m),
-        rate_hz: Some(cfg.rate_hz),
-        start: Some(cfg.mission.start.clone()),
-        episode: Some(cfg.mission.episode),
-    };
+    let resolved = MissionParams::resolved(&cfg);
     let entry = MissionEntry {
         id: id.clone(),
         params: resolved,

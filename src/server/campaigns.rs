@@ -166,16 +166,11 @@ async fn create_campaign(State(app): AppState, body: Body) -> ApiResult<Response
     let slot = app
         .fleet
         .begin_mission(&campaign::report::trial_id(&id, 0), handle.first_trial())?;
+    // Each trial flies from its own reset start (its episode is set where it is shown).
     let trial_params = super::api::MissionParams {
-        policy: Some(cfg.policy.clone()),
-        max_duration_s: Some(cfg.max_duration_s),
-        seed: Some(cfg.seed),
-        pursuer_speed_mps: Some(cfg.pursuer_speed_mps),
-        evader_speed_mps: Some(cfg.evader_speed_mps),
-        altitude_m: Some(cfg.altitude_m),
-        rate_hz: Some(cfg.rate_hz),
         start: Some(crate::gateway::config::Start::Reset),
         episode: None,
+        ..super::api::MissionParams::resolved(&cfg)
     };
     {
         let mut c = lock(&app.campaigns);

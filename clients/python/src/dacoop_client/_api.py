@@ -126,6 +126,14 @@ def checked(r: httpx.Response, c: Call) -> httpx.Response:
     return r
 
 
+def recording_route(format: str) -> str:
+    """The route of a recording in `format` (``jsonl``, or ``mcap`` for Foxglove)."""
+    route = {"jsonl": "recording", "mcap": "recording_mcap"}.get(format)
+    if route is None:
+        raise ValueError(f"format must be 'jsonl' or 'mcap', not {format!r}")
+    return route
+
+
 def drop_none(d: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in d.items() if v is not None}
 

@@ -137,13 +137,11 @@ class AsyncClient:
 
     async def download_recording(self, id: str, dir: Union[str, Path] = ".",
                                  format: str = "jsonl") -> Path:
-        route = {"jsonl": "recording", "mcap": "recording_mcap"}.get(format)
-        if route is None:
-            raise ValueError(f"format must be 'jsonl' or 'mcap', not {format!r}")
+        c = call(_api.recording_route(format), id=id)
         path = Path(dir) / f"{id}.{format}"
         part = path.with_name(path.name + ".part")
         try:
-            r = await self._send(call(route, id=id), stream=True)
+            r = await self._send(c, stream=True)
             try:
                 with open(part, "wb") as f:
                     async for chunk in r.aiter_bytes():

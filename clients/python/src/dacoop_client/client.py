@@ -167,12 +167,9 @@ class Client:
         """Writes the recording to ``dir`` as ``<id>.jsonl`` (or ``<id>.mcap`` with
         ``format="mcap"``, for Foxglove); returns its path. Nothing is left behind when
         the download fails."""
-        route = {"jsonl": "recording", "mcap": "recording_mcap"}.get(format)
-        if route is None:
-            raise ValueError(f"format must be 'jsonl' or 'mcap', not {format!r}")
+        c = call(_api.recording_route(format), id=id)
         path = Path(dir) / f"{id}.{format}"
         part = path.with_name(path.name + ".part")
-        c = call(route, id=id)
         try:
             r = self._send(c, stream=True)
             try:
