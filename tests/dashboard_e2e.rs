@@ -1,7 +1,8 @@
 //! The dashboard in headless Chromium (Playwright, `tests/browser/dashboard.mjs`) against
 //! `dacoop serve --sim`: open it, start a mission, see the pursuers move and the attention
 //! arrows, emergency-stop and see every drone stopped, replay the recording, run a
-//! campaign (start markers while positioning) and abort it. Screenshots
+//! campaign (start markers while positioning) and abort it, see a PX4 taken by its
+//! safety pilot marked lost in the Fleet table. Screenshots
 //! are kept in `target/test-artifacts/dashboard/`.
 
 mod common;
@@ -60,6 +61,7 @@ fn the_dashboard_flies_a_mission_in_a_real_browser() {
         "04-estopped.png",
         "05-replay.png",
         "07-campaign.png",
+        "08-lost.png",
     ] {
         let p = shots.join(s);
         assert!(

@@ -5,8 +5,8 @@
 // Prints "dashboard e2e: ok" and exits 0 when every check passes; otherwise prints what
 // failed and exits 1. Synchronises only by polling for conditions, never by fixed sleeps.
 // It emergency-stops, which a (simulated) Crazyflie keeps latched until it is restarted,
-// then releases the server's latch and starts another mission: run it against a freshly
-// started `dacoop serve --sim`.
+// then releases the server's latch and starts another mission, then hands a PX4 to its
+// safety pilot: run it against a freshly started `dacoop serve --sim`.
 import fs from 'node:fs';
 import path from 'node:path';
 import { chromium } from 'playwright-core';
@@ -49,6 +49,18 @@ async function poll(desc, fn, timeoutMs, intervalMs = 200) {
     if (Date.now() - t0 > timeoutMs) fail(`${desc}: not within ${(timeoutMs / 1000).toFixed(0)} s${last ? ` (last seen: ${last})` : ''}`);
     await sleepTick(intervalMs);
   }
+}
+
+async function postJson(p, body) {
+  let res;
+  try {
+    res = await fetch(ORIGIN + p, { method: 'POST', headers: { 'Content-Type': 'application/json', Accept: 'application/json' }, body: JSON.stringify(body) });
+  } catch (e) {
+    fail(`POST ${p}: ${e.message}`);
+  }
+  const text = await res.text();
+  if (res.status !== 200 && res.status !== 202) fail(`POST ${p}: HTTP ${res.status}: ${text.slice(0, 300)}`);
+  return JSON.parse(text);
 }
 
 async function getJson(p) {
@@ -458,6 +470,59 @@ async function main() {
     const ms = (await getJson('/api/v1/missions')).missions || [];
     if (ms.some((x) => !ids0.has(x.id) && x.phase !== 'created')) fail('a mission started though the pre-flight check failed');
     await shot('06-released.png');
+
+    // ---------------------------------------------------------------- 7. a drone lost to its pilot
+    console.log('7. a drone taken by its safety pilot');
+    const px4 = drones.find((d) => d.role === 'pursuer' && /^(udpout|udpin|udpbcast|tcpout|tcpin|serial):/.test(d.link || ''));
+    if (!px4) fail(`no MAVLink pursuer in the fleet (${drones.map((d) => `${d.name} ${d.link}`).join(', ')})`);
+    await postJson(`/api/v1/fleet/${encodeURIComponent(px4.name)}/takeoff`, {});
+    await poll(`${px4.name} airborne after its own takeoff`, async () => {
+      const d = ((await getJson('/api/v1/fleet')).drones || []).find((x) => x.name === px4.name);
+      return { ok: d.airborne === true && d.position[2] > 0.3, detail: `airborne ${d.airborne}, position ${JSON.stringify(d.position)}` };
+    }, 30000, 100);
+    await postJson('/api/v1/sim/faults', { pilot_takeover: [px4.name] });
+    const lostCell = page.locator(`[data-testid="fleet-table"] tbody tr[data-drone="${px4.name}"] td[data-col="mode"]`);
+    const lost = await poll(`the Fleet table shows ${px4.name} lost to its pilot, with the vehicle's words`, async () => {
+      const api = ((await getJson('/api/v1/fleet')).drones || []).find((x) => x.name === px4.name).lost;
+      const text = ((await lostCell.textContent()) || '').trim();
+      const title = (await lostCell.getAttribute('title')) || '';
+      const rowLost = await page.locator(`[data-testid="fleet-table"] tbody tr[data-drone="${px4.name}"]`).evaluate((tr) => tr.classList.contains('lost'));
+      return { ok: !!api && text === `LOST: ${api.reason}` && api.reason === 'pilot_takeover' && title.includes(api.words) && rowLost,
+        value: { text, title }, detail: `API lost ${JSON.stringify(api)}, cell '${text}' title '${title}', row lost ${rowLost}` };
+    }, 15000, 100);
+    log(`fleet table: ${px4.name} '${lost.text}' (${lost.title})`);
+    // Every cell of the marked row stays readable: text against its background (blended
+    // down the ancestors) at a contrast ratio of at least 3.
+    const unreadable = await page.locator(`[data-testid="fleet-table"] tbody tr[data-drone="${px4.name}"] td`).evaluateAll((tds) => {
+      const parse = (c) => { const m = c.match(/[\d.]+/g).map(Number); return [m[0], m[1], m[2], m.length > 3 ? m[3] : 1]; };
+      const over = (top, under) => [0, 1, 2].map((k) => top[k] * top[3] + under[k] * (1 - top[3]));
+      const lum = (c) => { const l = c.map((v) => { v /= 255; return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4; }); return 0.2126 * l[0] + 0.7152 * l[1] + 0.0722 * l[2]; };
+      return tds.filter((td) => td.textContent.trim()).map((td) => {
+        const layers = [];
+        for (let e = td; e; e = e.parentElement) layers.push(parse(getComputedStyle(e).backgroundColor));
+        let bg = [255, 255, 255];
+        for (const l of layers.reverse()) bg = over(l, bg);
+        const fg = over(parse(getComputedStyle(td).color), bg);
+        const [a, b] = [lum(fg), lum(bg)].sort((x, y) => y - x);
+        return [td.dataset.col, (a + 0.05) / (b + 0.05)];
+      }).filter(([, r]) => r < 3).map(([c, r]) => `${c} ${r.toFixed(2)}`);
+    });
+    if (unreadable.length) fail(`cells of the lost row ${px4.name} unreadable (contrast): ${unreadable.join(', ')}`);
+    // The rows marked are exactly the drones the API calls lost.
+    await poll('the rows marked lost are the API\'s lost drones', async () => {
+      const marked = await page.locator('[data-testid="fleet-table"] tbody tr.lost').evaluateAll((trs) => trs.map((tr) => tr.dataset.drone).sort());
+      const apiLost = ((await getJson('/api/v1/fleet')).drones || []).filter((d) => d.lost).map((d) => d.name).sort();
+      return { ok: JSON.stringify(marked) === JSON.stringify(apiLost), detail: `marked ${marked.join(', ')}; API ${apiLost.join(', ')}` };
+    }, 5000, 100);
+    // At 1280 px, nothing scrolls sideways either.
+    await page.setViewportSize({ width: 1280, height: 800 });
+    await poll('the page fits 1280 px', async () => {
+      const sw = await page.evaluate(() => document.documentElement.scrollWidth);
+      return { ok: sw <= 1280, detail: `scrollWidth ${sw}` };
+    }, 5000, 100);
+    log('the page fits 1280 px: no sideways scroll');
+    await lostCell.scrollIntoViewIfNeeded();
+    await shot('08-lost.png');
 
 
     if (pageErrors.length) fail(`uncaught errors in the page: ${pageErrors.join(' | ')}`);
