@@ -813,3 +813,126 @@ fn a_drone_that_fails_preflight_keeps_the_fleet_on_the_ground() {
         assert_eq!(v["armed"], false, "{v}");
     }
 }
+
+/// A live stream opened from `from`, with extra header lines `head`: (status code, the
+/// response's head and whatever came with it, the open connection).
+fn open_live(url: &str, from: std::net::IpAddr, head: &str) -> (u16, String, TcpStream) {
+    let addr: std::net::SocketAddr = url.trim_start_matches("http://").parse().unwrap();
+    let mut s = connect_from(from, addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        s,
+        "GET /api/v1/live HTTP/1.1\r\n{}{head}Accept: text/event-stream\r\n\r\n",
+        host(url)
+    )
+    .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !got.windows(4).any(|w| w == b"\r\n\r\n") {
+        let n = s.read(&mut buf).expect("the live stream's response head");
+        assert!(
+            n > 0,
+            "closed before a response head: {:?}",
+            String::from_utf8_lossy(&got)
+        );
+        got.extend_from_slice(&buf[..n]);
+    }
+    let text = String::from_utf8_lossy(&got).into_owned();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap();
+    (code, text, s)
+}
+
+/// Issue 33, build item 4: viewers alone never fill a client's connections. A client
+/// holds at most `[server] max_live_streams_per_client` live streams (429
+/// `too_many_streams` beyond, naming the key); with them all open, land and health are
+/// still served; a stream closed gives its place back. Behind a proxy of
+/// `trusted_proxies`, `X-Forwarded-For` names the client (and the proxy's connections
+/// hold no client's share); from any other address the header is ignored.
+#[test]
+fn live_streams_have_their_own_cap_per_client_and_proxies_name_their_clients() {
+    let work = tempfile::tempdir().unwrap();
+    let cfg = config(
+        work.path(),
+        &[
+            (
+                "max_connections_per_client = 32",
+                "max_connections_per_client = 4",
+            ),
+            (
+                "# max_live_streams_per_client = 24",
+                "max_live_streams_per_client = 2",
+            ),
+            ("trusted_proxies = []", "trusted_proxies = [\"127.0.0.1\"]"),
+        ],
+    );
+    let serve = Serve::start(work.path(), &["--config", &cfg]);
+    let url = serve.url.clone();
+    let proxy: std::net::IpAddr = [127, 0, 0, 1].into();
+    let other: std::net::IpAddr = [127, 0, 0, 2].into();
+    let xff = |c: &str| format!("X-Forwarded-For: {c}\r\n");
+
+    // An untrusted address: its header is ignored, so its streams are its own.
+    let (c1, t1, s1) = open_live(&url, other, &xff("10.0.0.5"));
+    let (c2, t2, _s2) = open_live(&url, other, &xff("10.0.0.6"));
+    assert_eq!((c1, c2), (200, 200), "{t1}\n{t2}");
+    let (c3, t3, _) = open_live(&url, other, &xff("10.0.0.7"));
+    assert_eq!(c3, 429, "{t3}");
+    assert!(
+        t3.contains("too_many_streams")
+            && t3.contains("127.0.0.2")
+            && t3.contains("max_live_streams_per_client"),
+        "{t3}"
+    );
+    // With its streams open, the same client's commands are served.
+    let addr: std::net::SocketAddr = url.trim_start_matches("http://").parse().unwrap();
+    let json = format!("{}Content-Type: application/json\r\n", host(&url));
+    let health = connect_from(other, addr)
+        .and_then(|s| try_request(s, "GET", "/api/v1/health", &host(&url), ""));
+    assert!(matches!(&health, Ok((200, _))), "{health:?}");
+    let land = connect_from(other, addr)
+        .and_then(|s| try_request(s, "POST", "/api/v1/fleet/land", &json, "not json"));
+    assert!(matches!(&land, Ok((202, _))), "{land:?}");
+    // A stream closed gives its place back (the server notices at its next frame).
+    drop(s1);
+    let t0 = Instant::now();
+    let back = loop {
+        let (c, t, s) = open_live(&url, other, "");
+        if c == 200 {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the closed stream's place never came back: {t}"
+        );
+        std::thread::sleep(Duration::from_millis(50)); // poll interval
+    };
+    drop(back);
+
+    // Through the trusted proxy: two streams per forwarded client.
+    let mut held = Vec::new();
+    for c in ["10.0.0.1", "10.0.0.1"] {
+        let (code, t, s) = open_live(&url, proxy, &xff(c));
+        assert_eq!(code, 200, "{c}: {t}");
+        held.push(s);
+    }
+    let (code, t, _) = open_live(&url, proxy, &xff("10.0.0.1"));
+    assert_eq!(code, 429, "{t}");
+    assert!(
+        t.contains("10.0.0.1"),
+        "the refusal names the forwarded client: {t}"
+    );
+    // Other clients behind it are served, past the proxy's own address's connection
+    // share (4): the proxy carries many clients.
+    for c in ["10.0.0.2", "10.0.0.2", "10.0.0.3"] {
+        let (code, t, s) = open_live(&url, proxy, &xff(c));
+        assert_eq!(code, 200, "{c}: {t}");
+        held.push(s);
+    }
+    assert_eq!(held.len(), 5);
+    let (code, body) = request(&url, "GET", "/api/v1/health", &host(&url), "");
+    assert_eq!(code, 200, "{body}");
+}

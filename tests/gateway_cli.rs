@@ -65,6 +65,23 @@ fn bad_configs_name_the_key_and_the_file() {
             vec!["negmargin.toml", "safety.obstacle_margin_m"],
         ),
         (
+            "streams.toml",
+            GOOD.replace(
+                "# max_live_streams_per_client = 24",
+                "max_live_streams_per_client = 32",
+            ),
+            vec![
+                "streams.toml",
+                "server.max_live_streams_per_client",
+                "server.max_connections_per_client (32)",
+            ],
+        ),
+        (
+            "proxy.toml",
+            GOOD.replace("trusted_proxies = []", "trusted_proxies = [\"proxy.lab\"]"),
+            vec!["proxy.toml", "trusted_proxies"],
+        ),
+        (
             "lead.toml",
             GOOD.replace("lead_s = 0.12", "lead_s = -0.1"),
             vec!["lead.toml", "control.lead_s"],

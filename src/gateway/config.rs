@@ -541,6 +541,18 @@ pub struct ServerConfig {
     /// is read first and answered only if it is the emergency stop.
     #[serde(default = "default_max_connections_per_client")]
     pub max_connections_per_client: usize,
+    /// Live streams (`GET /api/v1/live`) one client may hold at once; below
+    /// `max_connections_per_client`, so that viewers alone (many tabs, every user behind
+    /// one proxy) never take the connections that land, abort and release need. Beyond it
+    /// a stream gets 429 `too_many_streams`. Default: three quarters of
+    /// `max_connections_per_client` (24 of 32); see [`ServerConfig::live_streams_per_client`].
+    #[serde(default)]
+    pub max_live_streams_per_client: Option<usize>,
+    /// Reverse proxies (IP addresses) whose `Forwarded` / `X-Forwarded-For` name the
+    /// client; from any other address those headers are ignored. A proxy's connections
+    /// count against `max_connections` only, not a client's share.
+    #[serde(default)]
+    pub trusted_proxies: Vec<std::net::IpAddr>,
     /// A client must send a request's whole header within this long (s), or the
     /// connection is closed; idle keep-alive connections close after it too.
     #[serde(default = "default_header_timeout")]
@@ -567,6 +579,8 @@ impl Default for ServerConfig {
             max_missions_kept: default_missions_kept(),
             max_connections: default_max_connections(),
             max_connections_per_client: default_max_connections_per_client(),
+            max_live_streams_per_client: None,
+            trusted_proxies: Vec::new(),
             header_timeout_s: default_header_timeout(),
             foxglove: None,
             foxglove_origins: default_foxglove_origins(),
@@ -588,6 +602,15 @@ fn default_max_connections() -> usize {
 fn default_max_connections_per_client() -> usize {
     32
 }
+impl ServerConfig {
+    /// The live streams one client may hold: `max_live_streams_per_client`, or three
+    /// quarters of `max_connections_per_client` (at least one).
+    pub fn live_streams_per_client(&self) -> usize {
+        self.max_live_streams_per_client
+            .unwrap_or((self.max_connections_per_client * 3 / 4).max(1))
+    }
+}
+
 /// Foxglove's own web app.
 fn default_foxglove_origins() -> Vec<String> {
     vec!["https://app.foxglove.dev".into()]
@@ -978,6 +1001,20 @@ impl GatewayConfig {
                 return Err(bad(key, format!("{v}: between 1 and 100000")));
             }
         }
+        let conns = self.server.max_connections_per_client;
+        if let Some(streams) = self
+            .server
+            .max_live_streams_per_client
+            .filter(|&n| n == 0 || n >= conns)
+        {
+            return Err(bad(
+                "server.max_live_streams_per_client",
+                format!(
+                    "{streams}: between 1 and server.max_connections_per_client ({conns}) - 1, \
+                     so that live streams alone never fill a client's connections"
+                ),
+            ));
+        }
         for (i, o) in self.server.foxglove_origins.iter().enumerate() {
             let rest = o
                 .strip_prefix("https://")
@@ -1095,5 +1132,17 @@ mod tests {
         assert_eq!(r.roles[1], Role::EvaderTracked);
         assert_eq!(r.max_speed(1), Some(cfg.evader_speed_mps));
         assert_eq!(r.max_speed(4), None);
+    }
+
+    #[test]
+    fn live_streams_take_three_quarters_of_a_clients_connections_unless_set() {
+        let mut s = GatewayConfig::builtin().server;
+        assert_eq!(s.live_streams_per_client(), 24);
+        s.max_connections_per_client = 4;
+        assert_eq!(s.live_streams_per_client(), 3);
+        s.max_connections_per_client = 1;
+        assert_eq!(s.live_streams_per_client(), 1);
+        s.max_live_streams_per_client = Some(7);
+        assert_eq!(s.live_streams_per_client(), 7);
     }
 }

@@ -15,9 +15,9 @@
 //! [`SCREENED_CONNECTIONS`] newer ones are waiting), a spare emergency stop by
 //! [`SPARE_SERVE_TIMEOUT`].
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::io;
-use std::net::{IpAddr, Ipv6Addr};
+use std::net::{IpAddr, SocketAddr};
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -31,6 +31,7 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{oneshot, Semaphore};
 
+use super::peers::{self, Peer, PerClient};
 use super::{lock, ErrorBody, ErrorDetail};
 
 /// Emergency stops served at once beyond the connection limits (each connection one
@@ -54,61 +55,14 @@ pub(super) const HEAD_MAX: usize = 16 * 1024;
 const SPARE_SERVE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// The connection limits, from `[server]`.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub(super) struct Limits {
     pub max: usize,
     pub per_client: usize,
     pub header_timeout: Duration,
-}
-
-/// Which client a peer address is: an IPv4 address, or an IPv6 /64 (one host's share of
-/// a network; an IPv4 address mapped into IPv6 is that IPv4 address).
-fn client_of(ip: IpAddr) -> IpAddr {
-    match ip.to_canonical() {
-        IpAddr::V6(v6) => {
-            let bits = u128::from(v6) & !((1u128 << 64) - 1);
-            IpAddr::V6(Ipv6Addr::from(bits))
-        }
-        v4 => v4,
-    }
-}
-
-/// Connections open per client.
-#[derive(Default)]
-struct PerClient(Mutex<HashMap<IpAddr, usize>>);
-
-/// One of a client's connections; given back on drop.
-struct ClientSlot {
-    table: Arc<PerClient>,
-    client: IpAddr,
-}
-
-impl PerClient {
-    /// A slot for `client`, if it holds fewer than `max`.
-    fn take(self: &Arc<Self>, client: IpAddr, max: usize) -> Option<ClientSlot> {
-        let mut t = lock(&self.0);
-        let n = t.entry(client).or_insert(0);
-        if *n >= max {
-            return None;
-        }
-        *n += 1;
-        Some(ClientSlot {
-            table: self.clone(),
-            client,
-        })
-    }
-}
-
-impl Drop for ClientSlot {
-    fn drop(&mut self) {
-        let mut t = lock(&self.table.0);
-        if let Some(n) = t.get_mut(&self.client) {
-            *n = n.saturating_sub(1);
-            if *n == 0 {
-                t.remove(&self.client);
-            }
-        }
-    }
+    /// `[server] trusted_proxies`: a proxy carries many clients, so its connections count
+    /// against `max` only (the live streams it forwards are capped per forwarded client).
+    pub trusted_proxies: Arc<[IpAddr]>,
 }
 
 /// One connection being read.
@@ -225,14 +179,21 @@ pub(super) async fn run(listener: TcpListener, limits: Limits, full: Router, spa
             }
         };
         while conns.try_join_next().is_some() {}
-        let client = clients.take(client_of(peer.ip()), limits.per_client);
+        // A trusted proxy's connections hold no client's share (Some(None)).
+        let client = if peers::is_trusted(peer.ip(), &limits.trusted_proxies) {
+            Some(None)
+        } else {
+            clients
+                .take(peers::client_of(peer.ip()), limits.per_client)
+                .map(Some)
+        };
         let slot = client
             .as_ref()
             .and_then(|_| slots.clone().try_acquire_owned().ok());
         match (client, slot) {
             (Some(client), Some(slot)) => {
                 let conn = http1(limits.header_timeout, true)
-                    .serve_connection(TokioIo::new(stream), TowerToHyperService::new(full.clone()));
+                    .serve_connection(TokioIo::new(stream), with_peer(full.clone(), peer));
                 conns.spawn(async move {
                     let _held = (slot, client);
                     if let Err(e) = conn.await {
@@ -249,13 +210,34 @@ pub(super) async fn run(listener: TcpListener, limits: Limits, full: Router, spa
                 let place = screening.enter();
                 let spare = spare.clone();
                 let spares = spares.clone();
-                conns.spawn(async move { screen(stream, place, why, limits, spare, spares).await });
+                let limits = limits.clone();
+                conns.spawn(async move {
+                    screen(stream, peer, place, why, limits, spare, spares).await
+                });
                 // Let the connections being read run before more are accepted.
                 tokio::task::yield_now().await;
             }
         }
     }
 }
+
+/// The router as a connection's service, each request carrying the connection's peer.
+fn with_peer(
+    router: Router,
+    peer: SocketAddr,
+) -> TowerToHyperService<
+    tower::util::MapRequest<Router, impl FnMut(PeerRequest) -> PeerRequest + Clone>,
+> {
+    TowerToHyperService::new(tower::ServiceExt::map_request(
+        router,
+        move |mut r: PeerRequest| {
+            r.extensions_mut().insert(Peer(peer));
+            r
+        },
+    ))
+}
+
+type PeerRequest = hyper::Request<hyper::body::Incoming>;
 
 /// A connection builder with the header timeout.
 fn http1(header_timeout: Duration, keep_alive: bool) -> hyper::server::conn::http1::Builder {
@@ -270,6 +252,7 @@ fn http1(header_timeout: Duration, keep_alive: bool) -> hyper::server::conn::htt
 /// emergency stop served or 503.
 async fn screen(
     mut stream: TcpStream,
+    peer: SocketAddr,
     mut place: Waiter,
     why: Beyond,
     limits: Limits,
@@ -328,7 +311,7 @@ async fn screen(
         inner: stream,
     });
     let conn = http1(limits.header_timeout.min(SCREEN_TIMEOUT), false)
-        .serve_connection(io, TowerToHyperService::new(spare));
+        .serve_connection(io, with_peer(spare, peer));
     match tokio::time::timeout(SPARE_SERVE_TIMEOUT, conn).await {
         Ok(Err(e)) => tracing::debug!(error = %e, "spare connection ended"),
         Err(_) => tracing::debug!("spare connection closed: served too long"),
@@ -475,39 +458,6 @@ impl<S: AsyncWrite + Unpin> AsyncWrite for Prefixed<S> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn clients_are_addresses_and_ipv6_slash_64s() {
-        let ip = |s: &str| s.parse::<IpAddr>().unwrap();
-        assert_eq!(client_of(ip("127.0.0.1")), ip("127.0.0.1"));
-        assert_eq!(client_of(ip("::ffff:10.0.0.7")), ip("10.0.0.7"));
-        assert_eq!(
-            client_of(ip("2001:db8:1:2:aaaa::1")),
-            client_of(ip("2001:db8:1:2:bbbb::9"))
-        );
-        assert_ne!(
-            client_of(ip("2001:db8:1:2::1")),
-            client_of(ip("2001:db8:1:3::1"))
-        );
-    }
-
-    #[test]
-    fn a_client_gets_its_share_and_no_more_until_one_closes() {
-        let t = Arc::new(PerClient::default());
-        let a: IpAddr = "10.0.0.1".parse().unwrap();
-        let b: IpAddr = "10.0.0.2".parse().unwrap();
-        let held: Vec<_> = (0..3)
-            .map(|_| t.take(a, 3).expect("within the share"))
-            .collect();
-        assert!(t.take(a, 3).is_none());
-        assert!(
-            t.take(b, 3).is_some(),
-            "another client is not limited by it"
-        );
-        drop(held);
-        assert!(lock(&t.0).is_empty(), "closed connections are given back");
-        assert!(t.take(a, 3).is_some());
-    }
 
     #[test]
     fn the_oldest_connection_being_read_is_replaced_by_a_new_one() {

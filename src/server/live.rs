@@ -7,13 +7,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::extract::{Request, State};
+use axum::http::StatusCode;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::views::{drone_view, mocap_view};
-use super::{lock, ApiError, App};
+use super::{lock, peers, ApiError, App};
 use crate::gateway::{LivePursuer, Phase};
 
 /// Frames per second of the stream.
@@ -207,12 +208,14 @@ pub const LIVE_RETRY: std::time::Duration = std::time::Duration::from_millis(100
 
 /// The live stream as Server-Sent Events: `event: frame`, data a `LiveFrame`, at 20 Hz
 /// (`?hz=N` sends every k-th frame for a lower rate, 1–20). The first frame carries
-/// `retry: 1000`, the reconnection delay.
+/// `retry: 1000`, the reconnection delay. A client holds at most `[server]
+/// max_live_streams_per_client` streams (429 `too_many_streams` beyond).
 #[utoipa::path(get, path = "/api/v1/live",
     params(("hz" = Option<u32>, Query, description = "frames per second, 1–20 (default 20)"),
            ("token" = Option<String>, Query, description = "the server's token, when it has one")),
     responses((status = 200, content_type = "text/event-stream", body = LiveFrame),
-              (status = 400, body = super::ErrorBody), (status = 401, body = super::ErrorBody)))]
+              (status = 400, body = super::ErrorBody), (status = 401, body = super::ErrorBody),
+              (status = 429, body = super::ErrorBody)))]
 pub(super) async fn live(State(app): State<Arc<App>>, req: Request) -> Result<Response, ApiError> {
     let mut hz = LIVE_HZ;
     for kv in req.uri().query().unwrap_or("").split('&') {
@@ -227,31 +230,50 @@ pub(super) async fn live(State(app): State<Arc<App>>, req: Request) -> Result<Re
         }
     }
     let every = (LIVE_HZ / hz).max(1) as u64;
-    let rx = app.live.subscribe();
-    let stream = futures_util::stream::unfold((rx, 0u64), move |(mut rx, n)| async move {
-        let mut n = n;
-        loop {
-            match rx.recv().await {
-                Ok(json) => {
-                    n += 1;
-                    if n % every == 0 {
-                        // The first frame says first how soon to reconnect (EventSource
-                        // and the Python client honour it).
-                        let ev = if n == every {
-                            Event::default().retry(LIVE_RETRY)
-                        } else {
-                            Event::default()
-                        };
-                        let ev = ev.event("frame").data(&*json);
-                        return Some((Ok::<_, Infallible>(ev), (rx, n)));
-                    }
-                }
-                // A slow client skips frames rather than holding the others up.
-                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
-                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
-            }
+    // Each client holds a few streams at most (its slot goes with the stream), so that
+    // viewers never take the connections its commands need.
+    let held = match req.extensions().get::<peers::Peer>() {
+        Some(peers::Peer(peer)) => {
+            let client =
+                peers::request_client(peer.ip(), req.headers(), &app.cfg.server.trusted_proxies);
+            let max = app.cfg.server.live_streams_per_client();
+            Some(app.streams.take(client, max).ok_or_else(|| ApiError {
+                status: StatusCode::TOO_MANY_REQUESTS,
+                code: "too_many_streams",
+                message: format!(
+                    "{client} holds {max} live streams already ([server] \
+                     max_live_streams_per_client); close one (a tab, a script) first"
+                ),
+            })?)
         }
-    });
+        None => None,
+    };
+    let rx = app.live.subscribe();
+    let stream =
+        futures_util::stream::unfold((rx, 0u64, held), move |(mut rx, n, held)| async move {
+            let mut n = n;
+            loop {
+                match rx.recv().await {
+                    Ok(json) => {
+                        n += 1;
+                        if n % every == 0 {
+                            // The first frame says first how soon to reconnect (EventSource
+                            // and the Python client honour it).
+                            let ev = if n == every {
+                                Event::default().retry(LIVE_RETRY)
+                            } else {
+                                Event::default()
+                            };
+                            let ev = ev.event("frame").data(&*json);
+                            return Some((Ok::<_, Infallible>(ev), (rx, n, held)));
+                        }
+                    }
+                    // A slow client skips frames rather than holding the others up.
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+                }
+            }
+        });
     Ok(Sse::new(stream)
         .keep_alive(KeepAlive::default())
         .into_response())

@@ -13,6 +13,7 @@ pub mod foxglove;
 mod heavy;
 mod live;
 pub mod load;
+mod peers;
 mod policies;
 pub mod sim;
 mod views;
@@ -181,6 +182,8 @@ pub struct App {
     /// Where heavy GETs (counterfactual replays) run: one low-priority thread, a bounded
     /// queue.
     pub(crate) heavy: heavy::Pool,
+    /// Live streams held per client (`[server] max_live_streams_per_client`).
+    pub(super) streams: Arc<peers::PerClient>,
 }
 
 impl App {
@@ -207,6 +210,7 @@ impl App {
             lines: tokio::sync::broadcast::channel(256).0,
             sim: OnceLock::new(),
             heavy: heavy::Pool::new(heavy::QUEUE),
+            streams: Arc::default(),
         })
     }
 
@@ -491,6 +495,7 @@ async fn accept_loop(app: Arc<App>, listener: tokio::net::TcpListener) {
         max: app.cfg.server.max_connections,
         per_client: app.cfg.server.max_connections_per_client,
         header_timeout: Duration::from_secs_f64(app.cfg.server.header_timeout_s),
+        trusted_proxies: app.cfg.server.trusted_proxies.clone().into(),
     };
     let full = router(app.clone());
     let spare = router(app).layer(axum::middleware::from_fn_with_state(limits.max, spare_only));
