@@ -82,6 +82,18 @@ fn bad_configs_name_the_key_and_the_file() {
             vec!["proxy.toml", "trusted_proxies"],
         ),
         (
+            "landv.toml",
+            GOOD.replace(
+                "land_battery_v = { crazyflie = 3.1",
+                "land_battery_v = { crazyflie = 3.6",
+            ),
+            vec![
+                "landv.toml",
+                "safety.land_battery_v.crazyflie",
+                "min_battery_v.crazyflie (3.5 V)",
+            ],
+        ),
+        (
             "lead.toml",
             GOOD.replace("lead_s = 0.12", "lead_s = -0.1"),
             vec!["lead.toml", "control.lead_s"],

@@ -427,3 +427,34 @@ async fn a_crazyflie_whose_supervisor_locked_is_lost_and_sent_nothing_more() {
     assert_eq!(p3().setpoints_rx, before, "{:?}", p3());
     assert!(matches!(r.fleet.takeoff(None, 1.0), Err(Refusal::VehicleLost(m)) if m.contains("p3")));
 }
+
+/// Issue 33, build item 7: a Crazyflie whose battery runs low in flight (below `[safety]
+/// land_battery_v`, 3.1 V by default) is landed by the gateway and lost to the mission
+/// (reason `battery`); the rest land under command, and it cannot be taken off again on
+/// that battery (the pre-flight check holds it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_crazyflie_running_low_in_flight_is_landed_and_lost_to_the_mission() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let r = rig(config(tmp.path(), ""), false).await;
+    let (mission, _) = pursuing(&r).await;
+    assert!(r.sim.vehicle_fault("p3", VehicleFault::BatteryV(3.0)));
+    let s = mission.await.unwrap();
+    assert_eq!(s.outcome, "vehicle_lost", "{s:#?}");
+    let reason = s.reason.clone().unwrap_or_default();
+    assert!(
+        reason.contains("p3: battery") && reason.contains("land_battery_v 3.10 V"),
+        "{reason}"
+    );
+    assert_eq!(
+        r.fleet.lost("p3").map(|t| t.kind),
+        Some(TakeoverKind::Battery)
+    );
+    // Landed, every one of them, p3 by the gateway's own Land: no motor cut, no failsafe.
+    landed_under_command(&r.sim, &["p1", "p2", "p3", "evader"]).await;
+    let refused = r.fleet.takeoff(Some("p3"), 1.0);
+    assert!(
+        matches!(&refused, Err(Refusal::PreflightFailed(m)) if m.contains("p3: battery")),
+        "{refused:?}"
+    );
+}

@@ -165,6 +165,12 @@ pub struct SafetyConfig {
     /// is off unless set.
     #[serde(default)]
     pub min_battery_v: BatteryVolts,
+    /// In flight: a drone whose battery falls below this (per kind; 0: not watched) is
+    /// landed by the gateway and lost to the mission (reason `battery`). A PX4's or
+    /// ArduPilot's own battery failsafe lands it too (a `failsafe` loss), so it is off for
+    /// them unless set.
+    #[serde(default = "default_land_battery_v")]
+    pub land_battery_v: BatteryVolts,
 }
 
 /// `[safety] min_battery_v = { crazyflie = 3.5, mavlink = 14.0 }`.
@@ -190,6 +196,15 @@ impl Default for BatteryVolts {
 /// at 3.2 V under load; at rest 3.5 V leaves a few minutes).
 fn default_crazyflie_min_v() -> f64 {
     3.5
+}
+
+/// A Crazyflie's cell under load: Bitcraze's firmware calls 3.0 V critical and lands
+/// itself there; 3.1 V leaves the gateway's landing a margin.
+fn default_land_battery_v() -> BatteryVolts {
+    BatteryVolts {
+        crazyflie: 3.1,
+        mavlink: 0.0,
+    }
 }
 
 fn default_min_link_quality() -> f64 {
@@ -249,6 +264,7 @@ impl Default for SafetyConfig {
             on_vehicle_lost: OnVehicleLost::default(),
             min_link_quality: default_min_link_quality(),
             min_battery_v: BatteryVolts::default(),
+            land_battery_v: default_land_battery_v(),
         }
     }
 }
@@ -755,8 +771,38 @@ impl GatewayConfig {
                 "safety.min_battery_v.mavlink",
                 self.safety.min_battery_v.mavlink,
             ),
+            (
+                "safety.land_battery_v.crazyflie",
+                self.safety.land_battery_v.crazyflie,
+            ),
+            (
+                "safety.land_battery_v.mavlink",
+                self.safety.land_battery_v.mavlink,
+            ),
         ] {
             within(key, v, 0.0, 100.0, "V")?;
+        }
+        for (kind, min, land) in [
+            (
+                "crazyflie",
+                self.safety.min_battery_v.crazyflie,
+                self.safety.land_battery_v.crazyflie,
+            ),
+            (
+                "mavlink",
+                self.safety.min_battery_v.mavlink,
+                self.safety.land_battery_v.mavlink,
+            ),
+        ] {
+            if min > 0.0 && land >= min {
+                return Err(bad(
+                    &format!("safety.land_battery_v.{kind}"),
+                    format!(
+                        "{land} V: must be below safety.min_battery_v.{kind} ({min} V), or a \
+                         drone that may take off lands at once"
+                    ),
+                ));
+            }
         }
         within(
             "campaign.predict_timeout_s",

@@ -13,10 +13,10 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
-use super::config::{GatewayConfig, Role};
+use super::config::{BatteryVolts, GatewayConfig, Role};
 use super::{preflight, GatewayError, MissionHandle};
 use crate::frames::{Arena3, AxisConvention};
-use crate::link::{self, Command, DroneLink, LinkOptions, Takeover};
+use crate::link::{self, Command, DroneLink, LinkOptions, Takeover, TakeoverKind, Telemetry};
 use crate::mocap::{MocapClient, MocapStats};
 
 /// Below this height (m) mocap counts a drone as on the ground.
@@ -191,6 +191,8 @@ pub struct Fleet {
     limits: preflight::Limits,
     /// The link-loss timeout (s), for link quality.
     loss_s: f64,
+    /// `[safety] land_battery_v`: below it in flight, a drone is landed.
+    land_battery_v: BatteryVolts,
 }
 
 impl Fleet {
@@ -268,6 +270,7 @@ impl Fleet {
             land_timeout: Duration::from_secs_f64(cfg.safety.land_timeout_s),
             limits,
             loss_s,
+            land_battery_v: cfg.safety.land_battery_v,
         }))
     }
 
@@ -392,13 +395,49 @@ impl Fleet {
         if let Some(t) = c.lost.get(i).cloned().flatten() {
             return Some(t);
         }
-        let t = self.link_at(i)?.telemetry().takeover?;
-        tracing::error!(drone = %self.names[i], reason = %t.reason, words = %t.words,
-            "lost to the mission: the gateway sends it nothing more");
+        let telemetry = self.link_at(i)?.telemetry();
+        let t = match telemetry.takeover {
+            Some(t) => {
+                tracing::error!(drone = %self.names[i], reason = %t.reason, words = %t.words,
+                    "lost to the mission: the gateway sends it nothing more");
+                t
+            }
+            None => {
+                let t = self.flat_in_flight(c, i, &telemetry)?;
+                tracing::error!(drone = %self.names[i], words = %t.words,
+                    "battery low in flight: landing it; lost to the mission");
+                // Its Land goes before the loss is latched (which stops everything else).
+                if let Some(l) = c.landing.get_mut(i) {
+                    *l = true;
+                }
+                self.send_held(c, i, Command::Land);
+                t
+            }
+        };
         if let Some(slot) = c.lost.get_mut(i) {
             *slot = Some(t.clone());
         }
         Some(t)
+    }
+
+    /// A drone in the air, not already told to land, whose battery is below `[safety]
+    /// land_battery_v` for its kind: its loss (reason `battery`).
+    fn flat_in_flight(&self, c: &Control, i: usize, t: &Telemetry) -> Option<Takeover> {
+        let m = self.members.get(i)?;
+        let limit = match m.kind {
+            preflight::Kind::Crazyflie => self.land_battery_v.crazyflie,
+            preflight::Kind::Mavlink => self.land_battery_v.mavlink,
+        };
+        let v = t.battery_v?;
+        let landing = c.landing.get(i).copied().unwrap_or(false);
+        (limit > 0.0 && v < limit && t.airborne && !landing && !c.estop_latched).then(|| Takeover {
+            kind: TakeoverKind::Battery,
+            reason: "battery".into(),
+            words: format!(
+                "battery {v:.2} V in flight, below [safety] land_battery_v {limit:.2} V: \
+                     the gateway landed it"
+            ),
+        })
     }
 
     /// Member `i`'s loss to the mission, if it is lost (see [`Control::lost`]).

@@ -49,6 +49,9 @@ pub enum TakeoverKind {
     MotorsCut,
     /// A Crazyflie's supervisor reports a crash.
     Crashed,
+    /// Its battery fell below `[safety] land_battery_v` in flight: the gateway landed it
+    /// (the one loss the gateway itself declares, and the one it sends a Land for).
+    Battery,
 }
 
 /// The vehicle's word that it is no longer the gateway's: it left the mode the link put

@@ -104,7 +104,8 @@ pub struct DroneView {
 #[derive(Serialize, ToSchema)]
 pub struct LostView {
     /// `pilot_takeover`, `failsafe` (a Crazyflie's tumble too), `disarmed`, `landed`,
-    /// `motors_cut`, `crashed`.
+    /// `motors_cut`, `crashed`, or `battery` (below `[safety] land_battery_v` in flight:
+    /// the gateway landed it).
     pub(super) kind: String,
     /// As an operator reads it: `pilot_takeover`, `failsafe: offboard loss`, ...
     pub(super) reason: String,
