@@ -11,7 +11,8 @@
 //! ends the process within `land_timeout_s + 5 s` with every live vehicle down and
 //! disarmed under command. Cells run in parallel (`DACOOP_MATRIX_JOBS`, default 4); the
 //! test prints the cell count, the failures and the wall time, and fails listing every
-//! failed cell.
+//! failed cell. `DACOOP_MATRIX_ONLY="under LinkFlap|Abort in Idle"` runs the cells whose
+//! names contain one of the `|`-separated parts.
 //!
 //! A cell's phase is reached as a user would: by the API, the simulated fleet's true state
 //! and the process's own output; the waits are polls with bounds, never sleeps.
@@ -101,10 +102,21 @@ enum Fault {
     MocapDead,
     /// The process may write no more bytes to any file (RLIMIT_FSIZE): the recording fails.
     RecordingError,
+    /// p1's safety pilot takes it (the simulated PX4 switches to POSCTL and holds): the
+    /// pilot's from then on, sent nothing by the gateway, not even Land.
+    PilotTakeover,
+    /// p1's own failsafe (low battery: STATUSTEXT, then AUTO.LAND).
+    VehicleFailsafe,
+    /// p1's radio dead for 1.2 s (less than `link_loss_s`), then back: its PX4 trips its
+    /// offboard-loss failsafe meanwhile and lands by itself.
+    LinkFlap,
 }
 
 /// The faults, each in the phases where it matters.
-const FAULTS: [(Fault, &[Phase]); 4] = [
+const FAULTS: [(Fault, &[Phase]); 7] = [
+    (Fault::PilotTakeover, &[Phase::TakingOff, Phase::Pursuing]),
+    (Fault::VehicleFailsafe, &[Phase::Pursuing]),
+    (Fault::LinkFlap, &[Phase::Pursuing]),
     (Fault::PolicyStall, &[Phase::Pursuing, Phase::Predicting]),
     (Fault::LinkDead, &[Phase::Pursuing, Phase::Landing]),
     (
@@ -150,6 +162,17 @@ impl Cell {
     /// The drone whose radio is dead, whose own failsafes then land it.
     fn dead(&self) -> Option<&'static str> {
         (self.fault == Fault::LinkDead).then_some("p1")
+    }
+
+    /// The drone that is not the gateway's once the fault came (its radio dead, its pilot
+    /// or its own failsafe has it): no landing under command is asked of it; where it
+    /// can hear, the emergency stop still reaches it.
+    fn theirs(&self) -> Option<&'static str> {
+        matches!(
+            self.fault,
+            Fault::LinkDead | Fault::PilotTakeover | Fault::VehicleFailsafe | Fault::LinkFlap
+        )
+        .then_some("p1")
     }
 
     /// A mission or a campaign claims the fleet when the command comes.
@@ -457,6 +480,14 @@ impl Rig {
             Fault::PolicyStall => self.faults(json!({"policy_stall": true})),
             Fault::LinkDead => self.faults(json!({"link_dead": ["p1"]})),
             Fault::MocapDead => self.faults(json!({"mocap_dead": true})),
+            Fault::PilotTakeover => self.faults(json!({"pilot_takeover": ["p1"]})),
+            Fault::VehicleFailsafe => self.faults(json!({"vehicle_failsafe": ["p1"]})),
+            Fault::LinkFlap => {
+                self.faults(json!({"link_dead": ["p1"]}))?;
+                // The flap's length is the fault itself, not a wait for anything.
+                std::thread::sleep(Duration::from_millis(1200));
+                self.faults(json!({"link_dead": []}))
+            }
             Fault::RecordingError => {
                 let limit = libc::rlimit {
                     rlim_cur: 1,
@@ -516,6 +547,27 @@ fn run(cell: Cell) -> Check {
     let mut rig = Rig::start(&cell)?;
     rig.reach(cell.phase)?;
     rig.inject(cell.fault)?;
+    // A drone its pilot or its own failsafe has: once the gateway says so (the fleet's
+    // `lost`), it gets no setpoint more, whatever the command (checked at exit).
+    let setpoints_when_lost = match cell.theirs() {
+        Some(n) if cell.fault != Fault::LinkDead => {
+            until(
+                Duration::from_secs(5),
+                "the gateway's word that p1 is lost",
+                || {
+                    let (_, f) = rig.call("GET", "/api/v1/fleet", "");
+                    f["drones"]
+                        .as_array()
+                        .is_some_and(|ds| ds.iter().any(|d| d["name"] == n && !d["lost"].is_null()))
+                },
+            )?;
+            rig.vehicles()
+                .iter()
+                .find(|v| v["name"] == n)
+                .and_then(|v| v["setpoints_rx"].as_u64())
+        }
+        _ => None,
+    };
     let signalled = Instant::now();
     let (code, body) = rig.command(cell.cmd);
     let (allowed, refusal) = cell.expected();
@@ -530,6 +582,7 @@ fn run(cell: Cell) -> Check {
         }
     }
     let dead = cell.dead();
+    let theirs = cell.theirs();
     // What the command does to the vehicles.
     let settle = Duration::from_secs(25);
     match cell.cmd {
@@ -540,11 +593,11 @@ fn run(cell: Cell) -> Check {
             )
         })?,
         Cmd::Land => until(settle, "every vehicle down", || {
-            rig.all_vehicles(down, dead)
+            rig.all_vehicles(down, theirs)
         })?,
         Cmd::Abort if code == 202 && !cell.stopped() => {
             until(settle, "every vehicle down", || {
-                rig.all_vehicles(down, dead)
+                rig.all_vehicles(down, theirs)
             })?
         }
         Cmd::Takeoff if code == 202 => until(settle, "every drone airborne", || rig.airborne())?,
@@ -576,7 +629,7 @@ fn run(cell: Cell) -> Check {
     let ends = cell.fault != Fault::None && !(cell.phase == Phase::Predicting);
     if ends && !matches!(cell.cmd, Cmd::Estop | Cmd::Term | Cmd::Int) {
         until(settle, "the fault's landing", || {
-            rig.all_vehicles(down, dead)
+            rig.all_vehicles(down, theirs)
         })?;
     }
     // Then the process is told to go (unless that was the command, or it is going).
@@ -601,7 +654,7 @@ fn run(cell: Cell) -> Check {
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    let unconfirmed_ok = dead.is_some() || cell.phase == Phase::LandingTimeout;
+    let unconfirmed_ok = theirs.is_some() || cell.phase == Phase::LandingTimeout;
     // Exit 4: an emergency stop cut motors in the air (still latched at exit). It must be
     // so where the fleet surely flew when it came; in a landing it may have been down.
     let cut_in_air =
@@ -634,7 +687,23 @@ fn run(cell: Cell) -> Check {
     )?;
     let report = rig.proc.sim_report();
     for v in &report {
-        if Some(v["name"].as_str().unwrap_or("")) == dead {
+        let name = v["name"].as_str().unwrap_or("");
+        if Some(name) == dead {
+            continue;
+        }
+        if let (true, Some(before)) = (Some(name) == theirs, setpoints_when_lost) {
+            if v["setpoints_rx"].as_u64() != Some(before) {
+                return Err(format!(
+                    "{name} was sent setpoints after it was lost ({before} then): {v}"
+                ));
+            }
+        }
+        // The pilot's drone is where the pilot keeps it (hovering); a failsafe's lands by
+        // itself, its failsafe on record.
+        if Some(name) == theirs && !cell.stopped() {
+            if cell.fault == Fault::PilotTakeover && v["pilot"] != true {
+                return Err(format!("{name}: not in its pilot's hands at exit: {v}"));
+            }
             continue;
         }
         if cell.stopped() && cell.grounded() {
@@ -678,7 +747,7 @@ fn every_command_in_every_phase_under_every_fault() {
     let only = std::env::var("DACOOP_MATRIX_ONLY").unwrap_or_default();
     let queue: VecDeque<Cell> = cells()
         .into_iter()
-        .filter(|c| only.is_empty() || c.name().contains(&only))
+        .filter(|c| only.is_empty() || only.split('|').any(|o| c.name().contains(o)))
         .collect();
     let total = queue.len();
     let queue = Arc::new(Mutex::new(queue));

@@ -330,6 +330,12 @@ pub struct Controller {
     /// or GUIDED) under a flight command; whether it was seen in the air since.
     engaged: Option<Instant>,
     airborne_seen: bool,
+    /// Before it is engaged (a takeoff on its way: setpoints streaming, OFFBOARD and
+    /// arming asked): the mode it was in when the command came, and whether it has been
+    /// in the link's mode since. A pilot's mode it was not in then, or after it was in
+    /// the link's, is its safety pilot's switch.
+    start_mode: Option<u32>,
+    saw_mode: bool,
     /// The vehicle is no longer the gateway's: nothing but an emergency stop goes out
     /// until the next takeoff (an operator's).
     takeover: Option<Takeover>,
@@ -349,6 +355,8 @@ impl Controller {
             epoch: now,
             engaged: None,
             airborne_seen: false,
+            start_mode: None,
+            saw_mode: false,
             takeover: None,
             last_tick: None,
             resync: None,
@@ -378,6 +386,8 @@ impl Controller {
         if !same_kind {
             self.since = now;
             self.last_sent.clear();
+            self.start_mode = None;
+            self.saw_mode = false;
         }
         match cmd {
             Command::Takeoff { altitude } | Command::Velocity { altitude, .. } => {
@@ -406,6 +416,8 @@ impl Controller {
             self.airborne_seen = false;
             self.since = now;
             self.last_sent.clear();
+            self.start_mode = None;
+            self.saw_mode = false;
         }
     }
 
@@ -425,8 +437,25 @@ impl Controller {
             Autopilot::Other => return None,
         };
         let Some(engaged) = self.engaged else {
-            if !landing && v.armed && in_mode && hb >= self.since {
-                self.engaged = Some(now);
+            // The mode it was in when the command came: the first tick after it still
+            // reads the heartbeat from before (the vehicle speaks about once a second).
+            let start = *self.start_mode.get_or_insert(v.custom_mode);
+            if !landing && hb >= self.since {
+                self.saw_mode |= in_mode;
+                let (kind, reason) = classify_mode(v.autopilot, v.custom_mode, None);
+                if kind == TakeoverKind::PilotTakeover && (v.custom_mode != start || self.saw_mode)
+                {
+                    // Its pilot switched it during the takeoff: no OFFBOARD, no arming
+                    // against the RC.
+                    return Some(Takeover {
+                        kind,
+                        reason,
+                        words: format!("mode {} during the takeoff", v.mode()),
+                    });
+                }
+                if v.armed && in_mode {
+                    self.engaged = Some(now);
+                }
             }
             return None;
         };
@@ -979,6 +1008,50 @@ mod tests {
         }
         assert!(c.takeover().is_none());
         (c, t0 + Duration::from_millis(300))
+    }
+
+    #[test]
+    fn a_pilots_switch_during_the_takeoff_is_the_pilots_too() {
+        let t0 = Instant::now();
+        let mut c = Controller::new(t0);
+        c.set_command(Command::Takeoff { altitude: 1.0 }, t0);
+        // On the ground in AUTO.LOITER (its last heartbeat from before the command): the
+        // takeoff begins (setpoints stream first).
+        let t1 = t0 + Duration::from_millis(100);
+        let loiter = px4_vehicle(
+            t0 - Duration::from_millis(500),
+            px4_custom_mode(4, 3),
+            false,
+        );
+        assert!(setpoints(&c.tick(&loiter, t1)) > 0);
+        assert!(c.takeover().is_none());
+        // The pilot flips the RC switch to POSCTL before OFFBOARD and arming: nothing more,
+        // neither a mode request nor an arm.
+        let t2 = t0 + Duration::from_millis(200);
+        let posctl = px4_vehicle(t2, px4_custom_mode(3, 0), false);
+        assert!(c.tick(&posctl, t2).is_empty());
+        let t = c.takeover().expect("the pilot's");
+        assert_eq!(t.kind, TakeoverKind::PilotTakeover);
+        assert!(
+            t.words.contains("POSCTL") && t.words.contains("takeoff"),
+            "{t:?}"
+        );
+        // A vehicle that waited in POSCTL is the gateway's to take off, as always.
+        let mut c = Controller::new(t0);
+        c.set_command(Command::Takeoff { altitude: 1.0 }, t0);
+        assert!(setpoints(&c.tick(&px4_vehicle(t1, px4_custom_mode(3, 0), false), t1)) > 0);
+        let offboard = px4_vehicle(t2, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        assert!(setpoints(&c.tick(&offboard, t2)) > 0);
+        assert!(c.takeover().is_none());
+        // Once it was in OFFBOARD, back to POSCTL is the pilot's even before it flew.
+        let t3 = t0 + Duration::from_millis(300);
+        assert!(c
+            .tick(&px4_vehicle(t3, px4_custom_mode(3, 0), true), t3)
+            .is_empty());
+        assert_eq!(
+            c.takeover().map(|t| t.kind),
+            Some(TakeoverKind::PilotTakeover)
+        );
     }
 
     #[test]
