@@ -3,7 +3,10 @@
 //! Each cell is one `dacoop serve --sim` process: it is brought into a phase (a mission
 //! taking off, a campaign predicting, a landing nobody confirms, a shutdown in progress,
 //! …), a fault may be injected through `POST /api/v1/sim/faults` or `prlimit` (a stalled
-//! policy, a dead radio, a mocap blackout, a recording that cannot be written), and one
+//! policy, a dead radio, a mocap blackout, a recording that cannot be written, a safety
+//! pilot's takeover, a failsafe of the vehicle's own, a radio dead for 1.2 s) or by
+//! stopping the gateway's process (SIGSTOP for 1.5 s or 7 s, then SIGCONT; the fleet then
+//! flies on in a separate `dacoop sim --report-ms`, whose reports are the true state), and one
 //! command is given: abort, land, takeoff, start, emergency stop, the two releases, SIGTERM
 //! or SIGINT. The cell asserts the command's answer (status and error code), what the
 //! simulated vehicles then do (read from `GET /api/v1/sim`, their true state, not the
@@ -110,10 +113,17 @@ enum Fault {
     /// p1's radio dead for 1.2 s (less than `link_loss_s`), then back: its PX4 trips its
     /// offboard-loss failsafe meanwhile and lands by itself.
     LinkFlap,
+    /// The gateway's process stopped (SIGSTOP) for 1.5 s, then continued, the fleet flying
+    /// on in a separate `dacoop sim`: the PX4s' offboard-loss failsafes land them.
+    Freeze1500,
+    /// The same for 7 s: the Crazyflie's watchdog cuts its motors too.
+    Freeze7000,
 }
 
 /// The faults, each in the phases where it matters.
-const FAULTS: [(Fault, &[Phase]); 7] = [
+const FAULTS: [(Fault, &[Phase]); 9] = [
+    (Fault::Freeze1500, &[Phase::Pursuing]),
+    (Fault::Freeze7000, &[Phase::Pursuing]),
     (Fault::PilotTakeover, &[Phase::TakingOff, Phase::Pursuing]),
     (Fault::VehicleFailsafe, &[Phase::Pursuing]),
     (Fault::LinkFlap, &[Phase::Pursuing]),
@@ -156,6 +166,15 @@ impl Cell {
         match self.phase {
             Phase::LandingTimeout | Phase::ShuttingDown => 1.5,
             _ => 0.5,
+        }
+    }
+
+    /// How long the gateway's process is stopped, for a freeze.
+    fn freeze(&self) -> Option<Duration> {
+        match self.fault {
+            Fault::Freeze1500 => Some(Duration::from_millis(1500)),
+            Fault::Freeze7000 => Some(Duration::from_millis(7000)),
+            _ => None,
         }
     }
 
@@ -277,6 +296,8 @@ fn until(within: Duration, what: &str, mut cond: impl FnMut() -> bool) -> Check 
 /// A cell's process and what it has made so far.
 struct Rig {
     proc: Proc,
+    /// The simulated fleet in a process of its own (the freezes), printing its report.
+    sim: Option<Proc>,
     url: String,
     /// The mission flying (or the campaign's id), and a created mission to start.
     flying: Option<String>,
@@ -303,16 +324,39 @@ impl Rig {
             ),
             1,
         );
+        let text = if cell.freeze().is_some() {
+            own_ports(&text)?
+        } else {
+            text
+        };
         let cfg = dir.path().join("gateway.toml");
         std::fs::write(&cfg, text).map_err(|e| e.to_string())?;
         let cfg = cfg.to_string_lossy().into_owned();
-        let proc = Proc::spawn(
-            dir.path(),
-            &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
-        );
+        let (proc, sim) = if cell.freeze().is_some() {
+            let sim = Proc::spawn(dir.path(), &["sim", "--config", &cfg, "--report-ms", "100"]);
+            let out = sim.out.clone();
+            until(Duration::from_secs(20), "dacoop sim up", || {
+                out.lock()
+                    .unwrap()
+                    .iter()
+                    .any(|l| l.starts_with("sim report: "))
+            })?;
+            let serve = Proc::spawn(
+                dir.path(),
+                &["serve", "--config", &cfg, "--bind", "127.0.0.1:0"],
+            );
+            (serve, Some(sim))
+        } else {
+            let serve = Proc::spawn(
+                dir.path(),
+                &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
+            );
+            (serve, None)
+        };
         let url = proc.url();
         Ok(Rig {
             proc,
+            sim,
             url,
             flying: None,
             spare: None,
@@ -335,6 +379,9 @@ impl Rig {
     }
 
     fn vehicles(&self) -> Vec<Value> {
+        if let Some(sim) = &self.sim {
+            return last_report(sim).1;
+        }
         let (_, v) = self.call("GET", "/api/v1/sim", "");
         v["vehicles"].as_array().cloned().unwrap_or_default()
     }
@@ -475,6 +522,46 @@ impl Rig {
     }
 
     fn inject(&self, fault: Fault) -> Check {
+        let cell = Cell {
+            cmd: Cmd::Land,
+            phase: Phase::Pursuing,
+            fault,
+        };
+        if let Some(d) = cell.freeze() {
+            self.proc.signal("STOP");
+            // The freeze's length is the fault itself, not a wait for anything.
+            std::thread::sleep(d);
+            self.proc.signal("CONT");
+            // The mission ends on its own word: the gap, in seconds.
+            let id = self.flying.clone().unwrap_or_default();
+            let mut last = Value::Null;
+            until(
+                Duration::from_secs(5),
+                "the mission ended gateway_stalled",
+                || {
+                    last = self.call("GET", &format!("/api/v1/missions/{id}"), "").1;
+                    last["outcome"] == "gateway_stalled"
+                },
+            )
+            .map_err(|e| format!("{e}: {last}"))?;
+            // The gap it names is the freeze's, give or take the signals' delivery and
+            // the last tick before it.
+            let reason = last["summary"]["reason"].as_str().unwrap_or("");
+            let gap: Option<f64> = reason
+                .split("stalled for ")
+                .nth(1)
+                .and_then(|r| r.split(" s").next())
+                .and_then(|g| g.parse().ok());
+            let d = d.as_secs_f64();
+            if !gap.is_some_and(|g| (d - 0.5..=d + 1.0).contains(&g))
+                || !reason.contains("stall_periods")
+            {
+                return Err(format!(
+                    "the stall's reason names no gap near {d} s: {reason}"
+                ));
+            }
+            return Ok(());
+        }
         match fault {
             Fault::None => Ok(()),
             Fault::PolicyStall => self.faults(json!({"policy_stall": true})),
@@ -482,6 +569,7 @@ impl Rig {
             Fault::MocapDead => self.faults(json!({"mocap_dead": true})),
             Fault::PilotTakeover => self.faults(json!({"pilot_takeover": ["p1"]})),
             Fault::VehicleFailsafe => self.faults(json!({"vehicle_failsafe": ["p1"]})),
+            Fault::Freeze1500 | Fault::Freeze7000 => Ok(()),
             Fault::LinkFlap => {
                 self.faults(json!({"link_dead": ["p1"]}))?;
                 // The flap's length is the fault itself, not a wait for anything.
@@ -538,6 +626,43 @@ impl Rig {
     }
 }
 
+/// A separate simulated fleet's latest report: (how many it has printed, the vehicles).
+fn last_report(sim: &Proc) -> (usize, Vec<Value>) {
+    let out = sim.out.lock().unwrap();
+    let reports: Vec<&String> = out
+        .iter()
+        .filter(|l| l.starts_with("sim report: "))
+        .collect();
+    let last = reports
+        .last()
+        .and_then(|l| serde_json::from_str::<Vec<Value>>(&l["sim report: ".len()..]).ok())
+        .unwrap_or_default();
+    (reports.len(), last)
+}
+
+/// The config with free loopback ports of its own for the mocap server and every drone
+/// (cells run in parallel, each with its own `dacoop sim`).
+fn own_ports(text: &str) -> Result<String, String> {
+    let udp = || {
+        std::net::UdpSocket::bind("127.0.0.1:0")
+            .and_then(|s| s.local_addr())
+            .map(|a| a.port())
+            .map_err(|e| e.to_string())
+    };
+    let tcp = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .map_err(|e| e.to_string())?;
+    let mut text = text.replace("127.0.0.1:3883", &format!("127.0.0.1:{tcp}"));
+    for old in ["14601", "14602", "14603", "19850"] {
+        text = text.replace(
+            &format!("127.0.0.1:{old}"),
+            &format!("127.0.0.1:{}", udp()?),
+        );
+    }
+    Ok(text)
+}
+
 /// Every live vehicle on the ground and disarmed.
 fn down(v: &Value) -> bool {
     v["z_m"].as_f64().unwrap_or(1.0) < 0.05 && v["armed"] == false
@@ -588,7 +713,12 @@ fn run(cell: Cell) -> Check {
     match cell.cmd {
         Cmd::Estop => until(settle, "every vehicle emergency-stopped", || {
             rig.all_vehicles(
-                |v| v["armed"] == false && (v["emergency_stopped"] == true || cell.grounded()),
+                |v| {
+                    v["armed"] == false
+                        && (v["emergency_stopped"] == true
+                            || cell.grounded()
+                            || (cell.freeze().is_some() && down(v)))
+                },
                 dead,
             )
         })?,
@@ -654,7 +784,8 @@ fn run(cell: Cell) -> Check {
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    let unconfirmed_ok = theirs.is_some() || cell.phase == Phase::LandingTimeout;
+    let unconfirmed_ok =
+        theirs.is_some() || cell.freeze().is_some() || cell.phase == Phase::LandingTimeout;
     // Exit 4: an emergency stop cut motors in the air (still latched at exit). It must be
     // so where the fleet surely flew when it came; in a landing it may have been down.
     let cut_in_air =
@@ -673,19 +804,28 @@ fn run(cell: Cell) -> Check {
             ))
         }
     }
-    // The reader thread takes the last lines once the pipe closes.
-    let err = rig.proc.err.clone();
-    until(
-        Duration::from_secs(5),
-        "the simulated fleet's report",
-        || {
-            err.lock()
-                .unwrap()
-                .iter()
-                .any(|l| l.starts_with("simulated fleet at exit: "))
-        },
-    )?;
-    let report = rig.proc.sim_report();
+    let report = if let Some(sim) = &rig.sim {
+        // A report printed after the gateway's exit.
+        let (n, _) = last_report(sim);
+        until(Duration::from_secs(5), "a report after the exit", || {
+            last_report(sim).0 > n
+        })?;
+        last_report(sim).1
+    } else {
+        // The reader thread takes the last lines once the pipe closes.
+        let err = rig.proc.err.clone();
+        until(
+            Duration::from_secs(5),
+            "the simulated fleet's report",
+            || {
+                err.lock()
+                    .unwrap()
+                    .iter()
+                    .any(|l| l.starts_with("simulated fleet at exit: "))
+            },
+        )?;
+        rig.proc.sim_report()
+    };
     for v in &report {
         let name = v["name"].as_str().unwrap_or("");
         if Some(name) == dead {
@@ -715,6 +855,10 @@ fn run(cell: Cell) -> Check {
         // A stop at the last moment (the second signal) exits at once: the report may come
         // before a vehicle's next physics step has turned its motors' state off, but the
         // kill has been taken (emergency_stopped) and disarms it.
+        // After a freeze, a vehicle its own failsafe put down needs no stop.
+        if cell.stopped() && cell.freeze().is_some() && down(v) {
+            continue;
+        }
         if cell.stopped() {
             if v["emergency_stopped"] != true {
                 return Err(format!(
@@ -731,7 +875,8 @@ fn run(cell: Cell) -> Check {
         if cell.phase != Phase::LandingTimeout && !down(v) {
             return Err(format!("not down at exit: {v}"));
         }
-        if v["failsafes"] != json!([]) {
+        // After a freeze the vehicles' own failsafes are expected: the PX4s' offboard loss.
+        if v["failsafes"] != json!([]) && cell.freeze().is_none() {
             return Err(format!("its own failsafes fired: {v}"));
         }
     }
