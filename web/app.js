@@ -561,6 +561,37 @@
     }
   }
 
+  // ------------------------------------------------------------------ pre-flight
+  // The checks every takeoff must pass (GET /api/v1/preflight): all clear, or each
+  // failing drone and check with what was found.
+  let preflightBusy = false;
+  async function refreshPreflight() {
+    if (preflightBusy) return;
+    preflightBusy = true;
+    try {
+      const data = await api('GET', '/api/v1/preflight');
+      const box = $('preflight');
+      const failing = (data.drones || []).flatMap((d) => (d.checks || []).filter((c) => !c.ok).map((c) => ({ drone: d.name, ...c })));
+      box.dataset.ok = data.ok ? 'true' : 'false';
+      box.classList.toggle('bad', !data.ok);
+      $('preflight-text').textContent = data.ok
+        ? `all clear (${(data.drones || []).length} drones: tracked, link, battery, ready)`
+        : `${failing.length} check${failing.length === 1 ? '' : 's'} failing: takeoff is refused`;
+      const list = $('preflight-list');
+      list.replaceChildren(...failing.map((c) => {
+        const li = document.createElement('li');
+        li.dataset.drone = c.drone;
+        li.dataset.check = c.check;
+        li.textContent = `${c.drone}: ${c.check} — ${c.detail}`;
+        return li;
+      }));
+    } catch (e) {
+      showError('GET /api/v1/preflight', e);
+    } finally {
+      preflightBusy = false;
+    }
+  }
+
   const fleetRows = new Map();
   const COLS = ['name', 'role', 'connected', 'link_quality', 'battery_v', 'mode', 'armed', 'position', 'pose_age_ms', 'pose_rate_hz'];
   function renderFleetTable() {
@@ -1386,11 +1417,13 @@
   loadArena();
   loadPolicyAndDefaults();
   refreshFleet();
+  refreshPreflight();
   refreshMissions();
   refreshRecordings();
   refreshCampaign();
   connectLive();
   setInterval(refreshFleet, 1000);
+  setInterval(refreshPreflight, 2000);
   setInterval(refreshMissions, 2000);
   setInterval(refreshRecordings, 5000);
   setInterval(refreshCampaign, 2000);

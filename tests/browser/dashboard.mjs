@@ -163,6 +163,13 @@ async function main() {
       const s = await page.getByTestId('live-state').getAttribute('data-state');
       return { ok: s === 'open', detail: await page.getByTestId('live-state').textContent() };
     }, 10000);
+    // The pre-flight checks, under the Fleet table: all clear on an idle simulated fleet,
+    // as GET /api/v1/preflight says.
+    await poll('the pre-flight line says all clear, as the API', async () => {
+      const ok = await page.getByTestId('preflight').getAttribute('data-ok');
+      const api = await getJson('/api/v1/preflight');
+      return { ok: ok === 'true' && api.ok === true, detail: `shown ${ok}: ${await page.getByTestId('preflight-text').textContent()}; API ${api.ok}` };
+    }, 15000, 200);
     if (!(await page.getByTestId('estop').isVisible())) fail('emergency-stop button is not visible');
     if (await page.getByTestId('estop-release').isVisible()) fail("'Release emergency stop' is shown though nothing is latched");
     await shot('01-dashboard.png');
@@ -467,6 +474,14 @@ async function main() {
     log(`start refused: ${(await uiErrors()).split(' | ').find((e) => /preflight_failed/.test(e))}`);
     const pf = await getJson('/api/v1/preflight');
     if (pf.ok !== false) fail(`GET /api/v1/preflight: ok ${pf.ok} with p3 locked`);
+    // The pre-flight line lists exactly the API's failing checks.
+    const apiFailing = pf.drones.flatMap((d) => d.checks.filter((c) => !c.ok).map((c) => `${d.name}/${c.check}`)).sort();
+    await poll('the pre-flight line lists the failing checks, p3 ready among them', async () => {
+      const ok = await page.getByTestId('preflight').getAttribute('data-ok');
+      const shown = (await page.locator('[data-testid="preflight-list"] li').evaluateAll((ls) => ls.map((l) => `${l.dataset.drone}/${l.dataset.check}`))).sort();
+      return { ok: ok === 'false' && shown.includes('p3/ready') && JSON.stringify(shown) === JSON.stringify(apiFailing), detail: `shown ${ok} ${shown.join(', ')}; API ${apiFailing.join(', ')}` };
+    }, 10000, 200);
+    log(`pre-flight line: ${(await page.getByTestId('preflight-list').textContent()).trim()}`);
     const ms = (await getJson('/api/v1/missions')).missions || [];
     if (ms.some((x) => !ids0.has(x.id) && x.phase !== 'created')) fail('a mission started though the pre-flight check failed');
     await shot('06-released.png');
