@@ -324,32 +324,52 @@ impl Rig {
             ),
             1,
         );
-        let text = if cell.freeze().is_some() {
-            own_ports(&text)?
-        } else {
-            text
-        };
         let cfg = dir.path().join("gateway.toml");
-        std::fs::write(&cfg, text).map_err(|e| e.to_string())?;
-        let cfg = cfg.to_string_lossy().into_owned();
+        let cfg_s = cfg.to_string_lossy().into_owned();
         let (proc, sim) = if cell.freeze().is_some() {
-            let sim = Proc::spawn(dir.path(), &["sim", "--config", &cfg, "--report-ms", "100"]);
-            let out = sim.out.clone();
-            until(Duration::from_secs(20), "dacoop sim up", || {
-                out.lock()
-                    .unwrap()
-                    .iter()
-                    .any(|l| l.starts_with("sim report: "))
-            })?;
+            // Ports of its own, chosen free a moment before `dacoop sim` binds them: should
+            // another process take one meanwhile, the sim exits, and new ports are tried.
+            let mut sim = None;
+            for _ in 0..3 {
+                std::fs::write(&cfg, own_ports(&text)?).map_err(|e| e.to_string())?;
+                let mut p = Proc::spawn(
+                    dir.path(),
+                    &["sim", "--config", &cfg_s, "--report-ms", "100"],
+                );
+                let out = p.out.clone();
+                let mut exited = false;
+                until(Duration::from_secs(20), "dacoop sim up", || {
+                    exited = matches!(p.child.try_wait(), Ok(Some(_)));
+                    exited
+                        || out
+                            .lock()
+                            .unwrap()
+                            .iter()
+                            .any(|l| l.starts_with("sim report: "))
+                })?;
+                if !exited {
+                    sim = Some(p);
+                    break;
+                }
+            }
+            let sim = sim.ok_or("dacoop sim exited on three sets of free ports")?;
             let serve = Proc::spawn(
                 dir.path(),
-                &["serve", "--config", &cfg, "--bind", "127.0.0.1:0"],
+                &["serve", "--config", &cfg_s, "--bind", "127.0.0.1:0"],
             );
             (serve, Some(sim))
         } else {
+            std::fs::write(&cfg, &text).map_err(|e| e.to_string())?;
             let serve = Proc::spawn(
                 dir.path(),
-                &["serve", "--sim", "--config", &cfg, "--bind", "127.0.0.1:0"],
+                &[
+                    "serve",
+                    "--sim",
+                    "--config",
+                    &cfg_s,
+                    "--bind",
+                    "127.0.0.1:0",
+                ],
             );
             (serve, None)
         };
