@@ -9,7 +9,8 @@ use crate::geom::Vec2;
 use crate::policy::{Decisions, PolicyError, Runner};
 use crate::pursuit::apf::inter_force;
 use crate::pursuit::{
-    obs_width, ApfOutput, Collision, EnvConfig, Mode, Outcome, PursuerStatus, World,
+    action_heading, obs_width, turn_limit, ApfOutput, ApfParams, Collision, EnvConfig, Mode,
+    Outcome, PursuerStatus, World,
 };
 
 /// What a tick decided.
@@ -48,6 +49,8 @@ pub struct Pursuit {
     obs64: Vec<f64>,
     obs: Vec<f32>,
     decisions: Decisions,
+    /// The policy's actions are headings (ME, D3QN-att, MAAC), not APF-A parameters.
+    headings: bool,
 }
 
 impl Pursuit {
@@ -78,7 +81,16 @@ impl Pursuit {
             obs64: vec![0.0; n * w],
             obs: vec![0.0; n * w],
             decisions: Decisions::default(),
+            headings: false,
         }
+    }
+
+    /// Flies a heading-action policy (see [`crate::policy::Policy::picks_headings`]): each
+    /// pursuer turns toward a·15° from its own heading, as `World::step_headings` (the
+    /// validator and the trainer) has it, instead of following APF-A.
+    pub fn with_headings(mut self, headings: bool) -> Pursuit {
+        self.headings = headings;
+        self
     }
 
     /// Draws the evader's zigzag from `rng` instead: a validation episode's own stream,
@@ -115,9 +127,39 @@ impl Pursuit {
         self.runner.decide(&self.obs, &mut self.decisions)?;
         let params = self.decisions.params.clone();
         let attention = self.decisions.attention.clone();
-        let (apf, evader_decision) =
+        let (apf, evader_decision) = if self.headings {
+            // As `World::step_headings`: the field planned with no parameters (its
+            // forces unused), each heading the action's, turn-limited.
+            let none = vec![
+                ApfParams {
+                    lambda: 0.0,
+                    eta: 0.0
+                };
+                n
+            ];
+            let (mut apf, evader) = self.world.plan(
+                &self.arena,
+                &self.env,
+                &none,
+                &vec![0.0; n * k],
+                &mut self.rng,
+            );
+            for (i, out) in apf.iter_mut().enumerate() {
+                let a = self
+                    .decisions
+                    .actions
+                    .get(i)
+                    .copied()
+                    .flatten()
+                    .unwrap_or(0);
+                let own = self.world.headings[i];
+                out.heading = turn_limit(own, action_heading(a, own), self.env.turn_limit);
+            }
+            (apf, evader)
+        } else {
             self.world
-                .plan(&self.arena, &self.env, &params, &attention, &mut self.rng);
+                .plan(&self.arena, &self.env, &params, &attention, &mut self.rng)
+        };
 
         let speed = self.env.pursuer_speed / 1000.0;
         let mut pursuer_velocity = Vec::with_capacity(n);
@@ -235,5 +277,80 @@ mod tests {
                 break;
             }
         }
+    }
+
+    /// A heading policy whose actions change from call to call and pursuer to pursuer.
+    struct Turner(usize);
+    impl Runner for Turner {
+        fn decide(&mut self, obs: &[f32], out: &mut Decisions) -> Result<(), PolicyError> {
+            self.0 += 1;
+            for (j, _) in obs.chunks(9).enumerate() {
+                let a = ((self.0 / 4 + 7 * j) % 24) as u8;
+                out.params.push(ApfParams {
+                    lambda: 0.0,
+                    eta: 0.0,
+                });
+                out.actions.push(Some(a));
+                out.attention.extend([0.5, 0.5]);
+            }
+            Ok(())
+        }
+    }
+
+    /// With a heading policy the tick flies what `World::step_headings` (the validator,
+    /// the trainer) flies: the action's heading, turn-limited, not APF-A's.
+    #[test]
+    fn heading_policies_fly_the_validators_headings() {
+        let arena = Arc::new(Arena::training());
+        let env = EnvConfig::default();
+        let mut rng = crate::pursuit::episode_rng(8, 0);
+        let mut sim = World::reset(&arena, 3, &mut rng);
+        let mut pursuit = Pursuit::new(
+            arena.clone(),
+            env.clone(),
+            Box::new(Turner(0)),
+            &sim.positions,
+            sim.evader,
+            99,
+        )
+        .with_headings(true);
+        pursuit.rng = crate::pursuit::episode_rng(8, 1);
+        let mut sim_rng = crate::pursuit::episode_rng(8, 1);
+        let mut turner = Turner(0);
+        let (mut pos, mut ev) = (sim.positions.clone(), sim.evader);
+        let mut turned = 0;
+        for _ in 0..150 {
+            let out = pursuit.tick(&pos, ev).unwrap();
+            if out.outcome.is_some() {
+                break;
+            }
+            let mut obs64 = vec![0.0; 27];
+            sim.observe(env.perception, &mut obs64);
+            let obs: Vec<f32> = obs64.iter().map(|&v| v as f32).collect();
+            let mut d = Decisions::default();
+            turner.decide(&obs, &mut d).unwrap();
+            let desired: Vec<Vec2> = (0..3)
+                .map(|j| action_heading(d.actions[j].unwrap(), sim.headings[j]))
+                .collect();
+            let before = sim.headings.clone();
+            let rep = sim.step_headings(&arena, &env, Mode::Validation, &desired, &mut sim_rng);
+            turned += before
+                .iter()
+                .zip(&sim.headings)
+                .filter(|(a, b)| (*a - *b).norm() > 1e-3)
+                .count();
+            for (p, v) in pos.iter_mut().zip(&out.pursuer_velocity) {
+                *p += Vec2::new(v.x, v.y) * 1000.0 * env.dt;
+            }
+            ev += Vec2::new(out.evader_velocity.x, out.evader_velocity.y) * 1000.0 * env.dt;
+            for (a, b) in pos.iter().zip(&sim.positions) {
+                assert!((a - b).norm() < 1e-6, "pursuer drifted: {a:?} vs {b:?}");
+            }
+            assert!((ev - sim.evader).norm() < 1e-6);
+            if rep.outcome.is_some() {
+                break;
+            }
+        }
+        assert!(turned > 20, "the headings hardly turned: {turned}");
     }
 }

@@ -169,7 +169,7 @@ pub(crate) async fn fly(
         && f.take_off().await? == Next::Go
         && f.position().await? == Next::Go
     {
-        f.pursue(runner).await?;
+        f.pursue(runner, policy.picks_headings()).await?;
     }
     f.land().await?;
     f.finish()
@@ -704,7 +704,13 @@ impl Flight {
 
     /// Pursuing: a tick per control period until an outcome, an abort, a lost link or
     /// stale mocap.
-    async fn pursue(&mut self, runner: Box<dyn Runner>) -> Result<(), MissionError> {
+    /// `headings`: the policy's actions are headings (ME, D3QN-att, MAAC), flown as the
+    /// validator flies them.
+    async fn pursue(
+        &mut self,
+        runner: Box<dyn Runner>,
+        headings: bool,
+    ) -> Result<(), MissionError> {
         self.handle.set_phase(Phase::Pursuing, "all airborne");
         self.handle.live.send_replace(None);
         for m in self.members.iter_mut() {
@@ -735,7 +741,8 @@ impl Flight {
             &pursuers.iter().map(|&i| pos_mm(i)).collect::<Vec<_>>(),
             pos_mm(evader),
             self.cfg.seed,
-        );
+        )
+        .with_headings(headings);
         // From a `reset` start, the evader draws what `validate --seed S` episode k draws
         // after its reset: the trial is that episode, as far as the vehicles let it be.
         if self.cfg.mission.start == super::config::Start::Reset {

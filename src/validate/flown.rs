@@ -129,6 +129,7 @@ pub fn fly(
         world.evader,
         0,
     )
+    .with_headings(policy.picks_headings())
     .with_rng(zigzag);
     let z = altitude_m;
     let mut vehicles: Vec<Vehicle> = world
