@@ -9,8 +9,7 @@ use crate::geom::Vec2;
 use crate::policy::{Decisions, PolicyError, Runner};
 use crate::pursuit::apf::inter_force;
 use crate::pursuit::{
-    action_heading, obs_width, turn_limit, ApfOutput, ApfParams, Collision, EnvConfig, Mode,
-    Outcome, PursuerStatus, World,
+    action_heading, obs_width, ApfOutput, Collision, EnvConfig, Mode, Outcome, PursuerStatus, World,
 };
 
 /// What a tick decided.
@@ -128,34 +127,20 @@ impl Pursuit {
         let params = self.decisions.params.clone();
         let attention = self.decisions.attention.clone();
         let (apf, evader_decision) = if self.headings {
-            // As `World::step_headings`: the field planned with no parameters (its
-            // forces unused), each heading the action's, turn-limited.
-            let none = vec![
-                ApfParams {
-                    lambda: 0.0,
-                    eta: 0.0
-                };
-                n
-            ];
-            let (mut apf, evader) = self.world.plan(
-                &self.arena,
-                &self.env,
-                &none,
-                &vec![0.0; n * k],
-                &mut self.rng,
-            );
-            for (i, out) in apf.iter_mut().enumerate() {
-                let a = self
-                    .decisions
-                    .actions
-                    .get(i)
-                    .copied()
-                    .flatten()
-                    .unwrap_or(0);
-                let own = self.world.headings[i];
-                out.heading = turn_limit(own, action_heading(a, own), self.env.turn_limit);
-            }
-            (apf, evader)
+            let desired: Vec<Vec2> = (0..n)
+                .map(|i| {
+                    let a = self
+                        .decisions
+                        .actions
+                        .get(i)
+                        .copied()
+                        .flatten()
+                        .unwrap_or(0);
+                    action_heading(a, self.world.headings[i])
+                })
+                .collect();
+            self.world
+                .plan_headings(&self.arena, &self.env, &desired, &mut self.rng)
         } else {
             self.world
                 .plan(&self.arena, &self.env, &params, &attention, &mut self.rng)

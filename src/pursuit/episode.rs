@@ -333,6 +333,21 @@ impl World {
     ) -> StepReport {
         self.t += 1;
         let last_distance = self.evader_distance.clone();
+        let (apf, evader) = self.plan_headings(arena, cfg, desired, rng);
+        self.advance(arena, cfg, mode, apf, evader, &last_distance)
+    }
+
+    /// [`Self::plan`] for pursuers that turn towards headings of their own (within the
+    /// turn limit): the field planned with no parameters (its forces unused), each
+    /// output's heading the one flown. What [`Self::step_headings`] and the gateway's
+    /// tick fly.
+    pub fn plan_headings<D: Draws + ?Sized>(
+        &mut self,
+        arena: &Arena,
+        cfg: &EnvConfig,
+        desired: &[Vec2],
+        rng: &mut D,
+    ) -> (Vec<ApfOutput>, EvaderDecision) {
         let n = self.n();
         let params = vec![
             ApfParams {
@@ -346,7 +361,7 @@ impl World {
         for (i, out) in apf.iter_mut().enumerate() {
             out.heading = turn_limit(self.headings[i], desired[i], cfg.turn_limit);
         }
-        self.advance(arena, cfg, mode, apf, evader, &last_distance)
+        (apf, evader)
     }
 
     fn advance(

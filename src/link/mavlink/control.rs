@@ -1040,13 +1040,14 @@ mod tests {
         let mut c = Controller::new(t0);
         c.set_command(Command::Takeoff { altitude: 1.0 }, t0);
         assert!(setpoints(&c.tick(&px4_vehicle(t1, px4_custom_mode(3, 0), false), t1)) > 0);
-        let offboard = px4_vehicle(t2, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), true);
+        // In OFFBOARD, not yet armed (so not yet engaged).
+        let offboard = px4_vehicle(t2, px4_custom_mode(PX4_MAIN_OFFBOARD, 0), false);
         assert!(setpoints(&c.tick(&offboard, t2)) > 0);
         assert!(c.takeover().is_none());
-        // Once it was in OFFBOARD, back to POSCTL is the pilot's even before it flew.
+        // Once it was in OFFBOARD, back to POSCTL is the pilot's even before it was armed.
         let t3 = t0 + Duration::from_millis(300);
         assert!(c
-            .tick(&px4_vehicle(t3, px4_custom_mode(3, 0), true), t3)
+            .tick(&px4_vehicle(t3, px4_custom_mode(3, 0), false), t3)
             .is_empty());
         assert_eq!(
             c.takeover().map(|t| t.kind),
