@@ -1,6 +1,7 @@
 //! Counterfactual replay: for every tick of a recording, what another policy would have
-//! chosen from the same observations (action, λ, η, attention) and the APF-A heading that
-//! choice gives in the recorded state, beside what was flown.
+//! chosen from the same observations (action, λ, η, attention) and the heading that choice
+//! gives in the recorded state (APF-A's, or a heading policy's own turn), beside what was
+//! flown.
 //!
 //! Reads mission and campaign-trial recordings (`kind: tick` lines: the observations the
 //! policy saw, the poses the tick decided on) and `validate --record` episodes (the state
@@ -16,7 +17,7 @@ use serde_json::Value;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{obs_width, EnvConfig, PursuerStatus, World};
+use crate::pursuit::{action_heading, obs_width, EnvConfig, PursuerStatus, World};
 use crate::record::RecordError;
 
 /// Why a replay could not be made.
@@ -407,6 +408,7 @@ pub fn replay(
     let mission = kind == "mission";
     let n = ticks.first().map_or(0, |t| t.world.n());
     let mut runner = policy.runner(n.saturating_sub(1))?;
+    let headings = policy.picks_headings();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut d = Decisions::default();
     let mut decisions = Vec::new();
@@ -420,15 +422,31 @@ pub fn replay(
         let obs: Vec<f32> = t.obs.iter().map(|&x| x as f32).collect();
         d.clear();
         runner.decide(&obs, &mut d)?;
-        let (apf, _) = t
-            .world
-            .plan(&arena, &env, &d.params, &d.attention, &mut rng);
+        // A heading policy turns toward its action's heading, with the field planned on
+        // zero (λ, η), as the gateway's tick flies it.
+        let (apf, _) = if headings {
+            let desired: Vec<Vec2> = (0..n)
+                .map(|i| {
+                    let a = d.actions.get(i).copied().flatten().unwrap_or(0);
+                    action_heading(a, t.world.headings[i])
+                })
+                .collect();
+            t.world.plan_headings(&arena, &env, &desired, &mut rng)
+        } else {
+            t.world
+                .plan(&arena, &env, &d.params, &d.attention, &mut rng)
+        };
         let k = n.saturating_sub(1);
         for (i, flown) in t.flown.into_iter().enumerate() {
+            let (lambda, eta) = if headings {
+                (0.0, 0.0)
+            } else {
+                (d.params[i].lambda, d.params[i].eta)
+            };
             let counterfactual = Choice {
                 action: d.actions.get(i).copied().flatten(),
-                lambda: d.params[i].lambda,
-                eta: d.params[i].eta,
+                lambda,
+                eta,
                 attention: d.attention[i * k..(i + 1) * k].to_vec(),
                 heading: [apf[i].heading.x, apf[i].heading.y],
             };

@@ -936,3 +936,90 @@ fn live_streams_have_their_own_cap_per_client_and_proxies_name_their_clients() {
     let (code, body) = request(&url, "GET", "/api/v1/health", &host(&url), "");
     assert_eq!(code, 200, "{body}");
 }
+
+/// A heading model (the paper's ME) named in a mission is flown as its headings: every
+/// pursuer turns by its action's a·15° from its own heading (within the 30° turn limit),
+/// the field planned with zero (λ, η), and the counterfactual replay of the same model
+/// on its own recording agrees with every decision.
+#[test]
+fn a_heading_model_named_in_a_mission_is_flown_as_its_headings() {
+    use dacoop::geom::Vec2;
+    use dacoop::pursuit::{action_heading, turn_limit, EnvConfig};
+    let work = tempfile::tempdir().unwrap();
+    let policies = work.path().join("policies");
+    std::fs::create_dir(&policies).unwrap();
+    let me = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/me.onnx");
+    std::fs::copy(me, policies.join("me.onnx")).unwrap();
+    let serve = Serve::start(work.path(), &[]);
+    let url = serve.url.as_str();
+    let (status, m) = common::http(
+        url,
+        "POST",
+        "/api/v1/missions",
+        Some(r#"{"policy": "me.onnx", "max_duration_s": 6}"#),
+    );
+    assert_eq!(status, 201, "{m}");
+    let id = m["id"].as_str().unwrap().to_string();
+    let (status, started) =
+        common::http(url, "POST", &format!("/api/v1/missions/{id}/start"), None);
+    assert_eq!(status, 202, "{started}");
+    let done = poll(
+        url,
+        &format!("/api/v1/missions/{id}"),
+        Duration::from_secs(90),
+        "the mission lands",
+        |v| v["phase"] == "landed",
+    );
+    let outcome = done["outcome"].as_str().unwrap_or_default();
+    assert!(
+        ["captured", "timeout", "collision"].contains(&outcome),
+        "{done:#}"
+    );
+    let rec = done["recording"].as_str().expect("a recording id");
+    let path = work.path().join("recordings").join(format!("{rec}.jsonl"));
+    let lines = dacoop::record::read(&path).unwrap();
+    let ticks: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"] == "tick").collect();
+    assert!(ticks.len() > 10, "{} ticks", ticks.len());
+    let limit = EnvConfig::default().turn_limit;
+    let v2 = |v: &serde_json::Value| Vec2::new(v[0].as_f64().unwrap(), v[1].as_f64().unwrap());
+    let (mut checked, mut turned) = (0, 0);
+    for pair in ticks.windows(2) {
+        let (before, now) = (pair[0], pair[1]);
+        if now["step"].as_u64() != before["step"].as_u64().map(|s| s + 1) {
+            continue;
+        }
+        for (k, p) in now["pursuers"].as_array().unwrap().iter().enumerate() {
+            assert_eq!(
+                (p["lambda"].as_f64(), p["eta"].as_f64()),
+                (Some(0.0), Some(0.0))
+            );
+            let own = v2(&before["pursuers"][k]["heading"]);
+            let a = p["action"].as_u64().expect("an action") as u8;
+            let want = turn_limit(own, action_heading(a, own), limit);
+            let got = v2(&p["heading"]);
+            assert!(
+                (got - want).norm() < 1e-9,
+                "step {} pursuer {k}: action {a} from {own:?} flies {want:?}, recorded {got:?}",
+                now["step"]
+            );
+            checked += 1;
+            turned += usize::from((got - own).norm() > 1e-3);
+        }
+    }
+    assert!(
+        checked > 30 && turned > 0,
+        "{checked} checked, {turned} turned"
+    );
+    let (status, cf) = common::http(
+        url,
+        "GET",
+        &format!("/api/v1/recordings/{rec}/counterfactual?policy=me.onnx"),
+        None,
+    );
+    assert_eq!(status, 200, "{cf}");
+    assert_eq!(cf["action_agreement"], 1.0, "{cf:#}");
+    assert!(
+        cf["heading_diff_max_deg"].as_f64().unwrap() < 1e-6,
+        "{cf:#}"
+    );
+}

@@ -106,6 +106,9 @@ impl Policy for Faulty {
     fn describe(&self) -> String {
         "a policy that fails on purpose".into()
     }
+    fn picks_headings(&self) -> bool {
+        self.inner.picks_headings()
+    }
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
         Ok(Box::new(FaultyRunner {
             inner: self.inner.runner(k)?,

@@ -258,24 +258,33 @@ fn every_comparison_trains_and_exports() {
         let headings = matches!(algo, "me" | "d3qn-att" | "maac");
         let want = if headings { "headings" } else { "apf-a" };
         assert_eq!(json(&v)["action_space"], want, "{algo}");
+        // The gateway's loader takes either action space and knows which it has; the
+        // tools that study (λ, η) refuse heading models, naming the algorithms.
+        let gateway = dacoop::policy::from_spec(m, 0.0, 0.0, false).unwrap();
+        assert_eq!(gateway.picks_headings(), headings, "{algo}");
+        let apf_only = dacoop::policy::OnnxPolicy::load_apf(m);
         if headings {
-            let gateway = dacoop::policy::from_spec(m, 0.0, 0.0, false).err().unwrap();
-            let e = gateway.to_string();
+            let e = apf_only.err().unwrap().to_string();
             assert!(
                 e.contains("policy.onnx") && e.contains(algo_hint(algo)),
                 "{e}"
             );
-            let flown = dacoop(&[
-                "validate",
-                "--policy",
-                m,
-                "--episodes",
-                "2",
-                "--vehicle",
-                "ideal",
-            ]);
-            assert_one_line_error(&flown, &["policy.onnx", "picks headings", "--vehicle"]);
+        } else {
+            assert!(apf_only.is_ok(), "{algo}");
         }
+        // Flown through the gateway's tick on vehicle models, each with its own actions.
+        let flown = dacoop(&[
+            "validate",
+            "--policy",
+            m,
+            "--episodes",
+            "2",
+            "--vehicle",
+            "ideal",
+            "--json",
+        ]);
+        assert!(flown.status.success(), "{algo}: {}", stderr(&flown));
+        assert_eq!(json(&flown)["action_space"], want, "{algo}");
         // Mean embedding is exported as attention with a uniform softmax.
         assert_eq!(
             attention_zero,

@@ -564,7 +564,18 @@ fn inactive_filter_config(dir: &std::path::Path) -> String {
 #[test]
 fn flown_with_ideal_vehicles_and_an_idle_filter_the_gateway_tick_is_the_reference() {
     let fx = need_fixtures!();
-    let m = model(&fx, "dacoop_a_authors.onnx");
+    ideal_flights_are_the_reference(&model(&fx, "dacoop_a_authors.onnx"), "apf-a");
+}
+
+/// A heading model (ME) flown through the gateway's tick turns as the validator turns it.
+#[test]
+fn a_heading_model_flown_with_ideal_vehicles_is_the_reference() {
+    let me = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/policies/me.onnx");
+    ideal_flights_are_the_reference(me, "headings");
+}
+
+fn ideal_flights_are_the_reference(m: &str, action_space: &str) {
+    let m = m.to_string();
     let tmp = tempfile::tempdir().unwrap();
     let cfg = inactive_filter_config(tmp.path());
     let base = [
@@ -583,6 +594,7 @@ fn flown_with_ideal_vehicles_and_an_idle_filter_the_gateway_tick_is_the_referenc
     let flown = json(&dacoop(&args));
     assert_eq!(reference["vehicle"], "reference");
     assert_eq!(flown["vehicle"], "ideal");
+    assert_eq!(flown["action_space"], action_space);
     // The same starts, the same draws, the same decisions: the same outcomes.
     for key in ["successes", "collisions", "timeouts"] {
         assert_eq!(flown[key], reference[key], "{key}");

@@ -40,12 +40,12 @@ fn onnx(spec: &str) -> anyhow::Result<OnnxPolicy> {
         policy::DEFAULT_SPEC => policy::default_policy()?,
         "apf" => bail!("policy apf has no value stream: analyse needs a DACOOP-A model (default or an ONNX file)"),
         path => {
-            let p = OnnxPolicy::load_any(path)?;
+            let p = OnnxPolicy::load(path)?;
             if p.picks_headings() {
                 bail!(
-                    "{path} picks headings (trained with --algo me or d3qn-att): analyse studies \
-                     the attention and APF-A of models that pick (λ, η); validate and generalise \
-                     run heading models"
+                    "{path} picks headings (trained with --algo me, d3qn-att or maac): analyse studies \
+                     the attention and APF-A of models that pick (λ, η); validate, generalise, run \
+                     and serve fly heading models"
                 );
             }
             p

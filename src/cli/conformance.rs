@@ -19,7 +19,7 @@ pub struct ConformanceArgs {
 }
 
 pub fn run(a: ConformanceArgs) -> anyhow::Result<ExitCode> {
-    let model = a.policy.as_deref().map(OnnxPolicy::load).transpose()?;
+    let model = a.policy.as_deref().map(OnnxPolicy::load_apf).transpose()?;
     let report = dacoop::conformance::run(&a.dir, model.as_ref())?;
     for f in &report.failed {
         println!("FAIL {f}");

@@ -117,8 +117,8 @@ pub fn run(a: GeneraliseArgs) -> anyhow::Result<ExitCode> {
     let mut policies = Vec::new();
     for p in &a.policies {
         let (label, spec) = label_of(p);
-        let policy = policy::from_spec_any(&spec, 0.0, 0.0, false)
-            .with_context(|| format!("--policies {p}"))?;
+        let policy =
+            policy::from_spec(&spec, 0.0, 0.0, false).with_context(|| format!("--policies {p}"))?;
         policies.push(Entry {
             label,
             spec,

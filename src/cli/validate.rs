@@ -89,7 +89,7 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<ExitCode> {
             a.policy
         );
     }
-    let policy = policy::from_spec_any(
+    let policy = policy::from_spec(
         &a.policy,
         a.lambda.unwrap_or(DEFAULT_APF_LAMBDA),
         a.eta.unwrap_or(DEFAULT_APF_ETA),

@@ -9,7 +9,8 @@ use crate::geom::Vec2;
 use crate::policy::{Decisions, PolicyError, Runner};
 use crate::pursuit::apf::inter_force;
 use crate::pursuit::{
-    action_heading, obs_width, ApfOutput, Collision, EnvConfig, Mode, Outcome, PursuerStatus, World,
+    action_heading, obs_width, ApfOutput, ApfParams, Collision, EnvConfig, Mode, Outcome,
+    PursuerStatus, World,
 };
 
 /// What a tick decided.
@@ -124,7 +125,19 @@ impl Pursuit {
         }
         self.decisions.clear();
         self.runner.decide(&self.obs, &mut self.decisions)?;
-        let params = self.decisions.params.clone();
+        // A heading policy's field is planned with zero (λ, η) (`World::plan_headings`), and
+        // that is what the tick reports, not its action index read as APF-A parameters.
+        let params = if self.headings {
+            vec![
+                ApfParams {
+                    lambda: 0.0,
+                    eta: 0.0
+                };
+                n
+            ]
+        } else {
+            self.decisions.params.clone()
+        };
         let attention = self.decisions.attention.clone();
         let (apf, evader_decision) = if self.headings {
             let desired: Vec<Vec2> = (0..n)
@@ -201,7 +214,6 @@ impl Pursuit {
 mod tests {
     use super::*;
     use crate::policy::{FixedApf, Policy};
-    use crate::pursuit::ApfParams;
     use std::sync::Arc;
 
     /// The gateway's tick, fed with the kinematics the validator uses, flies the same
@@ -271,10 +283,8 @@ mod tests {
             self.0 += 1;
             for (j, _) in obs.chunks(9).enumerate() {
                 let a = ((self.0 / 4 + 7 * j) % 24) as u8;
-                out.params.push(ApfParams {
-                    lambda: 0.0,
-                    eta: 0.0,
-                });
+                // As an ONNX heading runner does: the index read as (λ, η) too.
+                out.params.push(crate::pursuit::decode_action(a as usize));
                 out.actions.push(Some(a));
                 out.attention.extend([0.5, 0.5]);
             }
@@ -306,6 +316,11 @@ mod tests {
         let mut turned = 0;
         for _ in 0..150 {
             let out = pursuit.tick(&pos, ev).unwrap();
+            // The field was planned with zero (λ, η), and that is what the tick reports.
+            assert!(
+                out.lambda.iter().chain(&out.eta).all(|&x| x == 0.0),
+                "{out:?}"
+            );
             if out.outcome.is_some() {
                 break;
             }

@@ -26,7 +26,7 @@ use crate::pursuit::{CaptureRule, EnvConfig};
 use crate::sweep::stats;
 use crate::validate::{self, CollisionBreakdown, ValidateError};
 
-/// A policy of the study: its label (its group) and what `policy::from_spec_any` loads.
+/// A policy of the study: its label (its group) and what `policy::from_spec` loads.
 #[derive(Clone)]
 pub struct Entry {
     pub label: String,

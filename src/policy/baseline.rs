@@ -25,6 +25,9 @@ impl Policy for FixedApf {
             self.params.lambda, self.params.eta
         )
     }
+    fn picks_headings(&self) -> bool {
+        false
+    }
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
         Ok(Box::new(FixedRunner {
             params: self.params,
@@ -60,6 +63,10 @@ impl Policy for PlainApf {
             "{} with plain APF (attention not used by the field)",
             self.inner.describe()
         )
+    }
+    /// Only models of APF-A parameters are made plain (`from_spec` refuses the rest).
+    fn picks_headings(&self) -> bool {
+        false
     }
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
         Ok(Box::new(PlainRunner {

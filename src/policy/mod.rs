@@ -70,10 +70,9 @@ pub trait Policy: Send + Sync {
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError>;
     /// Whether the action a runner picks is one of 24 headings (the paper's ME and
     /// D3QN-att, [`crate::pursuit::action_heading`]) rather than a (λ, η) pair; its
-    /// `params` and attention are then meaningless to the potential field.
-    fn picks_headings(&self) -> bool {
-        false
-    }
+    /// `params` and attention are then meaningless to the potential field. No default: a
+    /// wrapper that forgot to pass it on would fly a heading model's actions as (λ, η).
+    fn picks_headings(&self) -> bool;
 }
 
 /// One thread's handle on a policy.
@@ -113,32 +112,14 @@ pub fn weights_of_spec(spec: &str) -> Result<export::NetWeights, PolicyError> {
 /// The policy named on a command line: `default` (the project's trained policy), `apf`
 /// (the fixed-parameter baseline) or a path to an ONNX model, optionally with plain APF
 /// (attention ignored by the potential field).
+///
+/// Models of either action space are accepted: APF-A parameters or headings (ME, D3QN-att,
+/// MAAC), each flown with its own actions.
 pub fn from_spec(
     spec: &str,
     lambda: f64,
     eta: f64,
     plain_apf: bool,
-) -> Result<Arc<dyn Policy>, PolicyError> {
-    from_spec_with(spec, lambda, eta, plain_apf, false)
-}
-
-/// [`from_spec`], also accepting models that pick headings (for validation and analysis,
-/// never for flying).
-pub fn from_spec_any(
-    spec: &str,
-    lambda: f64,
-    eta: f64,
-    plain_apf: bool,
-) -> Result<Arc<dyn Policy>, PolicyError> {
-    from_spec_with(spec, lambda, eta, plain_apf, true)
-}
-
-fn from_spec_with(
-    spec: &str,
-    lambda: f64,
-    eta: f64,
-    plain_apf: bool,
-    allow_headings: bool,
 ) -> Result<Arc<dyn Policy>, PolicyError> {
     if spec == "apf" {
         if plain_apf {
@@ -157,8 +138,6 @@ fn from_spec_with(
     }
     let model = Arc::new(if spec == DEFAULT_SPEC {
         default_policy()?
-    } else if allow_headings {
-        OnnxPolicy::load_any(spec)?
     } else {
         OnnxPolicy::load(spec)?
     });

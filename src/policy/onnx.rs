@@ -62,7 +62,7 @@ struct Model {
     /// Plans by neighbour count and concrete batch; `None` where the concrete plan failed
     /// to prepare or did not give the symbolic plan's bits.
     concrete: Mutex<HashMap<(usize, usize), Checked>>,
-    /// The model picks one of 24 headings (ME, D3QN-att), not APF-A parameters.
+    /// The model picks one of 24 headings (ME, D3QN-att, MAAC), not APF-A parameters.
     headings: bool,
 }
 
@@ -81,17 +81,17 @@ fn dim_value(d: &GenericFactoid<TDim>) -> Option<usize> {
 }
 
 impl OnnxPolicy {
-    /// Reads and checks a model file whose actions are APF-A parameters (what the gateway
-    /// flies): a heading-action model is refused. Errors name the input or output that does
-    /// not fit.
+    /// Reads and checks a model file of either action space: APF-A parameters (λ, η) or,
+    /// tagged as such, one of 24 headings (see [`Policy::picks_headings`]); the gateway, the
+    /// validator and the trainer fly both. Errors name the input or output that does not fit.
     pub fn load(path: &str) -> Result<OnnxPolicy, PolicyError> {
-        Self::load_with(path, false)
+        Self::load_with(path, true)
     }
 
-    /// Reads and checks a model file of either action space (validation and analysis run
-    /// heading-action models with their own actions; see [`Policy::picks_headings`]).
-    pub fn load_any(path: &str) -> Result<OnnxPolicy, PolicyError> {
-        Self::load_with(path, true)
+    /// [`OnnxPolicy::load`] for the tools that study a model's (λ, η) (conformance against
+    /// the reference's vectors, counterfactual replay): a heading-action model is refused.
+    pub fn load_apf(path: &str) -> Result<OnnxPolicy, PolicyError> {
+        Self::load_with(path, false)
     }
 
     fn load_with(path: &str, allow_headings: bool) -> Result<OnnxPolicy, PolicyError> {
@@ -109,7 +109,7 @@ impl OnnxPolicy {
     pub fn from_bytes(label: &str, bytes: &[u8]) -> Result<OnnxPolicy, PolicyError> {
         let mut reader = std::io::Cursor::new(bytes);
         let model = parse(label, || tract_onnx::onnx().model_for_read(&mut reader))?;
-        OnnxPolicy::checked(label, model, false)
+        OnnxPolicy::checked(label, model, true)
     }
 
     fn checked(
@@ -146,7 +146,7 @@ impl OnnxPolicy {
                 return Err(shape_err(
                     "metadata",
                     format!(
-                        "{} = {tag:?}: the model picks headings (trained with --algo me, d3qn-att or maac); the gateway flies models that pick APF-A parameters (dacoop validate runs it with its own actions)",
+                        "{} = {tag:?}: the model picks headings (trained with --algo me, d3qn-att or maac); this tool studies models that pick APF-A parameters (λ, η); validate, run and serve fly it with its own actions",
                         crate::policy::export::ACTION_SPACE_KEY
                     ),
                 ));
@@ -671,7 +671,7 @@ mod tests {
 
     fn own(name: &str) -> OnnxPolicy {
         let path = format!("{}/fixtures/policies/{name}", env!("CARGO_MANIFEST_DIR"));
-        OnnxPolicy::load_any(&path).unwrap()
+        OnnxPolicy::load(&path).unwrap()
     }
 
     #[test]

@@ -36,6 +36,9 @@ impl Policy for Stallable {
     fn describe(&self) -> String {
         self.inner.describe()
     }
+    fn picks_headings(&self) -> bool {
+        self.inner.picks_headings()
+    }
     fn runner(&self, k: usize) -> Result<Box<dyn Runner>, PolicyError> {
         Ok(Box::new(StallableRunner {
             inner: self.inner.runner(k)?,

@@ -539,8 +539,8 @@ fn summary(
 }
 
 /// Writes a heading-action or APF-A export of `w` to `path` and returns the policy the
-/// trainer acts on: heading models are tagged as such (the runtime refuses them) and
-/// acted on from an untagged copy (`acting`).
+/// trainer acts on: heading models are tagged as such (so that everything that loads them flies
+/// their headings) and acted on from an untagged copy (`acting`).
 fn export_policy(
     w: &NetWeights,
     actions: ActionSpace,

@@ -254,9 +254,9 @@ mod tests {
         let w = NetWeights::random(21);
         crate::policy::export::write_onnx_headings(&w, &tagged).unwrap();
         write_onnx(&w, &plain).unwrap();
-        let heading = OnnxPolicy::load_any(tagged.to_str().unwrap()).unwrap();
+        let heading = OnnxPolicy::load(tagged.to_str().unwrap()).unwrap();
         assert!(heading.picks_headings());
-        assert!(OnnxPolicy::load(tagged.to_str().unwrap()).is_err());
+        assert!(OnnxPolicy::load_apf(tagged.to_str().unwrap()).is_err());
         let arena = Arc::new(Arena::load("training").unwrap());
         let env = EnvConfig::default();
         let opts = RolloutOptions {

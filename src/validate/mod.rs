@@ -275,13 +275,6 @@ pub fn run(
     // Fail early, on the calling thread, if the policy cannot run this swarm.
     drop(policy.runner(k)?);
     if let Some(flown) = &opts.vehicle {
-        if policy.picks_headings() {
-            return Err(ValidateError::Invalid(format!(
-                "{} picks headings: the gateway (and so --vehicle) flies APF-A parameters only; \
-                 validate it on the reference kinematics",
-                policy.describe()
-            )));
-        }
         if opts.record.is_some() {
             return Err(ValidateError::Invalid(
                 "--record writes the reference's kinematics; it does not combine with --vehicle"
