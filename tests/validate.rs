@@ -521,6 +521,31 @@ fn the_shipped_comparison_policies_capture_with_their_own_actions() {
     }
 }
 
+#[test]
+fn the_paper_budget_policy_captures_in_at_least_87_percent_of_1000_episodes() {
+    // DACOOP-A at the paper's budget (configs/train/paper-budget.toml, episode 3520, picked
+    // on seed 1000003; docs/training.md, "The paper-budget run"). Measured on seed 0:
+    // 0.905 (the default policy: 0.867); 0.8952 over 10 000 episodes of seed 20261225.
+    let p = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/fixtures/policies/paper-budget.onnx"
+    );
+    let v = json(&dacoop(&[
+        "validate",
+        "--policy",
+        p,
+        "--episodes",
+        "1000",
+        "--json",
+    ]));
+    assert_eq!(v["action_space"], "apf-a");
+    let s = v["success_rate"].as_f64().unwrap();
+    assert!(
+        s >= 0.87,
+        "paper-budget policy success {s} over 1000 episodes: {v}"
+    );
+}
+
 /// The built-in gateway config with every safety distance at zero and speed limits above
 /// the policy's, so the safety filter never changes a setpoint, and `[control]` off (no
 /// prediction, no end-game rule, no shaping).
