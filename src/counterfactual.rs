@@ -17,7 +17,7 @@ use serde_json::Value;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{action_heading, obs_width, EnvConfig, PursuerStatus, World};
+use crate::pursuit::{obs_width, EnvConfig, PursuerStatus, World};
 use crate::record::RecordError;
 
 /// Why a replay could not be made.
@@ -425,12 +425,8 @@ pub fn replay(
         // A heading policy turns toward its action's heading, with the field planned on
         // zero (λ, η), as the gateway's tick flies it.
         let (apf, _) = if headings {
-            let desired: Vec<Vec2> = (0..n)
-                .map(|i| {
-                    let a = d.actions.get(i).copied().flatten().unwrap_or(0);
-                    action_heading(a, t.world.headings[i])
-                })
-                .collect();
+            let mut desired = vec![Vec2::zeros(); n];
+            t.world.action_headings(&d.actions, &mut desired);
             t.world.plan_headings(&arena, &env, &desired, &mut rng)
         } else {
             t.world

@@ -9,8 +9,7 @@ use crate::geom::Vec2;
 use crate::policy::{Decisions, PolicyError, Runner};
 use crate::pursuit::apf::inter_force;
 use crate::pursuit::{
-    action_heading, obs_width, ApfOutput, ApfParams, Collision, EnvConfig, Mode, Outcome,
-    PursuerStatus, World,
+    obs_width, ApfOutput, ApfParams, Collision, EnvConfig, Mode, Outcome, PursuerStatus, World,
 };
 
 /// What a tick decided.
@@ -140,18 +139,9 @@ impl Pursuit {
         };
         let attention = self.decisions.attention.clone();
         let (apf, evader_decision) = if self.headings {
-            let desired: Vec<Vec2> = (0..n)
-                .map(|i| {
-                    let a = self
-                        .decisions
-                        .actions
-                        .get(i)
-                        .copied()
-                        .flatten()
-                        .unwrap_or(0);
-                    action_heading(a, self.world.headings[i])
-                })
-                .collect();
+            let mut desired = vec![Vec2::zeros(); n];
+            self.world
+                .action_headings(&self.decisions.actions, &mut desired);
             self.world
                 .plan_headings(&self.arena, &self.env, &desired, &mut self.rng)
         } else {
@@ -214,7 +204,27 @@ impl Pursuit {
 mod tests {
     use super::*;
     use crate::policy::{FixedApf, Policy};
+    use crate::pursuit::action_heading;
     use std::sync::Arc;
+
+    /// Moves the poses by the tick's setpoints for one period `dt` (ideal kinematics) and
+    /// asserts they land where the simulator's step put its world.
+    fn integrate_and_compare(
+        out: &TickOutput,
+        dt: f64,
+        pos: &mut [Vec2],
+        ev: &mut Vec2,
+        sim: &World,
+    ) {
+        for (p, v) in pos.iter_mut().zip(&out.pursuer_velocity) {
+            *p += Vec2::new(v.x, v.y) * 1000.0 * dt;
+        }
+        *ev += Vec2::new(out.evader_velocity.x, out.evader_velocity.y) * 1000.0 * dt;
+        for (a, b) in pos.iter().zip(&sim.positions) {
+            assert!((a - b).norm() < 1e-6, "pursuer drifted: {a:?} vs {b:?}");
+        }
+        assert!((*ev - sim.evader).norm() < 1e-6);
+    }
 
     /// The gateway's tick, fed with the kinematics the validator uses, flies the same
     /// trajectory as `World::step`.
@@ -262,14 +272,7 @@ mod tests {
                 &mut sim_rng,
             );
             // Integrate the gateway's setpoints for one period.
-            for (p, v) in pos.iter_mut().zip(&out.pursuer_velocity) {
-                *p += Vec2::new(v.x, v.y) * 1000.0 * env.dt;
-            }
-            ev += Vec2::new(out.evader_velocity.x, out.evader_velocity.y) * 1000.0 * env.dt;
-            for (a, b) in pos.iter().zip(&sim.positions) {
-                assert!((a - b).norm() < 1e-6, "pursuer drifted: {a:?} vs {b:?}");
-            }
-            assert!((ev - sim.evader).norm() < 1e-6);
+            integrate_and_compare(&out, env.dt, &mut pos, &mut ev, &sim);
             if rep.outcome.is_some() {
                 break;
             }
@@ -339,14 +342,7 @@ mod tests {
                 .zip(&sim.headings)
                 .filter(|(a, b)| (*a - *b).norm() > 1e-3)
                 .count();
-            for (p, v) in pos.iter_mut().zip(&out.pursuer_velocity) {
-                *p += Vec2::new(v.x, v.y) * 1000.0 * env.dt;
-            }
-            ev += Vec2::new(out.evader_velocity.x, out.evader_velocity.y) * 1000.0 * env.dt;
-            for (a, b) in pos.iter().zip(&sim.positions) {
-                assert!((a - b).norm() < 1e-6, "pursuer drifted: {a:?} vs {b:?}");
-            }
-            assert!((ev - sim.evader).norm() < 1e-6);
+            integrate_and_compare(&out, env.dt, &mut pos, &mut ev, &sim);
             if rep.outcome.is_some() {
                 break;
             }

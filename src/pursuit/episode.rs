@@ -1,7 +1,7 @@
 //! One pursuit: reset, the step order, captures, collisions, timeouts and rewards
 //! (REFERENCE.md, "Robots", "Step order", "Episode outcome", "Training").
 
-use super::apf::{apf_heading, turn_limit, ApfInput, ApfOutput, ApfParams};
+use super::apf::{action_heading, apf_heading, turn_limit, ApfInput, ApfOutput, ApfParams};
 use super::draws::Draws;
 use super::evader::{evader_decision, EvaderDecision, EvaderMemory};
 use super::observation::{obs_width, observe_into};
@@ -335,6 +335,15 @@ impl World {
         let last_distance = self.evader_distance.clone();
         let (apf, evader) = self.plan_headings(arena, cfg, desired, rng);
         self.advance(arena, cfg, mode, apf, evader, &last_distance)
+    }
+
+    /// The heading each pursuer's action asks for: a·15° from its own ([`action_heading`]),
+    /// a missing action read as 0 (straight on), into `out` (one per pursuer).
+    pub fn action_headings(&self, actions: &[Option<u8>], out: &mut [Vec2]) {
+        for (i, d) in out.iter_mut().enumerate() {
+            let a = actions.get(i).copied().flatten().unwrap_or(0);
+            *d = action_heading(a, self.headings[i]);
+        }
     }
 
     /// [`Self::plan`] for pursuers that turn towards headings of their own (within the

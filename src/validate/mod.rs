@@ -28,9 +28,7 @@ use serde::Serialize;
 use crate::arena::Arena;
 use crate::geom::Vec2;
 use crate::policy::{Decisions, Policy, PolicyError};
-use crate::pursuit::{
-    action_heading, obs_width, Collision, CollisionKind, EnvConfig, Mode, Outcome, World,
-};
+use crate::pursuit::{obs_width, Collision, CollisionKind, EnvConfig, Mode, Outcome, World};
 
 pub use flown::{fly, timing_rng, Flown};
 pub use record::Recorder;
@@ -516,10 +514,8 @@ fn run_lane(
             let report = if headings {
                 // The paper's ME and D3QN-att: the action is a heading, relative to the
                 // pursuer's own, as the trainer acts on it.
-                for (j, d) in desired.iter_mut().enumerate() {
-                    let a = decisions.actions[rows.start + j].unwrap_or(0);
-                    *d = action_heading(a, r.world.headings[j]);
-                }
+                r.world
+                    .action_headings(&decisions.actions[rows.clone()], &mut desired);
                 r.world.step_headings(
                     &opts.arena,
                     &opts.env,
